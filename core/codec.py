@@ -308,8 +308,10 @@ def _dequantize_rows(
 ) -> np.ndarray:
     """Inverse of :func:`_quantize_rows`: (B, m, m, m) float64 spectra."""
     B = q_zz.shape[0]
-    flat = np.empty((B, m**3), dtype=np.float64)
-    flat[:, order] = q_zz
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    # a row-wise gather (contiguous rows) is ~10x faster than the column scatter flat[:, order]
+    flat = np.take(q_zz, inv, axis=1).astype(np.float64)
     dc = flat[:, 0] * dc_step
     flat *= ac_steps[:, None] * table.reshape(1, -1)
     flat[:, 0] = dc

@@ -161,8 +161,13 @@ _INVALID = 1 << 31  # advance of an undefined code: larger than any row length
 _LANES_PER_PASS = 8192  # lanes decoded together: keeps the temporaries in cache
 
 
+_LUT_CACHE: dict[bytes, tuple[np.ndarray, int]] = {}  # code lengths -> (lut, peek)
+_LUT_CACHE_SIZE = 8
+
+
 def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
-    """The decoder's lookup table over the next ``peek`` stream bits.
+    """The decoder's lookup table over the next ``peek`` stream bits (cached per table:
+    a renderer decodes one file in many batches; building it costs about 1 ms).
 
     Returns
     -------
@@ -181,6 +186,16 @@ def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
         raise CvrFormatError(
             f"Huffman table has {table.n_symbols} symbols, the token alphabet has {NUM_SYMBOLS}"
         )
+    key = table.lengths.tobytes()
+    hit = _LUT_CACHE.get(key)
+    if hit is None:
+        if len(_LUT_CACHE) >= _LUT_CACHE_SIZE:
+            _LUT_CACHE.clear()
+        hit = _LUT_CACHE[key] = _build_lut(table)
+    return hit
+
+
+def _build_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
     symbol, length = table.decode_lut()
     ok = (symbol >= 0) & valid_symbol_mask()[np.maximum(symbol, 0)]
     safe = np.where(ok, symbol, EOB)
@@ -194,6 +209,7 @@ def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
         | (write << _U64(16))
         | (advance << _U64(32))
     )
+    lut.setflags(write=False)
     return lut, table.max_length
 
 

@@ -148,6 +148,7 @@ def plan_projection(
     pad: int | None = None,
     slabs: int = 1,
     kernel: str = "band",
+    oversample: int | None = None,
 ) -> ProjectionPlan:
     """Precompute what one view needs for all subcubes (window, slice points, operator).
 
@@ -166,6 +167,13 @@ def plan_projection(
         sub-sums of the subcube's own voxels, so X-ray sums are unchanged, while opacity
         compositing sees macro-voxels ``slabs`` times thinner along the ray without
         changing the stored subcube size.
+    kernel : {"band", "tent"}
+        Slice weights (module docstring).
+    oversample : int, optional
+        Compute the image on a grid this many times finer and decimate (default 3 for
+        ``tent``, whose per-subcube images must not ring past their footprint, 1 for
+        ``band``).  Layer compositing (:mod:`core.shear_warp`) sums the images of a whole
+        layer before use, so there ``tent`` at 1 (truncated at the grid's Nyquist) suffices.
     """
     if scheme not in SCHEMES:
         raise CvrSettingsError(f"projection scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -187,7 +195,9 @@ def plan_projection(
     S_r, S_c = size
     if kernel not in KERNELS:
         raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    over = 3 if kernel == "tent" else 1
+    over = (3 if kernel == "tent" else 1) if oversample is None else int(oversample)
+    if not 1 <= over <= 8:
+        raise CvrSettingsError(f"oversample must be in 1..8, got {oversample!r}")
     # frequency spacing 1/S cycles per pixel; the tent kernel covers twice the band so that
     # the image is computed at half-pixel spacing and decimated (the paper's 2x slice)
     w_r = np.fft.fftfreq(over * S_r) * over  # cycles per pixel

@@ -7,6 +7,10 @@ macro-voxel colour and opacity (Eqs. 24, 26-28, :mod:`core.composite`) using the
 ray's actual path length through the subcube, and composite front to back
 (Eqs. 29-30).  X-ray images are the plain sum of the projections (Eqs. 15, 17).
 
+Orthographic views are composited by layers on a base plane and warped to the image
+(:mod:`core.shear_warp`, the default); perspective views and quality ``paper`` composite
+per subcube and per pixel, as below.
+
 Work the image does not need is skipped, each switch measurable on its own:
 
 * ``skip_empty``: subcubes flagged empty by the codec are never touched (they have
@@ -31,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import blocks, codec, composite, fourier_projection
+from . import blocks, codec, composite, fourier_projection, shear_warp
 from .camera import View
 from .errors import CvrCancelled, CvrSettingsError
 from .perspective import PerspectiveView
@@ -47,6 +51,20 @@ QUALITIES = {
     "fast": ("exact", 2, 1, "auto"),
     "balanced": ("exact", 3, 2, "auto"),
     "high": ("exact", 6, 4, "auto"),
+}
+
+# Orthographic views (except "paper") use layer compositing on the base plane
+# (core.shear_warp): name -> (window margin px, depth slabs per layer (None: one per voxel),
+# base spacing / output pixel).  Measured on a 256x256x128 CT at 512^2, n = 8, exponential,
+# MSE (0..255) against ray casting / time: 1 slab: 2.1 / 0.5 s, 2: 1.15 / 0.75 s,
+# 4: 0.41 / 1.3 s, 8: 0.19 / 2.4 s; dense synthetic blobs need thinner slabs.
+LAYER_QUALITIES = {
+    "fast": (2, 1, 1.0),
+    "balanced": (3, 2, 1.0),
+    # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
+    # more closely but aliases when the warp decimates it (a hot voxel's X-ray sum off by
+    # 14 % at 0.75), so no preset uses it
+    "high": (4, None, 1.0),
 }
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
@@ -299,6 +317,7 @@ def render(
     early_termination: bool = True,
     eps: float = 1e-3,
     batch_pixels: int = FRAGMENT_BUDGET,
+    compositing: str = "auto",
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
 ) -> RenderResult:
@@ -312,8 +331,10 @@ def render(
     tf : TransferFunction
         ``xray`` (Eqs. 17/27), ``exponential`` (Eq. 24), ``linear`` or ``table`` (Eqs. 26, 28).
     quality : {"paper", "fast", "balanced", "high"}
-        ``paper`` is the paper's trilinear frequency-domain interpolation; the others
-        evaluate the slice exactly with growing window margins (see QUALITIES).
+        ``paper`` is the paper's trilinear frequency-domain interpolation with per-subcube
+        compositing; the others evaluate the slice exactly, with growing window margins,
+        depth slabs and (layer compositing) finer base planes: LAYER_QUALITIES for
+        layer compositing, QUALITIES for per-subcube compositing.
     skip_empty, skip_offscreen, early_termination : bool
         The skips of the module docstring (on by default).
     eps : float
@@ -321,6 +342,12 @@ def render(
         opacity of its whole window exceeds ``1 - eps``.
     batch_pixels : int
         Window pixels per batch (memory bound).
+    compositing : {"auto", "layers", "subcubes"}
+        ``layers``: macro-voxels are the rays' segments through layers of subcubes,
+        composited on the base plane and warped (:mod:`core.shear_warp`; orthographic views
+        only).  ``subcubes``: the paper's per-subcube macro-voxels composited per pixel
+        (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers`` for orthographic views
+        except quality ``paper``, which follows the paper.
 
     Returns
     -------
@@ -340,6 +367,31 @@ def render(
             f"image of {view.width}x{view.height} pixels exceeds the limit of {MAX_PIXELS} "
             "pixels (about 40 bytes per pixel of accumulators); render it in tiles"
         )
+    if compositing not in ("auto", "layers", "subcubes"):
+        raise CvrSettingsError(
+            f"compositing must be 'auto', 'layers' or 'subcubes', got {compositing!r}"
+        )
+    if compositing == "layers" and not isinstance(view, View):
+        raise CvrSettingsError("layer compositing needs an orthographic View")
+    if compositing == "layers" and quality == "paper":
+        raise CvrSettingsError("quality 'paper' composites per subcube, as the paper does")
+    layered = compositing == "layers" or (
+        compositing == "auto" and isinstance(view, View) and quality in LAYER_QUALITIES
+    )
+    if layered:
+        margin, slabs, factor = LAYER_QUALITIES[quality]
+        slabs = cv.settings.block if slabs is None else slabs
+        rgb, alpha, depth, stats = shear_warp.render_layers(
+            cv, view, tf, margin=margin, slabs=slabs, spacing_factor=factor,
+            skip_empty=skip_empty, skip_offscreen=skip_offscreen,
+            early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
+            progress=progress, cancel=cancel,
+        )  # fmt: skip
+        if tf.kind == "xray":
+            alpha = composite.xray_alpha(rgb[..., 0], 1.0)
+        rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
+        stats["seconds"] = time.perf_counter() - t_start
+        return RenderResult(rgba=rgba, depth=depth, stats=stats)
     scheme, margin, slabs, kernel = QUALITIES[quality]
     n, ov = cv.settings.block, cv.settings.overlap
     pad = cv.settings.pad if margin is None else margin
@@ -347,7 +399,7 @@ def render(
     # Slabs thinner than 2 voxels measured worse (n = 4: 4 slabs 29.5 vs 2 slabs 13.0 MSE).
     slabs = 1 if tf.kind == "xray" else min(slabs, max(1, n // 2))
     if kernel == "auto":
-        kernel = "band" if _axis_aligned(view) else "tent"
+        kernel = "band" if isinstance(view, View) and shear_warp._axis_aligned(view) else "tent"
     geo = _Geometry(view, cv, scheme, pad, slabs, kernel)
     H, W = view.height, view.width
     npix = H * W
@@ -464,18 +516,6 @@ def render(
         depth = depth.astype(np.float32)
     stats["seconds"] = time.perf_counter() - t_start
     return RenderResult(rgba=rgba, depth=depth, stats=stats)
-
-
-def _axis_aligned(view) -> bool:
-    """True for orthographic views whose pixel axes and view direction each follow an index
-    axis, with pixels at least one voxel wide: there the voxel-band slice is exact."""
-    if not isinstance(view, View):
-        return False
-    L = np.abs(view.pixel_to_index[:3, :3])
-    # within 1e-6 of an axis (a scene camera turned by exactly 90 degrees carries ~1e-8 of
-    # float noise) the voxel-band slice is still exact to that order
-    one_axis = np.sum(L > 1e-6 * L.max(axis=0, keepdims=True), axis=0) == 1
-    return bool(one_axis.all() and L[:, 0].max() >= 1 - 1e-9 and L[:, 1].max() >= 1 - 1e-9)
 
 
 def _drop_occluded(

@@ -1,0 +1,487 @@
+"""Layer compositing on a base plane, then one 2-D warp (orthographic views).
+
+The renderer's default path for orthographic views.  It keeps the paper's pipeline --
+per-subcube Fourier projections (Sec. 3.1, :mod:`core.fourier_projection`) turned into
+macro-voxels with aggregate colour and opacity (Eqs. 24, 26-28) and composited front to
+back (Eqs. 29-30) -- but changes *where* the projections are placed and *which* ray
+segments are the macro-voxels, after the shear-warp factorization of viewing
+(Lacroute & Levoy 1994):
+
+1. **Base plane.**  Let ``a`` be the index axis most parallel to the view direction
+   ``d`` and ``b < c`` the other two.  The base plane is ``i_a = 0``; its pixel
+   ``(u, v)`` (centre at ``u = j + 1/2``) is the ray ``p(t) = O + u h e_c + v h e_b + t d``
+   with spacing ``h = n / q`` voxels, ``q`` a whole number of base pixels per subcube.
+   Every subcube of one *layer* (the subcubes with the same grid index along ``a``) then
+   projects at the same sub-pixel phase, shifted by whole multiples of ``q`` pixels, so
+   their Fourier projections (one batched slice + inverse FFT) are summed into the layer's
+   image by integer overlap-add, without resampling.
+2. **Layer macro-voxels.**  A ray's segment through a layer (optionally split into
+   ``slabs`` thinner sub-layers along ``a``, exact sub-sums of the same coefficients) is
+   one macro-voxel: its projection sum is the sum of the layer's subcube projections
+   (Eq. 15 is linear), and its path length ``n`` of Eqs. 26/28 is the exact index-space
+   length of the ray inside the layer and the volume's interpolation support
+   ``[-1, N]`` (the support the ray caster samples).  Unlike the paper's
+   per-subcube macro-voxels, every ray's segments tile it by position along ``a``: no
+   sliver segments at subcube corners, and the partition of the ray does not depend on
+   which subcube owns which voxel.
+3. **Composite** the layers front to back on the base plane (Eqs. 29-30, dense images,
+   float32) and **warp** the premultiplied result to the output pixel grid with one
+   bilinear resample (an affine map for orthographic views).  The base spacing ``h`` is
+   at most the output pixel size (times a quality factor), so the warp adds no more
+   blur than the pixel grid itself; pixels larger than voxels make ``h`` larger and
+   every subcube's slice smaller (level of detail).
+
+X-ray images need no layers: all subcube projections are summed into one base image.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import blocks, codec, fourier_projection
+from .camera import View
+from .errors import CvrCancelled, CvrSettingsError
+from .transfer import TransferFunction
+
+__all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
+
+#: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
+MAX_BASE_PIXELS = 1 << 26
+#: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
+#: resolves the trilinear interpolant's own smoothness; the bilinear warp covers it).
+MAX_Q_PER_VOXEL = 4
+LENS_FLOOR = 1.0  # D_avg is a mean over at least this many voxels of path (grazing rays)
+
+
+@dataclass(frozen=True)
+class BaseFrame:
+    """The base plane of one orthographic view.
+
+    Attributes
+    ----------
+    view : View
+        The base-plane image as a view: column step ``h e_c``, row step ``h e_b``, ray
+        step ``d`` (the output view's ``M[:3, 2]``, so ``t`` keeps the output's units).
+    axis : int
+        ``a``, the index axis most parallel to ``d``; ``b, c`` are ``rows_axis, cols_axis``.
+    q : int
+        Base pixels per subcube side (``h = n / q``).
+    warp : ndarray, float64, (3, 3)
+        Maps output ``[c + 1/2, r + 1/2, 1]`` to base ``(u, v, tau)``: the output ray
+        through that pixel is the base ray through ``(u, v)``, and output ``t`` equals
+        base ``t - tau``.
+    """
+
+    view: View
+    axis: int
+    rows_axis: int
+    cols_axis: int
+    q: int
+    spacing: float
+    warp: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.view.height, self.view.width
+
+
+def base_frame(
+    view: View, shape: tuple[int, int, int], n: int, spacing_factor: float = 1.0, margin: int = 4
+) -> BaseFrame | None:
+    """Choose the base plane, its spacing and the region the output image needs.
+
+    The spacing ``h = n / q`` is the largest that is at most ``spacing_factor`` times the
+    output pixel's smallest extent on the base plane (in voxels), with at most
+    :data:`MAX_Q_PER_VOXEL` base pixels per voxel.  The base image covers the volume's
+    interpolation support ``[-1, N]`` and the output image's footprint (their
+    intersection, plus ``margin`` pixels).  Returns ``None`` when the two do not meet.
+    """
+    M = view.pixel_to_index
+    d = M[:3, 2]
+    a = int(np.argmax(np.abs(d)))
+    b, c = (x for x in range(3) if x != a)
+    # Output pixel steps projected along d onto the base plane (voxels, axes b and c).
+    J = np.array(
+        [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
+    ).T  # columns: one output pixel right / down, rows: base c, b
+    smin = float(np.linalg.svd(J, compute_uv=False).min())
+    h_target = max(spacing_factor * smin, 1.0 / MAX_Q_PER_VOXEL)
+    q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
+    h = n / q
+
+    def to_plane(p: np.ndarray) -> np.ndarray:  # index points -> (c, b) on plane i_a = 0
+        p = np.asarray(p, np.float64)
+        s = p[..., a] / d[a]
+        return np.stack([p[..., c] - s * d[c], p[..., b] - s * d[b]], axis=-1)
+
+    lo_v = np.full(3, -1.0)
+    hi_v = np.asarray(shape, np.float64)
+    corners = np.array(np.meshgrid(*zip(lo_v, hi_v, strict=True), indexing="ij")).reshape(3, -1).T
+    vol = to_plane(corners)
+    img_c = np.array([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]], float)
+    out_pts = img_c[:, 0, None] * M[:3, 0] + img_c[:, 1, None] * M[:3, 1] + M[:3, 3]
+    out = to_plane(out_pts)
+    lo = np.maximum(vol.min(axis=0), out.min(axis=0)) - margin * h
+    hi = np.minimum(vol.max(axis=0), out.max(axis=0)) + margin * h
+    if np.any(hi <= lo):
+        return None
+    # Put the first output pixel centre on a base pixel centre: with h equal to the output
+    # pixel (axis-aligned views) the warp then samples the base image without interpolation.
+    p00 = to_plane(0.5 * M[:3, 0] + 0.5 * M[:3, 1] + M[:3, 3])
+    lo = p00 - h * (np.ceil((p00 - lo) / h - 0.5) + 0.5)
+    W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+    if W * H > MAX_BASE_PIXELS:
+        raise CvrSettingsError(
+            f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
+            "use a coarser output pixel or render in tiles"
+        )
+    Mb = np.zeros((4, 4))
+    Mb[3, 3] = 1.0
+    Mb[c, 0] = h
+    Mb[b, 1] = h
+    Mb[:3, 2] = d
+    Mb[c, 3] = lo[0]
+    Mb[b, 3] = lo[1]
+    bview = View(Mb, W, H)
+    inv = np.linalg.inv(Mb[:3, :3])
+    # output pixel (x, y) -> point p0 = M @ [x, y, 0, 1] -> base (u, v, tau) = inv (p0 - O)
+    A = inv @ np.column_stack([M[:3, 0], M[:3, 1], M[:3, 3] - Mb[:3, 3]])
+    return BaseFrame(view=bview, axis=a, rows_axis=b, cols_axis=c, q=q, spacing=h, warp=A)
+
+
+def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Per base pixel, the ``t`` interval where its ray is inside the support along b and c."""
+    M = frame.view.pixel_to_index
+    d = M[:3, 2]
+    H, W = frame.shape
+    lo_t = np.full((H, W), -np.inf)
+    hi_t = np.full((H, W), np.inf)
+    for ax, k, size in ((frame.cols_axis, 0, W), (frame.rows_axis, 1, H)):
+        p = M[ax, 3] + (np.arange(size) + 0.5) * M[ax, k]  # coordinate at t = 0
+        lo_b, hi_b = -1.0, float(shape[ax])
+        if d[ax] == 0:
+            inside = (p > lo_b) & (p < hi_b)
+            t1 = np.where(inside, -np.inf, np.inf)
+            t2 = np.where(inside, np.inf, -np.inf)
+        else:
+            t1 = (lo_b - p) / d[ax]
+            t2 = (hi_b - p) / d[ax]
+            t1, t2 = np.minimum(t1, t2), np.maximum(t1, t2)
+        sl = (None, slice(None)) if k == 0 else (slice(None), None)
+        np.maximum(lo_t, t1[sl], out=lo_t)
+        np.minimum(hi_t, t2[sl], out=hi_t)
+    return lo_t.astype(np.float32), hi_t.astype(np.float32)
+
+
+def _overlap_add(img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int]):
+    """Sum windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into the box
+    ``(r0, r1, c0, c1)`` of the base image; returns float32 (S, r1 - r0, c1 - c0)."""
+    r0, r1, c0, c1 = box
+    B, ns, S_r, S_c = img.shape
+    bh, bw = r1 - r0, c1 - c0
+    rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
+    cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
+    ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
+    flat = rows[:, :, None] * bw + cols[:, None, :]
+    f = flat[ok]
+    out = np.empty((ns, bh, bw), np.float32)
+    for j in range(ns):
+        out[j] = np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
+    return out
+
+
+def render_layers(
+    cv: codec.CompressedVolume,
+    view: View,
+    tf: TransferFunction,
+    *,
+    margin: int,
+    slabs: int,
+    spacing_factor: float,
+    kernel: str = "auto",
+    oversample: int = 1,
+    skip_empty: bool = True,
+    skip_offscreen: bool = True,
+    early_termination: bool = True,
+    eps: float = 1e-3,
+    batch_pixels: int = 1 << 20,
+    progress: Callable[[float, str], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Render an orthographic view by layer compositing on the base plane (module docstring).
+
+    Returns ``(rgb, alpha, depth, stats)`` on the output grid: premultiplied colour
+    (H, W, C) with C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray
+    parameter ``t`` of the output view, ``inf`` where nothing is seen) and statistics.
+    ``rgb`` is ``k`` times the line integral for X-ray.
+    """
+    n, ov = cv.settings.block, cv.settings.overlap
+    Hout, Wout = view.height, view.width
+    C = 1 if tf.is_grey else 3
+    stats = {
+        "subcubes": int(cv.empty.size),
+        "empty": int(np.count_nonzero(cv.empty)),
+        "offscreen": 0,
+        "terminated": 0,
+        "projected": 0,
+        "t_decode": 0.0,
+        "t_project": 0.0,
+        "t_composite": 0.0,
+        "compositing": "layers",
+    }
+    xray = tf.kind == "xray"
+    slabs = 1 if xray else min(slabs, n)
+    frame = base_frame(view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1)
+    if frame is None:
+        z = np.zeros((Hout, Wout), np.float32)
+        stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
+        return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf), stats
+    if kernel == "auto":
+        kernel = "band" if _axis_aligned(view) else "tent"
+    # The margin holds the tent's spread (one voxel past the subcube) and the ringing of the
+    # band-limited image: at least 1.5 voxels, whatever the base spacing.
+    margin = max(2, margin, int(np.ceil(1.5 / frame.spacing)) + 1)
+    plan = fourier_projection.plan_projection(
+        frame.view, n, ov, "exact", margin, slabs, kernel, oversample=oversample
+    )
+    Hb, Wb = frame.shape
+    S_r, S_c = plan.size
+    stats.update(
+        window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing, q=frame.q, plans=1, scheme="exact"
+    )
+    a = frame.axis
+    ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
+    own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
+    T0 = frame.view.pixel_to_index[:3, 3]
+    q_px = ((own - T0) @ plan.linv.T)[:, :2]
+    st = fourier_projection.window_starts(plan, q_px)
+    if skip_offscreen and len(ids):
+        on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
+        stats["offscreen"] = int(np.count_nonzero(~on))
+        ids, own, st = ids[on], own[on], st[on]
+    layer = (own[:, a] // n).astype(np.int64)
+    d = frame.view.pixel_to_index[:3, 2]
+    front_first = d[a] > 0
+    order = np.argsort(layer if front_first else -layer, kind="stable")
+    ids, own, st, layer = ids[order], own[order], st[order], layer[order]
+    stored = ~cv.empty
+    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
+    per = max(1, batch_pixels // (S_r * S_c * slabs))
+
+    acc_rgb = np.zeros((C, Hb, Wb), np.float32)
+    acc_a = np.zeros((Hb, Wb), np.float32)
+    dnum = np.zeros((Hb, Wb), np.float32)
+    dw = np.zeros((Hb, Wb), np.float32)
+    if not xray:
+        lo_t, hi_t = _support_t(frame, cv.shape)
+        step_len = np.float32(np.linalg.norm(d))
+    layers = np.unique(layer)
+    if not front_first:
+        layers = layers[::-1]
+    bounds = np.searchsorted(layer if front_first else -layer, layers if front_first else -layers)
+    bounds = np.r_[bounds, len(ids)]
+    N_a = cv.shape[a]
+    for li, k in enumerate(layers):
+        if cancel is not None and cancel():
+            raise CvrCancelled("render cancelled")
+        sel = np.arange(bounds[li], bounds[li + 1])
+        if early_termination and not xray and li > 0 and len(sel):
+            sel = _unoccluded(sel, st, (S_r, S_c), acc_a, eps, stats)
+        if len(sel) == 0:
+            continue
+        r0 = int(max(0, st[sel, 1].min()))
+        r1 = int(min(Hb, st[sel, 1].max() + S_r))
+        c0 = int(max(0, st[sel, 0].min()))
+        c1 = int(min(Wb, st[sel, 0].max() + S_c))
+        if r1 <= r0 or c1 <= c0:  # the whole layer is off the base image (skip_offscreen off)
+            continue
+        box = (r0, r1, c0, c1)
+        sums = np.zeros((plan.slabs if not xray else 1, r1 - r0, c1 - c0), np.float32)
+        for s0 in range(0, len(sel), per):
+            part = sel[s0 : s0 + per]
+            t0 = time.perf_counter()
+            b = ids[part]
+            spec = np.zeros((len(b), cv.m, cv.m, cv.m))
+            have = stored[b]
+            if np.any(have):
+                spec[have] = codec.crop_to_volume(cv, b[have], codec.decode_spectra(cv, b[have]))
+            spec *= scale
+            t1 = time.perf_counter()
+            img, starts = fourier_projection.project_blocks(plan, spec, own[part] - ov)
+            del spec
+            t2 = time.perf_counter()
+            sums += _overlap_add(img, starts, box)
+            stats["t_decode"] += t1 - t0
+            stats["t_project"] += t2 - t1
+            stats["t_composite"] += time.perf_counter() - t2
+            stats["projected"] += len(b)
+        t2 = time.perf_counter()
+        if xray:
+            acc_rgb[0, r0:r1, c0:c1] += sums[0]
+        else:
+            _composite_layer(
+                tf, sums, plan, int(k) * n, N_a, d[a], lo_t, hi_t, step_len, box,
+                acc_rgb, acc_a, dnum, dw,
+            )  # fmt: skip
+        stats["t_composite"] += time.perf_counter() - t2
+        if progress is not None:
+            progress((li + 1) / len(layers), "rendering layers")
+    t2 = time.perf_counter()
+    rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray)
+    stats["t_composite"] += time.perf_counter() - t2
+    if xray:
+        rgb *= np.float32(tf.k)
+    return rgb, alpha, depth, stats
+
+
+def _axis_aligned(view: View) -> bool:
+    """Orthographic view whose pixel axes and view direction each follow an index axis, with
+    pixels at least one voxel wide: there the voxel-band slice is exact (no kernel needed)."""
+    L = np.abs(view.pixel_to_index[:3, :3])
+    # within 1e-6 of an axis (a scene camera turned by exactly 90 degrees carries ~1e-8 of
+    # float noise) the voxel-band slice is still exact to that order
+    one_axis = np.sum(L > 1e-6 * L.max(axis=0, keepdims=True), axis=0) == 1
+    return bool(one_axis.all() and L[:, 0].max() >= 1 - 1e-9 and L[:, 1].max() >= 1 - 1e-9)
+
+
+def _unoccluded(sel, st, size, acc_a, eps, stats) -> np.ndarray:
+    """Keep the subcubes of ``sel`` whose window is not everywhere opaque beyond 1 - eps."""
+    Hb, Wb = acc_a.shape
+    S_r, S_c = size
+    rr = np.clip(st[sel, 1, None] + np.arange(S_r)[None, :], 0, Hb - 1)
+    cc = np.clip(st[sel, 0, None] + np.arange(S_c)[None, :], 0, Wb - 1)
+    win_min = acc_a[rr[:, :, None], cc[:, None, :]].reshape(len(sel), -1).min(axis=1)
+    keep = win_min < 1.0 - eps
+    stats["terminated"] += int(np.count_nonzero(~keep))
+    return sel[keep]
+
+
+def _composite_layer(
+    tf, sums, plan, a_first, N_a, d_a, lo_t, hi_t, step_len, box, acc_rgb, acc_a, dnum, dw
+) -> None:
+    """Composite one layer's slabs (front to back) over the base accumulators (Eqs. 24-30)."""
+    r0, r1, c0, c1 = box
+    lt = lo_t[r0:r1, c0:c1]
+    ht = hi_t[r0:r1, c0:c1]
+    A = acc_a[r0:r1, c0:c1]
+    for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
+        a_lo = a_first + s_lo - 0.5
+        a_hi = a_first + s_hi - 0.5
+        if a_first + s_lo == 0:
+            a_lo = -1.0  # the first slab holds the support's near end
+        if a_hi >= N_a - 0.5:
+            a_hi = float(N_a)  # the last holds the far end (and the padding, which is zero)
+        if a_lo >= N_a:
+            continue
+        t1, t2 = sorted((a_lo / d_a, a_hi / d_a))
+        t_in = np.maximum(lt, np.float32(t1))
+        t_out = np.minimum(ht, np.float32(t2))
+        dt = np.maximum(t_out - t_in, np.float32(0))
+        lens = dt * step_len
+        S = sums[j]
+        d_avg = np.clip(S / np.maximum(lens, np.float32(LENS_FLOOR)), 0.0, 1.0)
+        if tf.kind == "exponential":
+            # Eq. 24 is exact from the sum alone (clipped to the physical range [0, n])
+            al = -np.expm1(-np.float32(tf.k) * np.clip(S, np.float32(0), lens))
+        else:
+            al = tf.segment_opacity(d_avg, lens)
+        col = tf.color_compact(d_avg)  # (..., 1) grey or (..., 3)
+        T = np.float32(1) - A
+        w = T * al
+        acc_rgb[:, r0:r1, c0:c1] += np.moveaxis(col, -1, 0) * w[None]
+        with np.errstate(invalid="ignore"):
+            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0))
+        dnum[r0:r1, c0:c1] += w * mid
+        dw[r0:r1, c0:c1] += w
+        A += w
+
+
+def _keys_weights(f: np.ndarray) -> list[np.ndarray]:
+    """Keys cubic convolution weights (a = -1/2) for taps -1, 0, 1, 2 at fraction ``f``."""
+    f2 = f * f
+    f3 = f2 * f
+    return [
+        -0.5 * f3 + f2 - 0.5 * f,
+        1.5 * f3 - 2.5 * f2 + 1.0,
+        -1.5 * f3 + 2.0 * f2 + 0.5 * f,
+        0.5 * f3 - 0.5 * f2,
+    ]
+
+
+def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cubic: bool = True):
+    """Resample the base-plane result onto the output pixel grid (Keys cubic or bilinear)."""
+    H, W = view.height, view.width
+    Hb, Wb = frame.shape
+    A = frame.warp
+    x = np.arange(W, dtype=np.float64) + 0.5
+    y = np.arange(H, dtype=np.float64) + 0.5
+    u = A[0, 0] * x[None, :] + A[0, 1] * y[:, None] + A[0, 2]
+    v = A[1, 0] * x[None, :] + A[1, 1] * y[:, None] + A[1, 2]
+    tau = A[2, 0] * x[None, :] + A[2, 1] * y[:, None] + A[2, 2]
+    planes = [acc_rgb[i] for i in range(acc_rgb.shape[0])]
+    if not xray:
+        planes += [acc_a]
+    npl = len(planes)
+    # Pixel-interleaved copy with a zero border of 2, so every tap of every output pixel that
+    # lands on the base image reads inside the copy without bounds checks.
+    Hp, Wp = Hb + 4, Wb + 4
+    src = np.zeros((Hp, Wp, npl), np.float32)
+    for k, pl in enumerate(planes):
+        src[2:-2, 2:-2, k] = pl
+    src = src.reshape(-1, npl)
+    fx = u - 0.5
+    fy = v - 0.5
+    inside = (fx > -1) & (fx < Wb) & (fy > -1) & (fy < Hb)
+    sel = np.flatnonzero(inside.ravel())
+    fx = fx.ravel()[sel]
+    fy = fy.ravel()[sel]
+    x0 = np.floor(fx)
+    y0 = np.floor(fy)
+    wx = (fx - x0).astype(np.float32)
+    wy = (fy - y0).astype(np.float32)
+    idx0 = (y0.astype(np.int64) + 2) * Wp + (x0.astype(np.int64) + 2)
+    if cubic:
+        taps, kx, ky = (-1, 0, 1, 2), _keys_weights(wx), _keys_weights(wy)
+    else:
+        taps, kx, ky = (0, 1), [1 - wx, wx], [1 - wy, wy]
+    acc = np.zeros((sel.size, npl), np.float32)
+    for iy, dy in enumerate(taps):
+        row = np.zeros((sel.size, npl), np.float32)
+        for ix, dx in enumerate(taps):
+            row += np.take(src, idx0 + (dy * Wp + dx), axis=0) * kx[ix][:, None]
+        acc += row * ky[iy][:, None]
+    out = np.zeros((H * W, npl), np.float32)
+    out[sel] = acc
+    out = np.moveaxis(out.reshape(H, W, npl), -1, 0)
+    C = acc_rgb.shape[0]
+    rgb = np.moveaxis(out[:C], 0, -1)
+    if xray:
+        return rgb, np.zeros((H, W), np.float32), np.full((H, W), np.inf, np.float32)
+    alpha = np.clip(out[C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
+    np.clip(rgb, 0.0, alpha[..., None], out=rgb)  # premultiplied colour: 0 <= C <= alpha
+    # Depth: bilinear over the neighbouring base pixels that see something (interpolating the
+    # opacity-weighted sums instead would divide overshooting lobes by tiny weights at edges).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        base_depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.nan)
+    bd = np.full((Hp, Wp), np.nan, np.float32)
+    bd[2:-2, 2:-2] = base_depth
+    bd = bd.ravel()
+    num = np.zeros(sel.size, np.float32)
+    den = np.zeros(sel.size, np.float32)
+    for dy, wgt_y in ((0, 1 - wy), (1, wy)):
+        for dx, wgt_x in ((0, 1 - wx), (1, wx)):
+            val = bd.take(idx0 + (dy * Wp + dx))
+            ok = ~np.isnan(val)
+            w = np.where(ok, wgt_x * wgt_y + np.float32(1e-6), np.float32(0))
+            num += w * np.where(ok, val, np.float32(0))
+            den += w
+    depth = np.full(H * W, np.inf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth[sel] = np.where(den > 0, num / np.maximum(den, 1e-30), np.inf)
+    depth = depth.reshape(H, W) - tau
+    depth = np.where(alpha > 0, depth, np.inf)
+    return rgb, alpha, depth.astype(np.float32)

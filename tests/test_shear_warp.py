@@ -1,0 +1,169 @@
+"""Layer compositing on the base plane (core.shear_warp) against geometry and ray casting."""
+
+import numpy as np
+import pytest
+
+from core import blocks, fourier_projection, raycast, render, shear_warp
+from core.camera import View, orthographic_view
+from core.errors import CvrSettingsError
+from core.transfer import TransferFunction
+from tests.test_render import XRAY, density, encode, mse255, phantom
+
+OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0)]
+
+
+def skewed_view(shape):
+    """A non-orthogonal, anisotropic affine view (what an object with voxel spacing gives)."""
+    v = orthographic_view(shape, (0.3, -0.5, 0.8))
+    M = v.pixel_to_index.copy()
+    S = np.diag([1.0, 0.7, 1.3])
+    S[0, 1] = 0.2
+    M[:3, :3] = S @ M[:3, :3]
+    M[:3, 3] = S @ (M[:3, 3] - np.array(shape) / 2) + np.array(shape) / 2
+    return View(M, v.width, v.height)
+
+
+@pytest.mark.parametrize("view_dir", OBLIQUE + [(1, 0, 0), (0, 0, -1)])
+def test_warp_maps_output_rays_onto_base_rays(view_dir):
+    shape = (20, 18, 22)
+    view = orthographic_view(shape, view_dir, pixel_size=0.8)
+    for v in (view, skewed_view(shape)):
+        fr = shear_warp.base_frame(v, shape, 4)
+        rng = np.random.default_rng(1)
+        c, r, t = rng.random((3, 50)) * [[v.width], [v.height], [30.0]]
+        p_out = v.pixel_to_point(c, r, t)
+        u, w, tau = fr.warp @ np.stack([c + 0.5, r + 0.5, np.ones_like(c)])
+        Mb = fr.view.pixel_to_index
+        p_base = (Mb[:3, :3] @ np.stack([u, w, t + tau])).T + Mb[:3, 3]
+        np.testing.assert_allclose(p_base, p_out, atol=1e-9)
+        # the base plane is i_a = const and its pixel steps follow the other two axes
+        assert Mb[fr.axis, 0] == Mb[fr.axis, 1] == 0
+
+
+@pytest.mark.parametrize("view_dir", OBLIQUE)
+def test_subcubes_of_a_layer_share_one_sub_pixel_phase(view_dir):
+    """What makes overlap-add possible: within a layer the windows differ by whole pixels
+    (multiples of q), so one slice phase serves all and no resampling is needed."""
+    shape, n = (24, 20, 28), 4
+    fr = shear_warp.base_frame(orthographic_view(shape, view_dir), shape, n)
+    grid = blocks.block_grid(shape, n)
+    own = blocks.block_origins(grid, n).astype(float)
+    q = (own - fr.view.pixel_to_index[:3, 3]) @ np.linalg.inv(fr.view.pixel_to_index[:3, :3]).T
+    for k in np.unique(own[:, fr.axis]):
+        lay = q[own[:, fr.axis] == k, :2]
+        diff = (lay - lay[0]) / fr.q
+        np.testing.assert_allclose(diff, np.round(diff), atol=1e-9)
+
+
+def test_base_spacing_follows_the_pixel_size_level_of_detail():
+    shape, n = (32, 32, 32), 8
+    d = (0.3, 0.5, 0.8)
+    fine = shear_warp.base_frame(orthographic_view(shape, d, pixel_size=0.5), shape, n)
+    unit = shear_warp.base_frame(orthographic_view(shape, d), shape, n)
+    coarse = shear_warp.base_frame(orthographic_view(shape, d, pixel_size=3.0), shape, n)
+    assert fine.q == 16 and unit.q == 8 and coarse.q == 3
+    assert coarse.view.width * coarse.view.height < unit.view.width * unit.view.height / 4
+    # never finer than MAX_Q_PER_VOXEL base pixels per voxel
+    tiny = shear_warp.base_frame(orthographic_view(shape, d, pixel_size=0.01), shape, n)
+    assert tiny.q == shear_warp.MAX_Q_PER_VOXEL * n
+
+
+def test_base_image_too_large_is_refused_before_allocating():
+    shape = (4096, 4096, 4096)
+    v = orthographic_view(shape, (0.3, 0.5, 0.8), pixel_size=0.3, size=(60000, 60000))
+    with pytest.raises(CvrSettingsError, match="base-plane image"):
+        shear_warp.base_frame(v, shape, 8)
+
+
+def test_volume_outside_the_image_renders_transparent_without_work():
+    a = phantom()
+    cv = encode(a, 4)
+    v = orthographic_view(a.shape, (0.3, 0.5, 0.8))
+    M = v.pixel_to_index.copy()
+    M[:3, 3] += 500 * M[:3, 0]  # look 500 pixels to the side
+    out = render.render(cv, View(M, v.width, v.height), TransferFunction("exponential", 1.0))
+    assert not out.rgba.any() and out.stats["projected"] == 0
+
+
+@pytest.mark.parametrize("kind", ["exponential", "linear"])
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (1, 1, 1)])
+def test_thin_layer_macro_voxels_beat_per_subcube_ones_off_axis(kind, view_dir):
+    """Table 4's error is the macro-voxel model: it falls with the layers' thickness, and
+    one-voxel layers (which tile every ray, with no sliver segments at subcube corners)
+    beat the paper's per-subcube macro-voxels by far on dense blobs."""
+    a = phantom((32, 32, 32))
+    cv = encode(a, 8)
+    tf = TransferFunction(kind, 1.0)
+    view = orthographic_view(a.shape, view_dir)
+    ref = raycast.raycast(density(cv), view, tf)[..., 0]
+    err = []
+    for slabs in (2, 4, 8):
+        rgb, *_ = shear_warp.render_layers(cv, view, tf, margin=3, slabs=slabs, spacing_factor=1)
+        err.append(mse255(rgb[..., 0], ref))
+    assert err[2] < err[1] < err[0]
+    sub = render.render(cv, view, tf, compositing="subcubes").rgba[..., 0]
+    assert err[2] < 0.35 * mse255(sub, ref)
+    high = render.render(cv, view, tf, quality="high")
+    assert high.stats["compositing"] == "layers"
+    assert mse255(high.rgba[..., 0], ref) < 4.0
+
+
+def test_skewed_anisotropic_view_matches_ray_casting():
+    a = phantom((24, 24, 24))
+    cv = encode(a, 4)
+    v = skewed_view(a.shape)
+    ref = raycast.raycast(density(cv), v, XRAY)[..., 0]
+    assert mse255(render.render(cv, v, XRAY).rgba[..., 0], ref) < 0.2  # measured 0.09
+    tf = TransferFunction("exponential", 1.0)
+    ref = raycast.raycast(density(cv), v, tf)[..., 0]
+    lay = mse255(render.render(cv, v, tf).rgba[..., 0], ref)
+    sub = mse255(render.render(cv, v, tf, compositing="subcubes").rgba[..., 0], ref)
+    assert lay < 0.5 * sub  # measured 9.3 against 32
+
+
+def test_finer_quality_is_closer_to_ray_casting():
+    a = phantom((24, 24, 24), edge=0.7)
+    cv = encode(a, 8)
+    tf = TransferFunction("exponential", 1.0)
+    view = orthographic_view(a.shape, (0.3, 0.5, 0.8))
+    ref = raycast.raycast(density(cv), view, tf)[..., 0]
+    err = [mse255(render.render(cv, view, tf, quality=q).rgba[..., 0], ref) for q in
+           ("fast", "balanced", "high")]  # fmt: skip
+    assert err[2] < err[1] < err[0]
+
+
+def test_layer_compositing_needs_an_orthographic_non_paper_render():
+    a = phantom()
+    cv = encode(a, 4)
+    v = orthographic_view(a.shape, (0.3, 0.5, 0.8))
+    with pytest.raises(CvrSettingsError, match="paper"):
+        render.render(cv, v, XRAY, quality="paper", compositing="layers")
+    with pytest.raises(CvrSettingsError, match="compositing must be"):
+        render.render(cv, v, XRAY, compositing="tiles")
+
+
+def test_keys_cubic_reproduces_linear_ramps_and_bilinear_is_selectable():
+    """The warp's interpolators are exact on affine images (away from the border)."""
+    shape = (20, 18, 22)
+    v = orthographic_view(shape, (0.3, 0.5, 0.8), pixel_size=0.7)
+    fr = shear_warp.base_frame(v, shape, 4)
+    Hb, Wb = fr.shape
+    jj, ii = np.meshgrid(np.arange(Wb) + 0.5, np.arange(Hb) + 0.5)
+    ramp = (0.01 * jj + 0.02 * ii).astype(np.float32)[None]
+    A = fr.warp
+    x = np.arange(v.width) + 0.5
+    y = np.arange(v.height) + 0.5
+    u = A[0, 0] * x[None, :] + A[0, 1] * y[:, None] + A[0, 2]
+    w = A[1, 0] * x[None, :] + A[1, 1] * y[:, None] + A[1, 2]
+    inner = (u > 3) & (u < Wb - 3) & (w > 3) & (w < Hb - 3)
+    assert inner.mean() > 0.2
+    for cubic in (True, False):
+        rgb, *_ = shear_warp._warp(fr, v, ramp, None, None, None, True, cubic=cubic)
+        np.testing.assert_allclose(rgb[..., 0][inner], (0.01 * u + 0.02 * w)[inner], atol=1e-5)
+
+
+def test_plan_oversample_is_validated():
+    v = orthographic_view((8, 8, 8), (0.3, 0.5, 0.8))
+    assert fourier_projection.plan_projection(v, 4, 0, kernel="tent", oversample=1).oversample == 1
+    with pytest.raises(CvrSettingsError, match="oversample"):
+        fourier_projection.plan_projection(v, 4, 0, kernel="tent", oversample=0)
