@@ -19,8 +19,9 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    ``slabs`` thinner sub-layers along ``a``, exact sub-sums of the same coefficients) is
    one macro-voxel: its projection sum is the sum of the layer's subcube projections
    (Eq. 15 is linear), and its path length ``n`` of Eqs. 26/28 is the exact index-space
-   length of the ray inside the layer and the volume's interpolation support
-   ``[-1, N]`` (the support the ray caster samples).  Unlike the paper's
+   length of the ray inside the layer and the voxels' box ``[-1/2, N - 1/2]`` (where a
+   constant volume's interpolant holds its mass: the ramp to zero outside carries as much
+   mass as the half voxel it extends past the box).  Unlike the paper's
    per-subcube macro-voxels, every ray's segments tile it by position along ``a``: no
    sliver segments at subcube corners, and the partition of the ray does not depend on
    which subcube owns which voxel.
@@ -162,7 +163,7 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
     hi_t = np.full((H, W), np.inf)
     for ax, k, size in ((frame.cols_axis, 0, W), (frame.rows_axis, 1, H)):
         p = M[ax, 3] + (np.arange(size) + 0.5) * M[ax, k]  # coordinate at t = 0
-        lo_b, hi_b = -1.0, float(shape[ax])
+        lo_b, hi_b = -0.5, float(shape[ax]) - 0.5
         if d[ax] == 0:
             inside = (p > lo_b) & (p < hi_b)
             t1 = np.where(inside, -np.inf, np.inf)
@@ -369,14 +370,10 @@ def _composite_layer(
     ht = hi_t[r0:r1, c0:c1]
     A = acc_a[r0:r1, c0:c1]
     for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
+        if a_first + s_lo >= N_a:
+            continue  # a slab of padding only
         a_lo = a_first + s_lo - 0.5
-        a_hi = a_first + s_hi - 0.5
-        if a_first + s_lo == 0:
-            a_lo = -1.0  # the first slab holds the support's near end
-        if a_hi >= N_a - 0.5:
-            a_hi = float(N_a)  # the last holds the far end (and the padding, which is zero)
-        if a_lo >= N_a:
-            continue
+        a_hi = min(a_first + s_hi, N_a) - 0.5
         t1, t2 = sorted((a_lo / d_a, a_hi / d_a))
         t_in = np.maximum(lt, np.float32(t1))
         t_out = np.minimum(ht, np.float32(t2))
@@ -386,7 +383,8 @@ def _composite_layer(
         d_avg = np.clip(S / np.maximum(lens, np.float32(LENS_FLOOR)), 0.0, 1.0)
         if tf.kind == "exponential":
             # Eq. 24 is exact from the sum alone (clipped to the physical range [0, n])
-            al = -np.expm1(-np.float32(tf.k) * np.clip(S, np.float32(0), lens))
+            # (at least LENS_FLOOR: the tent spreads mass half a voxel past the voxel box)
+            al = -np.expm1(-np.float32(tf.k) * np.clip(S, 0, np.maximum(lens, LENS_FLOOR)))
         else:
             al = tf.segment_opacity(d_avg, lens)
         col = tf.color_compact(d_avg)  # (..., 1) grey or (..., 3)
@@ -394,7 +392,8 @@ def _composite_layer(
         w = T * al
         acc_rgb[:, r0:r1, c0:c1] += np.moveaxis(col, -1, 0) * w[None]
         with np.errstate(invalid="ignore"):
-            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0))
+            # fringe rays (outside the voxel box, carrying the tent's spread): the layer's middle
+            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5 * (t1 + t2)))
         dnum[r0:r1, c0:c1] += w * mid
         dw[r0:r1, c0:c1] += w
         A += w
