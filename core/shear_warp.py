@@ -19,9 +19,12 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    ``slabs`` thinner sub-layers along ``a``, exact sub-sums of the same coefficients) is
    one macro-voxel: its projection sum is the sum of the layer's subcube projections
    (Eq. 15 is linear), and its path length ``n`` of Eqs. 26/28 is the exact index-space
-   length of the ray inside the layer and the voxels' box ``[-1/2, N - 1/2]`` (where a
-   constant volume's interpolant holds its mass: the ramp to zero outside carries as much
-   mass as the half voxel it extends past the box).  Unlike the paper's
+   length of the ray inside the layer (the voxels' extent ``[-1/2, N - 1/2]`` along
+   ``a``) and the interpolation support ``[-1, N]`` across it.  Measured choice: along
+   ``a`` the voxel extent makes axis-aligned views equal the per-subcube model (a 24^3
+   phantom: MSE 0.58 against 30.8 with the support); across, the support is 10-300x
+   closer on a CT that touches the volume's faces (512^2, n = 8: 1.18 / 0.07 against
+   11.2 / 24.2 with the voxel extent).  Unlike the paper's
    per-subcube macro-voxels, every ray's segments tile it by position along ``a``: no
    sliver segments at subcube corners, and the partition of the ray does not depend on
    which subcube owns which voxel.
@@ -155,7 +158,8 @@ def base_frame(
 
 
 def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
-    """Per base pixel, the ``t`` interval where its ray is inside the support along b and c."""
+    """Per base pixel, the ``t`` interval where its ray is inside the support ``[-1, N]``
+    along b and c (module docstring, item 2)."""
     M = frame.view.pixel_to_index
     d = M[:3, 2]
     H, W = frame.shape
@@ -163,7 +167,7 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
     hi_t = np.full((H, W), np.inf)
     for ax, k, size in ((frame.cols_axis, 0, W), (frame.rows_axis, 1, H)):
         p = M[ax, 3] + (np.arange(size) + 0.5) * M[ax, k]  # coordinate at t = 0
-        lo_b, hi_b = -0.5, float(shape[ax]) - 0.5
+        lo_b, hi_b = -1.0, float(shape[ax])
         if d[ax] == 0:
             inside = (p > lo_b) & (p < hi_b)
             t1 = np.where(inside, -np.inf, np.inf)
