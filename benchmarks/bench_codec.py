@@ -58,6 +58,7 @@ from benchmarks.common import (  # noqa: E402
     ROOT,
     fmt,
     geomean,
+    git_state,
     load_shared,
     machine_info,
     machine_md,
@@ -1259,32 +1260,6 @@ def _normalize(x):
     return json.loads(json.dumps(_jsonable(x)))
 
 
-def _git_state() -> str:
-    """Commit of the checkout and whether core/ has uncommitted changes (read-only git calls)."""
-    import subprocess
-
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=ROOT,
-            text=True,
-            capture_output=True,
-            timeout=10,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "core"],
-            cwd=ROOT,
-            text=True,
-            capture_output=True,
-            timeout=10,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    if not head:
-        return "unknown"
-    return f"{head}" + (" + uncommitted changes in core/" if dirty else "")
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny configuration (smoke run)")
@@ -1321,7 +1296,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "data_root": str(shared_data_root()),
         "volumes": list(vols),
-        "source": _git_state(),
+        "source": git_state(),
     }
     for part in parts:
         t0 = time.perf_counter()

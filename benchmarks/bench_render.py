@@ -29,6 +29,11 @@ Parts (see ``results/render/report.md`` for the full write-up):
     peak memory (tracemalloc) against the raw volume size.
 ``skips``
     On/off speed-ups of ``skip_empty``, ``skip_offscreen`` and ``early_termination``.
+``layers``
+    The measurements behind layer compositing's settings (:mod:`core.shear_warp`), on small
+    synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
+    base spacing against hard edges and against a hot voxel's X-ray sum, and a skewed,
+    anisotropic view.
 
 Views "< a b c >" of the paper are read as rotations by a*pi, b*pi, c*pi about the
 x, y and z axes (applied in that order, ``R = Rz Ry Rx``) of the camera that looks
@@ -39,9 +44,9 @@ reading the two columns the paper calls orthonormal are axis-aligned views.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
-import subprocess
 import sys
 import time
 import tracemalloc
@@ -51,11 +56,14 @@ import numpy as np
 
 from benchmarks.common import (
     ROOT,
+    blob_phantom,
+    git_state,
     load_shared,
     machine_info,
     machine_md,
     md_table,
     results_dir,
+    skewed_view,
     write_json,
 )
 from benchmarks.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
@@ -152,27 +160,6 @@ def mse_refmax(img: np.ndarray, ref: np.ndarray) -> float:
 def mse255(img: np.ndarray, ref: np.ndarray) -> float:
     """MSE of colours in [0, 1] scaled by 255 (Table 4's primary normalisation)."""
     return float(np.mean((255.0 * (img.astype(np.float64) - ref)) ** 2))
-
-
-def git_state() -> str:
-    try:
-        h = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=ROOT,
-            text=True,
-            capture_output=True,
-            check=True,
-        ).stdout.strip()
-        d = subprocess.run(
-            ["git", "status", "--porcelain", "core"],
-            cwd=ROOT,
-            text=True,
-            capture_output=True,
-            check=True,
-        ).stdout.strip()
-        return h + (" (core/ has uncommitted changes)" if d else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def log(msg: str) -> None:
@@ -550,9 +537,9 @@ def analysis(quick: bool) -> dict:
                         "spatial own-voxel": mse255(seg(own), truth),
                     }
                     with capture_projections() as rec:
-                        img = render_mod.render(cv, v, tf, quality=q, early_termination=False).rgba[
-                            ..., 0
-                        ]
+                        img = render_mod.render(
+                            cv, v, tf, quality=q, early_termination=False, compositing="subcubes"
+                        ).rgba[..., 0]
                     row["render"] = mse255(img, truth)
                     fr = fourier_fragments(cv, v, rec)
 
@@ -566,7 +553,10 @@ def analysis(quick: bool) -> dict:
                     if q == "balanced":
                         with extra_quality("margin10", 10) as q10:
                             row["render margin 10"] = mse255(
-                                render_mod.render(cv, v, tf, quality=q10).rgba[..., 0], truth
+                                render_mod.render(
+                                    cv, v, tf, quality=q10, compositing="subcubes"
+                                ).rgba[..., 0],
+                                truth,
                             )
                     rows.append(row)
                     log(
@@ -596,7 +586,12 @@ def _sum_stats(cv, v, n, tab_tag, tab_own, view_name, quality) -> dict:
     """Per-(pixel, subcube, slab) sums: Fourier vs spatial own-voxel vs spatial tag."""
     with capture_projections() as rec:  # an opaque TF, so that the quality's slabs are used
         render_mod.render(
-            cv, v, TransferFunction("exponential", 1.0), quality=quality, early_termination=False
+            cv,
+            v,
+            TransferFunction("exponential", 1.0),
+            quality=quality,
+            early_termination=False,
+            compositing="subcubes",
         )
     fr = fourier_fragments(cv, v, rec)
     ns = int(fr["slab"].max()) + 1
@@ -731,50 +726,32 @@ def speed(quick: bool) -> dict:
     return out
 
 
-@contextlib.contextmanager
-def no_geometric_lengths():
-    """Measurement only: make ``render._path_lengths`` return zeros (no slab test).
-
-    The renderer then uses the projected indicator alone as Eq. 26's n (coverage > 0.25)
-    and the subcube centre for the depth output; yields False if the function is gone.
-    """
-    orig = getattr(render_mod, "_path_lengths", None)
-    if orig is None:
-        yield False
-        return
-
-    def zeros(origins, dirs, lo, hi, *args, **kwargs):
-        shp = np.broadcast_shapes(np.shape(origins), np.shape(dirs))[:-1]
-        z = np.zeros(shp, np.float32)
-        return z, z
-
-    render_mod._path_lengths = zeros
-    try:
-        yield True
-    finally:
-        render_mod._path_lengths = orig
-
-
 def _speed_levers(quick: bool, tf: TransferFunction) -> list:
-    """Default render of the large volume against smaller batches and no slab test.
+    """Layer compositing settings on the large volume: depth slabs, window margin and base
+    spacing around the default (n = 8, ``balanced``), with each stage's time and the X-ray
+    error at the default.
 
-    One warm-up, then five interleaved runs of each, so that their ratios are robust to the
-    load of a shared machine; peak memory from one more traced run.
+    One warm-up, then interleaved runs of each (median), so that the ratios are robust to
+    the load of a shared machine.  Calls :func:`core.shear_warp.render_layers` directly.
     """
+    from core import shear_warp
+
     shape = (32, 64, 64) if quick else (128, 256, 256)
     side = 128 if quick else 512
     arr = ct_like(shape)
     cv = encode(arr, 8)
-    reps = 1 if quick else 5
-    cases = {
-        "default": ({}, False),
-        f"batch_pixels={SMALL_BATCH}": ({"batch_pixels": SMALL_BATCH}, False),
-        "batch_pixels=1048576": ({"batch_pixels": 1 << 20}, False),
-        "no slab test": ({}, True),
-        "no slab test, batch_pixels=1048576": ({"batch_pixels": 1 << 20}, True),
-    }
+    reps = 1 if quick else 3
+    margin, slabs, factor = render_mod.LAYER_QUALITIES["balanced"]
+    cases = {"default": {}}
+    for sl in (1, 4, 8):
+        cases[f"slabs={sl}"] = {"slabs": sl}
+    for mg in (2, 6):
+        cases[f"margin={mg}"] = {"margin": mg}
+    for f in (0.75, 0.5):
+        cases[f"spacing={f}"] = {"spacing_factor": f}
     if quick:
-        cases = {k: cases[k] for k in ("default", "no slab test")}
+        cases = {k: cases[k] for k in ("default", "slabs=4")}
+    xray = TransferFunction("xray")
     rows = []
     for view_name in ["(0.3,0.5,0.81)"] if quick else ["(0.3,0.5,0.81)", "<0.48 0.1 0.95>"]:
         v0 = make_view(shape, view_name)
@@ -782,16 +759,19 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
         v = make_view(shape, view_name, pixel_size=ps, size=(side, side))
         rc = render_mod.render_raycast(cv, v, tf).rgba[..., 0]
 
-        def call(kw, stub, v=v):
-            ctx = no_geometric_lengths() if stub else contextlib.nullcontext()
-            with ctx:
-                return render_mod.render(cv, v, tf, **kw)
+        def call(kw, v=v, t=tf):
+            st = collections.defaultdict(float)
+            args = {"margin": margin, "slabs": slabs, "spacing_factor": factor} | kw
+            rgb, _, _ = shear_warp.render_layers(cv, v, t, stats=st, **args)
+            return rgb[..., 0], st
 
         fns = {"ray cast": lambda v=v: render_mod.render_raycast(cv, v, tf)}
-        fns.update({c: (lambda kw=kw, st=st: call(kw, st)) for c, (kw, st) in cases.items()})
+        fns.update({c: (lambda kw=kw: call(kw)) for c, kw in cases.items()})
         tm = interleaved(fns, reps, warmup=0 if quick else 1)
-        for c, (kw, stub) in cases.items():
-            res = call(kw, stub)
+        x_ref = raycast.line_integrals(density(cv), v)
+        x_img, _ = call({}, t=xray)
+        for c, kw in cases.items():
+            img, st = call(kw)
             rows.append(
                 {
                     "view": view_name,
@@ -800,13 +780,21 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
                     "t_raycast": tm["ray cast"][0],
                     "speedup_vs_default": tm["default"][0] / tm[c][0],
                     "speedup_vs_raycast": tm["ray cast"][0] / tm[c][0],
-                    "mse255": mse255(res.rgba[..., 0], rc),
-                    "peak_bytes": _peak_mem(lambda kw=kw, stub=stub: call(kw, stub)),
-                    "terminated": res.stats.get("terminated"),
+                    "mse255": mse255(img, rc),
+                    "xray_mse_refmax": mse_refmax(x_img, x_ref) if c == "default" else None,
+                    "t_decode": st["t_decode"],
+                    "t_project": st["t_project"],
+                    "t_composite": st["t_composite"],
+                    "window": st["window"],
+                    "base": st["base"],
+                    "terminated": st["terminated"],
                     "times": tm[c][1],
                 }
             )
-            log(f"levers {view_name} {c}: {tm[c][0]:.2f} s (default {tm['default'][0]:.2f} s)")
+            log(
+                f"levers {view_name} {c}: {tm[c][0]:.2f} s (ray cast {tm['ray cast'][0]:.2f} s) "
+                f"MSE {rows[-1]['mse255']:.3f}"
+            )
     return rows
 
 
@@ -888,6 +876,68 @@ def _cv_bytes(cv) -> int | None:
 
 
 # --------------------------------------------------------------------------- skips
+
+
+def layers(quick: bool) -> dict:
+    """Layer compositing's choices, measured (MSE x255 by the reference maximum, as the tests)."""
+    from core import shear_warp
+
+    def enc(a, n):
+        return codec.encode(as_volume(a), codec.EncodeSettings(block=n, psnr=80.0))
+
+    def rel(img, ref):
+        return mse_refmax(img, ref)
+
+    out = {"thickness": [], "spacing": [], "hot_voxel": [], "skewed": []}
+    a = blob_phantom((32, 32, 32))
+    cv = enc(a, 8)
+    kinds = ("exponential",) if quick else ("exponential", "linear")
+    dirs = [(0.3, 0.5, 0.8)] if quick else [(0.3, 0.5, 0.8), (1, 1, 1)]
+    for kind in kinds:
+        tf = TransferFunction(kind, 1.0)
+        for d in dirs:
+            v = orthographic_view(a.shape, d)
+            ref = raycast.raycast(density(cv), v, tf)[..., 0]
+            row = {"tf": kind, "view": str(d)}
+            for sl in (2, 4, 8):
+                rgb, _, _ = shear_warp.render_layers(
+                    cv, v, tf, margin=3, slabs=sl, spacing_factor=1.0
+                )
+                row[f"layers {sl} slabs"] = rel(rgb[..., 0], ref)
+            img = render_mod.render(cv, v, tf, compositing="subcubes").rgba[..., 0]
+            row["subcubes (balanced)"] = rel(img, ref)
+            row["paper"] = rel(render_mod.render(cv, v, tf, quality="paper").rgba[..., 0], ref)
+            out["thickness"].append(row)
+            log(f"layers thickness {kind} {d}: " + ", ".join(f"{k} {x:.2f}" for k, x in
+                row.items() if isinstance(x, float)))  # fmt: skip
+    xray = TransferFunction("xray")
+    ball = blob_phantom((16, 16, 16), edge=0)
+    cvb = enc(ball, 4)
+    v = orthographic_view(ball.shape, (0.36, 0.48, 0.8))
+    ref = raycast.line_integrals(density(cvb), v)
+    hot = np.zeros((20, 17, 23), np.float32)
+    hot[9, 8, 11] = 1000.0
+    cvh = codec.encode(as_volume(hot), codec.EncodeSettings(block=8, psnr=60.0))
+    mass = float(density(cvh).astype(np.float64).sum())
+    for f in (1.0, 0.75, 0.5):
+        rgb, _, _ = shear_warp.render_layers(cvb, v, xray, margin=3, slabs=1, spacing_factor=f)
+        out["spacing"].append({"spacing": f, "hard ball X-ray": rel(rgb[..., 0], ref)})
+        for d in ((-0.51, -0.84, -0.16), (0.35, 0.93, 0.09)):
+            vh = orthographic_view(hot.shape, d, pixel_size=1.0, size=(48, 48))
+            rgb, _, _ = shear_warp.render_layers(cvh, vh, xray, margin=4, slabs=1, spacing_factor=f)
+            got = float(rgb[..., 0].astype(np.float64).sum())
+            out["hot_voxel"].append({"spacing": f, "view": str(d), "sum / mass": got / mass})
+        log(f"layers spacing {f}: hard ball {out['spacing'][-1]['hard ball X-ray']:.3f}")
+    p = blob_phantom((24, 24, 24))
+    cvp = enc(p, 4)
+    vs = skewed_view(p.shape)
+    for tf in (xray, TransferFunction("exponential", 1.0)):
+        ref = raycast.raycast(density(cvp), vs, tf)[..., 0]
+        row = {"tf": tf.kind, "layers": rel(render_mod.render(cvp, vs, tf).rgba[..., 0], ref)}
+        sub = render_mod.render(cvp, vs, tf, compositing="subcubes").rgba[..., 0]
+        row["subcubes"] = rel(sub, ref)
+        out["skewed"].append(row)
+    return out
 
 
 def skips(quick: bool) -> dict:
@@ -1463,10 +1513,12 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
     lv = (sp or {}).get("levers") or []
     if lv:
         L += [
-            "**Speed levers** (same large volume, n = 8, balanced; one warm-up, then 5 "
-            "interleaved runs of each, median): smaller batches (`batch_pixels`) and, as a "
-            "measurement-only patch, no geometric slab test (`render._path_lengths` returning "
-            "zeros: the projected indicator alone is Eq. 26's n, the subcube centre the depth).",
+            "**Layer compositing levers** (same large volume, n = 8, `balanced` = margin "
+            f"{render_mod.LAYER_QUALITIES['balanced'][0]} px, "
+            f"{render_mod.LAYER_QUALITIES['balanced'][1]} slabs, base spacing "
+            f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel; one warm-up, then "
+            "interleaved runs, median; stage times from one more run; X-ray MSE by the "
+            "reference maximum at the default).",
             "",
             md_table(
                 [
@@ -1477,8 +1529,12 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                     "vs default",
                     "vs ray cast",
                     "MSE",
-                    "peak MiB",
-                    "terminated",
+                    "decode s",
+                    "project s",
+                    "composite+warp s",
+                    "window",
+                    "base",
+                    "X-ray MSE",
                 ],
                 [
                     [
@@ -1488,12 +1544,55 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                         _f(r["t_raycast"]),
                         _f(r["speedup_vs_default"]),
                         _f(r["speedup_vs_raycast"]),
-                        _f(r["mse255"]),
-                        f"{r['peak_bytes'] / 2**20:.0f}",
-                        str(r["terminated"]),
+                        _f(r["mse255"], 3),
+                        _f(r["t_decode"]),
+                        _f(r["t_project"]),
+                        _f(r["t_composite"]),
+                        "x".join(str(x) for x in r["window"]),
+                        "x".join(str(x) for x in r["base"]),
+                        _f(r["xray_mse_refmax"], 4) if r.get("xray_mse_refmax") is not None else "",
                     ]
                     for r in lv
+                    if "t_decode" in r
                 ],
+            ),
+            "",
+        ]
+    ly = res.get("layers")
+    if ly:
+        L += ["## Layer compositing: the measurements behind its settings", ""]
+        L += [
+            "MSE x255 by the reference maximum (as the tests). Thickness: dense 32^3 blobs, "
+            "n = 8, k = 1, voxel ray casting as truth; `subcubes` = per-subcube "
+            "macro-voxels at `balanced`, `paper` = the paper's scheme.",
+            "",
+        ]
+        keys = [k for k in ly["thickness"][0] if k not in ("tf", "view")]
+        L += [
+            md_table(
+                ["TF", "view", *keys],
+                [[r["tf"], r["view"], *(_f(r[k]) for k in keys)] for r in ly["thickness"]],
+            ),
+            "",
+            "Base spacing (x the output pixel): X-ray of a hard-edged 16^3 ball (n = 4) "
+            "against trilinear line integrals, and a hot voxel's X-ray image sum over its "
+            "mass (n = 8, two views).",
+            "",
+            md_table(
+                ["spacing", "hard ball X-ray MSE"],
+                [[_f(r["spacing"]), _f(r["hard ball X-ray"], 3)] for r in ly["spacing"]],
+            ),
+            "",
+            md_table(
+                ["spacing", "view", "sum / mass"],
+                [[_f(r["spacing"]), r["view"], _f(r["sum / mass"], 4)] for r in ly["hot_voxel"]],
+            ),
+            "",
+            "Skewed, anisotropic view (24^3 blobs, n = 4):",
+            "",
+            md_table(
+                ["TF", "layers", "subcubes"],
+                [[r["tf"], _f(r["layers"], 3), _f(r["subcubes"], 3)] for r in ly["skewed"]],
             ),
             "",
         ]
@@ -1551,7 +1650,14 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
     return "\n".join(L)
 
 
-PARTS = {"table3": table3, "table4": table4, "analysis": analysis, "speed": speed, "skips": skips}
+PARTS = {
+    "table3": table3,
+    "table4": table4,
+    "analysis": analysis,
+    "speed": speed,
+    "skips": skips,
+    "layers": layers,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,9 @@ benchmark report the same facts the same way:
 * :func:`md_table` -- a GitHub-markdown table from rows of cells;
 * :func:`results_dir`, :func:`write_json`, :func:`read_json` -- the output folder;
 * :func:`shared_data_root`, :func:`load_shared` -- the sample volumes that live beside
-  the repository (``$CVR_SHARED_DATA`` or ``<repo>/../shared/data``).
+  the repository (``$CVR_SHARED_DATA`` or ``<repo>/../shared/data``);
+* :func:`blob_phantom`, :func:`skewed_view` -- the small synthetic volume and the skewed
+  view that the render tests and the layer measurements share.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ SHARED_DATA_ENV = "CVR_SHARED_DATA"
 
 __all__ = [
     "ROOT",
+    "blob_phantom",
+    "skewed_view",
+    "git_state",
     "machine_info",
     "machine_md",
     "median_time",
@@ -136,6 +141,25 @@ def machine_info() -> dict:
             if k in os.environ
         },
     }
+
+
+def git_state() -> str:
+    """Commit of the checkout and whether core/ has uncommitted changes (read-only git calls)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=ROOT, text=True, capture_output=True, timeout=10
+        ).stdout.strip()
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--", "core")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if not head:
+        return "unknown"
+    return head + (" + uncommitted changes in core/" if dirty else "")
 
 
 def machine_md(info: dict) -> str:
@@ -263,3 +287,36 @@ def load_shared(name: str) -> np.ndarray | None:
     if not p.is_file():
         return None
     return np.load(p)
+
+
+def blob_phantom(shape=(20, 18, 22), seed: int = 0, edge: float = 1.5) -> np.ndarray:
+    """Smooth blobs plus a ball whose edge is ``edge`` voxels wide (0: hard-edged), float32.
+
+    Values about 0..100 (93-100 at the sizes the tests use): normalised densities near 1, so a
+    few voxels of path are opaque under ``exponential`` with k = 1, which is where
+    macro-voxel models differ.
+    """
+    rng = np.random.default_rng(seed)
+    g = np.indices(shape).astype(np.float64)
+    c = np.array(shape)[:, None, None, None] / 2.0
+    r = np.sqrt(((g - c) ** 2).sum(0)) - min(shape) / 3.0
+    vol = 0.6 * (r < 0) if edge == 0 else 0.6 / (1 + np.exp(r / edge))
+    for _ in range(3):
+        p = rng.random(3)[:, None, None, None] * np.array(shape)[:, None, None, None]
+        vol += 0.5 * np.exp(-((g - p) ** 2).sum(0) / 8.0)
+    return (vol * 100).astype(np.float32)
+
+
+def skewed_view(shape):
+    """A non-orthogonal, anisotropic affine view of a volume of ``shape`` (what a Blender
+    object with voxel spacing and shear gives): the default view along (0.3, -0.5, 0.8)
+    with its columns mapped by a sheared, anisotropic scale about the volume centre."""
+    from core.camera import View, orthographic_view
+
+    v = orthographic_view(shape, (0.3, -0.5, 0.8))
+    M = v.pixel_to_index.copy()
+    S = np.diag([1.0, 0.7, 1.3])
+    S[0, 1] = 0.2
+    M[:3, :3] = S @ M[:3, :3]
+    M[:3, 3] = S @ (M[:3, 3] - np.array(shape) / 2) + np.array(shape) / 2
+    return View(M, v.width, v.height)

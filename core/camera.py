@@ -33,7 +33,7 @@ import numpy as np
 
 from .errors import CvrSettingsError
 
-__all__ = ["View", "orthographic_view", "default_up"]
+__all__ = ["View", "orthographic_view", "default_up", "is_axis_aligned"]
 
 #: Largest image side accepted (pixels); guards against absurd sizes from a typo.
 MAX_IMAGE_SIDE = 1 << 16
@@ -188,6 +188,21 @@ class View:
         c = np.arange(self.width, dtype=np.float64)
         m = self.pixel_to_index
         return (c[None, :, None] + 0.5) * m[:3, 0] + (r[:, None, None] + 0.5) * m[:3, 1] + m[:3, 3]
+
+
+def is_axis_aligned(view: object) -> bool:
+    """True for an orthographic :class:`View` whose pixel axes and view direction each follow
+    an index axis, with pixels at least one voxel wide: the case where a Fourier slice with
+    the voxel band alone is exact (pixel centres fall on voxel centres).
+
+    Within 1e-6 of an axis counts as on it: a scene camera turned by exactly 90 degrees
+    carries ~1e-8 of float noise, and the slice is still exact to that order.
+    """
+    if not isinstance(view, View):
+        return False
+    L = np.abs(view.pixel_to_index[:3, :3])
+    one_axis = np.sum(L > 1e-6 * L.max(axis=0, keepdims=True), axis=0) == 1
+    return bool(one_axis.all() and L[:, 0].max() >= 1 - 1e-9 and L[:, 1].max() >= 1 - 1e-9)
 
 
 def _unit(v: Sequence[float] | np.ndarray, name: str) -> np.ndarray:

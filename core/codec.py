@@ -45,6 +45,7 @@ __all__ = [
     "encode",
     "decode",
     "decode_spectra",
+    "render_spectra",
     "rows_to_spectra",
     "psnr",
     "DEFAULT_PSNR",
@@ -310,7 +311,8 @@ def _dequantize_rows(
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
-    # a row-wise gather (contiguous rows) is ~10x faster than the column scatter flat[:, order]
+    # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
+    # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7)
     flat = np.take(q_zz, inv, axis=1).astype(np.float64)
     dc = flat[:, 0] * dc_step
     flat *= ac_steps[:, None] * table.reshape(1, -1)
@@ -568,6 +570,23 @@ def crop_to_volume(cv: CompressedVolume, ids: np.ndarray, spectra: np.ndarray) -
     vox = hartley.idht3(spectra[sel])
     spectra[sel] = hartley.dht3(np.where(mask, vox, 0.0))
     return spectra
+
+
+def render_spectra(cv: CompressedVolume, ids: np.ndarray) -> np.ndarray:
+    """What the renderers project: spectra of any subcubes ``ids`` (empty ones are zero),
+    cropped to the volume (:func:`crop_to_volume`) and scaled to normalised density
+    (divided by the value range), (B, m, m, m) float64.  Only the stored ones are decoded.
+    """
+    ids = np.asarray(ids, dtype=np.int64)
+    spec = np.zeros((len(ids), cv.m, cv.m, cv.m))
+    have = ~cv.empty[ids]
+    if np.any(have):
+        spec[have] = crop_to_volume(cv, ids[have], decode_spectra(cv, ids[have]))
+    if cv.value_range > 0:
+        spec *= 1.0 / cv.value_range
+    else:
+        spec[:] = 0.0
+    return spec
 
 
 def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:

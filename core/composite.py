@@ -27,7 +27,21 @@ import numpy as np
 from .errors import CvrSettingsError
 from .transfer import TransferFunction
 
-__all__ = ["aggregate", "aggregate_avg", "composite_front_to_back", "xray_alpha", "finish_rgba"]
+__all__ = [
+    "LENS_FLOOR",
+    "aggregate",
+    "aggregate_avg",
+    "composite_front_to_back",
+    "xray_alpha",
+    "finish_rgba",
+    "window_min",
+]
+
+#: The renderers' fringe guard (``min_len`` of :func:`aggregate`): where band limiting or
+#: the interpolant's spread leaves a sliver of path (``n`` below one voxel) under a nonzero
+#: sum, ``D_avg`` is the mean over at least this many voxels, so a fringe cannot turn
+#: bright or opaque from ringing alone.
+LENS_FLOOR = 1.0
 
 
 def aggregate_avg(
@@ -72,6 +86,8 @@ def aggregate(
     path_len: np.ndarray,
     *,
     compact: bool = False,
+    min_len: float = 0.0,
+    mass_min_len: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Macro-voxel colour and opacity of one ray segment from its projection sum (Sec. 3.3).
 
@@ -85,6 +101,17 @@ def aggregate(
         The segment's index-space length ``n`` in voxels (may be fractional or 0).
     compact : bool
         Return one colour channel for grey transfer functions (``tf.is_grey``).
+    min_len : float
+        ``D_avg = sum D / max(n, min_len)`` (the renderers pass :data:`LENS_FLOOR`);
+        Eq. 26 still uses the segment's own ``n``.
+    mass_min_len : float
+        For ``"exponential"``, the sum is clipped to ``[0, max(n, mass_min_len)]``.  Layer
+        compositing passes :data:`LENS_FLOOR` (rays grazing the support still carry the
+        tent's spread; measured on dense 32^3 blobs, view (0.3, 0.5, 0.8): one-voxel layers
+        1.18 against 1.24 for two-voxel ones with it (`bench_render --part layers`), 1.18
+        against 1.14 without (a one-off patch), so thinner layers stop helping without
+        it); per-subcube compositing keeps 0, its behaviour before the two renderers
+        shared this function.
 
     Returns
     -------
@@ -92,8 +119,11 @@ def aggregate(
         Premultiplied ``C_sub``: ``k sum D`` (Eq. 27) for ``"xray"``, otherwise
         ``C(D_avg) O_sub`` (Eq. 28).
     alpha : ndarray, float32, shape (...)
-        ``O_sub``: 0 for ``"xray"``, ``1 - exp(-k sum D)`` for ``"exponential"`` (Eq. 24,
-        exact), ``1 - (1 - O(D_avg))**n`` otherwise (Eq. 26).
+        ``O_sub``: 0 for ``"xray"``; ``1 - exp(-k sum D)`` for ``"exponential"`` (Eq. 24,
+        exact from the sum, which is clipped to the physical range ``[0, n]`` (see
+        ``mass_min_len``): negative ringing adds no light and a sum above ``n`` is density
+        above 1);
+        ``1 - (1 - O(D_avg))**n`` otherwise (Eq. 26).
 
     Notes
     -----
@@ -110,10 +140,36 @@ def aggregate(
             rgb = np.broadcast_to(rgb, rgb.shape[:-1] + (3,))
         return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
     s, n = np.broadcast_arrays(s, n)
+    den = np.maximum(n, np.float32(min_len))
     d_avg = np.zeros(s.shape, np.float32)
-    np.divide(s, n, out=d_avg, where=n > 0)
+    np.divide(s, den, out=d_avg, where=den > 0)
     np.clip(d_avg, np.float32(0), np.float32(1), out=d_avg)
-    return aggregate_avg(tf, d_avg, n, compact=compact)
+    if tf.kind != "exponential":
+        return aggregate_avg(tf, d_avg, n, compact=compact)
+    cap = np.maximum(n, np.float32(mass_min_len))
+    alpha = (-np.expm1(-np.float32(tf.k) * np.clip(s, np.float32(0), cap))).astype(np.float32)
+    c = tf.color_compact(d_avg)
+    if not compact and c.shape[-1] == 1:
+        c = np.broadcast_to(c, c.shape[:-1] + (3,))
+    return c * alpha[..., None], alpha
+
+
+def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Smallest value of ``image`` (H, W) over each window, float (B,).
+
+    ``starts`` (B, 2) are the windows' first (column, row); ``size`` is (rows, cols).  Parts
+    of a window outside the image read the nearest edge pixel.  The renderers' early
+    termination: a subcube whose window's accumulated opacity is everywhere above
+    ``1 - eps`` is hidden.
+    """
+    H, W = image.shape
+    S_r, S_c = size
+    rr = np.clip(starts[:, 1, None] + np.arange(S_r)[None, :], 0, H - 1)
+    cc = np.clip(starts[:, 0, None] + np.arange(S_c)[None, :], 0, W - 1)
+    flat = rr[:, :, None] * W + cc[:, None, :]
+    if len(starts) == 0:
+        return np.zeros(0, image.dtype)
+    return image.reshape(-1).take(flat.reshape(len(starts), S_r * S_c)).min(axis=1)
 
 
 def composite_front_to_back(

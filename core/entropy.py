@@ -167,7 +167,7 @@ _LUT_CACHE_SIZE = 8
 
 def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
     """The decoder's lookup table over the next ``peek`` stream bits (cached per table:
-    a renderer decodes one file in many batches; building it costs about 1 ms).
+    a renderer decodes one file in many batches; building it measured 1-2 ms).
 
     Returns
     -------

@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import blocks, codec, composite, fourier_projection, shear_warp
-from .camera import View
+from .camera import View, is_axis_aligned
+from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
 from .perspective import PerspectiveView
 from .transfer import TransferFunction
@@ -56,14 +57,19 @@ QUALITIES = {
 # Orthographic views (except "paper") use layer compositing on the base plane
 # (core.shear_warp): name -> (window margin px, depth slabs per layer (None: one per voxel),
 # base spacing / output pixel).  Measured on a 256x256x128 CT at 512^2, n = 8, exponential,
-# MSE (0..255) against ray casting / time: 1 slab: 2.1 / 0.5 s, 2: 1.15 / 0.75 s,
-# 4: 0.41 / 1.3 s, 8: 0.19 / 2.4 s; dense synthetic blobs need thinner slabs.
+# view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode + ray cast: 1.32 s):
+# 1 slab: 2.13 / 0.52 s, 2: 1.18 / 0.68 s, 4: 0.49 / 1.22 s, 8: 0.29 / 2.21 s
+# (`bench_render --part speed`, "Layer compositing levers"); dense synthetic blobs need
+# thinner slabs (`--part layers`).  At this zoom the margin is set by the 1.5-voxel floor
+# in core.shear_warp (4 px), so margins 2 and 3 give the same image.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0),
     "balanced": (3, 2, 1.0),
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
-    # more closely but aliases when the warp decimates it (a hot voxel's X-ray sum off by
-    # 14 % at 0.75), so no preset uses it
+    # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
+    # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
+    # 1.4 % at 1.0 and 0.5; `bench_render --part layers`), not understood yet, so no preset
+    # uses it
     "high": (4, None, 1.0),
 }
 
@@ -72,7 +78,6 @@ LAYER_QUALITIES = {
 FRAGMENT_BUDGET = 1 << 20
 # Larger images are refused up front: 134 M pixels need ~5 GiB of accumulators; tile them.
 MAX_PIXELS = 1 << 27
-LENS_FLOOR = 1.0  # D_avg is a mean over at least this many voxels of path (fringe guard)
 
 
 @dataclass
@@ -271,20 +276,8 @@ def _composite_batch(
 
     Returns per-pixel (rgb (npix, C), alpha (npix,), depth numerator, weight) for the batch.
     """
-    # Eq. 26/28 with D_avg = sum D / n.  Where band limiting leaves a sliver of path
-    # (n < 1 voxel at a footprint's fringe) that ratio is unstable, so the mean is taken
-    # over at least one voxel: a fringe cannot turn bright or opaque from ringing alone.
-    d_avg = np.clip(sums / np.maximum(lens, LENS_FLOOR), 0.0, 1.0).astype(np.float32)
-    rgb, a = composite.aggregate_avg(tf, d_avg, lens, compact=tf.is_grey)
-    if tf.kind == "exponential":
-        # Eq. 24 is exact from the projection sum alone: use it for the opacity, without
-        # clipping small negative sums (ringing): the product of the segments' (1 - O) is
-        # then exp(-k * total sum) exactly, so total opacity is as accurate as the X-ray sum.
-        a_exact = (-np.expm1(-np.float32(tf.k) * np.clip(sums, 0.0, lens))).astype(np.float32)
-        rgb = tf.color_compact(d_avg) * a_exact[:, None]
-        a = a_exact
-        if not tf.is_grey and rgb.shape[1] == 1:
-            rgb = np.repeat(rgb, 3, axis=1)
+    # Eqs. 24, 26, 28 from each fragment's sum and path length (fringe guard: LENS_FLOOR)
+    rgb, a = composite.aggregate(tf, sums, lens, compact=tf.is_grey, min_len=LENS_FLOOR)
     # fragments arrive sorted by pixel, then front to back (see render())
     # Eqs. 29-30 per pixel: transmittance before each fragment = prod (1 - O) of those in front,
     # computed as a segmented exclusive cumulative sum of log(1 - O).
@@ -381,8 +374,9 @@ def render(
     if layered:
         margin, slabs, factor = LAYER_QUALITIES[quality]
         slabs = cv.settings.block if slabs is None else slabs
-        rgb, alpha, depth, stats = shear_warp.render_layers(
-            cv, view, tf, margin=margin, slabs=slabs, spacing_factor=factor,
+        stats = _new_stats(cv)
+        rgb, alpha, depth = shear_warp.render_layers(
+            cv, view, tf, stats=stats, margin=margin, slabs=slabs, spacing_factor=factor,
             skip_empty=skip_empty, skip_offscreen=skip_offscreen,
             early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
             progress=progress, cancel=cancel,
@@ -399,7 +393,7 @@ def render(
     # Slabs thinner than 2 voxels measured worse (n = 4: 4 slabs 29.5 vs 2 slabs 13.0 MSE).
     slabs = 1 if tf.kind == "xray" else min(slabs, max(1, n // 2))
     if kernel == "auto":
-        kernel = "band" if isinstance(view, View) and shear_warp._axis_aligned(view) else "tent"
+        kernel = "band" if is_axis_aligned(view) else "tent"
     geo = _Geometry(view, cv, scheme, pad, slabs, kernel)
     H, W = view.height, view.width
     npix = H * W
@@ -409,21 +403,16 @@ def render(
     dnum = np.zeros(npix)
     dw = np.zeros(npix)
     any_plan = next(iter(geo.plans.values()))
-    stats = {
-        "subcubes": int(cv.empty.size),
-        "empty": int(np.count_nonzero(cv.empty)),
-        "offscreen": 0,
-        "terminated": 0,
-        "projected": 0,
-        "t_decode": 0.0,
-        "t_project": 0.0,
-        "t_composite": 0.0,
-        "scheme": scheme,
-        "window": list(any_plan.size),
-        "plans": len(geo.plans),
-    }
+    stats = _new_stats(cv)
+    stats.update(
+        {
+            "scheme": scheme,
+            "window": list(any_plan.size),
+            "plans": len(geo.plans),
+            "compositing": "subcubes",
+        }
+    )
     ids = np.arange(cv.empty.size) if not skip_empty else cv.block_ids
-    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
     if skip_offscreen and len(ids):
         st, sz = geo.starts(ids)
         on = (st[:, 0] < W) & (st[:, 0] + sz[:, 1] > 0) & (st[:, 1] < H) & (st[:, 1] + sz[:, 0] > 0)
@@ -436,7 +425,6 @@ def render(
     # work per subcube: its (oversampled) window for every depth slab
     per_block = int(np.prod(any_plan.size)) * any_plan.oversample**2 * max(1, slabs)
     per = max(1, batch_pixels // per_block)
-    stored = ~cv.empty
     vol_lo = np.full(3, -0.5)
     vol_hi = np.asarray(cv.shape, dtype=np.float64) - 0.5
     opaque = tf.kind != "xray"
@@ -449,11 +437,7 @@ def render(
             if len(b) == 0:
                 continue
         t0 = time.perf_counter()
-        spec = np.zeros((len(b), cv.m, cv.m, cv.m))
-        have = stored[b]
-        if np.any(have):
-            spec[have] = codec.crop_to_volume(cv, b[have], codec.decode_spectra(cv, b[have]))
-        spec *= scale
+        spec = codec.render_spectra(cv, b)
         t1 = time.perf_counter()
         keys = geo.keys(b)
         q = geo.own_origin_px(b, keys)
@@ -518,20 +502,30 @@ def render(
     return RenderResult(rgba=rgba, depth=depth, stats=stats)
 
 
+def _new_stats(cv: codec.CompressedVolume) -> dict:
+    """The statistics every render reports: subcube counts per skip and stage timings (s)."""
+    return {
+        "subcubes": int(cv.empty.size),
+        "empty": int(np.count_nonzero(cv.empty)),
+        "offscreen": 0,
+        "terminated": 0,
+        "projected": 0,
+        "t_decode": 0.0,
+        "t_project": 0.0,
+        "t_composite": 0.0,
+    }
+
+
 def _drop_occluded(
     geo: _Geometry, b: np.ndarray, acc_a: np.ndarray, eps: float, stats: dict
 ) -> np.ndarray:
     """Drop subcubes whose whole window is already opaque beyond ``1 - eps``."""
-    H, W = acc_a.shape
     st, sz = geo.starts(b)
     keep = np.ones(len(b), dtype=bool)
     for size in np.unique(sz, axis=0):
         sel = np.flatnonzero(np.all(sz == size, axis=1))
-        S_r, S_c = (int(x) for x in size)
-        rr = np.clip(st[sel, 1, None] + np.arange(S_r)[None, :], 0, H - 1)
-        cc = np.clip(st[sel, 0, None] + np.arange(S_c)[None, :], 0, W - 1)
-        win_min = acc_a[rr[:, :, None], cc[:, None, :]].reshape(len(sel), -1).min(axis=1)
-        keep[sel] = win_min < 1.0 - eps
+        size_rc = (int(size[0]), int(size[1]))
+        keep[sel] = composite.window_min(acc_a, st[sel], size_rc) < 1.0 - eps
     stats["terminated"] += int(np.count_nonzero(~keep))
     return b[keep]
 

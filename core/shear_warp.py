@@ -22,9 +22,10 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    length of the ray inside the layer (the voxels' extent ``[-1/2, N - 1/2]`` along
    ``a``) and the interpolation support ``[-1, N]`` across it.  Measured choice: along
    ``a`` the voxel extent makes axis-aligned views equal the per-subcube model (a 24^3
-   phantom: MSE 0.58 against 30.8 with the support); across, the support is 10-300x
-   closer on a CT that touches the volume's faces (512^2, n = 8: 1.18 / 0.07 against
-   11.2 / 24.2 with the voxel extent).  Unlike the paper's
+   phantom: MSE 0.58 against 30.8 with the support); across, the support is 9.5x and
+   350x closer on a CT that touches the volume's faces (512^2, n = 8: 1.18 / 0.07 against
+   11.2 / 24.2 with the voxel extent; both alternatives were one-off variants of this
+   module).  Unlike the paper's
    per-subcube macro-voxels, every ray's segments tile it by position along ``a``: no
    sliver segments at subcube corners, and the partition of the ray does not depend on
    which subcube owns which voxel.
@@ -41,13 +42,15 @@ X-ray images need no layers: all subcube projections are summed into one base im
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, fourier_projection
-from .camera import View
+from . import blocks, codec, composite, fourier_projection
+from .camera import View, is_axis_aligned
+from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
 from .transfer import TransferFunction
 
@@ -56,9 +59,8 @@ __all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
-#: resolves the trilinear interpolant's own smoothness; the bilinear warp covers it).
+#: resolves the trilinear interpolant's own smoothness; the cubic warp covers it).
 MAX_Q_PER_VOXEL = 4
-LENS_FLOOR = 1.0  # D_avg is a mean over at least this many voxels of path (grazing rays)
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,9 @@ class BaseFrame:
     axis : int
         ``a``, the index axis most parallel to ``d``; ``b, c`` are ``rows_axis, cols_axis``.
     q : int
-        Base pixels per subcube side (``h = n / q``).
+        Base pixels per subcube side.
+    spacing : float
+        ``h = n / q``, the base pixel size in voxels.
     warp : ndarray, float64, (3, 3)
         Maps output ``[c + 1/2, r + 1/2, 1]`` to base ``(u, v, tau)``: the output ray
         through that pixel is the base ray through ``(u, v)``, and output ``t`` equals
@@ -216,37 +220,33 @@ def render_layers(
     batch_pixels: int = 1 << 20,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    stats: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render an orthographic view by layer compositing on the base plane (module docstring).
 
-    Returns ``(rgb, alpha, depth, stats)`` on the output grid: premultiplied colour
-    (H, W, C) with C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray
-    parameter ``t`` of the output view, ``inf`` where nothing is seen) and statistics.
-    ``rgb`` is ``k`` times the line integral for X-ray.
+    Returns ``(rgb, alpha, depth)`` on the output grid: premultiplied colour (H, W, C) with
+    C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray parameter ``t`` of
+    the output view, ``inf`` where nothing is seen).  ``rgb`` is ``k`` times the line
+    integral for X-ray.  ``stats``, when given, is updated in place: the counters and
+    timings of :func:`core.render.render` (``offscreen``, ``terminated``, ``projected``,
+    ``t_decode``, ``t_project``, ``t_composite``; a ``defaultdict(float)`` will do) plus the
+    base plane's size, spacing and ``q``.
     """
     n, ov = cv.settings.block, cv.settings.overlap
     Hout, Wout = view.height, view.width
     C = 1 if tf.is_grey else 3
-    stats = {
-        "subcubes": int(cv.empty.size),
-        "empty": int(np.count_nonzero(cv.empty)),
-        "offscreen": 0,
-        "terminated": 0,
-        "projected": 0,
-        "t_decode": 0.0,
-        "t_project": 0.0,
-        "t_composite": 0.0,
-        "compositing": "layers",
-    }
+    if stats is None:
+        stats = defaultdict(float)
+    stats["compositing"] = "layers"
     xray = tf.kind == "xray"
     slabs = 1 if xray else min(slabs, n)
     frame = base_frame(view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1)
     if frame is None:
         z = np.zeros((Hout, Wout), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
-        return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf), stats
+        return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
     if kernel == "auto":
-        kernel = "band" if _axis_aligned(view) else "tent"
+        kernel = "band" if is_axis_aligned(view) else "tent"
     # The margin holds the tent's spread (one voxel past the subcube) and the ringing of the
     # band-limited image: at least 1.5 voxels, whatever the base spacing.
     margin = max(2, margin, int(np.ceil(1.5 / frame.spacing)) + 1)
@@ -268,13 +268,13 @@ def render_layers(
         on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
         stats["offscreen"] = int(np.count_nonzero(~on))
         ids, own, st = ids[on], own[on], st[on]
-    layer = (own[:, a] // n).astype(np.int64)
     d = frame.view.pixel_to_index[:3, 2]
-    front_first = d[a] > 0
-    order = np.argsort(layer if front_first else -layer, kind="stable")
-    ids, own, st, layer = ids[order], own[order], st[order], layer[order]
-    stored = ~cv.empty
-    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
+    # layers front to back: rank = grid index along a, negated when the view runs towards -a
+    rank = (own[:, a] // n).astype(np.int64) * (1 if d[a] > 0 else -1)
+    order = np.argsort(rank, kind="stable")
+    ids, own, st, rank = ids[order], own[order], st[order], rank[order]
+    ranks, first = np.unique(rank, return_index=True)
+    bounds = np.r_[first, len(ids)]
     per = max(1, batch_pixels // (S_r * S_c * slabs))
 
     acc_rgb = np.zeros((C, Hb, Wb), np.float32)
@@ -284,18 +284,15 @@ def render_layers(
     if not xray:
         lo_t, hi_t = _support_t(frame, cv.shape)
         step_len = np.float32(np.linalg.norm(d))
-    layers = np.unique(layer)
-    if not front_first:
-        layers = layers[::-1]
-    bounds = np.searchsorted(layer if front_first else -layer, layers if front_first else -layers)
-    bounds = np.r_[bounds, len(ids)]
     N_a = cv.shape[a]
-    for li, k in enumerate(layers):
+    for li, k in enumerate(ranks):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
         sel = np.arange(bounds[li], bounds[li + 1])
-        if early_termination and not xray and li > 0 and len(sel):
-            sel = _unoccluded(sel, st, (S_r, S_c), acc_a, eps, stats)
+        if early_termination and not xray and li > 0:
+            open_ = composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps
+            stats["terminated"] += int(np.count_nonzero(~open_))
+            sel = sel[open_]
         if len(sel) == 0:
             continue
         r0 = int(max(0, st[sel, 1].min()))
@@ -310,11 +307,7 @@ def render_layers(
             part = sel[s0 : s0 + per]
             t0 = time.perf_counter()
             b = ids[part]
-            spec = np.zeros((len(b), cv.m, cv.m, cv.m))
-            have = stored[b]
-            if np.any(have):
-                spec[have] = codec.crop_to_volume(cv, b[have], codec.decode_spectra(cv, b[have]))
-            spec *= scale
+            spec = codec.render_spectra(cv, b)
             t1 = time.perf_counter()
             img, starts = fourier_projection.project_blocks(plan, spec, own[part] - ov)
             del spec
@@ -329,40 +322,18 @@ def render_layers(
             acc_rgb[0, r0:r1, c0:c1] += sums[0]
         else:
             _composite_layer(
-                tf, sums, plan, int(k) * n, N_a, d[a], lo_t, hi_t, step_len, box,
+                tf, sums, plan, abs(int(k)) * n, N_a, d[a], lo_t, hi_t, step_len, box,
                 acc_rgb, acc_a, dnum, dw,
             )  # fmt: skip
         stats["t_composite"] += time.perf_counter() - t2
         if progress is not None:
-            progress((li + 1) / len(layers), "rendering layers")
+            progress((li + 1) / len(ranks), "rendering layers")
     t2 = time.perf_counter()
     rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray)
     stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb *= np.float32(tf.k)
-    return rgb, alpha, depth, stats
-
-
-def _axis_aligned(view: View) -> bool:
-    """Orthographic view whose pixel axes and view direction each follow an index axis, with
-    pixels at least one voxel wide: there the voxel-band slice is exact (no kernel needed)."""
-    L = np.abs(view.pixel_to_index[:3, :3])
-    # within 1e-6 of an axis (a scene camera turned by exactly 90 degrees carries ~1e-8 of
-    # float noise) the voxel-band slice is still exact to that order
-    one_axis = np.sum(L > 1e-6 * L.max(axis=0, keepdims=True), axis=0) == 1
-    return bool(one_axis.all() and L[:, 0].max() >= 1 - 1e-9 and L[:, 1].max() >= 1 - 1e-9)
-
-
-def _unoccluded(sel, st, size, acc_a, eps, stats) -> np.ndarray:
-    """Keep the subcubes of ``sel`` whose window is not everywhere opaque beyond 1 - eps."""
-    Hb, Wb = acc_a.shape
-    S_r, S_c = size
-    rr = np.clip(st[sel, 1, None] + np.arange(S_r)[None, :], 0, Hb - 1)
-    cc = np.clip(st[sel, 0, None] + np.arange(S_c)[None, :], 0, Wb - 1)
-    win_min = acc_a[rr[:, :, None], cc[:, None, :]].reshape(len(sel), -1).min(axis=1)
-    keep = win_min < 1.0 - eps
-    stats["terminated"] += int(np.count_nonzero(~keep))
-    return sel[keep]
+    return rgb, alpha, depth
 
 
 def _composite_layer(
@@ -383,20 +354,14 @@ def _composite_layer(
         t_out = np.minimum(ht, np.float32(t2))
         dt = np.maximum(t_out - t_in, np.float32(0))
         lens = dt * step_len
-        S = sums[j]
-        d_avg = np.clip(S / np.maximum(lens, np.float32(LENS_FLOOR)), 0.0, 1.0)
-        if tf.kind == "exponential":
-            # Eq. 24 is exact from the sum alone (clipped to the physical range [0, n])
-            # (at least LENS_FLOOR: the tent spreads mass half a voxel past the voxel box)
-            al = -np.expm1(-np.float32(tf.k) * np.clip(S, 0, np.maximum(lens, LENS_FLOOR)))
-        else:
-            al = tf.segment_opacity(d_avg, lens)
-        col = tf.color_compact(d_avg)  # (..., 1) grey or (..., 3)
+        rgb, al = composite.aggregate(
+            tf, sums[j], lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
+        )
         T = np.float32(1) - A
         w = T * al
-        acc_rgb[:, r0:r1, c0:c1] += np.moveaxis(col, -1, 0) * w[None]
+        acc_rgb[:, r0:r1, c0:c1] += np.moveaxis(rgb, -1, 0) * T[None]
         with np.errstate(invalid="ignore"):
-            # fringe rays (outside the voxel box, carrying the tent's spread): the layer's middle
+            # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the layer's middle
             mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5 * (t1 + t2)))
         dnum[r0:r1, c0:c1] += w * mid
         dw[r0:r1, c0:c1] += w

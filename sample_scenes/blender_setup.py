@@ -57,6 +57,15 @@ def in_blender_binary() -> bool:
     return bool(mod is not None and getattr(mod.app, "binary_path", ""))
 
 
+def exit_with(code: int) -> None:
+    """End the script with ``code``: ``--python`` does not end a Blender binary with the
+    script's status, so there the process exits directly (after flushing stdout)."""
+    sys.stdout.flush()
+    if in_blender_binary():
+        os._exit(code)
+    sys.exit(code)
+
+
 def relaunch_isolated(script: str, args: list[str]) -> int | None:
     """Inside a Blender binary without ``BLENDER_USER_RESOURCES``: run ``script`` again in a
     fresh background Blender with an isolated, deleted-afterwards user folder; returns its

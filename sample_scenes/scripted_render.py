@@ -81,10 +81,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    code = main()
-    sys.stdout.flush()
-    if blender_setup.in_blender_binary():
-        import os
-
-        os._exit(code)
-    sys.exit(code)
+    blender_setup.exit_with(main())

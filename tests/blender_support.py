@@ -145,3 +145,23 @@ def run_checks(names: list[str], zip_path: Path, timeout: float = 900.0) -> RunO
             ]
             output, rc = f"timed out after {timeout} s\n" + "".join(parts), -1
         return RunOutput(decode_results(output), rc, output, time.perf_counter() - t0)
+
+
+def assert_run_complete(run: RunOutput, order: list[str]) -> None:
+    """Every check of ``order`` reported, and the child's exit status says whether any failed."""
+    failed = [r.name for r in run.results.values() if r.status == "fail"]
+    missing = [n for n in order if n not in run.results]
+    assert not missing, f"no result for {missing} (crash?):\n{run.output[-4000:]}"
+    assert (run.returncode == 0) == (not failed), run.output[-4000:]
+
+
+def check_result(run: RunOutput, name: str) -> None:
+    """One runner check as a pytest outcome: pass, skip (with its reason) or fail."""
+    import pytest
+
+    result = run.results.get(name)
+    if result is None:
+        pytest.fail(f"check {name} reported nothing:\n{run.output[-4000:]}")
+    if result.status == "skip":
+        pytest.skip(result.detail)
+    assert result.status == "pass", result.detail

@@ -1,4 +1,4 @@
-"""Smoke test of the codec benchmark: its quick configuration runs end to end.
+"""Smoke tests of the benchmarks: their quick configurations run end to end.
 
 Only that the benchmark runs and writes a consistent report is checked -- no
 timings are asserted (the machine is shared).  The entropy benchmark's quick run
@@ -75,3 +75,26 @@ def test_scaling_benchmark_quick_run():
 
     assert bench_scaling.main(["--quick"]) == 0
     assert (bench_scaling.ROOT / "results" / "tmp" / "scaling-quick" / "report.md").is_file()
+
+
+def test_bench_render_quick(tmp_path):
+    """Every part of the render benchmark runs in its smallest configuration."""
+    from benchmarks import bench_render
+
+    assert bench_render.main(["--quick", "--out", str(tmp_path)]) == 0
+    report = (tmp_path / "report_quick.md").read_text()
+    data = json.loads((tmp_path / "results_quick.json").read_text())
+    for part in bench_render.PARTS:
+        assert part in data, part
+    for heading in (
+        "Table 3",
+        "Table 4",
+        "Run time against error",
+        "Layer compositing levers",
+        "Layer compositing: the measurements",
+        "Skips",
+    ):
+        assert heading in report, heading
+    levers = data["speed"]["levers"]
+    assert levers[0]["case"] == "default" and levers[0]["xray_mse_refmax"] is not None
+    assert {r["case"] for r in levers} >= {"default", "slabs=4"}

@@ -24,7 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_runner  # noqa: E402
 from blender_support import (  # noqa: E402
     REPO_ROOT,
+    assert_run_complete,
     blender_unavailable_reason,
+    check_result,
     run_checks,
 )
 
@@ -403,18 +405,10 @@ def blender_run(package_zip):
 
 @pytest.mark.blender
 def test_blender_runner_exit_status(blender_run):
-    failed = [r.name for r in blender_run.results.values() if r.status == "fail"]
-    missing = [n for n in blender_runner.ORDER if n not in blender_run.results]
-    assert not missing, f"no result for {missing} (crash?):\n{blender_run.output[-4000:]}"
-    assert (blender_run.returncode == 0) == (not failed), blender_run.output[-4000:]
+    assert_run_complete(blender_run, blender_runner.ORDER)
 
 
 @pytest.mark.blender
 @pytest.mark.parametrize("name", blender_runner.ORDER)
 def test_in_blender(blender_run, name):
-    result = blender_run.results.get(name)
-    if result is None:
-        pytest.fail(f"check {name} reported nothing:\n{blender_run.output[-4000:]}")
-    if result.status == "skip":
-        pytest.skip(result.detail)
-    assert result.status == "pass", result.detail
+    check_result(blender_run, name)

@@ -17,7 +17,12 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_runner  # noqa: E402
-from blender_support import blender_unavailable_reason, run_checks  # noqa: E402
+from blender_support import (  # noqa: E402
+    assert_run_complete,
+    blender_unavailable_reason,
+    check_result,
+    run_checks,
+)
 
 from core.errors import CvrSettingsError  # noqa: E402
 from cvr_addon import camera_map, geometry, layers, outputs  # noqa: E402
@@ -461,19 +466,11 @@ def blender_run(tmp_path_factory):
 
 @pytest.mark.blender
 def test_blender_render_runner_exit_status(blender_run):
-    failed = [r.name for r in blender_run.results.values() if r.status == "fail"]
-    missing = [n for n in blender_runner.RENDER_ORDER if n not in blender_run.results]
-    assert not missing, f"no result for {missing} (crash?):\n{blender_run.output[-4000:]}"
-    assert (blender_run.returncode == 0) == (not failed), blender_run.output[-4000:]
+    assert_run_complete(blender_run, blender_runner.RENDER_ORDER)
     assert blender_run.seconds < 90, f"the Blender render checks took {blender_run.seconds:.0f} s"
 
 
 @pytest.mark.blender
 @pytest.mark.parametrize("name", blender_runner.RENDER_ORDER)
 def test_in_blender(blender_run, name):
-    result = blender_run.results.get(name)
-    if result is None:
-        pytest.fail(f"check {name} reported nothing:\n{blender_run.output[-4000:]}")
-    if result.status == "skip":
-        pytest.skip(result.detail)
-    assert result.status == "pass", result.detail
+    check_result(blender_run, name)

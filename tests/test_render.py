@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from benchmarks.common import blob_phantom as phantom
 from core import codec, raycast, render
 from core.camera import View, orthographic_view
 from core.errors import CvrSettingsError
@@ -11,19 +12,6 @@ from core.transfer import TransferFunction
 from core.volume import as_volume
 
 XRAY = TransferFunction("xray", 1.0)
-
-
-def phantom(shape=(20, 18, 22), seed=0, edge=1.5):
-    """Smooth blobs plus a ball whose edge is ``edge`` voxels wide (0: hard-edged)."""
-    rng = np.random.default_rng(seed)
-    g = np.indices(shape).astype(np.float64)
-    c = np.array(shape)[:, None, None, None] / 2.0
-    r = np.sqrt(((g - c) ** 2).sum(0)) - min(shape) / 3.0
-    vol = 0.6 * (r < 0) if edge == 0 else 0.6 / (1 + np.exp(r / edge))
-    for _ in range(3):
-        p = rng.random(3)[:, None, None, None] * np.array(shape)[:, None, None, None]
-        vol += 0.5 * np.exp(-((g - p) ** 2).sum(0) / 8.0)
-    return (vol * 100).astype(np.float32)
 
 
 def encode(a, n, **kw):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from benchmarks.common import skewed_view
 from core import blocks, fourier_projection, raycast, render, shear_warp
 from core.camera import View, orthographic_view
 from core.errors import CvrSettingsError
@@ -10,17 +11,6 @@ from core.transfer import TransferFunction
 from tests.test_render import XRAY, density, encode, mse255, phantom
 
 OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0)]
-
-
-def skewed_view(shape):
-    """A non-orthogonal, anisotropic affine view (what an object with voxel spacing gives)."""
-    v = orthographic_view(shape, (0.3, -0.5, 0.8))
-    M = v.pixel_to_index.copy()
-    S = np.diag([1.0, 0.7, 1.3])
-    S[0, 1] = 0.2
-    M[:3, :3] = S @ M[:3, :3]
-    M[:3, 3] = S @ (M[:3, 3] - np.array(shape) / 2) + np.array(shape) / 2
-    return View(M, v.width, v.height)
 
 
 @pytest.mark.parametrize("view_dir", OBLIQUE + [(1, 0, 0), (0, 0, -1)])
@@ -118,7 +108,7 @@ def test_skewed_anisotropic_view_matches_ray_casting():
     ref = raycast.raycast(density(cv), v, tf)[..., 0]
     lay = mse255(render.render(cv, v, tf).rgba[..., 0], ref)
     sub = mse255(render.render(cv, v, tf, compositing="subcubes").rgba[..., 0], ref)
-    assert lay < 0.5 * sub  # measured 9.3 against 32
+    assert lay < 0.5 * sub  # measured 6.3 against 32
 
 
 def test_finer_quality_is_closer_to_ray_casting():

@@ -34,11 +34,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis_profiles import examples
 
-from core import blocks, codec, cvrfile, entropy, hartley, io_formats, quantize, raycast, render
+from core import blocks, codec, cvrfile, hartley, io_formats, quantize, raycast, render
 from core.camera import MAX_IMAGE_SIDE, View, orthographic_view
 from core.errors import CvrInputError, CvrSettingsError
 from core.transfer import TransferFunction
 from core.volume import as_volume
+from tests.test_codec import rows_of
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -193,13 +194,7 @@ def _coefficient_check(a32: np.ndarray, cv: codec.CompressedVolume) -> None:
         return
     exact = hartley.dht3(blocks.split(a32.astype(np.float64) - cv.value_min, n, ov, ids))
     got = codec.decode_spectra(cv)
-    rows = entropy.decode_rows(
-        cv.encoded.payload,
-        cv.bit_offsets,
-        cv.encoded.table,
-        cv.encoded.row_length,
-        cv.encoded.bit_lengths,
-    ).astype(np.int64)
+    rows = rows_of(cv)
     steps = quantize.step_from_code(cv.step_base + rows[:, 0])[:, None] * quantize.frequency_table(
         m, cv.settings.freq_weight
     ).reshape(1, -1)
