@@ -45,6 +45,8 @@ __all__ = [
     "encode",
     "decode",
     "decode_spectra",
+    "entropy_rows",
+    "spectra_from_rows",
     "render_spectra",
     "rows_to_spectra",
     "psnr",
@@ -306,16 +308,17 @@ def _dequantize_rows(
     dc_step: float,
     order: np.ndarray,
     m: int,
+    dtype: type = np.float64,
 ) -> np.ndarray:
-    """Inverse of :func:`_quantize_rows`: (B, m, m, m) float64 spectra."""
+    """Inverse of :func:`_quantize_rows`: (B, m, m, m) spectra of ``dtype``."""
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
     # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7)
-    flat = np.take(q_zz, inv, axis=1).astype(np.float64)
+    flat = np.take(q_zz, inv, axis=1).astype(dtype)
     dc = flat[:, 0] * dc_step
-    flat *= ac_steps[:, None] * table.reshape(1, -1)
+    flat *= (ac_steps[:, None] * table.reshape(1, -1)).astype(dtype, copy=False)
     flat[:, 0] = dc
     return flat.reshape(B, m, m, m)
 
@@ -572,28 +575,39 @@ def crop_to_volume(cv: CompressedVolume, ids: np.ndarray, spectra: np.ndarray) -
     return spectra
 
 
-def render_spectra(cv: CompressedVolume, ids: np.ndarray) -> np.ndarray:
+def render_spectra(
+    cv: CompressedVolume,
+    ids: np.ndarray,
+    rows: np.ndarray | None = None,
+    dtype: type = np.float64,
+) -> np.ndarray:
     """What the renderers project: spectra of any subcubes ``ids`` (empty ones are zero),
     cropped to the volume (:func:`crop_to_volume`) and scaled to normalised density
-    (divided by the value range), (B, m, m, m) float64.  Only the stored ones are decoded.
+    (divided by the value range), (B, m, m, m) of ``dtype``.  Only the stored ones are
+    decoded; ``rows``, when given, are their entropy-decoded rows (:func:`entropy_rows` of
+    the stored subcubes among ``ids``, in order), decoded earlier in a larger batch.
     """
     ids = np.asarray(ids, dtype=np.int64)
-    spec = np.zeros((len(ids), cv.m, cv.m, cv.m))
+    spec = np.zeros((len(ids), cv.m, cv.m, cv.m), dtype=dtype)
     have = ~cv.empty[ids]
     if np.any(have):
-        spec[have] = crop_to_volume(cv, ids[have], decode_spectra(cv, ids[have]))
+        if rows is None:
+            rows = entropy_rows(cv, ids[have])
+        deq = spectra_from_rows(cv, rows, dtype)
+        spec[have] = crop_to_volume(cv, ids[have], deq)
     if cv.value_range > 0:
-        spec *= 1.0 / cv.value_range
+        spec *= dtype(1.0 / cv.value_range)
     else:
         spec[:] = 0.0
     return spec
 
 
-def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
-    """Dequantized DHT spectra (Eq. 12 coefficients) of stored subcubes, (B, m, m, m) float64.
+def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
+    """Entropy-decoded integer rows ``[step_delta, dc_q, ac_q...]`` of stored subcubes,
+    int32 (B, row_length); ``ids`` must be non-empty subcubes (default: all stored ones).
 
-    ``ids`` are subcube numbers that must be non-empty (default: all stored ones).
-    Only their streams are entropy-decoded (each stream is addressable on its own).
+    The decoder advances every requested stream one token per step, so its cost per call
+    is set by the longest stream: decode many subcubes per call (thousands), not a few.
     """
     stored = cv.block_ids
     if ids is None:
@@ -607,17 +621,40 @@ def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.nd
             raise CvrSettingsError(
                 "decode_spectra: some requested subcubes are empty or out of range"
             )
-    m = cv.m
     if len(rows_idx) == 0:
-        return np.zeros((0, m, m, m))
+        return np.zeros((0, cv.encoded.row_length), dtype=np.int32)
     offs = cv.bit_offsets[rows_idx]
     lens = np.asarray(cv.encoded.bit_lengths, dtype=np.uint64)[rows_idx]
-    rows = decode_rows(cv.encoded.payload, offs, cv.encoded.table, cv.encoded.row_length, lens)
-    return rows_to_spectra(np.asarray(rows, dtype=np.int64), cv.step_base, cv.dc_step, cv.settings)
+    return decode_rows(cv.encoded.payload, offs, cv.encoded.table, cv.encoded.row_length, lens)
+
+
+def spectra_from_rows(
+    cv: CompressedVolume, rows: np.ndarray, dtype: type = np.float64
+) -> np.ndarray:
+    """Dequantized DHT spectra (Eq. 12 coefficients, (B, m, m, m) of ``dtype``) of rows
+    from :func:`entropy_rows`."""
+    if len(rows) == 0:
+        return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
+    return rows_to_spectra(
+        np.asarray(rows, dtype=np.int64), cv.step_base, cv.dc_step, cv.settings, dtype
+    )
+
+
+def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
+    """Dequantized DHT spectra (Eq. 12 coefficients) of stored subcubes, (B, m, m, m) float64.
+
+    ``ids`` are subcube numbers that must be non-empty (default: all stored ones).
+    Only their streams are entropy-decoded (each stream is addressable on its own).
+    """
+    return spectra_from_rows(cv, entropy_rows(cv, ids))
 
 
 def rows_to_spectra(
-    rows: np.ndarray, step_base: int, dc_step: float, settings: EncodeSettings
+    rows: np.ndarray,
+    step_base: int,
+    dc_step: float,
+    settings: EncodeSettings,
+    dtype: type = np.float64,
 ) -> np.ndarray:
     """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra."""
     m = settings.block + 2 * settings.overlap
@@ -627,7 +664,7 @@ def rows_to_spectra(
     steps = quantize.step_from_code(codes)
     order = zigzag.coefficient_order(m, settings.zigzag)
     table = quantize.frequency_table(m, settings.freq_weight)
-    return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m)
+    return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype)
 
 
 MAX_DECODE_VOXELS = 1 << 31  # 8 GiB of float32: decode() refuses larger outputs up front

@@ -111,6 +111,7 @@ class ProjectionPlan:
     oversample: int = 1
     _operator: np.ndarray | None = field(default=None, repr=False)
     _indicator: np.ndarray | None = field(default=None, repr=False)
+    _separable: dict | None = field(default=None, repr=False)
 
     @property
     def n_points(self) -> int:
@@ -349,6 +350,131 @@ def _slice_trilinear(plan: ProjectionPlan, h: np.ndarray) -> np.ndarray:
     return out.astype(np.complex64).reshape(B, 1, plan.k_points.shape[0], plan.k_points.shape[1])
 
 
+def separable_axes(plan: ProjectionPlan) -> tuple[int, int, int] | None:
+    """Index axes ``(a, r, c)`` when the slice factorises, else ``None``.
+
+    The slice is separable when the image columns step along one index axis ``c`` and the
+    rows along another ``r`` (``k_c`` depends on the column frequency only, ``k_r`` on the
+    row frequency only), whatever the shear along the third axis ``a``: the base plane of
+    :mod:`core.shear_warp` and the axis-aligned views.  Exact scheme, no oversampling.
+    """
+    if plan.scheme != "exact" or plan.oversample != 1:
+        return None
+    k = plan.k_points
+    a = plan.slab_axis
+    for r, c in ((x, y) for x in range(3) for y in range(3) if len({a, x, y}) == 3):
+        if np.ptp(k[:, :, c], axis=0).max() <= 1e-12 and np.ptp(k[:, :, r], axis=1).max() <= 1e-12:
+            return a, r, c
+    return None
+
+
+def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
+    """View constants of the separable slice (cached on the plan).
+
+    With ``k = (k_a, k_r, k_c)``, ``k_r = k_r(w_r)``, ``k_c = k_c(w_c)`` and the shear
+    ``k_a = alpha(w_c) + beta(w_r)``, the Dirichlet factor along ``a`` splits over its own
+    voxels ``x``: ``D(k_a, u) = sum_x e^{2 pi i u x / m} e^{-2 pi i alpha (x - ov)}
+    e^{-2 pi i beta (x - ov)}``.  So the slice is an inverse DFT along ``a`` (each voxel
+    plane's 2-D spectrum), a column and a row Dirichlet factor per plane (the plane's shift
+    by the shear, a phase), and a sum over the planes of each depth slab.
+    """
+    a, r, c = axes
+    m, ov, n = plan.m, plan.overlap, plan.n
+    k = plan.k_points
+    xs = np.arange(ov, ov + n)
+    Ea = np.exp(2j * np.pi * np.outer(np.arange(m), xs) / m).astype(np.complex64)  # (u_a, x)
+    alpha = k[0, :, a]
+    beta = k[:, 0, a] - k[0, 0, a]
+    Dc = _dirichlet(k[0, :, c], m, ov, ov, n) * plan.scale  # (w_c, u_c)
+    Dr = _dirichlet(k[:, 0, r], m, ov, ov, n)  # (w_r, u_r)
+    shift_c = np.exp(-2j * np.pi * np.outer(xs - ov, alpha))  # (x, w_c)
+    shift_r = np.exp(-2j * np.pi * np.outer(xs - ov, beta))  # (x, w_r)
+    Dcx = (Dc.T[None] * shift_c[:, None, :]).astype(np.complex64)  # (x, u_c, w_c)
+    Drx = (Dr.T[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, u_r, w_r)
+    S_r, S_c = plan.size
+    band = None
+    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
+        band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
+    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band, "neg": _neg_index(m)}
+
+
+def _neg_index(m: int) -> np.ndarray:
+    """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^3 block."""
+    neg = (-np.arange(m)) % m
+    return np.ravel_multi_index(np.meshgrid(neg, neg, neg, indexing="ij"), (m, m, m)).ravel()
+
+
+def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int]):
+    """Slice values of every depth slab, complex64 (B, slabs, S_c//2+1, S_r) -- note the
+    transposed (column frequency, row frequency) layout -- by :func:`_separable_ops`.
+
+    Same values as :func:`_slice_exact` (measured 2e-7 relative), in a few small matrix
+    products whose cost does not grow with the number of slabs.
+    """
+    if plan._separable is None:
+        plan._separable = _separable_ops(plan, axes)
+    ops = plan._separable
+    a, r, c = axes
+    B, m, n = h.shape[0], plan.m, plan.n
+    S_r, S_c = plan.size
+    Sc2 = S_c // 2 + 1
+    flat = h.reshape(B, m**3).astype(np.float32, copy=False)
+    # DHT -> DFT (Eq. 1 normalisation): F(u) = (H(u) + H(-u))/2 - i (H(u) - H(-u))/2
+    hn = np.take(flat, ops["neg"], axis=1)
+    F = np.empty(flat.shape, np.complex64)
+    F.real = flat + hn
+    F.imag = hn - flat
+    F *= 0.5
+    F = F.reshape(B, m, m, m).transpose(0, 1 + r, 1 + c, 1 + a)
+    # inverse DFT along a: the 2-D spectrum of each own voxel plane x
+    R1 = np.ascontiguousarray(F).reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
+    R1 = np.ascontiguousarray(R1.reshape(B, m, m, n).transpose(3, 0, 1, 2)).reshape(n, B * m, m)
+    R2 = np.matmul(R1, ops["Dcx"])  # (x, (b, u_r), w_c)
+    R2 = np.ascontiguousarray(R2.reshape(n, B, m, Sc2).transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
+    ranges = plan.slab_ranges()
+    out = np.empty((B, len(ranges), Sc2, S_r), np.complex64)
+    for j, (lo, hi) in enumerate(ranges):
+        K = ops["Drx"][lo:hi].reshape(-1, S_r)
+        out[:, j] = (R2[:, :, lo:hi, :].reshape(B * Sc2, -1) @ K).reshape(B, Sc2, S_r)
+    if ops["band"] is not None:
+        out *= ops["band"]
+    return out
+
+
+def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs, S_c//2+1,
+    S_r) in the layout of :func:`_slice_separable`, with the sub-pixel ramp of offsets
+    ``phi`` (B, 2: column, row).
+
+    Equals ``irfft2`` of the ramped spectrum (odd sizes: no Nyquist bin), as two matrix
+    products; a ramp shared by the whole batch (the base plane puts every subcube of a layer
+    at the same phase) is folded into the matrices.
+    """
+    B, ns, Sc2, S_r = g.shape
+    S_c = plan.size[1]
+    w_r = np.fft.fftfreq(S_r)
+    w_c = np.fft.rfftfreq(S_c)
+    y = np.arange(S_r)
+    x = np.arange(S_c)
+    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c  # Hermitian half, 1/S_c
+    uniform = B > 0 and np.ptp(phi, axis=0).max() <= 1e-9
+    p_c, p_r = (phi[0, 0], phi[0, 1]) if uniform else (0.0, 0.0)
+    if not uniform:
+        ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], w_c)).astype(np.complex64)
+        ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], w_r)).astype(np.complex64)
+        g = g * ramp_c[:, None, :, None]
+        g *= ramp_r[:, None, None, :]
+    Er = (np.exp(2j * np.pi * np.outer(w_r, y + p_r)) / S_r).astype(np.complex64)  # (w_r, y)
+    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, x + p_c))  # (w_c, x)
+    Cint = np.empty((2 * Sc2, S_c), np.float32)
+    Cint[0::2] = C.real
+    Cint[1::2] = -C.imag
+    Y = (g.reshape(-1, S_r) @ Er).reshape(B, ns, Sc2, S_r)  # (b, j, w_c, y)
+    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))  # (b, j, y, w_c)
+    img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint
+    return img.reshape(B, ns, S_r, S_c)
+
+
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:
     """First pixel (column, row) of each subcube's window, int64 (B, 2).
 
@@ -403,6 +529,10 @@ def project_blocks(
     starts = window_starts(plan, q)
     # Sample j of a window sits at pixel centre starts + j + 1/2; relative to the own origin:
     phi = starts + 0.5 - q  # (B, 2) columns, rows
+    axes = separable_axes(plan) if not with_coverage else None
+    if axes is not None:
+        img = _inverse_dft(plan, _slice_separable(plan, spectra, axes), phi)
+        return img, starts
     if plan.scheme == "exact":
         g = _slice_exact(plan, spectra)
     else:

@@ -61,6 +61,8 @@ MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
 #: resolves the trilinear interpolant's own smoothness; the cubic warp covers it).
 MAX_Q_PER_VOXEL = 4
+#: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
+DECODE_AHEAD_VALUES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -186,21 +188,51 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
     return lo_t.astype(np.float32), hi_t.astype(np.float32)
 
 
-def _overlap_add(img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int]):
-    """Sum windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into the box
-    ``(r0, r1, c0, c1)`` of the base image; returns float32 (S, r1 - r0, c1 - c0)."""
+def _overlap_add(
+    img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], q: int, out: np.ndarray
+) -> None:
+    """Add windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into ``out``
+    (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the base image, in place.
+
+    The windows of one layer sit on a lattice of pitch ``q`` base pixels, one subcube per
+    lattice cell: cut into q x q tiles, each tile offset is one vectorized add without
+    collisions.  Other placements (none in this renderer) fall back to a ``bincount``.
+    """
     r0, r1, c0, c1 = box
     B, ns, S_r, S_c = img.shape
+    if B == 0:
+        return
+    o = starts.min(axis=0)  # (col, row)
+    rel = starts - o
+    g = rel // q
+    if not np.any(rel % q) and len(np.unique(g[:, 1] * (g[:, 0].max() + 1) + g[:, 0])) == B:
+        tr, tc = -(-S_r // q), -(-S_c // q)
+        Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
+        canvas = np.zeros((ns, Gr, q, Gc, q), np.float32)
+        for ti in range(tr):
+            hr = min(q, S_r - ti * q)
+            for tj in range(tc):
+                wc = min(q, S_c - tj * q)
+                tile = img[:, :, ti * q : ti * q + hr, tj * q : tj * q + wc]
+                canvas[:, g[:, 1] + ti, :hr, g[:, 0] + tj, :wc] += tile
+        canvas = canvas.reshape(ns, Gr * q, Gc * q)
+        # canvas pixel (0, 0) is base pixel (o_row, o_col); clip to the box
+        rs, cs = int(o[1]), int(o[0])
+        a0, a1 = max(r0, rs), min(r1, rs + Gr * q)
+        b0, b1 = max(c0, cs), min(c1, cs + Gc * q)
+        if a1 > a0 and b1 > b0:
+            out[:, a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] += canvas[
+                :, a0 - rs : a1 - rs, b0 - cs : b1 - cs
+            ]
+        return
     bh, bw = r1 - r0, c1 - c0
     rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
     cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
     ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
     flat = rows[:, :, None] * bw + cols[:, None, :]
     f = flat[ok]
-    out = np.empty((ns, bh, bw), np.float32)
     for j in range(ns):
-        out[j] = np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
-    return out
+        out[j] += np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
 
 
 def render_layers(
@@ -285,16 +317,46 @@ def render_layers(
         lo_t, hi_t = _support_t(frame, cv.shape)
         step_len = np.float32(np.linalg.norm(d))
     N_a = cv.shape[a]
+    terminate = early_termination and not xray
+
+    def still_open(sel: np.ndarray) -> np.ndarray:
+        return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
+
+    # Entropy decoding advances all requested streams together, one token per step, so it
+    # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
+    # subcubes of the group that are still open now: opacity only grows, so a subcube
+    # closed now stays closed when its layer comes.
+    ahead_end, ahead_rows, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
+    stored = ~cv.empty[ids]
+    per_group = max(1, DECODE_AHEAD_VALUES // max(1, cv.encoded.row_length))
     for li, k in enumerate(ranks):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
         sel = np.arange(bounds[li], bounds[li + 1])
-        if early_termination and not xray and li > 0:
-            open_ = composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps
-            stats["terminated"] += int(np.count_nonzero(~open_))
-            sel = sel[open_]
+        if terminate and li > 0:
+            kept = still_open(sel)
+            stats["terminated"] += len(sel) - len(kept)
+            sel = kept
         if len(sel) == 0:
             continue
+        if li >= ahead_end:
+            t0 = time.perf_counter()
+            group, count, g = [], 0, li
+            while g < len(ranks) and (g == li or count + bounds[g + 1] - bounds[g] <= per_group):
+                cand = sel if g == li else np.arange(bounds[g], bounds[g + 1])
+                if terminate and g > li:
+                    cand = still_open(cand)
+                cand = cand[stored[cand]]
+                group.append(cand)
+                count += len(cand)
+                g += 1
+            ahead_end = g
+            group = np.concatenate(group)
+            ahead_rows = codec.entropy_rows(cv, ids[group])
+            stats["decoded"] = stats.get("decoded", 0) + len(group)
+            ahead_pos[:] = -1
+            ahead_pos[group] = np.arange(len(group))
+            stats["t_decode"] += time.perf_counter() - t0
         r0 = int(max(0, st[sel, 1].min()))
         r1 = int(min(Hb, st[sel, 1].max() + S_r))
         c0 = int(max(0, st[sel, 0].min()))
@@ -307,12 +369,13 @@ def render_layers(
             part = sel[s0 : s0 + per]
             t0 = time.perf_counter()
             b = ids[part]
-            spec = codec.render_spectra(cv, b)
+            rows = ahead_rows[ahead_pos[part[stored[part]]]]
+            spec = codec.render_spectra(cv, b, rows=rows, dtype=np.float32)
             t1 = time.perf_counter()
             img, starts = fourier_projection.project_blocks(plan, spec, own[part] - ov)
             del spec
             t2 = time.perf_counter()
-            sums += _overlap_add(img, starts, box)
+            _overlap_add(img, starts, box, frame.q, sums)
             stats["t_decode"] += t1 - t0
             stats["t_project"] += t2 - t1
             stats["t_composite"] += time.perf_counter() - t2
@@ -323,7 +386,7 @@ def render_layers(
         else:
             _composite_layer(
                 tf, sums, plan, abs(int(k)) * n, N_a, d[a], lo_t, hi_t, step_len, box,
-                acc_rgb, acc_a, dnum, dw,
+                acc_rgb, acc_a, dnum, dw, eps if terminate else None,
             )  # fmt: skip
         stats["t_composite"] += time.perf_counter() - t2
         if progress is not None:
@@ -336,14 +399,46 @@ def render_layers(
     return rgb, alpha, depth
 
 
+#: Composite only the base pixels still open when fewer than this fraction of the layer's
+#: box is (gathering them costs about as much as a third of the arithmetic).
+COMPACT_BELOW = 0.7
+
+
 def _composite_layer(
-    tf, sums, plan, a_first, N_a, d_a, lo_t, hi_t, step_len, box, acc_rgb, acc_a, dnum, dw
-) -> None:
-    """Composite one layer's slabs (front to back) over the base accumulators (Eqs. 24-30)."""
+    tf, sums, plan, a_first, N_a, d_a, lo_t, hi_t, step_len, box, acc_rgb, acc_a, dnum, dw,
+    eps: float | None = None,
+) -> None:  # fmt: skip
+    """Composite one layer's slabs (front to back) over the base accumulators (Eqs. 24-30).
+
+    With ``eps`` (early termination on), base pixels whose accumulated opacity is already
+    above ``1 - eps`` are finished, as a ray caster stops its ray: they take no more light
+    (at most ``eps`` of it), and when they are many the others are gathered and composited
+    alone.
+    """
     r0, r1, c0, c1 = box
-    lt = lo_t[r0:r1, c0:c1]
-    ht = hi_t[r0:r1, c0:c1]
-    A = acc_a[r0:r1, c0:c1]
+    Wb = acc_a.shape[1]
+    C = acc_rgb.shape[0]
+    idx = None
+    if eps is not None:
+        open_ = acc_a[r0:r1, c0:c1] < np.float32(1.0 - eps)
+        n_open = int(np.count_nonzero(open_))
+        if n_open == 0:
+            return
+        if n_open < COMPACT_BELOW * open_.size:
+            rr, cc = np.nonzero(open_)
+            idx = (rr + r0) * Wb + (cc + c0)
+            loc = rr * (c1 - c0) + cc
+    if idx is None:
+        lt, ht = lo_t[r0:r1, c0:c1], hi_t[r0:r1, c0:c1]
+        A = acc_a[r0:r1, c0:c1]
+        out_rgb = acc_rgb[:, r0:r1, c0:c1]
+        out_dnum, out_dw = dnum[r0:r1, c0:c1], dw[r0:r1, c0:c1]
+    else:
+        lt, ht = lo_t.reshape(-1)[idx], hi_t.reshape(-1)[idx]
+        A = acc_a.reshape(-1)[idx]
+        out_rgb = np.zeros((C, idx.size), np.float32)
+        out_dnum = np.zeros(idx.size, np.float32)
+        out_dw = np.zeros(idx.size, np.float32)
     for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
         if a_first + s_lo >= N_a:
             continue  # a slab of padding only
@@ -354,18 +449,24 @@ def _composite_layer(
         t_out = np.minimum(ht, np.float32(t2))
         dt = np.maximum(t_out - t_in, np.float32(0))
         lens = dt * step_len
+        sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
         rgb, al = composite.aggregate(
-            tf, sums[j], lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
+            tf, sj, lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
         )
         T = np.float32(1) - A
         w = T * al
-        acc_rgb[:, r0:r1, c0:c1] += np.moveaxis(rgb, -1, 0) * T[None]
+        out_rgb += np.moveaxis(rgb, -1, 0) * T[None]
         with np.errstate(invalid="ignore"):
             # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the layer's middle
             mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5 * (t1 + t2)))
-        dnum[r0:r1, c0:c1] += w * mid
-        dw[r0:r1, c0:c1] += w
+        out_dnum += w * mid
+        out_dw += w
         A += w
+    if idx is not None:
+        acc_a.reshape(-1)[idx] = A
+        acc_rgb.reshape(C, -1)[:, idx] += out_rgb
+        dnum.reshape(-1)[idx] += out_dnum
+        dw.reshape(-1)[idx] += out_dw
 
 
 def _keys_weights(f: np.ndarray) -> list[np.ndarray]:

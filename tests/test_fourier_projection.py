@@ -1,0 +1,105 @@
+"""The separable slice of the base plane (core.fourier_projection) against the dense
+per-point operator and numpy's inverse real FFT (an independent evaluation of the same
+formula)."""
+
+import numpy as np
+import pytest
+
+from benchmarks.common import blob_phantom, skewed_view
+from core import blocks, codec, fourier_projection, hartley, shear_warp
+from core.camera import orthographic_view
+from core.volume import as_volume
+
+OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0), (0.9, -0.3, 0.2)]
+
+
+def _dense_images(plan, spec, phi):
+    """The dense path: one operator row per slice point, then ``irfft2`` of the ramped slice."""
+    g = fourier_projection._slice_exact(plan, spec)
+    if plan.band is not None:
+        g = g * plan.band
+    S_r, S_c = plan.size
+    w_r = np.fft.fftfreq(S_r)
+    w_c = np.fft.rfftfreq(S_c)
+    ramp = np.exp(2j * np.pi * phi[:, 1, None, None] * w_r[None, :, None])
+    ramp = ramp * np.exp(2j * np.pi * phi[:, 0, None, None] * w_c[None, None, :])
+    return np.fft.irfft2(g * ramp[:, None], s=(S_r, S_c), axes=(2, 3))
+
+
+def _case(view_dir, n, overlap, slabs, kernel, shape=(20, 18, 22)):
+    vol = blob_phantom(shape, seed=3)
+    cv = codec.encode(as_volume(vol), codec.EncodeSettings(block=n, overlap=overlap, psnr=45.0))
+    view = orthographic_view(shape, view_dir, pixel_size=0.8)
+    fr = shear_warp.base_frame(view, shape, n)
+    plan = fourier_projection.plan_projection(
+        fr.view, n, overlap, "exact", 3, slabs, kernel, oversample=1
+    )
+    ids = np.asarray(cv.block_ids)
+    spec = codec.render_spectra(cv, ids)
+    own = blocks.block_origins(cv.grid, n, ids).astype(float)
+    return plan, spec, own, fr
+
+
+@pytest.mark.parametrize("view_dir", OBLIQUE + [(0, 1, 0), (0, 0, -1)])
+@pytest.mark.parametrize("n, overlap, slabs", [(4, 0, 1), (4, 1, 2), (8, 0, 3), (8, 1, 8)])
+@pytest.mark.parametrize("kernel", ["tent", "band"])
+def test_separable_slice_equals_dense_operator(view_dir, n, overlap, slabs, kernel):
+    plan, spec, own, fr = _case(view_dir, n, overlap, slabs, kernel)
+    axes = fourier_projection.separable_axes(plan)
+    assert axes is not None and axes[0] == fr.axis
+    img, starts = fourier_projection.project_blocks(plan, spec, own - overlap)
+    T0 = plan.view.pixel_to_index[:3, 3]
+    q = ((own - T0) @ plan.linv.T)[:, :2]
+    ref = _dense_images(plan, spec, starts + 0.5 - q)
+    assert img.dtype == np.float32 and img.shape == ref.shape
+    np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
+    # slabs are exact sub-sums: together they are the whole subcube's projection
+    if slabs > 1:
+        one = fourier_projection.plan_projection(plan.view, n, overlap, "exact", 3, 1, kernel, 1)
+        whole, _ = fourier_projection.project_blocks(one, spec, own - overlap)
+        np.testing.assert_allclose(img.sum(axis=1), whole[:, 0], atol=2e-5 * np.abs(ref).max())
+
+
+def test_shared_and_per_subcube_phases_agree():
+    """A batch whose subcubes share one sub-pixel phase folds the ramp into the inverse DFT;
+    any other batch ramps each spectrum: both give the dense result."""
+    plan, spec, own, _ = _case((0.3, 0.5, 0.8), 4, 1, 2, "tent")
+    rng = np.random.default_rng(0)
+    jitter = own + rng.uniform(-0.5, 0.5, own.shape)  # phases all different
+    for origins in (own[:1].repeat(3, axis=0), jitter):
+        img, starts = fourier_projection.project_blocks(plan, spec[:3], origins[:3] - 1)
+        T0 = plan.view.pixel_to_index[:3, 3]
+        q = ((origins[:3] - T0) @ plan.linv.T)[:, :2]
+        ref = _dense_images(plan, spec[:3], starts + 0.5 - q)
+        np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
+
+
+def test_general_views_are_not_separable():
+    """Only views whose pixel rows and columns follow index axes take the separable path."""
+    shape = (20, 18, 22)
+    for view in (skewed_view(shape), orthographic_view(shape, (0.3, 0.5, 0.8))):
+        plan = fourier_projection.plan_projection(view, 4, 1, "exact", 3, 1, "tent", 1)
+        assert fourier_projection.separable_axes(plan) is None
+    base = shear_warp.base_frame(orthographic_view(shape, (0.3, 0.5, 0.8)), shape, 4)
+    for kw in ({"oversample": 3}, {"scheme": "trilinear"}):
+        args = {"scheme": "exact", "oversample": 1} | kw
+        plan = fourier_projection.plan_projection(
+            base.view, 4, 1, args["scheme"], 3, 1, "tent", oversample=args["oversample"]
+        )
+        assert fourier_projection.separable_axes(plan) is None
+
+
+def test_constant_and_zero_spectra():
+    """Zero spectra project to zero; a constant subcube projects to its path lengths."""
+    plan, spec, own, _ = _case((1, 1, 1), 4, 0, 2, "tent")
+    zero, _ = fourier_projection.project_blocks(plan, np.zeros_like(spec[:2]), own[:2])
+    assert np.all(zero == 0)
+    const = hartley.dht3(np.ones((1, 4, 4, 4)))  # a subcube of ones
+    img, _ = fourier_projection.project_blocks(plan, const, own[:1])
+    # a block of ones holds 64 voxels of mass; base pixels have area h^2 on the plane
+    # i_a = const, which rays along the unit view d cross at cos = |d_a|: the line integrals
+    # summed over the plane give 64 / |d_a|
+    M = plan.view.pixel_to_index
+    h = np.abs(M[:3, 0]).max()
+    d = M[:3, 2] / np.linalg.norm(M[:3, 2])
+    np.testing.assert_allclose(img.sum() * h * h, 64.0 / np.abs(d).max(), rtol=1e-4)
