@@ -16,7 +16,9 @@ view's ``t`` for :func:`core.camera.orthographic_view`).  Samples are taken at
 ``[s_enter, s_exit]`` interval from a slab test against the support box; samples
 outside contribute nothing, so rays are only processed inside their interval.
 For axis-aligned views of :func:`~core.camera.orthographic_view` with ``step = 1``
-every sample is a voxel centre.
+every sample is a voxel centre.  Perspective views (:class:`core.perspective.PerspectiveView`)
+cast each pixel's ray from the eye along its own direction, ``s`` the distance from the
+eye (only ``s >= 0`` is seen).
 
 Performance
 -----------
@@ -40,6 +42,7 @@ import numpy as np
 from .camera import View
 from .composite import aggregate_avg, composite_front_to_back, finish_rgba
 from .errors import CvrInputError, CvrSettingsError
+from .perspective import PerspectiveView
 from .transfer import TransferFunction
 
 __all__ = ["MAX_PIXELS", "line_integrals", "raycast", "ray_intervals"]
@@ -90,7 +93,7 @@ def _check_step(step: float) -> float:
     return s
 
 
-def _check_image_size(view: View) -> None:
+def _check_image_size(view: View | PerspectiveView) -> None:
     """Refuse an image whose whole-image buffers would exceed :data:`MAX_PIXELS` pixels."""
     n = int(view.width) * int(view.height)
     if n > MAX_PIXELS:
@@ -111,8 +114,8 @@ def ray_intervals(
     ----------
     origins : ndarray, float64, shape (R, 3)
         Ray points at ``s = 0`` in array-index coordinates.
-    u : ndarray, float64, shape (3,)
-        Unit ray direction.
+    u : ndarray, float64, shape (3,) or (R, 3)
+        Unit ray direction, one for all rays or one per ray.
     shape : tuple of 3 ints
         Volume shape.
 
@@ -123,23 +126,39 @@ def ray_intervals(
         it get ``s_enter = 1, s_exit = 0`` (an empty interval).
     """
     r = origins.shape[0]
+    u = np.broadcast_to(np.asarray(u, np.float64), (r, 3))
     s_in = np.full(r, -np.inf)
     s_out = np.full(r, np.inf)
     hit = np.ones(r, bool)
     for ax in range(3):
         lo, hi = -1.0, float(shape[ax])
         o = origins[:, ax]
-        if u[ax] == 0.0:
-            hit &= (o > lo) & (o < hi)
-            continue
-        a = (lo - o) / u[ax]
-        b = (hi - o) / u[ax]
+        ua = u[:, ax]
+        flat = ua == 0.0
+        hit &= ~flat | ((o > lo) & (o < hi))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(flat, -np.inf, (lo - o) / ua)
+            b = np.where(flat, np.inf, (hi - o) / ua)
         np.maximum(s_in, np.minimum(a, b), out=s_in)
         np.minimum(s_out, np.maximum(a, b), out=s_out)
     hit &= s_in < s_out
     s_in[~hit] = 1.0
     s_out[~hit] = 0.0
     return s_in, s_out
+
+
+def _rays(view: View | PerspectiveView, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+    """Each ray's point at ``s = 0`` (R, 3) and unit direction ((3,) shared, or (R, 3))."""
+    if isinstance(view, PerspectiveView):
+        d = view.ray_directions()[rows].reshape(-1, 3)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return np.broadcast_to(view.eye, d.shape).copy(), d
+    return view.ray_origins(rows).reshape(-1, 3), view.view_dir
+
+
+def _check_view(view: object) -> None:
+    if not isinstance(view, View | PerspectiveView):
+        raise CvrSettingsError(f"view must be a View or PerspectiveView, got {type(view).__name__}")
 
 
 class _Trilinear:
@@ -237,7 +256,7 @@ class _Trilinear:
         return out
 
 
-def _chunks(view: View):
+def _chunks(view: View | PerspectiveView):
     """Row slices of at most :data:`CHUNK_RAYS` rays (a multiple of the tile height)."""
     rows = max(1, CHUNK_RAYS // view.width)
     if rows > TILE:
@@ -246,7 +265,7 @@ def _chunks(view: View):
         yield slice(r0, min(view.height, r0 + rows))
 
 
-def _max_chunk(view: View) -> int:
+def _max_chunk(view: View | PerspectiveView) -> int:
     return max(s.stop - s.start for s in _chunks(view)) * view.width
 
 
@@ -265,10 +284,14 @@ class _Batch:
     the zero padding.
     """
 
-    def __init__(self, view: View, rows: slice, shape: tuple[int, int, int], step: float):
+    def __init__(
+        self, view: View | PerspectiveView, rows: slice, shape: tuple[int, int, int], step: float
+    ):
         w = view.width
-        o = view.ray_origins(rows).reshape(-1, 3)
-        s_in, s_out = ray_intervals(o, view.view_dir, shape)  # s = 0 at view.ray_origins
+        o, u = _rays(view, rows)
+        s_in, s_out = ray_intervals(o, u, shape)  # s = 0 at the ray origins (or the eye)
+        if u.ndim == 2:  # perspective: only what lies in front of the eye
+            s_in = np.maximum(s_in, 0.0)
         k0 = np.ceil(s_in / step)
         nst = np.maximum(np.floor(s_out / step) - k0 + 1, 0).astype(np.int64)
         k0[nst == 0] = 0
@@ -281,18 +304,22 @@ class _Batch:
         neg_tmax = -tmax[tile]
         order = np.lexsort((pix, tile, neg_tmax))
         self.ids = order + rows.start * w
-        first = o[order] + (k0[order] * step)[:, None] * view.view_dir + 1.0
+        uo = u[order] if u.ndim == 2 else u
+        first = o[order] + (k0[order] * step)[:, None] * uo + 1.0
         self.o = np.ascontiguousarray(first.T, dtype=np.float32)
+        # sample j of a ray is at o + j step u: one direction for all, or one per ray
+        self.u = np.ascontiguousarray(np.reshape(uo.T, (3, -1)), dtype=np.float32)
         self.nst = nst[order]
         self.neg_tmax = neg_tmax[order]
 
-    def samples(self, sampler: _Trilinear, step: float, u: np.ndarray):
+    def samples(self, sampler: _Trilinear, step: float):
         """Yield ``(m, D)`` per depth step: the first ``m`` rays' samples ``D`` (m,) float32."""
         j = 0
         while True:
             m = int(np.searchsorted(self.neg_tmax, -j, side="left"))
             if m == 0:
                 return
+            u = self.u if self.u.shape[1] == 1 else self.u[:, :m]
             q = sampler.positions(self.o[:, :m], j * step, u)
             q[0] *= self.nst[:m] > j  # exhausted rays -> padded axis-0 coordinate 0 -> D = 0
             yield m, sampler(q)
@@ -302,9 +329,13 @@ class _Batch:
         """Keep only the rays at positions ``keep`` (ascending), preserving the order."""
         self.ids, self.nst = self.ids[keep], self.nst[keep]
         self.neg_tmax, self.o = self.neg_tmax[keep], self.o[:, keep]
+        if self.u.shape[1] > 1:
+            self.u = self.u[:, keep]
 
 
-def line_integrals(density: np.ndarray, view: View, step: float = 1.0) -> np.ndarray:
+def line_integrals(
+    density: np.ndarray, view: View | PerspectiveView, step: float = 1.0
+) -> np.ndarray:
     """X-ray image: the line integral of the density along every pixel's ray (Eq. 17).
 
     Riemann sum ``step * sum_k D(p(s_k))`` of the trilinear interpolant (zero outside
@@ -314,7 +345,7 @@ def line_integrals(density: np.ndarray, view: View, step: float = 1.0) -> np.nda
     ----------
     density : ndarray, shape (n0, n1, n2)
         Normalised density ``D`` in array-index order (converted to float32; not clamped).
-    view : View
+    view : View or PerspectiveView
     step : float
         Sample spacing in voxels of index-space length, ``>= 0.001``.
 
@@ -330,17 +361,17 @@ def line_integrals(density: np.ndarray, view: View, step: float = 1.0) -> np.nda
     CvrSettingsError
         Bad step, or an image of more than :data:`MAX_PIXELS` pixels.
     """
+    _check_view(view)
     _check_image_size(view)
     d = _check_density(density)
     step = _check_step(step)
     out = np.empty((view.height, view.width), np.float32)
     sampler = _Trilinear(d, _max_chunk(view))
-    u32 = view.view_dir.astype(np.float32)[:, None]
     flat_out = out.reshape(-1)
     for rows in _chunks(view):
         batch = _Batch(view, rows, d.shape, step)
         acc = np.zeros(batch.ids.shape[0], np.float64)
-        for m, dv in batch.samples(sampler, step, u32):
+        for m, dv in batch.samples(sampler, step):
             acc[:m] += dv
         flat_out[batch.ids] = acc * step
     return out
@@ -348,7 +379,7 @@ def line_integrals(density: np.ndarray, view: View, step: float = 1.0) -> np.nda
 
 def raycast(
     density: np.ndarray,
-    view: View,
+    view: View | PerspectiveView,
     tf: TransferFunction,
     step: float = 1.0,
     early_exit: float = 1e-4,
@@ -365,7 +396,7 @@ def raycast(
     ----------
     density : ndarray, shape (n0, n1, n2)
         Normalised density in array-index order (values nominally in [0, 1]).
-    view : View
+    view : View or PerspectiveView
     tf : TransferFunction
     step : float
         Sample spacing in voxels (index-space length), ``>= 0.001``.
@@ -392,6 +423,7 @@ def raycast(
         raise CvrSettingsError(f"early_exit must be a number, got {early_exit!r}") from None
     if not (0.0 <= ee < 1.0):
         raise CvrSettingsError(f"early_exit must be within [0, 1), got {early_exit!r}")
+    _check_view(view)
     _check_image_size(view)
     if tf.kind == "xray":
         x = line_integrals(density, view, step)
@@ -404,14 +436,13 @@ def raycast(
     acc_rgb_img = np.zeros((h * w, nch), np.float32)
     acc_a_img = np.zeros(h * w, np.float32)
     sampler = _Trilinear(d, _max_chunk(view))
-    u32 = view.view_dir.astype(np.float32)[:, None]
     step32 = np.float32(step)
     thresh = np.float32(1.0 - ee)
     for rows in _chunks(view):
         batch = _Batch(view, rows, d.shape, step)
         acc_rgb = np.zeros((batch.ids.shape[0], nch), np.float32)
         acc_a = np.zeros(batch.ids.shape[0], np.float32)
-        for j, (m, dv) in enumerate(batch.samples(sampler, step, u32)):
+        for j, (m, dv) in enumerate(batch.samples(sampler, step)):
             rgb, a = aggregate_avg(tf, dv, step32, compact=True)
             composite_front_to_back(acc_rgb[:m], acc_a[:m], rgb, a)
             if ee > 0.0 and (j + 1) % _COMPACT_EVERY == 0:

@@ -357,3 +357,93 @@ def test_far_away_t0_plane_keeps_precision():
     m[:3, 3] -= 1e6 * base.view_dir  # same rays, same sample positions (shift in step * Z)
     far = View(m, base.width, base.height)
     np.testing.assert_allclose(line_integrals(vol, far), line_integrals(vol, base), atol=2e-5)
+
+
+# --------------------------------------------------------------------------- perspective
+
+
+def _look_at(eye, target, w, h, focal, up=(1.0, 0.0, 0.0)):
+    """Pinhole camera at ``eye`` looking at ``target``, ``focal`` pixels from the image."""
+    from core.perspective import PerspectiveView
+
+    eye = np.asarray(eye, float)
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    right = np.cross(f, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    K = np.column_stack([right, down, focal * f - (w / 2) * right - (h / 2) * down])
+    return PerspectiveView(eye, K, w, h)
+
+
+def _unit_rays(pv):
+    d = pv.ray_directions()
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def test_perspective_sphere_chords():
+    """Every ray from the eye through a ball has the chord 2 sqrt(R^2 - d^2)."""
+    n, radius = 48, 18.0
+    g = np.arange(n) - (n - 1) / 2
+    r = np.sqrt(g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2)
+    vol = np.clip(radius + 0.5 - r, 0, 1).astype(np.float32)
+    centre = np.full(3, (n - 1) / 2)
+    for eye in ([-40.0, 30.0, 23.5], [23.5, 23.5, 110.0], [80.0, -50.0, 60.0]):
+        pv = _look_at(eye, centre, 40, 36, 0.8 * np.linalg.norm(centre - eye))
+        img = line_integrals(vol, pv, step=0.5)
+        u = _unit_rays(pv)
+        dvec = centre - pv.eye
+        d = np.linalg.norm(dvec - (u @ dvec)[..., None] * u, axis=-1)
+        chord = 2 * np.sqrt(np.maximum(radius**2 - d**2, 0))
+        inside = d < radius - 4
+        assert inside.sum() > 100
+        assert np.abs(img - chord)[inside].max() < 0.35
+        # the trilinear interpolant reaches one voxel further per axis
+        assert np.all(img[d > radius + 0.5 + np.sqrt(3)] == 0)
+
+
+def test_perspective_raycast_matches_oracle():
+    """Front-to-back compositing along each pixel's own ray (SciPy samples, float64)."""
+    rng = np.random.default_rng(4)
+    vol = rng.random((14, 12, 16)).astype(np.float32)
+    pv = _look_at([-20.0, 3.0, 30.0], [6.5, 5.5, 7.5], 17, 13, 14.0)
+    step = 0.5
+    u = _unit_rays(pv)
+    s = np.arange(0, 80, step)
+    p = pv.eye + s[:, None, None, None] * u[None]  # (K, H, W, 3)
+    samples = map_coordinates(
+        vol.astype(np.float64), np.moveaxis(p, -1, 0), order=1, mode="grid-constant", cval=0.0
+    )
+    samples = np.moveaxis(samples, 0, -1)  # (H, W, K) front to back
+    for tf in (TransferFunction("exponential", 0.7), TransferFunction("linear", 0.3)):
+        img = raycast(vol, pv, tf, step=step, early_exit=0.0)
+        rgb, a = _oracle_composite(tf, samples, step)
+        np.testing.assert_allclose(img[..., 3], a, atol=2e-5)
+        np.testing.assert_allclose(img[..., :3], rgb, atol=2e-5)
+    x = line_integrals(vol, pv, step=step)
+    np.testing.assert_allclose(x, samples.sum(axis=-1) * step, rtol=1e-5, atol=1e-5)
+
+
+def test_perspective_eye_inside_sees_only_what_is_in_front():
+    vol = np.ones((10, 10, 40), np.float32)
+    eye = [4.5, 4.5, 15.0]  # inside, looking along +axis 2: 39 - 15 = 24 voxels ahead
+    pv = _look_at(eye, [4.5, 4.5, 30.0], 3, 3, 100.0)
+    img = line_integrals(vol, pv, step=0.25)
+    # Riemann sum from the eye (s = 0, 0.25, ...): 97 samples of 1 up to the last voxel
+    # (s = 24), then the trilinear ramp to zero one voxel later (0.75, 0.5, 0.25); nothing
+    # behind the eye counts
+    np.testing.assert_allclose(img[1, 1], 0.25 * (97 + 1.5), rtol=1e-6)
+
+
+def test_narrow_perspective_approaches_orthographic():
+    """A far eye with a long lens: rays almost parallel, through (nearly) voxel columns."""
+    rng = np.random.default_rng(5)
+    vol = rng.random((12, 12, 12)).astype(np.float32)
+    pv = _look_at([5.5, 5.5, -1e5], [5.5, 5.5, 5.5], 12, 12, 1e5)
+    b = line_integrals(vol, pv, step=0.25)
+    u = _unit_rays(pv)
+    hit = pv.eye + ((5.5 - pv.eye[2]) / u[..., 2])[..., None] * u  # where rays cross z = 5.5
+    ij = hit[..., :2].round().astype(int)
+    assert np.abs(hit[..., :2] - ij).max() < 1e-3  # pixel centres on voxel columns
+    # off-column by < 1e-3 voxel: the random volume changes by up to that per sample
+    np.testing.assert_allclose(b, vol.sum(axis=2)[ij[..., 0], ij[..., 1]], atol=1e-2)
