@@ -57,6 +57,7 @@ import numpy as np
 from benchmarks.common import (
     ROOT,
     blob_phantom,
+    framing_camera,
     git_state,
     load_shared,
     machine_info,
@@ -723,7 +724,71 @@ def speed(quick: bool) -> dict:
             )
     out["large"] = _speed_large(quick, tf)
     out["levers"] = _speed_levers(quick, tf)
+    out["perspective"] = _speed_perspective(quick, tf)
     return out
+
+
+#: Pinhole cameras of the speed part: (direction from the volume's centre to the eye,
+#: distance in volume diagonals); the image is 1.1 diagonals wide at the centre.
+PERSPECTIVE_CAMERAS = [((-0.3, -0.9, -0.3), 2.1), ((0.5, -0.2, 0.85), 3.0)]
+
+
+def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
+    """Pinhole cameras on the large volume: layer compositing on the image
+    (:mod:`core.perspective_layers`) and per-subcube compositing against perspective ray
+    casting, the runs interleaved; the ray caster both on the decoded data (decode + ray
+    cast) and on the raw volume (ray cast only)."""
+    shape = (32, 64, 64) if quick else (128, 256, 256)
+    side = 128 if quick else 512
+    arr = ct_like(shape)
+    cv = encode(arr, 8)
+    dens = density(cv)
+    reps = 1 if quick else 3
+    cases = {
+        "layers fast": {"quality": "fast"},
+        "layers balanced (default)": {"quality": "balanced"},
+        "layers high": {"quality": "high"},
+        "subcubes fast": {"quality": "fast", "compositing": "subcubes"},
+    }
+    if not quick:
+        cases["subcubes balanced"] = {"quality": "balanced", "compositing": "subcubes"}
+    else:
+        cases = {k: cases[k] for k in ("layers balanced (default)", "subcubes fast")}
+    rows = []
+    for direction, dist in PERSPECTIVE_CAMERAS[:1] if quick else PERSPECTIVE_CAMERAS:
+        pv = framing_camera(shape, direction, dist, side)
+        fns = {
+            "decode + ray cast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),
+            "ray cast (raw)": lambda pv=pv: raycast.raycast(dens, pv, tf),
+        }
+        for c, kw in cases.items():
+            fns[c] = lambda kw=kw, pv=pv: render_mod.render(cv, pv, tf, **kw)
+        tm = interleaved(fns, reps, warmup=0 if quick else 1)
+        ref = render_mod.render_raycast(cv, pv, tf).rgba[..., 0]
+        for c, kw in cases.items():
+            res = render_mod.render(cv, pv, tf, **kw)
+            rows.append(
+                {
+                    "camera": f"{tuple(direction)} at {dist} diagonals",
+                    "case": c,
+                    "t": tm[c][0],
+                    "t_raycast": tm["decode + ray cast"][0],
+                    "t_raycast_raw": tm["ray cast (raw)"][0],
+                    "mse255": mse255(res.rgba[..., 0], ref),
+                    "compositing": res.stats["compositing"],
+                    "plans": res.stats["plans"],
+                    "t_decode": res.stats["t_decode"],
+                    "t_project": res.stats["t_project"],
+                    "t_composite": res.stats["t_composite"],
+                    "times": tm[c][1],
+                }
+            )
+            log(
+                f"perspective {rows[-1]['camera']} {c}: {tm[c][0]:.2f} s (decode + ray cast "
+                f"{tm['decode + ray cast'][0]:.2f} s, raw {tm['ray cast (raw)'][0]:.2f} s) "
+                f"MSE {rows[-1]['mse255']:.2f}"
+            )
+    return rows
 
 
 def _speed_levers(quick: bool, tf: TransferFunction) -> list:
@@ -826,7 +891,11 @@ def _speed_large(quick: bool, tf: TransferFunction) -> list:
         for n, cfg in configs.items():
             cv = cvs[n]
             rc = render_mod.render_raycast(cv, v, tf).rgba[..., 0]
-            fns = {"raycast": lambda cv=cv, v=v: render_mod.render_raycast(cv, v, tf)}
+            dens = density(cv)
+            fns = {
+                "raycast": lambda cv=cv, v=v: render_mod.render_raycast(cv, v, tf),
+                "raycast raw": lambda v=v, dens=dens: raycast.raycast(dens, v, tf),
+            }
             for q, bp in cfg:
                 kw = {"quality": q} if bp is None else {"quality": q, "batch_pixels": bp}
                 fns[(q, bp)] = lambda cv=cv, v=v, kw=kw: render_mod.render(cv, v, tf, **kw)
@@ -850,7 +919,9 @@ def _speed_large(quick: bool, tf: TransferFunction) -> list:
                     "default": n == 8 and q == "balanced" and bp is None,
                     "t_render": t,
                     "t_raycast": t_rc,
+                    "t_raycast_raw": tm["raycast raw"][0],
                     "speedup": t_rc / t,
+                    "speedup_raw": tm["raycast raw"][0] / t,
                     "mse255": mse255(res.rgba[..., 0], rc),
                     "mse_refmax": mse_refmax(res.rgba[..., 0], rc),
                     "peak_render_bytes": peak,
@@ -1468,6 +1539,8 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 _f(r["t_render"]),
                 _f(r["t_raycast"]),
                 _f(r["speedup"]),
+                _f(r.get("t_raycast_raw")),
+                _f(r.get("speedup_raw")),
                 _f(r["mse255"]),
                 _f(r["mse_refmax"]),
                 f"{r['peak_render_bytes'] / 2**20:.0f}",
@@ -1485,7 +1558,9 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 f"**{r0['volume']}** (index order), image {r0['image'][0]}x{r0['image'][1]}, "
                 f"pixel size chosen so the volume fills the image. Goal: default >= 5x "
                 f"faster than ray casting at MSE <= {T4_GOAL} (paper Table 4, n=4 "
-                "exponential). Peak memory: tracemalloc peak during one call (MiB), next to "
+                "exponential). `decode + ray cast`: what a user of another codec does; "
+                "`ray cast`: the ray caster alone on the already decoded volume. Peak memory: "
+                "tracemalloc peak during one call (MiB), next to "
                 "the raw float32 volume.",
                 "",
                 md_table(
@@ -1495,8 +1570,10 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                         "quality",
                         "pixel",
                         "render s",
-                        "ray cast s",
+                        "decode + ray cast s",
                         "speed-up",
+                        "ray cast s",
+                        "vs ray cast",
                         "MSE",
                         "MSE refmax",
                         "peak MiB",
@@ -1510,6 +1587,50 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 ),
                 "",
             ]
+    pr = (sp or {}).get("perspective") or []
+    if pr:
+        L += [
+            "**Pinhole cameras** (same large volume, n = 8; image 1.1 volume diagonals wide at "
+            "the centre; perspective ray casting on the decoded data, with and without the "
+            "decode; one warm-up, then interleaved runs, median; stage times from one more "
+            "run). `layers`: :mod:`core.perspective_layers`; `subcubes`: per-subcube "
+            "compositing, the path every pinhole render took before.",
+            "",
+            md_table(
+                [
+                    "camera",
+                    "case",
+                    "render s",
+                    "decode + ray cast s",
+                    "ray cast s",
+                    "vs decode + ray cast",
+                    "vs ray cast",
+                    "MSE",
+                    "plans",
+                    "decode s",
+                    "project s",
+                    "composite s",
+                ],
+                [
+                    [
+                        r["camera"],
+                        r["case"],
+                        _f(r["t"]),
+                        _f(r["t_raycast"]),
+                        _f(r["t_raycast_raw"]),
+                        _f(r["t_raycast"] / r["t"]),
+                        _f(r["t_raycast_raw"] / r["t"]),
+                        _f(r["mse255"]),
+                        str(r["plans"]),
+                        _f(r["t_decode"]),
+                        _f(r["t_project"]),
+                        _f(r["t_composite"]),
+                    ]
+                    for r in pr
+                ],
+            ),
+            "",
+        ]
     lv = (sp or {}).get("levers") or []
     if lv:
         L += [

@@ -150,6 +150,7 @@ def plan_projection(
     slabs: int = 1,
     kernel: str = "band",
     oversample: int | None = None,
+    slab_axis: int | None = None,
 ) -> ProjectionPlan:
     """Precompute what one view needs for all subcubes (window, slice points, operator).
 
@@ -175,6 +176,9 @@ def plan_projection(
         ``tent``, whose per-subcube images must not ring past their footprint, 1 for
         ``band``).  Layer compositing (:mod:`core.shear_warp`) sums the images of a whole
         layer before use, so there ``tent`` at 1 (truncated at the grid's Nyquist) suffices.
+    slab_axis : int, optional
+        Index axis the depth slabs cut (default: the one most parallel to the view).  Layer
+        compositing of a pinhole camera gives every tile's plan the layers' axis.
     """
     if scheme not in SCHEMES:
         raise CvrSettingsError(f"projection scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -218,6 +222,8 @@ def plan_projection(
         raise CvrSettingsError(f"slabs must be an integer in 1..n ({n}), got {slabs!r}")
     if scheme != "exact":
         slabs = 1
+    if slab_axis is not None and slab_axis not in (0, 1, 2):
+        raise CvrSettingsError(f"slab_axis must be 0, 1 or 2, got {slab_axis!r}")
     return ProjectionPlan(
         view=view,
         n=n,
@@ -231,7 +237,7 @@ def plan_projection(
         linv=linv,
         k_points=k,
         slabs=int(slabs),
-        slab_axis=int(np.argmax(np.abs(view.view_dir))),
+        slab_axis=int(np.argmax(np.abs(view.view_dir)) if slab_axis is None else slab_axis),
         band=band,
         oversample=over,
     )

@@ -8,8 +8,9 @@ ray's actual path length through the subcube, and composite front to back
 (Eqs. 29-30).  X-ray images are the plain sum of the projections (Eqs. 15, 17).
 
 Orthographic views are composited by layers on a base plane and warped to the image
-(:mod:`core.shear_warp`, the default); perspective views and quality ``paper`` composite
-per subcube and per pixel, as below.
+(:mod:`core.shear_warp`, the default), pinhole cameras by layers on the image itself
+(:mod:`core.perspective_layers`); quality ``paper`` (and an eye inside the volume)
+composites per subcube and per pixel, as below.
 
 Work the image does not need is skipped, each switch measurable on its own:
 
@@ -35,11 +36,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import blocks, codec, composite, fourier_projection, shear_warp
+from . import blocks, codec, composite, fourier_projection, perspective_layers, shear_warp
 from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
 from .perspective import PerspectiveView
+from .placement import Placement
 from .transfer import TransferFunction
 
 __all__ = ["QUALITIES", "RenderResult", "render", "render_raycast"]
@@ -72,6 +74,15 @@ LAYER_QUALITIES = {
     # uses it
     "high": (4, None, 1.0),
 }
+
+# Pinhole cameras composite layers on the output pixels themselves (no finer base plane), so
+# the tent kernel is truncated at the pixel grid's band: ``high`` computes the slice at twice
+# the band (oversample 2) and decimates.  Measured on 24x20x28 blobs, n = 4, eyes two volume
+# diagonals away (four eyes): exponential MSE 3.4-13.9 -> 0.9-15.4, X-ray 0.23-2.42 ->
+# 0.16-0.77; far away (500 diagonals) 1.5-9.9 -> 0.6-9.2 and 0.06-2.5 -> 0.00-0.06; on a
+# 256x256x128 CT at 512^2 it costs 2-3x (fast 0.69 -> 1.35 s, balanced 0.95 -> 3.0 s) for
+# MSE 2.08 -> 1.95 and 1.49 -> 1.14, so only ``high`` uses it.
+PERSPECTIVE_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
 # with peak memory 184-191 MiB instead of ~500, and lets early termination act sooner
@@ -135,133 +146,6 @@ def _path_lengths(
     length = dt * np.linalg.norm(dirs, axis=-1)
     mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0))
     return length.astype(np.float32), mid.astype(np.float32)
-
-
-class _Geometry:
-    """Where subcubes land: one affine plan (orthographic) or one per tile (perspective).
-
-    For a :class:`~core.perspective.PerspectiveView` each tile of subcubes is projected
-    orthographically along the direction from the eye to the tile's centre, with the local
-    affine approximation (Jacobian) of the camera there; each subcube is placed at its own
-    exact perspective position.
-    """
-
-    def __init__(
-        self,
-        view,
-        cv: codec.CompressedVolume,
-        scheme: str,
-        pad: int,
-        slabs: int = 1,
-        kernel: str = "band",
-    ):
-        self.view = view
-        self.cv = cv
-        n = cv.settings.block
-        self.n = n
-        self.persp = isinstance(view, PerspectiveView)
-        W, H = view.width, view.height
-        if not self.persp:
-            self.plans = {
-                0: fourier_projection.plan_projection(
-                    view, n, cv.settings.overlap, scheme, pad, slabs, kernel
-                )
-            }
-            return
-        self.kinv = np.linalg.inv(view.pixel_to_ray)
-        grid = np.asarray(cv.grid)
-        self.tile = max(1, int(np.ceil(grid.max() / 4)))
-        tg = -(-grid // self.tile)
-        self.tile_grid = tuple(int(x) for x in tg)
-        self.plans = {}
-        for key in range(int(np.prod(tg))):
-            t = np.asarray(np.unravel_index(key, self.tile_grid))
-            lo_b = t * self.tile
-            hi_b = np.minimum(lo_b + self.tile, grid)
-            centre = (lo_b + hi_b) / 2.0 * n - 0.5
-            J = self._jacobian(centre)
-            d = centre - view.eye
-            dn = d / np.linalg.norm(d)
-            linv = np.vstack([J, dn])
-            L = np.linalg.inv(linv)
-            M = np.eye(4)
-            M[:3, :3] = L
-            M[:3, 3] = centre - L @ np.r_[self._pi(centre), 0.0]
-            self.plans[key] = fourier_projection.plan_projection(
-                View(M, W, H), n, cv.settings.overlap, scheme, pad, slabs, kernel
-            )
-
-    def _pi(self, x: np.ndarray) -> np.ndarray:
-        h = (np.asarray(x, np.float64) - self.view.eye) @ self.kinv.T
-        return h[..., :2] / h[..., 2:3]
-
-    def _jacobian(self, x: np.ndarray) -> np.ndarray:
-        h = (x - self.view.eye) @ self.kinv.T
-        return (self.kinv[:2] - np.outer(h[:2] / h[2], self.kinv[2])) / h[2]
-
-    def keys(self, ids: np.ndarray) -> np.ndarray:
-        if not self.persp:
-            return np.zeros(len(ids), dtype=np.int64)
-        b = np.stack(np.unravel_index(ids, self.cv.grid), axis=-1) // self.tile
-        return np.ravel_multi_index(tuple(b.T), self.tile_grid)
-
-    def own_origin_px(self, ids: np.ndarray, keys: np.ndarray) -> np.ndarray:
-        own0 = blocks.block_origins(self.cv.grid, self.n, ids).astype(np.float64)
-        if not self.persp:
-            pl = self.plans[0]
-            return ((own0 - self.view.pixel_to_index[:3, 3]) @ pl.linv.T)[:, :2]
-        centre = own0 + (self.n - 1) / 2.0
-        out = np.empty((len(ids), 2))
-        for key in np.unique(keys):
-            sel = keys == key
-            J = self.plans[int(key)].linv[:2]
-            out[sel] = self._pi(centre[sel]) + (own0[sel] - centre[sel]) @ J.T
-        return out
-
-    def starts(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Window start pixels (B, 2) and window sizes (B, 2: rows, cols)."""
-        keys = self.keys(ids)
-        q = self.own_origin_px(ids, keys)
-        st = np.empty((len(ids), 2), dtype=np.int64)
-        size = np.empty((len(ids), 2), dtype=np.int64)
-        for key in np.unique(keys):
-            sel = keys == key
-            pl = self.plans[int(key)]
-            st[sel] = fourier_projection.window_starts(pl, q[sel])
-            size[sel] = pl.size
-        return st, size
-
-    def order(self, ids: np.ndarray) -> np.ndarray:
-        """Front-to-back order: centre depth along the view (ortho) or distance to the eye."""
-        centres = blocks.block_origins(self.cv.grid, self.n, ids) + (self.n - 1) / 2.0
-        if self.persp:
-            depth = np.linalg.norm(centres - self.view.eye, axis=1)
-        else:
-            depth = centres @ self.view.view_dir
-        return ids[np.argsort(depth, kind="stable")]
-
-    def rays(self, starts: np.ndarray, size: tuple[int, int], ref: np.ndarray):
-        """Rays through the window pixels, relative to a per-subcube point ``ref`` (B, 3).
-
-        Returns float32 origins and directions, broadcastable to (B, S_r, S_c, 3).  Working
-        relative to each subcube keeps float32 exact enough for any volume size.
-        """
-        S_r, S_c = size
-        jc = np.arange(S_c, dtype=np.float32)[None, None, :, None]
-        jr = np.arange(S_r, dtype=np.float32)[None, :, None, None]
-        if self.persp:
-            K = self.view.pixel_to_ray
-            base = (starts[:, 0, None] + 0.5) * K[:, 0] + (starts[:, 1, None] + 0.5) * K[:, 1]
-            base = (base + K[:, 2]).astype(np.float32)[:, None, None, :]
-            dirs = base + jc * K[:, 0].astype(np.float32) + jr * K[:, 1].astype(np.float32)
-            dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-            eye = (self.view.eye[None, :] - ref).astype(np.float32)[:, None, None, :]
-            return eye, dirs
-        M = self.view.pixel_to_index
-        base = (starts[:, 0, None] + 0.5) * M[:3, 0] + (starts[:, 1, None] + 0.5) * M[:3, 1]
-        base = (base + M[:3, 3] - ref).astype(np.float32)[:, None, None, :]
-        org = base + jc * M[:3, 0].astype(np.float32) + jr * M[:3, 1].astype(np.float32)
-        return org, M[:3, 2].astype(np.float32)[None, None, None, :]
 
 
 def _composite_batch(
@@ -337,10 +221,12 @@ def render(
         Window pixels per batch (memory bound).
     compositing : {"auto", "layers", "subcubes"}
         ``layers``: macro-voxels are the rays' segments through layers of subcubes,
-        composited on the base plane and warped (:mod:`core.shear_warp`; orthographic views
-        only).  ``subcubes``: the paper's per-subcube macro-voxels composited per pixel
-        (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers`` for orthographic views
-        except quality ``paper``, which follows the paper.
+        composited on the base plane and warped (:mod:`core.shear_warp`, orthographic) or on
+        the image (:mod:`core.perspective_layers`, pinhole cameras with the eye outside the
+        volume along some axis).  ``subcubes``: the paper's per-subcube macro-voxels
+        composited per pixel (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers``
+        except for quality ``paper``, which follows the paper, and for an eye inside or
+        near the volume (:data:`core.perspective_layers.NEAR_DIAGONALS`).
 
     Returns
     -------
@@ -364,23 +250,35 @@ def render(
         raise CvrSettingsError(
             f"compositing must be 'auto', 'layers' or 'subcubes', got {compositing!r}"
         )
-    if compositing == "layers" and not isinstance(view, View):
-        raise CvrSettingsError("layer compositing needs an orthographic View")
     if compositing == "layers" and quality == "paper":
         raise CvrSettingsError("quality 'paper' composites per subcube, as the paper does")
     layered = compositing == "layers" or (
-        compositing == "auto" and isinstance(view, View) and quality in LAYER_QUALITIES
+        compositing == "auto"
+        and quality in LAYER_QUALITIES
+        and (isinstance(view, View) or not perspective_layers.is_near(view, cv.shape))
     )
+    out = None
     if layered:
         margin, slabs, factor = LAYER_QUALITIES[quality]
         slabs = cv.settings.block if slabs is None else slabs
         stats = _new_stats(cv)
-        rgb, alpha, depth = shear_warp.render_layers(
-            cv, view, tf, stats=stats, margin=margin, slabs=slabs, spacing_factor=factor,
-            skip_empty=skip_empty, skip_offscreen=skip_offscreen,
+        common = dict(
+            margin=margin, slabs=slabs, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
             early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
-            progress=progress, cancel=cancel,
+            progress=progress, cancel=cancel, stats=stats,
         )  # fmt: skip
+        if isinstance(view, View):
+            out = shear_warp.render_layers(cv, view, tf, spacing_factor=factor, **common)
+        else:
+            out = perspective_layers.render_layers_perspective(
+                cv, view, tf, oversample=PERSPECTIVE_OVERSAMPLE[quality], **common
+            )
+            if out is None and compositing == "layers":
+                raise CvrSettingsError(
+                    "layer compositing needs the eye outside the volume along some axis"
+                )
+    if out is not None:
+        rgb, alpha, depth = out
         if tf.kind == "xray":
             alpha = composite.xray_alpha(rgb[..., 0], 1.0)
         rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
@@ -394,7 +292,7 @@ def render(
     slabs = 1 if tf.kind == "xray" else min(slabs, max(1, n // 2))
     if kernel == "auto":
         kernel = "band" if is_axis_aligned(view) else "tent"
-    geo = _Geometry(view, cv, scheme, pad, slabs, kernel)
+    geo = Placement(view, cv, scheme, pad, slabs, kernel)
     H, W = view.height, view.width
     npix = H * W
     C = 1 if tf.is_grey else 3
@@ -517,7 +415,7 @@ def _new_stats(cv: codec.CompressedVolume) -> dict:
 
 
 def _drop_occluded(
-    geo: _Geometry, b: np.ndarray, acc_a: np.ndarray, eps: float, stats: dict
+    geo: Placement, b: np.ndarray, acc_a: np.ndarray, eps: float, stats: dict
 ) -> np.ndarray:
     """Drop subcubes whose whole window is already opaque beyond ``1 - eps``."""
     st, sz = geo.starts(b)
@@ -531,7 +429,7 @@ def _drop_occluded(
 
 
 def _fragments(
-    geo: _Geometry,
+    geo: Placement,
     tf: TransferFunction,
     ids: np.ndarray,
     rank: np.ndarray,

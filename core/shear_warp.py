@@ -48,10 +48,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, composite, fourier_projection
+from . import blocks, codec, fourier_projection, layers
 from .camera import View, is_axis_aligned
-from .composite import LENS_FLOOR
-from .errors import CvrCancelled, CvrSettingsError
+from .errors import CvrSettingsError
 from .transfer import TransferFunction
 
 __all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
@@ -61,8 +60,6 @@ MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
 #: resolves the trilinear interpolant's own smoothness; the cubic warp covers it).
 MAX_Q_PER_VOXEL = 4
-#: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
-DECODE_AHEAD_VALUES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -188,53 +185,6 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
     return lo_t.astype(np.float32), hi_t.astype(np.float32)
 
 
-def _overlap_add(
-    img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], q: int, out: np.ndarray
-) -> None:
-    """Add windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into ``out``
-    (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the base image, in place.
-
-    The windows of one layer sit on a lattice of pitch ``q`` base pixels, one subcube per
-    lattice cell: cut into q x q tiles, each tile offset is one vectorized add without
-    collisions.  Other placements (none in this renderer) fall back to a ``bincount``.
-    """
-    r0, r1, c0, c1 = box
-    B, ns, S_r, S_c = img.shape
-    if B == 0:
-        return
-    o = starts.min(axis=0)  # (col, row)
-    rel = starts - o
-    g = rel // q
-    if not np.any(rel % q) and len(np.unique(g[:, 1] * (g[:, 0].max() + 1) + g[:, 0])) == B:
-        tr, tc = -(-S_r // q), -(-S_c // q)
-        Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
-        canvas = np.zeros((ns, Gr, q, Gc, q), np.float32)
-        for ti in range(tr):
-            hr = min(q, S_r - ti * q)
-            for tj in range(tc):
-                wc = min(q, S_c - tj * q)
-                tile = img[:, :, ti * q : ti * q + hr, tj * q : tj * q + wc]
-                canvas[:, g[:, 1] + ti, :hr, g[:, 0] + tj, :wc] += tile
-        canvas = canvas.reshape(ns, Gr * q, Gc * q)
-        # canvas pixel (0, 0) is base pixel (o_row, o_col); clip to the box
-        rs, cs = int(o[1]), int(o[0])
-        a0, a1 = max(r0, rs), min(r1, rs + Gr * q)
-        b0, b1 = max(c0, cs), min(c1, cs + Gc * q)
-        if a1 > a0 and b1 > b0:
-            out[:, a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] += canvas[
-                :, a0 - rs : a1 - rs, b0 - cs : b1 - cs
-            ]
-        return
-    bh, bw = r1 - r0, c1 - c0
-    rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
-    cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
-    ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
-    flat = rows[:, :, None] * bw + cols[:, None, :]
-    f = flat[ok]
-    for j in range(ns):
-        out[j] += np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
-
-
 def render_layers(
     cv: codec.CompressedVolume,
     view: View,
@@ -303,170 +253,24 @@ def render_layers(
     d = frame.view.pixel_to_index[:3, 2]
     # layers front to back: rank = grid index along a, negated when the view runs towards -a
     rank = (own[:, a] // n).astype(np.int64) * (1 if d[a] > 0 else -1)
-    order = np.argsort(rank, kind="stable")
-    ids, own, st, rank = ids[order], own[order], st[order], rank[order]
-    ranks, first = np.unique(rank, return_index=True)
-    bounds = np.r_[first, len(ids)]
-    per = max(1, batch_pixels // (S_r * S_c * slabs))
-
-    acc_rgb = np.zeros((C, Hb, Wb), np.float32)
-    acc_a = np.zeros((Hb, Wb), np.float32)
-    dnum = np.zeros((Hb, Wb), np.float32)
-    dw = np.zeros((Hb, Wb), np.float32)
+    lo_t = hi_t = None
     if not xray:
         lo_t, hi_t = _support_t(frame, cv.shape)
-        step_len = np.float32(np.linalg.norm(d))
-    N_a = cv.shape[a]
-    terminate = early_termination and not xray
-
-    def still_open(sel: np.ndarray) -> np.ndarray:
-        return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
-
-    # Entropy decoding advances all requested streams together, one token per step, so it
-    # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
-    # subcubes of the group that are still open now: opacity only grows, so a subcube
-    # closed now stays closed when its layer comes.
-    ahead_end, ahead_rows, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
-    stored = ~cv.empty[ids]
-    per_group = max(1, DECODE_AHEAD_VALUES // max(1, cv.encoded.row_length))
-    for li, k in enumerate(ranks):
-        if cancel is not None and cancel():
-            raise CvrCancelled("render cancelled")
-        sel = np.arange(bounds[li], bounds[li + 1])
-        if terminate and li > 0:
-            kept = still_open(sel)
-            stats["terminated"] += len(sel) - len(kept)
-            sel = kept
-        if len(sel) == 0:
-            continue
-        if li >= ahead_end:
-            t0 = time.perf_counter()
-            group, count, g = [], 0, li
-            while g < len(ranks) and (g == li or count + bounds[g + 1] - bounds[g] <= per_group):
-                cand = sel if g == li else np.arange(bounds[g], bounds[g + 1])
-                if terminate and g > li:
-                    cand = still_open(cand)
-                cand = cand[stored[cand]]
-                group.append(cand)
-                count += len(cand)
-                g += 1
-            ahead_end = g
-            group = np.concatenate(group)
-            ahead_rows = codec.entropy_rows(cv, ids[group])
-            stats["decoded"] = stats.get("decoded", 0) + len(group)
-            ahead_pos[:] = -1
-            ahead_pos[group] = np.arange(len(group))
-            stats["t_decode"] += time.perf_counter() - t0
-        r0 = int(max(0, st[sel, 1].min()))
-        r1 = int(min(Hb, st[sel, 1].max() + S_r))
-        c0 = int(max(0, st[sel, 0].min()))
-        c1 = int(min(Wb, st[sel, 0].max() + S_c))
-        if r1 <= r0 or c1 <= c0:  # the whole layer is off the base image (skip_offscreen off)
-            continue
-        box = (r0, r1, c0, c1)
-        sums = np.zeros((plan.slabs if not xray else 1, r1 - r0, c1 - c0), np.float32)
-        for s0 in range(0, len(sel), per):
-            part = sel[s0 : s0 + per]
-            t0 = time.perf_counter()
-            b = ids[part]
-            rows = ahead_rows[ahead_pos[part[stored[part]]]]
-            spec = codec.render_spectra(cv, b, rows=rows, dtype=np.float32)
-            t1 = time.perf_counter()
-            img, starts = fourier_projection.project_blocks(plan, spec, own[part] - ov)
-            del spec
-            t2 = time.perf_counter()
-            _overlap_add(img, starts, box, frame.q, sums)
-            stats["t_decode"] += t1 - t0
-            stats["t_project"] += t2 - t1
-            stats["t_composite"] += time.perf_counter() - t2
-            stats["projected"] += len(b)
-        t2 = time.perf_counter()
-        if xray:
-            acc_rgb[0, r0:r1, c0:c1] += sums[0]
-        else:
-            _composite_layer(
-                tf, sums, plan, abs(int(k)) * n, N_a, d[a], lo_t, hi_t, step_len, box,
-                acc_rgb, acc_a, dnum, dw, eps if terminate else None,
-            )  # fmt: skip
-        stats["t_composite"] += time.perf_counter() - t2
-        if progress is not None:
-            progress((li + 1) / len(ranks), "rendering layers")
+    setup = layers.LayerSetup(
+        ids=ids, own=own, starts=st, keys=np.zeros(len(ids), np.int64), plans={0: plan},
+        own_px=None, rank=rank, shape=(Hb, Wb), lo_t=lo_t, hi_t=hi_t, o_a=0.0,
+        inv_da=1.0 / d[a], step_len=float(np.linalg.norm(d)), axis=a, lattice=frame.q,
+    )  # fmt: skip
+    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
+        cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
+        stats=stats, progress=progress, cancel=cancel,
+    )  # fmt: skip
     t2 = time.perf_counter()
     rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray)
     stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb *= np.float32(tf.k)
     return rgb, alpha, depth
-
-
-#: Composite only the base pixels still open when fewer than this fraction of the layer's
-#: box is (gathering them costs about as much as a third of the arithmetic).
-COMPACT_BELOW = 0.7
-
-
-def _composite_layer(
-    tf, sums, plan, a_first, N_a, d_a, lo_t, hi_t, step_len, box, acc_rgb, acc_a, dnum, dw,
-    eps: float | None = None,
-) -> None:  # fmt: skip
-    """Composite one layer's slabs (front to back) over the base accumulators (Eqs. 24-30).
-
-    With ``eps`` (early termination on), base pixels whose accumulated opacity is already
-    above ``1 - eps`` are finished, as a ray caster stops its ray: they take no more light
-    (at most ``eps`` of it), and when they are many the others are gathered and composited
-    alone.
-    """
-    r0, r1, c0, c1 = box
-    Wb = acc_a.shape[1]
-    C = acc_rgb.shape[0]
-    idx = None
-    if eps is not None:
-        open_ = acc_a[r0:r1, c0:c1] < np.float32(1.0 - eps)
-        n_open = int(np.count_nonzero(open_))
-        if n_open == 0:
-            return
-        if n_open < COMPACT_BELOW * open_.size:
-            rr, cc = np.nonzero(open_)
-            idx = (rr + r0) * Wb + (cc + c0)
-            loc = rr * (c1 - c0) + cc
-    if idx is None:
-        lt, ht = lo_t[r0:r1, c0:c1], hi_t[r0:r1, c0:c1]
-        A = acc_a[r0:r1, c0:c1]
-        out_rgb = acc_rgb[:, r0:r1, c0:c1]
-        out_dnum, out_dw = dnum[r0:r1, c0:c1], dw[r0:r1, c0:c1]
-    else:
-        lt, ht = lo_t.reshape(-1)[idx], hi_t.reshape(-1)[idx]
-        A = acc_a.reshape(-1)[idx]
-        out_rgb = np.zeros((C, idx.size), np.float32)
-        out_dnum = np.zeros(idx.size, np.float32)
-        out_dw = np.zeros(idx.size, np.float32)
-    for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
-        if a_first + s_lo >= N_a:
-            continue  # a slab of padding only
-        a_lo = a_first + s_lo - 0.5
-        a_hi = min(a_first + s_hi, N_a) - 0.5
-        t1, t2 = sorted((a_lo / d_a, a_hi / d_a))
-        t_in = np.maximum(lt, np.float32(t1))
-        t_out = np.minimum(ht, np.float32(t2))
-        dt = np.maximum(t_out - t_in, np.float32(0))
-        lens = dt * step_len
-        sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
-        rgb, al = composite.aggregate(
-            tf, sj, lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
-        )
-        T = np.float32(1) - A
-        w = T * al
-        out_rgb += np.moveaxis(rgb, -1, 0) * T[None]
-        with np.errstate(invalid="ignore"):
-            # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the layer's middle
-            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5 * (t1 + t2)))
-        out_dnum += w * mid
-        out_dw += w
-        A += w
-    if idx is not None:
-        acc_a.reshape(-1)[idx] = A
-        acc_rgb.reshape(C, -1)[:, idx] += out_rgb
-        dnum.reshape(-1)[idx] += out_dnum
-        dw.reshape(-1)[idx] += out_dw
 
 
 def _keys_weights(f: np.ndarray) -> list[np.ndarray]:

@@ -364,16 +364,9 @@ def test_far_away_t0_plane_keeps_precision():
 
 def _look_at(eye, target, w, h, focal, up=(1.0, 0.0, 0.0)):
     """Pinhole camera at ``eye`` looking at ``target``, ``focal`` pixels from the image."""
-    from core.perspective import PerspectiveView
+    from benchmarks.common import look_at
 
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(f, right)
-    K = np.column_stack([right, down, focal * f - (w / 2) * right - (h / 2) * down])
-    return PerspectiveView(eye, K, w, h)
+    return look_at(eye, target, w, h, focal, up=up)
 
 
 def _unit_rays(pv):

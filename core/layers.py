@@ -1,0 +1,337 @@
+"""The layer-compositing loop shared by orthographic and perspective rendering.
+
+A *layer* is the set of subcubes with one grid index along the index axis ``a`` that the
+rays cross in order (paper Sec. 3.3, rearranged).  For every layer, front to back:
+
+1. drop the subcubes whose window is already opaque (early termination);
+2. project the rest by the Fourier projection-slice theorem (:mod:`core.fourier_projection`,
+   Sec. 3.1; optionally ``slabs`` depth slabs per subcube) and sum the projections into the
+   layer's image by overlap-add (Eq. 15 is linear: the sum over a layer is the line
+   integral through it);
+3. turn each pixel's segment through the layer (or slab) into a macro-voxel with aggregate
+   colour and opacity (Eqs. 24, 26-28), its path length the ray's exact length inside the
+   layer, and composite it behind what is in front (Eqs. 29-30).
+
+The images live on a *frame* the caller sets up (:class:`LayerSetup`): the base plane of
+:mod:`core.shear_warp` for orthographic views (one projection plan, windows on a lattice),
+or the output image itself for pinhole cameras (:mod:`core.perspective_layers`: one plan per
+tile of subcubes, each subcube at its own perspective position).  Rays of the frame are
+``p(t) = o + t dir`` per pixel; layer planes ``i_a = x`` are crossed at
+``t = (x - o_a) * inv_da``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import codec, composite, fourier_projection
+from .composite import LENS_FLOOR
+from .errors import CvrCancelled
+from .transfer import TransferFunction
+
+__all__ = ["LayerSetup", "composite_layers", "DECODE_AHEAD_VALUES", "COMPACT_BELOW"]
+
+#: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
+DECODE_AHEAD_VALUES = 1 << 22
+
+#: Composite only the pixels still open when fewer than this fraction of the layer's box is
+#: (gathering them costs about as much as a third of the arithmetic).
+COMPACT_BELOW = 0.7
+
+
+@dataclass
+class LayerSetup:
+    """Everything the loop needs about where subcubes land and how rays cross layers.
+
+    Per subcube (B, in any order): ``ids``, own origins ``own`` (B, 3, index space),
+    window ``starts`` (B, 2: column, row) on the frame, plan ``keys`` into ``plans``,
+    ``own_px`` (B, 2) continuous frame position of the first own voxel (``None``: the
+    plan's affine map), ``rank`` front-to-back layer order.  Per frame pixel: the ray's
+    support interval ``lo_t``/``hi_t`` across the two other axes (H, W), the crossing of
+    plane ``i_a = x`` at ``t = (x - o_a) * inv_da`` and the index-space length
+    ``step_len`` of one unit of ``t`` (scalars for parallel rays, (H, W) arrays for
+    pinhole cameras).  ``lattice`` is the pitch (pixels) of a layer's windows when they sit
+    on one lattice (0: anywhere).
+    """
+
+    ids: np.ndarray
+    own: np.ndarray
+    starts: np.ndarray
+    keys: np.ndarray
+    plans: dict
+    own_px: np.ndarray | None
+    rank: np.ndarray
+    shape: tuple[int, int]
+    lo_t: np.ndarray | None
+    hi_t: np.ndarray | None
+    o_a: float
+    inv_da: float | np.ndarray
+    step_len: float | np.ndarray
+    axis: int
+    lattice: int = 0
+
+    def sizes(self) -> np.ndarray:
+        """Window size (rows, cols) of every subcube, (B, 2)."""
+        table = np.array([self.plans[k].size for k in sorted(self.plans)], np.int64)
+        index = np.searchsorted(np.array(sorted(self.plans)), self.keys)
+        return table[index].reshape(len(self.keys), 2)
+
+
+def composite_layers(
+    cv: codec.CompressedVolume,
+    tf: TransferFunction,
+    setup: LayerSetup,
+    *,
+    terminate: bool,
+    eps: float,
+    batch_pixels: int,
+    stats: dict,
+    progress: Callable[[float, str], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run the loop of the module docstring; returns the frame's accumulators
+    ``(rgb (C, H, W), alpha (H, W), depth numerator, depth weight)``, float32.
+
+    X-ray sums every projection into ``rgb`` (no layers needed, ``alpha`` stays 0).  The
+    depth numerator and weight average each layer's mid-segment ``t`` weighted by the light
+    it adds; the caller turns them into a depth image.
+    """
+    n, ov = cv.settings.block, cv.settings.overlap
+    xray = tf.kind == "xray"
+    terminate = terminate and not xray
+    C = 1 if tf.is_grey else 3
+    H, W = setup.shape
+    acc_rgb = np.zeros((C, H, W), np.float32)
+    acc_a = np.zeros((H, W), np.float32)
+    dnum = np.zeros((H, W), np.float32)
+    dw = np.zeros((H, W), np.float32)
+    ids, st, keys = setup.ids, setup.starts, setup.keys
+    if len(ids) == 0:
+        return acc_rgb, acc_a, dnum, dw
+    sizes = setup.sizes()
+    order = np.argsort(setup.rank, kind="stable")
+    ranks, first = np.unique(setup.rank[order], return_index=True)
+    bounds = np.r_[first, len(ids)]
+    any_plan = next(iter(setup.plans.values()))
+    ns = 1 if xray else len(any_plan.slab_ranges())
+    S_max = int(sizes[:, 0].max() * sizes[:, 1].max())
+    per = max(1, batch_pixels // (S_max * ns))
+    N_a = cv.shape[setup.axis]
+    stored = ~cv.empty[ids]
+
+    def still_open(sel: np.ndarray) -> np.ndarray:
+        keep = np.ones(len(sel), bool)
+        for size in np.unique(sizes[sel], axis=0):
+            same = np.all(sizes[sel] == size, axis=1)
+            m = composite.window_min(acc_a, st[sel[same]], (int(size[0]), int(size[1])))
+            keep[same] = m < 1.0 - eps
+        return sel[keep]
+
+    # Entropy decoding advances all requested streams together, one token per step, so it
+    # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
+    # subcubes of the group that are still open now: opacity only grows, so a subcube
+    # closed now stays closed when its layer comes.
+    ahead_end, ahead_rows, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
+    per_group = max(1, DECODE_AHEAD_VALUES // max(1, cv.encoded.row_length))
+    for li, k in enumerate(ranks):
+        if cancel is not None and cancel():
+            raise CvrCancelled("render cancelled")
+        sel = order[bounds[li] : bounds[li + 1]]
+        if terminate and li > 0:
+            kept = still_open(sel)
+            stats["terminated"] += len(sel) - len(kept)
+            sel = kept
+        if len(sel) == 0:
+            continue
+        if li >= ahead_end:
+            t0 = time.perf_counter()
+            group, count, g = [], 0, li
+            while g < len(ranks) and (g == li or count + bounds[g + 1] - bounds[g] <= per_group):
+                cand = sel if g == li else order[bounds[g] : bounds[g + 1]]
+                if terminate and g > li:
+                    cand = still_open(cand)
+                cand = cand[stored[cand]]
+                group.append(cand)
+                count += len(cand)
+                g += 1
+            ahead_end = g
+            group = np.concatenate(group)
+            ahead_rows = codec.entropy_rows(cv, ids[group])
+            stats["decoded"] = stats.get("decoded", 0) + len(group)
+            ahead_pos[:] = -1
+            ahead_pos[group] = np.arange(len(group))
+            stats["t_decode"] += time.perf_counter() - t0
+        r0 = int(max(0, st[sel, 1].min()))
+        r1 = int(min(H, (st[sel, 1] + sizes[sel, 0]).max()))
+        c0 = int(max(0, st[sel, 0].min()))
+        c1 = int(min(W, (st[sel, 0] + sizes[sel, 1]).max()))
+        if r1 <= r0 or c1 <= c0:  # the whole layer is off the frame (skip_offscreen off)
+            continue
+        box = (r0, r1, c0, c1)
+        sums = np.zeros((ns, r1 - r0, c1 - c0), np.float32)
+        for s0 in range(0, len(sel), per):
+            part = sel[s0 : s0 + per]
+            t0 = time.perf_counter()
+            rows = ahead_rows[ahead_pos[part[stored[part]]]]
+            spec = codec.render_spectra(cv, ids[part], rows=rows, dtype=np.float32)
+            t1 = time.perf_counter()
+            t_proj = 0.0
+            for key in np.unique(keys[part]):
+                one = keys[part] == key
+                sub = part[one]
+                tp = time.perf_counter()
+                px = None if setup.own_px is None else setup.own_px[sub]
+                img, starts = fourier_projection.project_blocks(
+                    setup.plans[int(key)], spec[one], setup.own[sub] - ov, own_origin_px=px
+                )
+                t_proj += time.perf_counter() - tp
+                _overlap_add(img, starts, box, setup.lattice, sums)
+            del spec
+            stats["t_decode"] += t1 - t0
+            stats["t_project"] += t_proj
+            stats["t_composite"] += time.perf_counter() - t1 - t_proj
+            stats["projected"] += len(part)
+        t2 = time.perf_counter()
+        if xray:
+            acc_rgb[0, r0:r1, c0:c1] += sums[0]
+        else:
+            _composite_layer(
+                tf, sums, any_plan, abs(int(k)) * n, N_a, setup, box, acc_rgb, acc_a, dnum, dw,
+                eps if terminate else None,
+            )  # fmt: skip
+        stats["t_composite"] += time.perf_counter() - t2
+        if progress is not None:
+            progress((li + 1) / len(ranks), "rendering layers")
+    return acc_rgb, acc_a, dnum, dw
+
+
+def _overlap_add(
+    img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], q: int, out: np.ndarray
+) -> None:
+    """Add windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into ``out``
+    (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the frame, in place.
+
+    When the windows sit on a lattice of pitch ``q`` pixels, one subcube per lattice cell
+    (a layer on the base plane), they are cut into q x q tiles and each tile offset is one
+    vectorized add without collisions; otherwise (``q = 0``, pinhole cameras) a
+    ``bincount`` sums them.
+    """
+    r0, r1, c0, c1 = box
+    B, ns, S_r, S_c = img.shape
+    if B == 0:
+        return
+    o = starts.min(axis=0)  # (col, row)
+    rel = starts - o
+    if q > 0 and not np.any(rel % q):
+        g = rel // q
+        if len(np.unique(g[:, 1] * (g[:, 0].max() + 1) + g[:, 0])) == B:
+            _lattice_add(img, o, g, q, box, out)
+            return
+    bh, bw = r1 - r0, c1 - c0
+    rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
+    cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
+    ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
+    flat = rows[:, :, None] * bw + cols[:, None, :]
+    f = flat[ok]
+    for j in range(ns):
+        out[j] += np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
+
+
+def _lattice_add(img, o, g, q, box, out) -> None:
+    r0, r1, c0, c1 = box
+    B, ns, S_r, S_c = img.shape
+    tr, tc = -(-S_r // q), -(-S_c // q)
+    Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
+    canvas = np.zeros((ns, Gr, q, Gc, q), np.float32)
+    for ti in range(tr):
+        hr = min(q, S_r - ti * q)
+        for tj in range(tc):
+            wc = min(q, S_c - tj * q)
+            tile = img[:, :, ti * q : ti * q + hr, tj * q : tj * q + wc]
+            canvas[:, g[:, 1] + ti, :hr, g[:, 0] + tj, :wc] += tile
+    canvas = canvas.reshape(ns, Gr * q, Gc * q)
+    # canvas pixel (0, 0) is frame pixel (o_row, o_col); clip to the box
+    rs, cs = int(o[1]), int(o[0])
+    a0, a1 = max(r0, rs), min(r1, rs + Gr * q)
+    b0, b1 = max(c0, cs), min(c1, cs + Gc * q)
+    if a1 > a0 and b1 > b0:
+        out[:, a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] += canvas[
+            :, a0 - rs : a1 - rs, b0 - cs : b1 - cs
+        ]
+
+
+def _composite_layer(
+    tf, sums, plan, a_first, N_a, setup, box, acc_rgb, acc_a, dnum, dw, eps: float | None = None
+) -> None:
+    """Composite one layer's slabs (front to back) over the frame accumulators (Eqs. 24-30).
+
+    With ``eps`` (early termination on), pixels whose accumulated opacity is already above
+    ``1 - eps`` are finished, as a ray caster stops its ray: they take no more light (at
+    most ``eps`` of it), and when they are many the others are gathered and composited
+    alone.
+    """
+    r0, r1, c0, c1 = box
+    Wf = acc_a.shape[1]
+    C = acc_rgb.shape[0]
+    idx = None
+    if eps is not None:
+        open_ = acc_a[r0:r1, c0:c1] < np.float32(1.0 - eps)
+        n_open = int(np.count_nonzero(open_))
+        if n_open == 0:
+            return
+        if n_open < COMPACT_BELOW * open_.size:
+            rr, cc = np.nonzero(open_)
+            idx = (rr + r0) * Wf + (cc + c0)
+            loc = rr * (c1 - c0) + cc
+
+    def take(x):
+        """The layer's pixels of a per-pixel array (or the scalar itself)."""
+        if np.ndim(x) == 0:
+            return np.float32(x)
+        return x[r0:r1, c0:c1] if idx is None else x.reshape(-1)[idx]
+
+    lt, ht = take(setup.lo_t), take(setup.hi_t)
+    inv_da, step_len = take(setup.inv_da), take(setup.step_len)
+    if idx is None:
+        A = acc_a[r0:r1, c0:c1]
+        out_rgb = acc_rgb[:, r0:r1, c0:c1]
+        out_dnum, out_dw = dnum[r0:r1, c0:c1], dw[r0:r1, c0:c1]
+    else:
+        A = acc_a.reshape(-1)[idx]
+        out_rgb = np.zeros((C, idx.size), np.float32)
+        out_dnum = np.zeros(idx.size, np.float32)
+        out_dw = np.zeros(idx.size, np.float32)
+    o_a = np.float32(setup.o_a)
+    for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
+        if a_first + s_lo >= N_a:
+            continue  # a slab of padding only
+        # the slab's voxels span [a_first + s_lo - 1/2, a_first + s_hi - 1/2] along a
+        ta = (np.float32(a_first + s_lo - 0.5) - o_a) * inv_da
+        tb = (np.float32(min(a_first + s_hi, N_a) - 0.5) - o_a) * inv_da
+        t1, t2 = np.minimum(ta, tb), np.maximum(ta, tb)
+        t_in = np.maximum(lt, t1)
+        t_out = np.minimum(ht, t2)
+        dt = np.maximum(t_out - t_in, np.float32(0))
+        lens = dt * step_len
+        sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
+        rgb, al = composite.aggregate(
+            tf, sj, lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
+        )
+        T = np.float32(1) - A
+        w = T * al
+        out_rgb += np.moveaxis(rgb, -1, 0) * T[None]
+        with np.errstate(invalid="ignore"):
+            # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the layer's middle
+            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5) * (t1 + t2))
+        out_dnum += w * mid
+        out_dw += w
+        A += w
+    if idx is not None:
+        acc_a.reshape(-1)[idx] = A
+        acc_rgb.reshape(C, -1)[:, idx] += out_rgb
+        dnum.reshape(-1)[idx] += out_dnum
+        dw.reshape(-1)[idx] += out_dw

@@ -1,0 +1,151 @@
+"""Layer compositing for pinhole cameras (core.perspective_layers) against perspective ray
+casting, the per-subcube path and closed forms."""
+
+import numpy as np
+import pytest
+
+from benchmarks.common import blob_phantom
+from core import perspective_layers, raycast, render
+from core.errors import CvrSettingsError
+from core.transfer import TransferFunction
+from tests.test_raycast import _look_at, _unit_rays
+from tests.test_render import XRAY, density, encode, mse255
+
+SHAPE = (24, 20, 28)
+CENTRE = (np.array(SHAPE) - 1) / 2.0
+DIAG = float(np.linalg.norm(SHAPE))
+#: directions from the volume's centre to the eye
+EYES = [(-41.5, -5.5, 6.5), (0.5, 50.5, -23.5), (28.5, -34.5, 31.5), (0.0, 0.0, -48.5)]
+
+
+def _camera(direction, distance=2.0, w=40, h=36):
+    """Eye ``distance`` volume diagonals from the centre, framing the volume."""
+    d = np.asarray(direction, float)
+    eye = CENTRE + d / np.linalg.norm(d) * distance * DIAG
+    return _look_at(eye, CENTRE, w, h, 0.9 * distance * DIAG)
+
+
+@pytest.fixture(scope="module")
+def blobs():
+    a = blob_phantom(SHAPE, seed=7)
+    cv = encode(a, 4)
+    return cv, density(cv)
+
+
+@pytest.mark.parametrize("eye", EYES)
+def test_xray_matches_perspective_line_integrals(blobs, eye):
+    cv, dens = blobs
+    pv = _camera(eye)
+    res = render.render(cv, pv, XRAY, quality="high")
+    assert res.stats["compositing"] == "layers"
+    ref = raycast.line_integrals(dens, pv, step=0.25)
+    # the per-tile parallel-ray approximation: 0.16-0.77 at two diagonals
+    assert mse255(res.rgba[..., 0], ref) < 1.0
+    assert abs(res.rgba[..., 0].sum() / ref.sum() - 1) < 0.02
+
+
+def test_xray_error_shrinks_with_distance(blobs):
+    cv, dens = blobs
+    errs = []
+    for dist in (2.0, 4.0, 16.0):
+        pv = _camera(EYES[0], dist)
+        ref = raycast.line_integrals(dens, pv, step=0.25)
+        errs.append(mse255(render.render(cv, pv, XRAY, quality="high").rgba[..., 0], ref))
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 0.3
+
+
+@pytest.mark.parametrize("eye", EYES)
+@pytest.mark.parametrize("kind", ["exponential", "linear"])
+def test_opacity_close_to_perspective_ray_casting(blobs, eye, kind):
+    cv, dens = blobs
+    pv = _camera(eye)
+    tf = TransferFunction(kind, 1.0 if kind == "exponential" else 0.4)
+    ref = raycast.raycast(dens, pv, tf, step=0.25, early_exit=0.0)
+    lay = render.render(cv, pv, tf, quality="high")
+    sub = render.render(cv, pv, tf, quality="high", compositing="subcubes")
+    assert lay.stats["compositing"] == "layers" and sub.stats["compositing"] == "subcubes"
+    e_lay = mse255(lay.rgba[..., 0], ref[..., 0])
+    e_sub = mse255(sub.rgba[..., 0], ref[..., 0])
+    assert np.isfinite(lay.rgba).all()
+    # measured 0.94-15.4 (layers) against 3.9-23.7 (per subcube) on these eyes; the dense,
+    # hard-edged blobs seen along the short axis are the hardest case
+    assert e_lay < 16.0, e_lay
+    assert e_lay < e_sub, (e_lay, e_sub)
+
+
+def test_layer_axis_needs_the_eye_outside_the_support():
+    pv = _camera(EYES[0])
+    assert perspective_layers.layer_axis(pv, SHAPE) == 0
+    beside = _look_at([11.5, 9.5, -35.0], CENTRE, 8, 8, 10.0)  # inside along 0 and 1
+    assert perspective_layers.layer_axis(beside, SHAPE) == 2
+    inside = _look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 8, 8, 10.0)
+    assert perspective_layers.layer_axis(inside, SHAPE) is None
+
+
+def test_eye_inside_the_volume_falls_back_to_subcubes(blobs):
+    cv, _ = blobs
+    inside = _look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 16, 16, 12.0)
+    tf = TransferFunction("exponential", 1.0)
+    res = render.render(cv, inside, tf)
+    assert res.stats["compositing"] == "subcubes"
+    assert np.isfinite(res.rgba).all()
+    with pytest.raises(CvrSettingsError, match="eye outside"):
+        render.render(cv, inside, tf, compositing="layers")
+
+
+def test_wide_field_of_view_has_no_nan():
+    """Pixels whose rays point away from the volume (or along the layers) see nothing."""
+    a = blob_phantom(SHAPE, seed=2)
+    cv = encode(a, 4)
+    pv = _look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
+    for tf in (XRAY, TransferFunction("exponential", 2.0), TransferFunction("linear", 0.5)):
+        res = render.render(cv, pv, tf)
+        assert np.isfinite(res.rgba).all()
+        assert np.all((res.rgba[..., 3] >= 0) & (res.rgba[..., 3] <= 1))
+        d = res.depth[np.isfinite(res.depth)]
+        assert np.all(d >= 0)
+
+
+def test_depth_is_the_distance_to_what_is_seen():
+    a = np.zeros(SHAPE, np.float32)
+    a[:, :, 16:18] = 1.0  # an opaque wall around i2 = 16.5
+    cv = encode(a, 4)
+    pv = _look_at([11.5, 9.5, -30.0], [11.5, 9.5, 16.5], 24, 24, 30.0)
+    res = render.render(cv, pv, TransferFunction("exponential", 20.0))
+    seen = res.rgba[..., 3] > 0.5
+    assert seen.sum() > 100
+    u = _unit_rays(pv)
+    dist = (16.5 - pv.eye[2]) / u[..., 2]  # distance from the eye to the wall's mid-plane
+    np.testing.assert_allclose(res.depth[seen], dist[seen], atol=cv.settings.block + 1)
+    assert np.isinf(res.depth[res.rgba[..., 3] == 0]).all()
+
+
+def test_skips_do_not_change_the_image(blobs):
+    cv, _ = blobs
+    pv = _camera(EYES[2])
+    tf = TransferFunction("exponential", 1.0)
+    base = render.render(cv, pv, tf).rgba
+    for kw in ({"skip_empty": False}, {"skip_offscreen": False}, {"batch_pixels": 5000}):
+        np.testing.assert_allclose(render.render(cv, pv, tf, **kw).rgba, base, atol=1e-5)
+    off = render.render(cv, pv, tf, early_termination=False).rgba
+    assert np.abs(off - base).max() < 2e-3  # early termination gives up at most eps = 1e-3
+
+
+def test_close_eye_composites_per_subcube(blobs):
+    """Within 1.5 volume diagonals the per-tile directions differ too much for layers
+    (measured at one diagonal: layers 8-92 against 13-43 per subcube); ``auto`` switches."""
+    cv, _ = blobs
+    tf = TransferFunction("exponential", 1.0)
+    assert render.render(cv, _camera(EYES[0], 1.0), tf).stats["compositing"] == "subcubes"
+    assert render.render(cv, _camera(EYES[0], 2.0), tf).stats["compositing"] == "layers"
+    forced = render.render(cv, _camera(EYES[0], 1.0), tf, compositing="layers")
+    assert forced.stats["compositing"] == "layers"
+
+
+def test_far_eye_approaches_the_orthographic_error(blobs):
+    """A far eye with a long lens: nearly parallel rays, close to perspective ray casting."""
+    cv, dens = blobs
+    pv = _camera(EYES[3], 500.0)
+    ref = raycast.line_integrals(dens, pv, step=0.25)
+    assert mse255(render.render(cv, pv, XRAY, quality="high").rgba[..., 0], ref) < 0.1
