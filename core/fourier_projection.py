@@ -74,6 +74,11 @@ __all__ = [
 SCHEMES = ("exact", "trilinear")
 KERNELS = ("band", "tent")
 OPERATOR_BYTES = 256 << 20  # cache the view operator when it is at most this large
+#: Stored subcube sizes from which general views use :func:`_slice_planes` rather than the
+#: dense operator.  Measured (one script, 40x36x44 blobs, two oblique views, 1 or 3x
+#: oversampling): setting up a view 0.015-0.42 s -> 0.005-0.04 s at m = 8-10, the cached
+#: product 0.002-0.047 -> 0.003-0.024 s; at m = 6 the dense operator is as fast or faster.
+PLANES_MIN_M = 8
 
 
 @dataclass
@@ -112,6 +117,7 @@ class ProjectionPlan:
     _operator: np.ndarray | None = field(default=None, repr=False)
     _indicator: np.ndarray | None = field(default=None, repr=False)
     _separable: dict | None = field(default=None, repr=False)
+    _planes: dict | None = field(default=None, repr=False)
 
     @property
     def n_points(self) -> int:
@@ -447,6 +453,56 @@ def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, 
     return out
 
 
+def _plane_ops(plan: ProjectionPlan) -> dict:
+    """View constants of :func:`_slice_planes` (cached on the plan)."""
+    m, ov, n = plan.m, plan.overlap, plan.n
+    a = plan.slab_axis
+    b, c = (x for x in range(3) if x != a)
+    k = plan.k_points.reshape(-1, 3)
+    xs = np.arange(ov, ov + n)
+    Ea = np.exp(2j * np.pi * np.outer(np.arange(m), xs) / m).astype(np.complex64)  # (u_a, x)
+    Db = _dirichlet(k[:, b], m, ov, ov, n)  # (P, u_b)
+    Dc = _dirichlet(k[:, c], m, ov, ov, n) * plan.scale  # (P, u_c)
+    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
+        Dc = Dc * plan.band.reshape(-1, 1)
+    O2 = (Db[:, :, None] * Dc[:, None, :]).reshape(len(k), m * m).T.astype(np.complex64)
+    shift = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, a])).astype(np.complex64)  # (x, P)
+    return {"axes": (a, b, c), "Ea": Ea, "O2": np.ascontiguousarray(O2), "shift": shift}
+
+
+def _slice_planes(plan: ProjectionPlan, h: np.ndarray) -> np.ndarray:
+    """Slice values of every depth slab for any affine view, complex64
+    (B, slabs, S_r, S_c//2+1) -- the values of :func:`_slice_exact`.
+
+    The Dirichlet factor along the slab axis ``a`` splits over the subcube's own voxel
+    planes ``x`` (as in :func:`_separable_ops`), so after an inverse DFT along ``a`` each
+    plane's 2-D spectrum meets one small operator shared by all planes (the product of the
+    other two Dirichlet factors, ``m^2`` by the slice points) and a per-plane phase; the
+    slabs are sums over their planes.  The view operator is ``m`` times smaller than the
+    dense one, so a view costs little to set up (pinhole cameras need one per tile).
+    """
+    if plan._planes is None:
+        plan._planes = _plane_ops(plan)
+    ops = plan._planes
+    a, b, c = ops["axes"]
+    B, m, n = h.shape[0], plan.m, plan.n
+    flat = h.reshape(B, m**3).astype(np.float32, copy=False)
+    hn = np.take(flat, _neg_index(m), axis=1)
+    F = np.empty(flat.shape, np.complex64)
+    F.real = flat + hn
+    F.imag = hn - flat
+    F *= 0.5
+    F = np.ascontiguousarray(F.reshape(B, m, m, m).transpose(0, 1 + b, 1 + c, 1 + a))
+    R1 = (F.reshape(-1, m) @ ops["Ea"]).reshape(B, m * m, n)  # ((b, u_b u_c), x)
+    R1 = np.ascontiguousarray(R1.transpose(0, 2, 1)).reshape(B * n, m * m)
+    R = (R1 @ ops["O2"]).reshape(B, n, -1)  # (b, x, P)
+    ranges = plan.slab_ranges()
+    out = np.empty((B, len(ranges), R.shape[2]), np.complex64)
+    for j, (lo, hi) in enumerate(ranges):
+        out[:, j] = np.einsum("bxp,xp->bp", R[:, lo:hi], ops["shift"][lo:hi])
+    return out.reshape(B, len(ranges), plan.k_points.shape[0], plan.k_points.shape[1])
+
+
 def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs, S_c//2+1,
     S_r) in the layout of :func:`_slice_separable`, with the sub-pixel ramp of offsets
@@ -539,12 +595,16 @@ def project_blocks(
     if axes is not None:
         img = _inverse_dft(plan, _slice_separable(plan, spectra, axes), phi)
         return img, starts
-    if plan.scheme == "exact":
-        g = _slice_exact(plan, spectra)
+    if plan.scheme == "exact" and plan.m >= PLANES_MIN_M:
+        g = _slice_planes(plan, spectra)  # band weights included
     else:
-        g = _slice_trilinear(plan, spectra)
-    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
-        g *= plan.band
+        g = (
+            _slice_exact(plan, spectra)
+            if plan.scheme == "exact"
+            else _slice_trilinear(plan, spectra)
+        )
+        if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
+            g *= plan.band
     # The slice was taken for the local origin x = 0 of the stored subcube; the exact
     # scheme sums over own voxels x = overlap.., whose origin `own0` is what `phi` uses,
     # so shift the trilinear one (which kept stored coordinates) by the same overlap.

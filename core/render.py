@@ -80,8 +80,9 @@ LAYER_QUALITIES = {
 # the band (oversample 2) and decimates.  Measured on 24x20x28 blobs, n = 4, eyes two volume
 # diagonals away (four eyes): exponential MSE 3.4-13.9 -> 0.9-15.4, X-ray 0.23-2.42 ->
 # 0.16-0.77; far away (500 diagonals) 1.5-9.9 -> 0.6-9.2 and 0.06-2.5 -> 0.00-0.06; on a
-# 256x256x128 CT at 512^2 it costs 2-3x (fast 0.69 -> 1.35 s, balanced 0.95 -> 3.0 s) for
-# MSE 2.08 -> 1.95 and 1.49 -> 1.14, so only ``high`` uses it.
+# 256x256x128 CT at 512^2 (eye 2.1 diagonals away) it costs about 2x (fast 0.55 -> 1.03 s,
+# balanced 0.66 -> 1.44 s; decode + ray cast 1.00 s) for MSE 2.08 -> 1.95 and 1.49 -> 1.14,
+# so only ``high`` uses it.
 PERSPECTIVE_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
