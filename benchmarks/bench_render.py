@@ -3,7 +3,7 @@
 Run from the repository root::
 
     PYTHONPATH=. .venv/bin/python -m benchmarks.bench_render [--quick]
-        [--part table3|table4|analysis|speed|skips|all] [--out results/render]
+        [--part table3|table4|analysis|speed|skips|layers|peers|all] [--out results/render]
 
 Parts (see ``results/render/report.md`` for the full write-up):
 
@@ -29,6 +29,9 @@ Parts (see ``results/render/report.md`` for the full write-up):
     peak memory (tracemalloc) against the raw volume size.
 ``skips``
     On/off speed-ups of ``skip_empty``, ``skip_offscreen`` and ``early_termination``.
+``peers``
+    X-ray time against error: CVR, whole-volume Fourier volume rendering
+    (:mod:`benchmarks.fvr`) and the spatial line integrals, in one run.
 ``layers``
     The measurements behind layer compositing's settings (:mod:`core.shear_warp`), on small
     synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
@@ -1587,6 +1590,40 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 ),
                 "",
             ]
+    pe = res.get("peers")
+    if pe:
+        L += [
+            "## X-ray against whole-volume Fourier volume rendering",
+            "",
+            f"headsq_ct resampled to {tuple(pe['shape'])}, image "
+            f"{pe['image'][0]}x{pe['image'][1]}; one warm-up, then interleaved runs, median. "
+            "MSE by the reference maximum against the line integrals of the decoded volume "
+            "(quarter-voxel step). FVR (Malzbender 1993, `benchmarks/fvr.py`): the whole "
+            "volume's 3-D FFT (2x zero padding unless noted) computed once -- precompute "
+            f"time and its {pe['fvr_bytes'] / 2**20:.0f} MiB complex spectrum (2x) beside the "
+            f"{pe['raw_bytes'] / 2**20:.0f} MiB raw volume"
+            + (
+                f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR file"
+                if pe.get("compressed_bytes")
+                else ""
+            )
+            + " -- then one trilinear slice and one inverse 2-D FFT per view.",
+            "",
+            md_table(
+                ["view", "method", "render s", "precompute s", "MSE refmax"],
+                [
+                    [
+                        r["view"],
+                        r["method"],
+                        _f(r["t"], 3),
+                        _f(r["t_precompute"]) if r.get("t_precompute") is not None else "",
+                        _f(r["mse_refmax"], 4),
+                    ]
+                    for r in pe["rows"]
+                ],
+            ),
+            "",
+        ]
     pr = (sp or {}).get("perspective") or []
     if pr:
         L += [
@@ -1771,6 +1808,80 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
     return "\n".join(L)
 
 
+# --------------------------------------------------------------------------- peers
+
+
+def peers(quick: bool) -> dict:
+    """X-ray time against error next to the classic frequency-domain peer: CVR (from the
+    compressed data), whole-volume Fourier volume rendering (:mod:`benchmarks.fvr`, one
+    3-D FFT precomputed, one slice per view) with and without precompensation, and the
+    spatial line integrals (decode + integrate, integrate only).  MSE by the reference
+    maximum (Table 3's normalisation) against the line integrals of the decoded volume at
+    a quarter-voxel step."""
+    from benchmarks.fvr import WholeVolumeFVR
+
+    shape = (32, 64, 64) if quick else (128, 256, 256)
+    side = 128 if quick else 512
+    arr = ct_like(shape)
+    cv = encode(arr, 8)
+    dens = density(cv)
+    reps = 1 if quick else 3
+    xray = TransferFunction("xray")
+    t0 = time.perf_counter()
+    fvr = {"FVR trilinear": WholeVolumeFVR(dens, precompensate=False)}
+    t_pre = time.perf_counter() - t0
+    pre = {"FVR trilinear": t_pre}
+    for pad in (2, 3):
+        name = f"FVR trilinear, precompensated, pad {pad}"
+        t0 = time.perf_counter()
+        fvr[name] = WholeVolumeFVR(dens, pad=pad, precompensate=True)
+        pre[name] = time.perf_counter() - t0
+    rows = []
+    for view_name in ["(0.3,0.5,0.81)"] if quick else ["(0.3,0.5,0.81)", "<0.48 0.1 0.95>"]:
+        v0 = make_view(shape, view_name)
+        ps = max(v0.width, v0.height) * 1.0 / side
+        v = make_view(shape, view_name, pixel_size=ps, size=(side, side))
+        ref = raycast.line_integrals(dens, v, step=0.25)
+        fns = {
+            "CVR balanced": lambda v=v: render_mod.render(cv, v, xray, quality="balanced"),
+            "CVR fast": lambda v=v: render_mod.render(cv, v, xray, quality="fast"),
+            "decode + line integrals": lambda v=v: raycast.line_integrals(codec.decode(cv), v),
+            "line integrals": lambda v=v: raycast.line_integrals(dens, v),
+        }
+        for name, f in fvr.items():
+            fns[name] = lambda v=v, f=f: f.render(v)
+        tm = interleaved(fns, reps, warmup=0 if quick else 1)
+        imgs = {
+            "CVR balanced": fns["CVR balanced"]().rgba[..., 0],
+            "CVR fast": fns["CVR fast"]().rgba[..., 0],
+            "decode + line integrals": None,
+            "line integrals": raycast.line_integrals(dens, v),
+        }
+        imgs["decode + line integrals"] = imgs["line integrals"]
+        for name, f in fvr.items():
+            imgs[name] = f.render(v)
+        for name in fns:
+            rows.append(
+                {
+                    "view": view_name,
+                    "method": name,
+                    "t": tm[name][0],
+                    "t_precompute": pre.get(name),
+                    "mse_refmax": mse_refmax(imgs[name], ref),
+                    "times": tm[name][1],
+                }
+            )
+            log(f"peers {view_name} {name}: {tm[name][0]:.3f} s MSE {rows[-1]['mse_refmax']:.4f}")
+    return {
+        "rows": rows,
+        "shape": list(shape),
+        "image": [side, side],
+        "fvr_bytes": fvr["FVR trilinear"].nbytes,
+        "raw_bytes": int(np.prod(shape)) * 4,
+        "compressed_bytes": _cv_bytes(cv),
+    }
+
+
 PARTS = {
     "table3": table3,
     "table4": table4,
@@ -1778,6 +1889,7 @@ PARTS = {
     "speed": speed,
     "skips": skips,
     "layers": layers,
+    "peers": peers,
 }
 
 
