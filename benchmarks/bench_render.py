@@ -737,8 +737,8 @@ PERSPECTIVE_CAMERAS = [((-0.3, -0.9, -0.3), 2.1), ((0.5, -0.2, 0.85), 3.0)]
 
 
 def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
-    """Pinhole cameras on the large volume: layer compositing on the image
-    (:mod:`core.perspective_layers`) and per-subcube compositing against perspective ray
+    """Pinhole cameras on the large volume: perspective shear-warp
+    (:mod:`core.perspective_shear_warp`) and per-subcube compositing against perspective ray
     casting, the runs interleaved; the ray caster both on the decoded data (decode + ray
     cast) and on the raw volume (ray cast only)."""
     shape = (32, 64, 64) if quick else (128, 256, 256)
@@ -1630,8 +1630,9 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             "**Pinhole cameras** (same large volume, n = 8; image 1.1 volume diagonals wide at "
             "the centre; perspective ray casting on the decoded data, with and without the "
             "decode; one warm-up, then interleaved runs, median; stage times from one more "
-            "run). `layers`: :mod:`core.perspective_layers`; `subcubes`: per-subcube "
-            "compositing, the path every pinhole render took before.",
+            "run). `layers`: perspective shear-warp (`core/perspective_shear_warp.py`); "
+            "`subcubes`: per-subcube compositing, the path every pinhole render took before "
+            "this session.",
             "",
             md_table(
                 [

@@ -14,8 +14,8 @@ rays cross in order (paper Sec. 3.3, rearranged).  For every layer, front to bac
 
 The images live on a *frame* the caller sets up (:class:`LayerSetup`): the base plane of
 :mod:`core.shear_warp` for orthographic views (one projection plan, windows on a lattice),
-or the output image itself for pinhole cameras (:mod:`core.perspective_layers`: one plan per
-tile of subcubes, each subcube at its own perspective position).  Rays of the frame are
+or the perspective base plane of :mod:`core.perspective_shear_warp` for pinhole cameras (its
+own projector, each voxel plane where the camera sees it).  Rays of the frame are
 ``p(t) = o + t dir`` per pixel; layer planes ``i_a = x`` are crossed at
 ``t = (x - o_a) * inv_da``.
 """
@@ -73,6 +73,11 @@ class LayerSetup:
     step_len: float | np.ndarray
     axis: int
     lattice: int = 0
+    #: ``project(indices, spectra) -> (images (B, slabs, S_r, S_c), starts (B, 2))`` for
+    #: subcubes of one layer, replacing the plans' affine projection (perspective base plane)
+    project: Callable | None = None
+    #: per-pixel factor (H, W) turning the projected sums into line integrals, if any
+    sum_scale: np.ndarray | None = None
 
     def sizes(self) -> np.ndarray:
         """Window size (rows, cols) of every subcube, (B, 2)."""
@@ -180,7 +185,11 @@ def composite_layers(
             spec = codec.render_spectra(cv, ids[part], rows=rows, dtype=np.float32)
             t1 = time.perf_counter()
             t_proj = 0.0
-            for key in np.unique(keys[part]):
+            if setup.project is not None:
+                img, starts = setup.project(part, spec)
+                t_proj = time.perf_counter() - t1
+                _overlap_add(img, starts, box, setup.lattice, sums)
+            for key in np.unique(keys[part]) if setup.project is None else ():
                 one = keys[part] == key
                 sub = part[one]
                 tp = time.perf_counter()
@@ -196,6 +205,8 @@ def composite_layers(
             stats["t_composite"] += time.perf_counter() - t1 - t_proj
             stats["projected"] += len(part)
         t2 = time.perf_counter()
+        if setup.sum_scale is not None:
+            sums *= setup.sum_scale[r0:r1, c0:c1]
         if xray:
             acc_rgb[0, r0:r1, c0:c1] += sums[0]
         else:

@@ -37,8 +37,6 @@ class Placement:
         pad: int,
         slabs: int = 1,
         kernel: str = "band",
-        oversample: int | None = None,
-        slab_axis: int | None = None,
     ):
         self.view = view
         self.cv = cv
@@ -49,7 +47,7 @@ class Placement:
         if not self.persp:
             self.plans = {
                 0: fourier_projection.plan_projection(
-                    view, n, cv.settings.overlap, scheme, pad, slabs, kernel, oversample, slab_axis
+                    view, n, cv.settings.overlap, scheme, pad, slabs, kernel
                 )
             }
             return
@@ -73,9 +71,8 @@ class Placement:
             M[:3, :3] = L
             M[:3, 3] = centre - L @ np.r_[self._pi(centre), 0.0]
             self.plans[key] = fourier_projection.plan_projection(
-                View(M, W, H), n, cv.settings.overlap, scheme, pad, slabs, kernel, oversample,
-                slab_axis,
-            )  # fmt: skip
+                View(M, W, H), n, cv.settings.overlap, scheme, pad, slabs, kernel
+            )
 
     def _pi(self, x: np.ndarray) -> np.ndarray:
         h = (np.asarray(x, np.float64) - self.view.eye) @ self.kinv.T

@@ -8,8 +8,8 @@ ray's actual path length through the subcube, and composite front to back
 (Eqs. 29-30).  X-ray images are the plain sum of the projections (Eqs. 15, 17).
 
 Orthographic views are composited by layers on a base plane and warped to the image
-(:mod:`core.shear_warp`, the default), pinhole cameras by layers on the image itself
-(:mod:`core.perspective_layers`); quality ``paper`` (and an eye inside the volume)
+(:mod:`core.shear_warp`, the default), pinhole cameras likewise on a perspective base plane
+(:mod:`core.perspective_shear_warp`); quality ``paper`` (and an eye inside the volume)
 composites per subcube and per pixel, as below.
 
 Work the image does not need is skipped, each switch measurable on its own:
@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import blocks, codec, composite, fourier_projection, perspective_layers, shear_warp
+from . import blocks, codec, composite, fourier_projection, perspective_shear_warp, shear_warp
 from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
@@ -75,14 +75,13 @@ LAYER_QUALITIES = {
     "high": (4, None, 1.0),
 }
 
-# Pinhole cameras composite layers on the output pixels themselves (no finer base plane), so
-# the tent kernel is truncated at the pixel grid's band: ``high`` computes the slice at twice
-# the band (oversample 2) and decimates.  Measured on 24x20x28 blobs, n = 4, eyes two volume
-# diagonals away (four eyes): exponential MSE 3.4-13.9 -> 0.9-15.4, X-ray 0.23-2.42 ->
-# 0.16-0.77; far away (500 diagonals) 1.5-9.9 -> 0.6-9.2 and 0.06-2.5 -> 0.00-0.06; on a
-# 256x256x128 CT at 512^2 (eye 2.1 diagonals away) it costs about 2x (fast 0.55 -> 1.03 s,
-# balanced 0.66 -> 1.44 s; decode + ray cast 1.00 s) for MSE 2.08 -> 1.95 and 1.49 -> 1.14,
-# so only ``high`` uses it.
+# Pinhole cameras (core.perspective_shear_warp): ``high`` computes each slice at twice the
+# pixel grid's band and decimates, closer to the point-sampled ray caster where pixels are
+# about a voxel.  Measured on 24x20x28 blobs, n = 4, four eyes at 1, 2 and 16 volume
+# diagonals: X-ray MSE 0.005-2.2 -> 0.003-1.5, the near-axis eye 1.75-2.2 -> 0.02-0.04
+# (with the base grid aligned to the central pixel); on a 256x256x128 CT at 512^2 (two
+# eyes) 2 slabs cost 0.66-0.74 s at o = 1 against 1.75-1.9 s at o = 2 for MSE 0.44/0.69 ->
+# 0.37/0.64, so only ``high`` uses it.
 PERSPECTIVE_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
@@ -222,12 +221,11 @@ def render(
         Window pixels per batch (memory bound).
     compositing : {"auto", "layers", "subcubes"}
         ``layers``: macro-voxels are the rays' segments through layers of subcubes,
-        composited on the base plane and warped (:mod:`core.shear_warp`, orthographic) or on
-        the image (:mod:`core.perspective_layers`, pinhole cameras with the eye outside the
-        volume along some axis).  ``subcubes``: the paper's per-subcube macro-voxels
-        composited per pixel (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers``
-        except for quality ``paper``, which follows the paper, and for an eye inside or
-        near the volume (:data:`core.perspective_layers.NEAR_DIAGONALS`).
+        composited on a base plane and warped (:mod:`core.shear_warp`, orthographic;
+        :mod:`core.perspective_shear_warp`, pinhole cameras with the eye outside the volume
+        along some axis).  ``subcubes``: the paper's per-subcube macro-voxels composited
+        per pixel (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers`` except for
+        quality ``paper``, which follows the paper, and for an eye inside the volume.
 
     Returns
     -------
@@ -253,11 +251,7 @@ def render(
         )
     if compositing == "layers" and quality == "paper":
         raise CvrSettingsError("quality 'paper' composites per subcube, as the paper does")
-    layered = compositing == "layers" or (
-        compositing == "auto"
-        and quality in LAYER_QUALITIES
-        and (isinstance(view, View) or not perspective_layers.is_near(view, cv.shape))
-    )
+    layered = compositing == "layers" or (compositing == "auto" and quality in LAYER_QUALITIES)
     out = None
     if layered:
         margin, slabs, factor = LAYER_QUALITIES[quality]
@@ -271,9 +265,10 @@ def render(
         if isinstance(view, View):
             out = shear_warp.render_layers(cv, view, tf, spacing_factor=factor, **common)
         else:
-            out = perspective_layers.render_layers_perspective(
-                cv, view, tf, oversample=PERSPECTIVE_OVERSAMPLE[quality], **common
-            )
+            out = perspective_shear_warp.render_perspective(
+                cv, view, tf, spacing_factor=factor, oversample=PERSPECTIVE_OVERSAMPLE[quality],
+                **common,
+            )  # fmt: skip
             if out is None and compositing == "layers":
                 raise CvrSettingsError(
                     "layer compositing needs the eye outside the volume along some axis"
@@ -491,9 +486,11 @@ def _fragments(
 
 
 def render_raycast(
-    cv: codec.CompressedVolume, view: View, tf: TransferFunction, **kwargs
+    cv: codec.CompressedVolume, view: View | PerspectiveView, tf: TransferFunction, **kwargs
 ) -> RenderResult:
-    """Ground truth for comparison: decode the whole volume, then voxel ray casting (Eqs. 19-20)."""
+    """Ground truth for comparison: decode the whole volume, then voxel ray casting (Eqs. 19-20),
+    orthographic or pinhole (:func:`core.raycast.raycast`).  ``depth`` is not computed
+    (``inf``)."""
     from . import raycast
 
     t0 = time.perf_counter()

@@ -288,13 +288,40 @@ def _keys_weights(f: np.ndarray) -> list[np.ndarray]:
 def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cubic: bool = True):
     """Resample the base-plane result onto the output pixel grid (Keys cubic or bilinear)."""
     H, W = view.height, view.width
-    Hb, Wb = frame.shape
     A = frame.warp
     x = np.arange(W, dtype=np.float64) + 0.5
     y = np.arange(H, dtype=np.float64) + 0.5
     u = A[0, 0] * x[None, :] + A[0, 1] * y[:, None] + A[0, 2]
     v = A[1, 0] * x[None, :] + A[1, 1] * y[:, None] + A[1, 2]
     tau = A[2, 0] * x[None, :] + A[2, 1] * y[:, None] + A[2, 2]
+    base_depth = None
+    if not xray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            base_depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.nan)
+    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, cubic)
+    return rgb, alpha, np.where(alpha > 0, depth - tau, np.inf).astype(np.float32)
+
+
+def resample_base(
+    acc_rgb: np.ndarray,
+    acc_a: np.ndarray | None,
+    base_depth: np.ndarray | None,
+    u: np.ndarray,
+    v: np.ndarray,
+    xray: bool,
+    cubic: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample base-plane images at continuous base-pixel positions ``(u, v)`` (H, W; pixel
+    ``j``'s centre at ``j + 1/2``; NaN: outside).
+
+    Colour and opacity by Keys cubic (or bilinear) interpolation, clipped to premultiplied
+    bounds; ``base_depth`` (NaN where nothing is seen) bilinearly over the neighbours that
+    see something (interpolating the opacity-weighted sums instead would divide overshooting
+    lobes by tiny weights at edges).  Returns ``(rgb (H, W, C), alpha, depth)``; for
+    ``xray`` the opacity and depth inputs may be ``None`` (alpha 0, depth ``inf``).
+    """
+    H, W = u.shape
+    Hb, Wb = acc_rgb.shape[1:]
     planes = [acc_rgb[i] for i in range(acc_rgb.shape[0])]
     if not xray:
         planes += [acc_a]
@@ -308,7 +335,8 @@ def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cu
     src = src.reshape(-1, npl)
     fx = u - 0.5
     fy = v - 0.5
-    inside = (fx > -1) & (fx < Wb) & (fy > -1) & (fy < Hb)
+    with np.errstate(invalid="ignore"):
+        inside = (fx > -1) & (fx < Wb) & (fy > -1) & (fy < Hb)
     sel = np.flatnonzero(inside.ravel())
     fx = fx.ravel()[sel]
     fy = fy.ravel()[sel]
@@ -336,10 +364,6 @@ def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cu
         return rgb, np.zeros((H, W), np.float32), np.full((H, W), np.inf, np.float32)
     alpha = np.clip(out[C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
     np.clip(rgb, 0.0, alpha[..., None], out=rgb)  # premultiplied colour: 0 <= C <= alpha
-    # Depth: bilinear over the neighbouring base pixels that see something (interpolating the
-    # opacity-weighted sums instead would divide overshooting lobes by tiny weights at edges).
-    with np.errstate(invalid="ignore", divide="ignore"):
-        base_depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.nan)
     bd = np.full((Hp, Wp), np.nan, np.float32)
     bd[2:-2, 2:-2] = base_depth
     bd = bd.ravel()
@@ -355,6 +379,5 @@ def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cu
     depth = np.full(H * W, np.inf)
     with np.errstate(invalid="ignore", divide="ignore"):
         depth[sel] = np.where(den > 0, num / np.maximum(den, 1e-30), np.inf)
-    depth = depth.reshape(H, W) - tau
-    depth = np.where(alpha > 0, depth, np.inf)
-    return rgb, alpha, depth.astype(np.float32)
+    depth = depth.reshape(H, W)
+    return rgb, alpha, np.where(alpha > 0, depth, np.inf).astype(np.float32)

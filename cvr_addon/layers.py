@@ -158,12 +158,7 @@ def resample(rgba: np.ndarray, z: np.ndarray, width: int, height: int, fx: float
 def _call_renderer(job: VolumeJob, view, progress: Progress | None, cancel: Cancel | None):
     render = core_module("render")
     errors = core_module("errors")
-    if job.method == "RAYCAST":
-        if job.mapping.is_perspective:
-            raise errors.CvrSettingsError(
-                f"'{job.name}': the Ray Casting method renders orthographic cameras only; "
-                "use Fourier Projection for a perspective camera"
-            )
+    if job.method == "RAYCAST":  # orthographic or perspective: the ground truth for both
         if cancel is not None and cancel():
             raise errors.CvrCancelled("render cancelled")
         return render.render_raycast(job.compressed, view, job.tf)

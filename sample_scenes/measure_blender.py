@@ -1,7 +1,7 @@
 """Measure CVR inside Blender on a 256 x 256 x 128 volume, against Cycles on the same volume.
 
     python sample_scenes/measure_blender.py --out DIR [--resolution 1920 1080]
-        [--samples 1 4 16] [--no-full-size]
+        [--samples 1 4 16] [--no-full-size] [--camera ortho|persp]
 
 Volume: the MNI152 T1 brain of the shared data (189 x 233 x 197, 1 mm) cropped to
 128 slices and zero-padded to 256 x 256 (array shape (128, 256, 256), uint8), so
@@ -9,7 +9,8 @@ the codec sees real anatomy.  In one Blender session (isolated user folder, the
 extension built from this checkout):
 
 1. ``bpy.ops.cvr.import_volume`` (read + encode) is timed;
-2. an orthographic camera frames the volume at the given resolution and
+2. an orthographic (or, with ``--camera persp``, a pinhole) camera frames the volume at
+   the given resolution and
    ``bpy.ops.cvr.render`` is timed with the exponential transfer function:
    Fourier method with the default resampling of magnified views, Fourier at full
    size (``--no-full-size`` skips it), and ray casting (decodes the whole volume);
@@ -173,8 +174,14 @@ def run(args) -> dict:
         voxel = 0.01
         s.transfer_function, s.k = "EXPONENTIAL", args.k
         cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-        cam.data.type = "ORTHO"
-        cam.data.ortho_scale = 2.9
+        if args.camera == "ortho":
+            cam.data.type = "ORTHO"
+            cam.data.ortho_scale = 2.9
+        else:  # the same framing at the volume's centre: 2.9 units across at 6.2 units
+            cam.data.type = "PERSP"
+            cam.data.sensor_fit = "HORIZONTAL"
+            cam.data.lens = cam.data.sensor_width * 6.2 / 2.9
+        res["camera"] = args.camera
         cam.data.clip_end = 100.0
         cam.location = (1.2, -6.0, 1.0)
         from mathutils import Vector
@@ -256,6 +263,7 @@ def main() -> int:
     p.add_argument("--resolution", type=int, nargs=2, default=(1920, 1080), metavar=("W", "H"))
     p.add_argument("--samples", type=int, nargs="+", default=(1, 4, 16))
     p.add_argument("--no-full-size", dest="full_size", action="store_false")
+    p.add_argument("--camera", choices=("ortho", "persp"), default="ortho")
     p.add_argument("--k", type=float, default=K, help=f"exponential gain (default {K})")
     args = p.parse_args(argv)
     try:

@@ -388,9 +388,12 @@ def test_render_all_cancel_and_empty(small_cv):
         layers.render_all([])
     with pytest.raises(CvrSettingsError):
         layers.VolumeJob("v", small_cv, m, job.tf, method="MAGIC")
+    # perspective ray casting is the ground truth of the perspective Fourier layer
     p, *_ = mapping_for("persp", 16, 12)
-    with pytest.raises(CvrSettingsError, match="orthographic"):
-        layers.render_volume(layers.VolumeJob("v", small_cv, p, job.tf, method="RAYCAST"))
+    ray = layers.render_volume(layers.VolumeJob("v", small_cv, p, job.tf, method="RAYCAST"))
+    fou = layers.render_volume(layers.VolumeJob("v", small_cv, p, job.tf, method="FOURIER"))
+    assert np.isfinite(ray.rgba).all() and ray.rgba[..., 3].max() > 0.05
+    assert np.abs(ray.rgba - fou.rgba).max() < 0.25 * ray.rgba.max()
 
 
 def test_output_paths(tmp_path):

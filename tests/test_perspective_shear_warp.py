@@ -1,13 +1,14 @@
-"""Layer compositing for pinhole cameras (core.perspective_layers) against perspective ray
-casting, the per-subcube path and closed forms."""
+"""Perspective shear-warp (core.perspective_shear_warp) against perspective ray casting,
+the per-subcube path and closed forms."""
 
 import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom
-from core import perspective_layers, raycast, render
+from core import codec, perspective_shear_warp, raycast, render
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
+from core.volume import as_volume
 from tests.test_raycast import _look_at, _unit_rays
 from tests.test_render import XRAY, density, encode, mse255
 
@@ -33,26 +34,35 @@ def blobs():
 
 
 @pytest.mark.parametrize("eye", EYES)
-def test_xray_matches_perspective_line_integrals(blobs, eye):
+@pytest.mark.parametrize("distance", [1.0, 2.0])
+def test_xray_matches_perspective_line_integrals(blobs, eye, distance):
     cv, dens = blobs
-    pv = _camera(eye)
+    pv = _camera(eye, distance)
     res = render.render(cv, pv, XRAY, quality="high")
     assert res.stats["compositing"] == "layers"
     ref = raycast.line_integrals(dens, pv, step=0.25)
-    # the per-tile parallel-ray approximation: 0.16-0.77 at two diagonals
-    assert mse255(res.rgba[..., 0], ref) < 1.0
-    assert abs(res.rgba[..., 0].sum() / ref.sum() - 1) < 0.02
+    # every voxel plane lands where the camera sees it: no parallel-ray approximation, so
+    # an eye one volume diagonal away is as good as a far one (measured 0.005-0.11)
+    assert mse255(res.rgba[..., 0], ref) < 0.3
+    assert abs(res.rgba[..., 0].sum() / ref.sum() - 1) < 0.01
 
 
-def test_xray_error_shrinks_with_distance(blobs):
-    cv, dens = blobs
-    errs = []
-    for dist in (2.0, 4.0, 16.0):
-        pv = _camera(EYES[0], dist)
-        ref = raycast.line_integrals(dens, pv, step=0.25)
-        errs.append(mse255(render.render(cv, pv, XRAY, quality="high").rgba[..., 0], ref))
-    assert errs[0] > errs[1] > errs[2]
-    assert errs[2] < 0.3
+def test_mass_of_single_voxels():
+    """Two voxels' line integrals, summed over the image, are their mass over the pixel
+    area at their depth; the peaks land on the ray caster's pixels."""
+    vol = np.zeros((16, 16, 16), np.float32)
+    vol[5, 6, 9], vol[12, 3, 4] = 1.0, 0.5
+    cv = codec.encode(as_volume(vol), codec.EncodeSettings(block=4, psnr=90.0))
+    c = np.full(3, 7.5)
+    for eye in ([7.5, 7.5, -200.0], [-200.0, 7.5, 7.5], [7.5, 7.5, 60.0]):
+        up = (1.0, 0.0, 0.0) if eye[0] == 7.5 else (0.0, 1.0, 0.0)
+        pv = _look_at(eye, c, 32, 32, 1.8 * np.linalg.norm(c - np.array(eye)), up=up)
+        ref = raycast.line_integrals(density(cv), pv, step=0.1)
+        img = render.render(cv, pv, XRAY, quality="high").rgba[..., 0]
+        assert np.unravel_index(img.argmax(), img.shape) == np.unravel_index(
+            ref.argmax(), ref.shape
+        )
+        np.testing.assert_allclose(img.sum(), ref.sum(), rtol=0.03)
 
 
 @pytest.mark.parametrize("eye", EYES)
@@ -68,19 +78,33 @@ def test_opacity_close_to_perspective_ray_casting(blobs, eye, kind):
     e_lay = mse255(lay.rgba[..., 0], ref[..., 0])
     e_sub = mse255(sub.rgba[..., 0], ref[..., 0])
     assert np.isfinite(lay.rgba).all()
-    # measured 0.94-15.4 (layers) against 3.9-23.7 (per subcube) on these eyes; the dense,
-    # hard-edged blobs seen along the short axis are the hardest case
-    assert e_lay < 16.0, e_lay
+    # measured: exponential 0.43-12.0 against 6.5-23.7 per subcube, linear 0.18-3.0 against
+    # 3.9-10.2; dense, hard-edged blobs seen along their short axis are the hardest case
+    assert e_lay < 13.0, e_lay
     assert e_lay < e_sub, (e_lay, e_sub)
 
 
 def test_layer_axis_needs_the_eye_outside_the_support():
     pv = _camera(EYES[0])
-    assert perspective_layers.layer_axis(pv, SHAPE) == 0
+    assert perspective_shear_warp.layer_axis(pv, SHAPE) == 0
     beside = _look_at([11.5, 9.5, -35.0], CENTRE, 8, 8, 10.0)  # inside along 0 and 1
-    assert perspective_layers.layer_axis(beside, SHAPE) == 2
+    assert perspective_shear_warp.layer_axis(beside, SHAPE) == 2
     inside = _look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 8, 8, 10.0)
-    assert perspective_layers.layer_axis(inside, SHAPE) is None
+    assert perspective_shear_warp.layer_axis(inside, SHAPE) is None
+
+
+def test_base_plane_rays_meet_the_output_rays(blobs):
+    """The warp's projective map: the output pixel's ray meets the base plane where the
+    base pixel's own ray leaves the eye."""
+    pv = _camera(EYES[2])
+    fr = perspective_shear_warp.perspective_frame(pv, SHAPE)
+    P = fr.pixel_points()
+    assert np.allclose(P[..., fr.axis], fr.z0)
+    # a base pixel centre projects (through the eye) onto an output point, and that point's
+    # ray meets the base plane at the same centre
+    pts = P[::5, ::7].reshape(-1, 3)
+    back = fr.to_plane(pv.eye + (pts - pv.eye) * 1.7)  # any point along the same ray
+    np.testing.assert_allclose(back, pts[:, [fr.cols_axis, fr.rows_axis]], atol=1e-9)
 
 
 def test_eye_inside_the_volume_falls_back_to_subcubes(blobs):
@@ -101,6 +125,7 @@ def test_wide_field_of_view_has_no_nan():
     pv = _look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
     for tf in (XRAY, TransferFunction("exponential", 2.0), TransferFunction("linear", 0.5)):
         res = render.render(cv, pv, tf)
+        assert res.stats["compositing"] == "layers"
         assert np.isfinite(res.rgba).all()
         assert np.all((res.rgba[..., 3] >= 0) & (res.rgba[..., 3] <= 1))
         d = res.depth[np.isfinite(res.depth)]
@@ -130,17 +155,6 @@ def test_skips_do_not_change_the_image(blobs):
         np.testing.assert_allclose(render.render(cv, pv, tf, **kw).rgba, base, atol=1e-5)
     off = render.render(cv, pv, tf, early_termination=False).rgba
     assert np.abs(off - base).max() < 2e-3  # early termination gives up at most eps = 1e-3
-
-
-def test_close_eye_composites_per_subcube(blobs):
-    """Within 1.5 volume diagonals the per-tile directions differ too much for layers
-    (measured at one diagonal: layers 8-92 against 13-43 per subcube); ``auto`` switches."""
-    cv, _ = blobs
-    tf = TransferFunction("exponential", 1.0)
-    assert render.render(cv, _camera(EYES[0], 1.0), tf).stats["compositing"] == "subcubes"
-    assert render.render(cv, _camera(EYES[0], 2.0), tf).stats["compositing"] == "layers"
-    forced = render.render(cv, _camera(EYES[0], 1.0), tf, compositing="layers")
-    assert forced.stats["compositing"] == "layers"
 
 
 def test_far_eye_approaches_the_orthographic_error(blobs):

@@ -1,0 +1,436 @@
+"""Perspective shear-warp: layer compositing on a base plane for pinhole cameras.
+
+The pinhole counterpart of :mod:`core.shear_warp` (Lacroute & Levoy's perspective
+factorization, carried into the frequency domain):
+
+1. **Base plane.**  ``a`` is the layers' axis (:func:`layer_axis`: the one most parallel
+   to the view among those along which the eye lies outside the volume's support
+   ``[-1, N_a]``, so every ray crosses the planes ``i_a = const`` in one order; an eye
+   inside the volume has none, and :func:`core.render.render` composites per subcube) and
+   ``z0`` the volume's near voxel face along ``a``.  Every point ``p`` projects through
+   the eye ``e`` onto the plane ``i_a = z0``; a plane ``i_a = z`` of voxels lands there *scaled* by
+   ``sigma(z) = (z0 - e_a) / (z - e_a)`` about the eye's foot.  So the projection of a
+   subcube's own voxel plane ``x`` is exactly its 2-D band-limited interpolant, scaled by
+   ``sigma`` and shifted: in the frequency domain, the plane's 2-D spectrum (one inverse
+   DFT of the stored 3-D spectrum along ``a``) evaluated at ``k = w sigma / h`` through two
+   Dirichlet factors (one small matrix product per axis and plane, shared by the layer's
+   subcubes) times a per-subcube, per-plane shift phase.  Summed over the planes of each
+   depth slab, then one inverse 2-D DFT as two matrix products.  No parallel-ray
+   approximation is made: each voxel plane lands where the camera sees it.
+2. **Line integrals.**  The planes are one voxel apart along ``a``; the ray through base
+   pixel ``B`` crosses them ``|B - e| / |B_a - e_a|`` voxels apart, the factor that turns the
+   sum over planes into the line integral (per base pixel).  The tent kernel (the
+   trilinear interpolant, what the ray caster integrates) weights each plane's spectrum by
+   ``sinc^2`` along ``b`` and ``c`` and each subcube's by ``sinc^2`` of its central ray's
+   shear along ``a``.
+3. **Composite** the layers front to back on the base plane (:mod:`core.layers`; the rays
+   ``p(t) = e + t (B - e)`` cross plane ``i_a = z`` at ``t = (z - e_a) / (z0 - e_a)``) and
+   **warp** once to the image: each output pixel's ray meets the base plane at one point
+   (a 2-D projective map), sampled with the Keys cubic kernel (:func:`core.shear_warp.
+   resample_base`).  Depth is the distance from the eye.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import blocks, codec, layers
+from .errors import CvrSettingsError
+from .fourier_projection import _dirichlet, _neg_index
+from .perspective import PerspectiveView
+from .shear_warp import MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
+from .transfer import TransferFunction
+
+__all__ = ["PerspectiveFrame", "layer_axis", "perspective_frame", "render_perspective"]
+
+
+def layer_axis(view: PerspectiveView, shape: tuple[int, int, int]) -> int | None:
+    """The layers' index axis for this eye (module docstring), or ``None`` if the eye is
+    inside the volume's support along every axis."""
+    centre = (np.asarray(shape, np.float64) - 1) / 2.0
+    d = centre - np.asarray(view.eye, np.float64)
+    best, score = None, -1.0
+    for ax in range(3):
+        if -1.0 <= view.eye[ax] <= shape[ax]:
+            continue  # the planes i_a = const would be crossed in both orders
+        if abs(d[ax]) > score:
+            best, score = ax, abs(d[ax])
+    return best
+
+
+@dataclass
+class PerspectiveFrame:
+    """The base plane of a pinhole view (module docstring).
+
+    ``axis`` a, ``rows_axis`` b and ``cols_axis`` c (index axes); the plane ``i_a = z0``;
+    base pixel ``(j_c, j_r)`` has its centre at ``(c, b) = lo + (j + 1/2) h``; ``shape`` is
+    (rows, cols); ``forward`` is +1 when the rays run towards +a.
+    """
+
+    eye: np.ndarray
+    axis: int
+    rows_axis: int
+    cols_axis: int
+    z0: float
+    h: float
+    lo: np.ndarray
+    shape: tuple[int, int]
+    forward: int
+
+    def to_plane(self, p: np.ndarray) -> np.ndarray:
+        """Index points (..., 3) -> (c, b) where their ray from the eye meets the plane."""
+        e = self.eye
+        a, b, c = self.axis, self.rows_axis, self.cols_axis
+        s = (self.z0 - e[a]) / (p[..., a] - e[a])
+        return np.stack([e[c] + (p[..., c] - e[c]) * s, e[b] + (p[..., b] - e[b]) * s], axis=-1)
+
+    def pixel_points(self) -> np.ndarray:
+        """Index-space centres of all base pixels, (Hb, Wb, 3)."""
+        Hb, Wb = self.shape
+        P = np.empty((Hb, Wb, 3))
+        P[..., self.axis] = self.z0
+        P[..., self.cols_axis] = self.lo[0] + (np.arange(Wb) + 0.5)[None, :] * self.h
+        P[..., self.rows_axis] = self.lo[1] + (np.arange(Hb) + 0.5)[:, None] * self.h
+        return P
+
+
+def perspective_frame(
+    view: PerspectiveView,
+    shape: tuple[int, int, int],
+    spacing_factor: float = 1.0,
+    margin: int = 4,
+) -> PerspectiveFrame | None:
+    """Choose the base plane, its spacing and extent; ``None`` if no layer axis exists or
+    the image does not meet the volume.
+
+    The spacing is ``spacing_factor`` times the smallest extent of an output pixel on the
+    base plane, over the output pixels whose rays meet the volume (at most
+    :data:`~core.shear_warp.MAX_Q_PER_VOXEL` base pixels per voxel of the near face).
+    """
+    a = layer_axis(view, shape)
+    if a is None:
+        return None
+    b, c = (x for x in range(3) if x != a)
+    e = np.asarray(view.eye, np.float64)
+    forward = 1 if e[a] < 0 else -1
+    z0 = -0.5 if forward > 0 else shape[a] - 0.5
+    far = shape[a] - 0.5 if forward > 0 else -0.5
+    fr = PerspectiveFrame(e, a, b, c, z0, 1.0, np.zeros(2), (1, 1), forward)
+    # the volume's footprint: its voxel extent along a and support [-1, N] across
+    box_lo = np.array([-1.0, -1.0, -1.0])
+    box_hi = np.asarray(shape, np.float64).copy()
+    box_lo[a], box_hi[a] = min(z0, far), max(z0, far)
+    corners = np.array(np.meshgrid(*zip(box_lo, box_hi, strict=True), indexing="ij"))
+    vol = fr.to_plane(corners.reshape(3, -1).T)
+    v_lo, v_hi = vol.min(axis=0), vol.max(axis=0)
+    # output pixels' rays on the plane (a 17 x 17 grid of sample pixels for the spacing)
+    K = view.pixel_to_ray
+    gx = np.linspace(0.5, view.width - 0.5, 17)
+    gy = np.linspace(0.5, view.height - 0.5, 17)
+    X, Y = np.meshgrid(gx, gy)
+    eps = 0.5
+
+    def hit(x, y):
+        d = np.stack([x, y, np.ones_like(x)], -1) @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (z0 - e[a]) / d[..., a]
+        ok = s > 0
+        pt = e[[c, b]] + d[..., [c, b]] * s[..., None]
+        return pt, ok
+
+    p0, ok0 = hit(X, Y)
+    px, okx = hit(X + eps, Y)
+    py, oky = hit(X, Y + eps)
+    inside = ok0 & okx & oky & np.all((p0 >= v_lo) & (p0 <= v_hi), axis=-1)
+    if not inside.any():
+        return None
+    J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
+    smin = float(np.linalg.svd(J, compute_uv=False).min())
+    h = max(spacing_factor * smin, 1.0 / MAX_Q_PER_VOXEL)
+    # the image's footprint, when every corner ray meets the plane in front of the eye
+    cx = np.array([0.0, view.width, 0.0, view.width])
+    cy = np.array([0.0, 0.0, view.height, view.height])
+    pc, okc = hit(cx, cy)
+    lo, hi = v_lo.copy(), v_hi.copy()
+    if okc.all():
+        lo = np.maximum(lo, pc.min(axis=0))
+        hi = np.minimum(hi, pc.max(axis=0))
+    lo, hi = lo - margin * h, hi + margin * h
+    if np.any(hi <= lo):
+        return None
+    # Put a base pixel centre where the ray of the output pixel nearest the volume's
+    # centre meets the plane: near the axis the warp then samples base pixel centres.
+    centre = (np.asarray(shape, np.float64) - 1) / 2.0
+    ctr = view.project(centre[None])[0]
+    x_ref = np.clip(np.floor(ctr[0]) + 0.5, 0.5, view.width - 0.5)
+    y_ref = np.clip(np.floor(ctr[1]) + 0.5, 0.5, view.height - 0.5)
+    p_ref, ok_ref = hit(np.array([x_ref]), np.array([y_ref]))
+    if ok_ref[0]:
+        p_ref = p_ref[0]
+        lo = p_ref - h * (np.ceil((p_ref - lo) / h - 0.5) + 0.5)
+    W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+    if W * H > MAX_BASE_PIXELS:
+        raise CvrSettingsError(
+            f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
+            "use a coarser output pixel or render in tiles"
+        )
+    return PerspectiveFrame(e, a, b, c, z0, h, lo, (H, W), forward)
+
+
+@dataclass
+class _Windows:
+    """What :mod:`core.layers` asks of a plan: window size and the slabs' own-voxel ranges."""
+
+    size: tuple[int, int]
+    ranges: list[tuple[int, int]]
+
+    def slab_ranges(self) -> list[tuple[int, int]]:
+        return self.ranges
+
+
+class _Projector:
+    """Projections of one view's subcubes onto the base plane (module docstring, item 1)."""
+
+    def __init__(
+        self,
+        frame: PerspectiveFrame,
+        cv,
+        own: np.ndarray,
+        slabs: int,
+        margin: int,
+        oversample: int = 1,
+    ):
+        self.fr = frame
+        self.o = int(oversample)
+        n, ov = cv.settings.block, cv.settings.overlap
+        self.n, self.ov, self.m = n, ov, cv.m
+        self.own = own
+        e, a = frame.eye, frame.axis
+        edges = np.linspace(0, n, slabs + 1).round().astype(int)
+        ranges = [(int(p), int(q)) for p, q in zip(edges[:-1], edges[1:], strict=True) if q > p]
+        self.ranges = ranges if frame.forward > 0 else ranges[::-1]
+        # per subcube and own plane x: scale and the (col, row) base position of voxel y = 0
+        z = own[:, a, None] + np.arange(n)[None, :]  # (B, n)
+        self.sigma = (frame.z0 - e[a]) / (z - e[a])
+        bc = np.stack([own[:, frame.cols_axis], own[:, frame.rows_axis]], axis=-1)  # (B, 2)
+        e_bc = np.array([e[frame.cols_axis], e[frame.rows_axis]])
+        pos = e_bc + (bc[:, None, :] - e_bc) * self.sigma[..., None]  # (B, n, 2) plane coords
+        self.origin = (pos - frame.lo) / frame.h  # continuous base pixels (centre j + 1/2)
+        ext = (n - 1) * self.sigma / frame.h  # footprint of a plane, pixels
+        lo = self.origin.min(axis=1)
+        hi = (self.origin + ext[..., None]).max(axis=1)
+        self.margin = max(2, margin, int(np.ceil(1.5 * self.sigma.max() / frame.h)) + 1)
+        self.starts = np.floor(lo - self.margin).astype(np.int64)  # (B, 2: col, row)
+        span = np.ceil(hi - self.starts + self.margin).astype(int).max(axis=0) + 1
+        S_c, S_r = (int(s) | 1 for s in span)
+        self.size = (S_r, S_c)
+        self.Ea = np.exp(2j * np.pi * np.outer(np.arange(self.m), np.arange(ov, ov + n)) / self.m)
+        self.Ea = self.Ea.astype(np.complex64)
+        o = self.o  # the slice spans o times the band; the image is decimated by o
+        self.w_c = np.fft.rfftfreq(o * S_c) * o
+        self.w_r = np.fft.fftfreq(o * S_r) * o
+        self._ops: dict = {}
+        # central ray of each subcube, for the tent's sinc^2 along a
+        centre = own + (n - 1) / 2.0
+        self.dirs = centre - e
+
+    def windows(self) -> _Windows:
+        return _Windows(self.size, self.ranges)
+
+    def _layer_ops(self, sig: np.ndarray):
+        """Per-plane Dirichlet matrices of one layer (planes with scales ``sig`` (n,))."""
+        key = tuple(np.round(sig, 12))
+        if key not in self._ops:
+            m, ov, n, h = self.m, self.ov, self.n, self.fr.h
+            Dc, Dr = [], []
+            for s in sig:
+                kc = self.w_c * s / h
+                kr = self.w_r * s / h
+                # the sums are mass per base pixel; a base pixel is h / s voxels wide on
+                # this plane, so (s / h)^2 turns them into the plane's density
+                dc = _dirichlet(kc, m, ov, ov, n) * (np.sinc(kc) ** 2 * (s / h))[:, None]
+                dr = _dirichlet(kr, m, ov, ov, n) * (np.sinc(kr) ** 2 * (s / h))[:, None]
+                Dc.append(dc.T)
+                Dr.append(dr.T)
+            self._ops[key] = (
+                np.stack(Dc).astype(np.complex64),  # (x, u_c, w_c)
+                np.stack(Dr).astype(np.complex64),  # (x, u_r, w_r)
+            )
+        return self._ops[key]
+
+    def __call__(self, idx: np.ndarray, spec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fr = self.fr
+        a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
+        B, m, n, o = spec.shape[0], self.m, self.n, self.o
+        S_r, S_c = self.size
+        Sc2 = len(self.w_c)
+        Sr_o = len(self.w_r)
+        Dcx, Drx = self._layer_ops(self.sigma[idx[0]])  # one layer: the same planes
+        flat = spec.reshape(B, m**3).astype(np.float32, copy=False)
+        hn = np.take(flat, _neg_index(m), axis=1)
+        F = np.empty(flat.shape, np.complex64)
+        F.real = flat + hn
+        F.imag = hn - flat
+        F *= 0.5
+        F = np.ascontiguousarray(F.reshape(B, m, m, m).transpose(0, 1 + b, 1 + c, 1 + a))
+        R1 = (F.reshape(-1, m) @ self.Ea).reshape(B, m, m, n)  # (b, u_r, u_c, x)
+        R1 = np.ascontiguousarray(R1.transpose(3, 0, 1, 2)).reshape(n, B * m, m)
+        R2 = np.matmul(R1, Dcx).reshape(n, B, m, Sc2)  # (x, b, u_r, w_c)
+        # per subcube and plane: where voxel y = 0 lands relative to the window's first
+        # sample centre (start + 1/2), a phase in each direction
+        phi = self.origin[idx] - (self.starts[idx, None, :] + 0.5)  # (B, n, 2)
+        ph_c = np.exp(-2j * np.pi * phi[..., 0, None] * self.w_c).astype(np.complex64)
+        ph_r = np.exp(-2j * np.pi * phi[..., 1, None] * self.w_r).astype(np.complex64)
+        R2 *= ph_c.transpose(1, 0, 2)[:, :, None, :]
+        R2 = np.ascontiguousarray(R2.transpose(0, 1, 3, 2)).reshape(n, B * Sc2, m)
+        R3 = np.matmul(R2, Drx).reshape(n, B, Sc2, Sr_o)  # (x, b, w_c, w_r)
+        R3 *= ph_r.transpose(1, 0, 2)[:, :, None, :]
+        G = np.empty((B, len(self.ranges), Sc2, Sr_o), np.complex64)
+        for j, (lo, hi) in enumerate(self.ranges):
+            G[:, j] = R3[lo:hi].sum(axis=0)
+        # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray
+        d = self.dirs[idx]
+        s_mid = self.sigma[idx, n // 2]
+        ka = (
+            -(
+                self.w_c[None, :, None] * d[:, c, None, None]
+                + self.w_r[None, None, :] * d[:, b, None, None]
+            )
+            * (s_mid / (fr.h * d[:, a]))[:, None, None]
+        )
+        G *= (np.sinc(ka) ** 2).astype(np.float32)[:, None]
+        img = _inverse_dft_sizes(G, o * S_r, o * S_c)
+        if o > 1:
+            img = np.ascontiguousarray(img[:, :, ::o, ::o]) * np.float32(o * o)
+        return img, self.starts[idx]
+
+
+def _inverse_dft_sizes(g: np.ndarray, S_r: int, S_c: int) -> np.ndarray:
+    """Real images (B, slabs, S_r, S_c) from half spectra (B, slabs, S_c//2+1, S_r): the
+    inverse DFT of :func:`core.fourier_projection._inverse_dft` without a ramp."""
+    B, ns, Sc2, _ = g.shape
+    w_r = np.fft.fftfreq(S_r)
+    w_c = np.fft.rfftfreq(S_c)
+    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c
+    Er = (np.exp(2j * np.pi * np.outer(w_r, np.arange(S_r))) / S_r).astype(np.complex64)
+    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, np.arange(S_c)))
+    Cint = np.empty((2 * Sc2, S_c), np.float32)
+    Cint[0::2] = C.real
+    Cint[1::2] = -C.imag
+    Y = (g.reshape(-1, S_r) @ Er).reshape(B, ns, Sc2, S_r)
+    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))
+    return (Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint).reshape(B, ns, S_r, S_c)
+
+
+def _base_rays(fr: PerspectiveFrame, shape):
+    """Per base pixel: support interval across ``a`` (``t >= 0``), ``|dir|`` and the factor
+    ``|dir| / |dir_a|`` (float32 (Hb, Wb)); rays ``e + t dir``, ``dir = B - e``."""
+    dirs = fr.pixel_points() - fr.eye
+    lo_t = np.zeros(fr.shape)
+    hi_t = np.full(fr.shape, np.inf)
+    for ax in (fr.rows_axis, fr.cols_axis):
+        o, da = fr.eye[ax], dirs[..., ax]
+        flat = da == 0
+        inside = -1.0 < o < shape[ax]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = np.where(flat, -np.inf if inside else np.inf, (-1.0 - o) / da)
+            t2 = np.where(flat, np.inf if inside else -np.inf, (shape[ax] - o) / da)
+        np.maximum(lo_t, np.minimum(t1, t2), out=lo_t)
+        np.minimum(hi_t, np.maximum(t1, t2), out=hi_t)
+    step = np.linalg.norm(dirs, axis=-1)
+    factor = step / abs(fr.z0 - fr.eye[fr.axis])
+    f32 = np.float32
+    return lo_t.astype(f32), hi_t.astype(f32), step.astype(f32), factor.astype(f32)
+
+
+def render_perspective(
+    cv: codec.CompressedVolume,
+    view: PerspectiveView,
+    tf: TransferFunction,
+    *,
+    margin: int,
+    slabs: int,
+    spacing_factor: float = 1.0,
+    oversample: int = 1,
+    skip_empty: bool = True,
+    skip_offscreen: bool = True,
+    early_termination: bool = True,
+    eps: float = 1e-3,
+    batch_pixels: int = 1 << 20,
+    progress: Callable[[float, str], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    stats: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Render a pinhole view by perspective shear-warp (module docstring).
+
+    Returns ``(rgb, alpha, depth)`` like :func:`core.shear_warp.render_layers` (``depth``:
+    the distance from the eye, ``inf`` where nothing is seen), or ``None`` when the eye is
+    inside the volume along every axis.
+    """
+    n = cv.settings.block
+    if stats is None:
+        stats = defaultdict(float)
+    xray = tf.kind == "xray"
+    slabs = 1 if xray else min(slabs, n)
+    a = layer_axis(view, cv.shape)
+    if a is None:
+        return None
+    H, W = view.height, view.width
+    C = 1 if tf.is_grey else 3
+    frame = perspective_frame(view, cv.shape, spacing_factor, margin=max(2, margin) + 1)
+    stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
+    if frame is None:
+        z = np.zeros((H, W), np.float32)
+        stats.update(window=[0, 0], base=[0, 0], spacing=None)
+        return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
+    t0 = time.perf_counter()
+    ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
+    own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
+    proj = _Projector(frame, cv, own, slabs, margin, oversample)
+    Hb, Wb = frame.shape
+    st = proj.starts
+    S_r, S_c = proj.size
+    if skip_offscreen and len(ids):
+        on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
+        stats["offscreen"] = int(np.count_nonzero(~on))
+        keep = np.flatnonzero(on)
+        ids, own = ids[keep], own[keep]
+        proj = _Projector(frame, cv, own, slabs, margin, oversample)
+        st = proj.starts
+    rank = (own[:, a] // n).astype(np.int64) * frame.forward
+    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)
+    stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
+    stats["t_project"] += time.perf_counter() - t0
+    setup = layers.LayerSetup(
+        ids=ids, own=own, starts=st, keys=np.zeros(len(ids), np.int64),
+        plans={0: proj.windows()}, own_px=None, rank=rank, shape=(Hb, Wb),
+        lo_t=None if xray else lo_t, hi_t=None if xray else hi_t, o_a=float(frame.eye[a]),
+        inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len, axis=a, lattice=0,
+        project=proj, sum_scale=factor,
+    )  # fmt: skip
+    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
+        cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
+        stats=stats, progress=progress, cancel=cancel,
+    )  # fmt: skip
+    t2 = time.perf_counter()
+    # each output pixel's ray meets the base plane at one point (a projective map)
+    d = view.ray_directions()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (frame.z0 - frame.eye[a]) / d[..., a]
+        pc = frame.eye[frame.cols_axis] + s * d[..., frame.cols_axis]
+        pr = frame.eye[frame.rows_axis] + s * d[..., frame.rows_axis]
+        u = np.where(s > 0, (pc - frame.lo[0]) / frame.h, np.nan)
+        v = np.where(s > 0, (pr - frame.lo[1]) / frame.h, np.nan)
+        base_depth = (
+            None if xray else np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30) * step_len, np.nan)
+        )
+    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray)
+    stats["t_composite"] += time.perf_counter() - t2
+    if xray:
+        rgb = rgb * np.float32(tf.k)
+    return rgb, alpha, depth
