@@ -59,14 +59,19 @@ QUALITIES = {
 # Orthographic views (except "paper") use layer compositing on the base plane
 # (core.shear_warp): name -> (window margin px, depth slabs per layer (None: one per voxel),
 # base spacing / output pixel).  Measured on a 256x256x128 CT at 512^2, n = 8, exponential,
-# view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode + ray cast: 1.32 s):
-# 1 slab: 2.13 / 0.52 s, 2: 1.18 / 0.68 s, 4: 0.49 / 1.22 s, 8: 0.29 / 2.21 s
-# (`bench_render --part speed`, "Layer compositing levers"); dense synthetic blobs need
-# thinner slabs (`--part layers`).  At this zoom the margin is set by the 1.5-voxel floor
-# in core.shear_warp (4 px), so margins 2 and 3 give the same image.
+# view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode + ray cast 1.51 s):
+# 1 slab 2.14 / 0.37 s, 2: 1.19 / 0.49 s, 4: 0.50 / 0.65 s, 8: 0.30 / 1.19 s
+# (`bench_render --part speed`, "Layer compositing levers", before balanced took 3 slabs).
+# Three slabs keep the dense CT head (93x64x64, 1 voxel per pixel) below the paper's Table 4
+# figure at n = 8: MSE 8.37 / 12.6 (2 slabs) -> 3.68 / 5.64 (3) -> 1.65 / 2.44 (4) on
+# <0.48 0.1 0.95> / (0.3,0.5,0.81), at 46-50 / 52-55 / 52-54 ms (ray cast 63-69 ms); on the
+# large CT 3 slabs cost 0.48-0.52 s against 0.42-0.47 s for 2 (MSE 0.78 / 0.07) -- a one-off
+# interleaved script calling shear_warp.render_layers, medians of 5 and 3 runs.  At this
+# zoom the margin is set by the 1.5-voxel floor in core.shear_warp (4 px), so margins 2
+# and 3 give the same image.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0),
-    "balanced": (3, 2, 1.0),
+    "balanced": (3, 3, 1.0),
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
     # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
     # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
