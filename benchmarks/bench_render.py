@@ -1603,7 +1603,7 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             f"time and its {pe['fvr_bytes'] / 2**20:.0f} MiB complex spectrum (2x) beside the "
             f"{pe['raw_bytes'] / 2**20:.0f} MiB raw volume"
             + (
-                f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR file"
+                f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR payload"
                 if pe.get("compressed_bytes")
                 else ""
             )

@@ -407,7 +407,44 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     band = None
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
         band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
-    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band, "neg": _neg_index(m)}
+    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band}
+
+
+def dft_from_dht(h: np.ndarray, order: tuple[int, int, int]) -> np.ndarray:
+    """DFT coefficients of stored DHT spectra (B, m, m, m), complex64 with the index axes
+    permuted to ``order`` (contiguous).
+
+    Eq. 1 normalisation: ``F(u) = (H(u) + H(-u)) / 2 - i (H(u) - H(-u)) / 2``, so that
+    ``f(x) = sum_u F(u) exp(2 pi i u . x / m)`` is the subcube's voxels.
+    """
+    B, m = h.shape[0], h.shape[1]
+    flat = h.reshape(B, m**3).astype(np.float32, copy=False)
+    hn = np.take(flat, _neg_index(m), axis=1)
+    F = np.empty(flat.shape, np.complex64)
+    F.real = flat + hn
+    F.imag = hn - flat
+    F *= 0.5
+    axes = (0, *(1 + a for a in order))
+    return np.ascontiguousarray(F.reshape(B, m, m, m).transpose(axes))
+
+
+def inverse_dft_half(g: np.ndarray, S_r: int, S_c: int, p_c: float = 0.0, p_r: float = 0.0):
+    """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs,
+    S_c//2+1, S_r) -- column frequency first -- sampled at ``j + p`` (a ramp shared by the
+    batch).  Equals ``irfft2`` (odd ``S_c``: no Nyquist bin) as two matrix products."""
+    B, ns, Sc2, _ = g.shape
+    w_r = np.fft.fftfreq(S_r)
+    w_c = np.fft.rfftfreq(S_c)
+    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c  # Hermitian half, 1/S_c
+    Er = np.exp(2j * np.pi * np.outer(w_r, np.arange(S_r) + p_r)) / S_r  # (w_r, y)
+    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, np.arange(S_c) + p_c))  # (w_c, x)
+    Cint = np.empty((2 * Sc2, S_c), np.float32)
+    Cint[0::2] = C.real
+    Cint[1::2] = -C.imag
+    Y = (g.reshape(-1, S_r) @ Er.astype(np.complex64)).reshape(B, ns, Sc2, S_r)
+    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))  # (b, j, y, w_c)
+    img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint
+    return img.reshape(B, ns, S_r, S_c)
 
 
 def _neg_index(m: int) -> np.ndarray:
@@ -430,16 +467,9 @@ def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, 
     B, m, n = h.shape[0], plan.m, plan.n
     S_r, S_c = plan.size
     Sc2 = S_c // 2 + 1
-    flat = h.reshape(B, m**3).astype(np.float32, copy=False)
-    # DHT -> DFT (Eq. 1 normalisation): F(u) = (H(u) + H(-u))/2 - i (H(u) - H(-u))/2
-    hn = np.take(flat, ops["neg"], axis=1)
-    F = np.empty(flat.shape, np.complex64)
-    F.real = flat + hn
-    F.imag = hn - flat
-    F *= 0.5
-    F = F.reshape(B, m, m, m).transpose(0, 1 + r, 1 + c, 1 + a)
+    F = dft_from_dht(h, (r, c, a))
     # inverse DFT along a: the 2-D spectrum of each own voxel plane x
-    R1 = np.ascontiguousarray(F).reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
+    R1 = F.reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
     R1 = np.ascontiguousarray(R1.reshape(B, m, m, n).transpose(3, 0, 1, 2)).reshape(n, B * m, m)
     R2 = np.matmul(R1, ops["Dcx"])  # (x, (b, u_r), w_c)
     R2 = np.ascontiguousarray(R2.reshape(n, B, m, Sc2).transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
@@ -486,13 +516,7 @@ def _slice_planes(plan: ProjectionPlan, h: np.ndarray) -> np.ndarray:
     ops = plan._planes
     a, b, c = ops["axes"]
     B, m, n = h.shape[0], plan.m, plan.n
-    flat = h.reshape(B, m**3).astype(np.float32, copy=False)
-    hn = np.take(flat, _neg_index(m), axis=1)
-    F = np.empty(flat.shape, np.complex64)
-    F.real = flat + hn
-    F.imag = hn - flat
-    F *= 0.5
-    F = np.ascontiguousarray(F.reshape(B, m, m, m).transpose(0, 1 + b, 1 + c, 1 + a))
+    F = dft_from_dht(h, (b, c, a))
     R1 = (F.reshape(-1, m) @ ops["Ea"]).reshape(B, m * m, n)  # ((b, u_b u_c), x)
     R1 = np.ascontiguousarray(R1.transpose(0, 2, 1)).reshape(B * n, m * m)
     R = (R1 @ ops["O2"]).reshape(B, n, -1)  # (b, x, P)
@@ -506,35 +530,19 @@ def _slice_planes(plan: ProjectionPlan, h: np.ndarray) -> np.ndarray:
 def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs, S_c//2+1,
     S_r) in the layout of :func:`_slice_separable`, with the sub-pixel ramp of offsets
-    ``phi`` (B, 2: column, row).
-
-    Equals ``irfft2`` of the ramped spectrum (odd sizes: no Nyquist bin), as two matrix
-    products; a ramp shared by the whole batch (the base plane puts every subcube of a layer
-    at the same phase) is folded into the matrices.
+    ``phi`` (B, 2: column, row): :func:`inverse_dft_half`.  A ramp shared by the whole batch
+    (the base plane puts every subcube of a layer at the same phase) is folded into its
+    matrices; otherwise each spectrum is ramped first.
     """
-    B, ns, Sc2, S_r = g.shape
-    S_c = plan.size[1]
-    w_r = np.fft.fftfreq(S_r)
-    w_c = np.fft.rfftfreq(S_c)
-    y = np.arange(S_r)
-    x = np.arange(S_c)
-    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c  # Hermitian half, 1/S_c
-    uniform = B > 0 and np.ptp(phi, axis=0).max() <= 1e-9
-    p_c, p_r = (phi[0, 0], phi[0, 1]) if uniform else (0.0, 0.0)
-    if not uniform:
-        ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], w_c)).astype(np.complex64)
-        ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], w_r)).astype(np.complex64)
-        g = g * ramp_c[:, None, :, None]
-        g *= ramp_r[:, None, None, :]
-    Er = (np.exp(2j * np.pi * np.outer(w_r, y + p_r)) / S_r).astype(np.complex64)  # (w_r, y)
-    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, x + p_c))  # (w_c, x)
-    Cint = np.empty((2 * Sc2, S_c), np.float32)
-    Cint[0::2] = C.real
-    Cint[1::2] = -C.imag
-    Y = (g.reshape(-1, S_r) @ Er).reshape(B, ns, Sc2, S_r)  # (b, j, w_c, y)
-    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))  # (b, j, y, w_c)
-    img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint
-    return img.reshape(B, ns, S_r, S_c)
+    S_r, S_c = plan.size
+    uniform = g.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
+    if uniform:
+        return inverse_dft_half(g, S_r, S_c, phi[0, 0], phi[0, 1])
+    ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], np.fft.rfftfreq(S_c))).astype(np.complex64)
+    ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], np.fft.fftfreq(S_r))).astype(np.complex64)
+    g = g * ramp_c[:, None, :, None]
+    g *= ramp_r[:, None, None, :]
+    return inverse_dft_half(g, S_r, S_c)
 
 
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:

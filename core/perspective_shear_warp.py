@@ -41,7 +41,7 @@ import numpy as np
 
 from . import blocks, codec, layers
 from .errors import CvrSettingsError
-from .fourier_projection import _dirichlet, _neg_index
+from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half
 from .perspective import PerspectiveView
 from .shear_warp import MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
 from .transfer import TransferFunction
@@ -271,13 +271,7 @@ class _Projector:
         Sc2 = len(self.w_c)
         Sr_o = len(self.w_r)
         Dcx, Drx = self._layer_ops(self.sigma[idx[0]])  # one layer: the same planes
-        flat = spec.reshape(B, m**3).astype(np.float32, copy=False)
-        hn = np.take(flat, _neg_index(m), axis=1)
-        F = np.empty(flat.shape, np.complex64)
-        F.real = flat + hn
-        F.imag = hn - flat
-        F *= 0.5
-        F = np.ascontiguousarray(F.reshape(B, m, m, m).transpose(0, 1 + b, 1 + c, 1 + a))
+        F = dft_from_dht(spec, (b, c, a))
         R1 = (F.reshape(-1, m) @ self.Ea).reshape(B, m, m, n)  # (b, u_r, u_c, x)
         R1 = np.ascontiguousarray(R1.transpose(3, 0, 1, 2)).reshape(n, B * m, m)
         R2 = np.matmul(R1, Dcx).reshape(n, B, m, Sc2)  # (x, b, u_r, w_c)
@@ -304,27 +298,10 @@ class _Projector:
             * (s_mid / (fr.h * d[:, a]))[:, None, None]
         )
         G *= (np.sinc(ka) ** 2).astype(np.float32)[:, None]
-        img = _inverse_dft_sizes(G, o * S_r, o * S_c)
+        img = inverse_dft_half(G, o * S_r, o * S_c)
         if o > 1:
             img = np.ascontiguousarray(img[:, :, ::o, ::o]) * np.float32(o * o)
         return img, self.starts[idx]
-
-
-def _inverse_dft_sizes(g: np.ndarray, S_r: int, S_c: int) -> np.ndarray:
-    """Real images (B, slabs, S_r, S_c) from half spectra (B, slabs, S_c//2+1, S_r): the
-    inverse DFT of :func:`core.fourier_projection._inverse_dft` without a ramp."""
-    B, ns, Sc2, _ = g.shape
-    w_r = np.fft.fftfreq(S_r)
-    w_c = np.fft.rfftfreq(S_c)
-    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c
-    Er = (np.exp(2j * np.pi * np.outer(w_r, np.arange(S_r))) / S_r).astype(np.complex64)
-    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, np.arange(S_c)))
-    Cint = np.empty((2 * Sc2, S_c), np.float32)
-    Cint[0::2] = C.real
-    Cint[1::2] = -C.imag
-    Y = (g.reshape(-1, S_r) @ Er).reshape(B, ns, Sc2, S_r)
-    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))
-    return (Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint).reshape(B, ns, S_r, S_c)
 
 
 def _base_rays(fr: PerspectiveFrame, shape):
