@@ -139,3 +139,15 @@ def headsq_path() -> Path:
             "repository in shared/data; set CVR_SHARED_DATA to its location)"
         )
     return path.resolve()
+
+
+def set_image_format(settings, file_format: str, multilayer: bool = False) -> None:
+    """Output format on an ``ImageFormatSettings`` for Blender 4.2 to 5.x: 5.0 split the
+    media type (image / multilayer) from ``file_format``; 4.x names multilayer EXR
+    ``OPEN_EXR_MULTILAYER``."""
+    if hasattr(settings, "media_type"):
+        settings.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
+        if not multilayer:
+            settings.file_format = file_format
+    else:
+        settings.file_format = "OPEN_EXR_MULTILAYER" if multilayer else file_format

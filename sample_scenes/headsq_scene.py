@@ -155,8 +155,7 @@ def build_scene(bpy, head_path: Path, args) -> tuple:
 
 def save_render(bpy, scene, path: Path, fmt: str) -> None:
     settings = scene.render.image_settings
-    settings.media_type = "IMAGE"
-    settings.file_format = fmt
+    blender_setup.set_image_format(settings, fmt)
     settings.color_depth = "32" if fmt == "OPEN_EXR" else "8"
     if fmt == "PNG":
         settings.color_mode = "RGBA"

@@ -232,8 +232,7 @@ def run(args) -> dict:
         world.color = (0.0, 0.0, 0.0)
         scene.world = world
         r.use_compositing = False
-        r.image_settings.media_type = "IMAGE"
-        r.image_settings.file_format = "OPEN_EXR"
+        blender_setup.set_image_format(r.image_settings, "OPEN_EXR")
         r.image_settings.color_depth = "32"
         r.use_file_extension = False
         res["cycles"] = []

@@ -128,6 +128,17 @@ class Check:
     rank: int
 
 
+def set_image_format(settings, file_format: str, multilayer: bool = False) -> None:
+    """Output format for Blender 4.2 to 5.x (5.0 split ``media_type`` from ``file_format``;
+    4.x calls multilayer EXR ``OPEN_EXR_MULTILAYER``)."""
+    if hasattr(settings, "media_type"):
+        settings.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
+        if not multilayer:
+            settings.file_format = file_format
+    else:
+        settings.file_format = "OPEN_EXR_MULTILAYER" if multilayer else file_format
+
+
 CHECKS: dict[str, Check] = {}
 
 #: Check groups: "package" runs from tests/test_blender_package.py, "render" from
@@ -1261,8 +1272,7 @@ def cycles_scene(s: Session, kind: str = "PERSP"):
     scene.cycles.use_denoising = False
     scene.cycles.use_adaptive_sampling = False
     scene.cycles.seed = 0
-    r.image_settings.media_type = "IMAGE"
-    r.image_settings.file_format = "OPEN_EXR"
+    set_image_format(r.image_settings, "OPEN_EXR")
     r.image_settings.color_depth = "32"
     scene.cvr.output_path = str(s.scratch / "comp_layer_####.exr")
     return obj
@@ -1278,14 +1288,24 @@ def scene_depth(path: Path):
     b = bpy()
     scene = b.context.scene
     b.context.view_layer.use_pass_z = True
-    tree = b.data.node_groups.new("depth only", "CompositorNodeTree")
-    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    rl, out = tree.nodes.new("CompositorNodeRLayers"), tree.nodes.new("NodeGroupOutput")
-    tree.links.new(rl.outputs["Depth"], out.inputs[0])
-    scene.compositing_node_group = tree
-    render_still(path, compositing=True)
-    scene.compositing_node_group = None
-    b.data.node_groups.remove(tree)
+    if hasattr(scene, "compositing_node_group"):  # Blender 5.x: a node group
+        tree = b.data.node_groups.new("depth only", "CompositorNodeTree")
+        tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        rl, out = tree.nodes.new("CompositorNodeRLayers"), tree.nodes.new("NodeGroupOutput")
+        tree.links.new(rl.outputs["Depth"], out.inputs[0])
+        scene.compositing_node_group = tree
+        render_still(path, compositing=True)
+        scene.compositing_node_group = None
+        b.data.node_groups.remove(tree)
+    else:  # Blender 4.x: the scene's own tree with a Composite node
+        scene.use_nodes = True
+        tree = scene.node_tree
+        tree.nodes.clear()
+        rl, out = tree.nodes.new("CompositorNodeRLayers"), tree.nodes.new("CompositorNodeComposite")
+        tree.links.new(rl.outputs["Depth"], out.inputs["Image"])
+        render_still(path, compositing=True)
+        tree.nodes.clear()
+        scene.use_nodes = False
     return np.asarray(exr_channels(path)[0]["R"], np.float64)
 
 
@@ -1293,9 +1313,7 @@ def render_still(path: Path, compositing: bool, multilayer: bool = False) -> Non
     b = bpy()
     r = b.context.scene.render
     r.use_compositing = compositing
-    r.image_settings.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
-    if not multilayer:
-        r.image_settings.file_format = "OPEN_EXR"
+    set_image_format(r.image_settings, "OPEN_EXR", multilayer)
     r.image_settings.color_depth = "32"
     r.filepath = str(path)
     r.use_file_extension = False
@@ -1318,10 +1336,17 @@ def check_compositing(s: Session) -> None:
     scene_z = scene_depth(s.scratch / "scene_depth.exr")
     s.data["scene_rgba"] = scene_rgba
     # The user's own compositor tree, with a node of theirs that must survive.
-    tree = b.data.node_groups.new("My Compositing", "CompositorNodeTree")
-    scene.compositing_node_group = tree
-    tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
-    tree.nodes.new("NodeGroupOutput").name = "My Output"
+    node_group_api = hasattr(scene, "compositing_node_group")  # Blender 5.x; 4.x: node_tree
+    if node_group_api:
+        tree = b.data.node_groups.new("My Compositing", "CompositorNodeTree")
+        scene.compositing_node_group = tree
+        tree.interface.new_socket(name="Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        tree.nodes.new("NodeGroupOutput").name = "My Output"
+    else:
+        scene.use_nodes = True
+        tree = scene.node_tree
+        tree.nodes.clear()
+        tree.nodes.new("CompositorNodeComposite").name = "My Output"
     tree.nodes.new("CompositorNodeBlur").name = "My Blur"
     expect(obj.cvr.render_with_scene is False, "render_with_scene must start off")
     expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
@@ -1329,7 +1354,8 @@ def check_compositing(s: Session) -> None:
     expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
     expect(sorted(n.name for n in tree.nodes) == names, f"not idempotent: {names}")
     expect({"My Blur", "My Output"} <= set(names), f"user nodes removed: {names}")
-    expect(scene.compositing_node_group == tree, "the user's tree was replaced")
+    current = scene.compositing_node_group if node_group_api else scene.node_tree
+    expect(current == tree, "the user's tree was replaced")
     expect(obj.cvr.render_with_scene, "render_with_scene was not turned on")
     mix = [n for n in tree.nodes if n.bl_idname == "CompositorNodeAlphaOver"]
     expect(len(mix) == 1 and mix[0].outputs[0].links[0].to_node.name == "My Output", "wiring")
@@ -1407,7 +1433,7 @@ def check_render_animation(s: Session) -> None:
     expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
     r = scene.render
     r.use_compositing = True
-    r.image_settings.media_type = "IMAGE"
+    set_image_format(r.image_settings, "OPEN_EXR")
     r.filepath = str(s.scratch / "anim_####.exr")
     r.use_file_extension = False
     for f in (1, 2):

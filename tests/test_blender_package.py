@@ -195,12 +195,20 @@ def test_zip_contents(package_zip):
         "wheels",
     }
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
-    # exactly the manifest's wheels, all pure Python (one zip for every platform)
+    # exactly the manifest's wheels: pure Python, except OpenEXR (the EXR writer, which
+    # Blender does not ship), one CPython 3.11 wheel for each platform the manifest lists
     import tomllib
 
-    listed = {w.removeprefix("./") for w in tomllib.loads(manifest.decode())["wheels"]}
+    meta = tomllib.loads(manifest.decode())
+    listed = {w.removeprefix("./") for w in meta["wheels"]}
     assert {n for n in names if n.endswith(".whl")} == listed
-    assert all(w.endswith("-none-any.whl") for w in listed)
+    binary = {w for w in listed if not w.endswith("-none-any.whl")}
+    assert all(w.startswith("wheels/openexr-") and "-cp311-cp311-" in w for w in binary)
+    tags = {"windows-x64": "win_amd64", "macos-x64": "macosx_", "macos-arm64": "arm64"}
+    tags["linux-x64"] = "manylinux_2_28_x86_64"
+    assert set(meta["platforms"]) == set(tags)
+    for tag in tags.values():
+        assert sum(tag in w for w in binary) >= 1, tag
 
 
 def test_zip_validates(package_zip):
