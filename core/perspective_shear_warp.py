@@ -281,12 +281,15 @@ class _Projector:
         ph_c = np.exp(-2j * np.pi * phi[..., 0, None] * self.w_c).astype(np.complex64)
         ph_r = np.exp(-2j * np.pi * phi[..., 1, None] * self.w_r).astype(np.complex64)
         R2 *= ph_c.transpose(1, 0, 2)[:, :, None, :]
-        R2 = np.ascontiguousarray(R2.transpose(0, 1, 3, 2)).reshape(n, B * Sc2, m)
-        R3 = np.matmul(R2, Drx).reshape(n, B, Sc2, Sr_o)  # (x, b, w_c, w_r)
-        R3 *= ph_r.transpose(1, 0, 2)[:, :, None, :]
+        R2 = np.ascontiguousarray(R2.transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
+        # rows and the sum over planes in one product per subcube: its own row matrix
+        # K_b[(x, u_r), w_r] = Drx[x, u_r, w_r] ph_r[b, x, w_r], one slab's planes at a time
+        K = Drx[None] * ph_r[:, :, None, :]  # (b, x, u_r, w_r)
         G = np.empty((B, len(self.ranges), Sc2, Sr_o), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
-            G[:, j] = R3[lo:hi].sum(axis=0)
+            G[:, j] = np.matmul(
+                R2[:, :, lo:hi].reshape(B, Sc2, -1), K[:, lo:hi].reshape(B, -1, Sr_o)
+            )
         # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray
         d = self.dirs[idx]
         s_mid = self.sigma[idx, n // 2]
