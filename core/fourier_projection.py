@@ -368,9 +368,9 @@ def separable_axes(plan: ProjectionPlan) -> tuple[int, int, int] | None:
     The slice is separable when the image columns step along one index axis ``c`` and the
     rows along another ``r`` (``k_c`` depends on the column frequency only, ``k_r`` on the
     row frequency only), whatever the shear along the third axis ``a``: the base plane of
-    :mod:`core.shear_warp` and the axis-aligned views.  Exact scheme, no oversampling.
+    :mod:`core.shear_warp` and the axis-aligned views.  Exact scheme, any oversampling.
     """
-    if plan.scheme != "exact" or plan.oversample != 1:
+    if plan.scheme != "exact":
         return None
     k = plan.k_points
     a = plan.slab_axis
@@ -431,13 +431,16 @@ def dft_from_dht(h: np.ndarray, order: tuple[int, int, int]) -> np.ndarray:
 def inverse_dft_half(g: np.ndarray, S_r: int, S_c: int, p_c: float = 0.0, p_r: float = 0.0):
     """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs,
     S_c//2+1, S_r) -- column frequency first -- sampled at ``j + p`` (a ramp shared by the
-    batch).  Equals ``irfft2`` (odd ``S_c``: no Nyquist bin) as two matrix products."""
+    batch).  Equals ``irfft2`` of the ramped spectrum as two matrix products."""
     B, ns, Sc2, _ = g.shape
     w_r = np.fft.fftfreq(S_r)
     w_c = np.fft.rfftfreq(S_c)
+    x = np.arange(S_c)
     weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c  # Hermitian half, 1/S_c
     Er = np.exp(2j * np.pi * np.outer(w_r, np.arange(S_r) + p_r)) / S_r  # (w_r, y)
-    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, np.arange(S_c) + p_c))  # (w_c, x)
+    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, x + p_c))  # (w_c, x)
+    if S_c % 2 == 0:  # the Nyquist bin: counted once, its imaginary part dropped after the ramp
+        C[-1] = np.exp(1j * np.pi * p_c) * np.cos(np.pi * x) / S_c
     Cint = np.empty((2 * Sc2, S_c), np.float32)
     Cint[0::2] = C.real
     Cint[1::2] = -C.imag
@@ -465,8 +468,7 @@ def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, 
     ops = plan._separable
     a, r, c = axes
     B, m, n = h.shape[0], plan.m, plan.n
-    S_r, S_c = plan.size
-    Sc2 = S_c // 2 + 1
+    S_r, Sc2 = plan.k_points.shape[:2]  # the slice's grid (oversampled: o times the window)
     F = dft_from_dht(h, (r, c, a))
     # inverse DFT along a: the 2-D spectrum of each own voxel plane x
     R1 = F.reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
@@ -532,17 +534,25 @@ def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.nda
     S_r) in the layout of :func:`_slice_separable`, with the sub-pixel ramp of offsets
     ``phi`` (B, 2: column, row): :func:`inverse_dft_half`.  A ramp shared by the whole batch
     (the base plane puts every subcube of a layer at the same phase) is folded into its
-    matrices; otherwise each spectrum is ramped first.
+    matrices; otherwise each spectrum is ramped first.  With oversampling ``o`` the image is
+    computed on the ``o`` times finer grid and decimated (``o^2`` keeps the sums).
     """
     S_r, S_c = plan.size
+    o = plan.oversample
     uniform = g.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
     if uniform:
-        return inverse_dft_half(g, S_r, S_c, phi[0, 0], phi[0, 1])
-    ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], np.fft.rfftfreq(S_c))).astype(np.complex64)
-    ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], np.fft.fftfreq(S_r))).astype(np.complex64)
-    g = g * ramp_c[:, None, :, None]
-    g *= ramp_r[:, None, None, :]
-    return inverse_dft_half(g, S_r, S_c)
+        img = inverse_dft_half(g, o * S_r, o * S_c, o * phi[0, 0], o * phi[0, 1])
+    else:
+        w_c = np.fft.rfftfreq(o * S_c) * o
+        w_r = np.fft.fftfreq(o * S_r) * o
+        ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], w_c)).astype(np.complex64)
+        ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], w_r)).astype(np.complex64)
+        g = g * ramp_c[:, None, :, None]
+        g *= ramp_r[:, None, None, :]
+        img = inverse_dft_half(g, o * S_r, o * S_c)
+    if o > 1:
+        img = np.ascontiguousarray(img[:, :, ::o, ::o]) * np.float32(o * o)
+    return img
 
 
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:

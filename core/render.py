@@ -80,14 +80,17 @@ LAYER_QUALITIES = {
     "high": (4, None, 1.0),
 }
 
-# Pinhole cameras (core.perspective_shear_warp): ``high`` computes each slice at twice the
-# pixel grid's band and decimates, closer to the point-sampled ray caster where pixels are
-# about a voxel.  Measured on 24x20x28 blobs, n = 4, four eyes at 1, 2 and 16 volume
-# diagonals: X-ray MSE 0.005-2.2 -> 0.003-1.5, the near-axis eye 1.75-2.2 -> 0.02-0.04
-# (with the base grid aligned to the central pixel); on a 256x256x128 CT at 512^2 (two
-# eyes) 2 slabs cost 0.66-0.74 s at o = 1 against 1.75-1.9 s at o = 2 for MSE 0.44/0.69 ->
-# 0.37/0.64, so only ``high`` uses it.
-PERSPECTIVE_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
+# Slice band of the layer paths (orthographic and pinhole): the slice spans this many times
+# the pixel grid's band and the image is decimated.  At 1 the tent spectrum is cut at the
+# band and rings: air pixels next to dense subcubes, empty in ray casting, get faint light
+# (a stepped halo when composited over a scene).  CT head (93x64x64), exponential k = 2,
+# three orthographic views at about 1 voxel per pixel (one-off script): pixels lit where
+# ray casting is empty 318-606 at 1, 0-13 at 2; MSE with 8 slabs 1.57-2.63 -> 0.92-1.40,
+# X-ray 0.10-0.58 -> 0.10-0.52.  On the 256x256x128 CT at 512^2 (3 slabs) it costs 2.0-2.2x
+# (0.50-0.56 -> 1.01-1.24 s), so only ``high`` uses it.  Pinhole cameras on 24x20x28 blobs
+# (four eyes at 1, 2 and 16 volume diagonals): X-ray of the near-axis eye 1.75-2.2 ->
+# 0.02-0.04 at 2.
+LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
 # with peak memory 184-191 MiB instead of ~500, and lets early termination act sooner
@@ -268,10 +271,13 @@ def render(
             progress=progress, cancel=cancel, stats=stats,
         )  # fmt: skip
         if isinstance(view, View):
-            out = shear_warp.render_layers(cv, view, tf, spacing_factor=factor, **common)
+            out = shear_warp.render_layers(
+                cv, view, tf, spacing_factor=factor, oversample=LAYER_OVERSAMPLE[quality],
+                **common,
+            )  # fmt: skip
         else:
             out = perspective_shear_warp.render_perspective(
-                cv, view, tf, spacing_factor=factor, oversample=PERSPECTIVE_OVERSAMPLE[quality],
+                cv, view, tf, spacing_factor=factor, oversample=LAYER_OVERSAMPLE[quality],
                 **common,
             )  # fmt: skip
             if out is None and compositing == "layers":

@@ -58,9 +58,9 @@ TRANSFER_ITEMS = [
 ]
 
 QUALITY_ITEMS = [
-    ("FAST", "Fast", "Narrowest projection windows: fastest, a little more error at edges"),
-    ("BALANCED", "Balanced", "Good quality at moderate cost"),
-    ("HIGH", "High", "Widest projection windows: slowest, least error"),
+    ("FAST", "Fast", "One macro-voxel per layer of subcubes: fastest, coarsest occlusion"),
+    ("BALANCED", "Balanced", "Three macro-voxels per layer; may leave a faint halo in air"),
+    ("HIGH", "High", "One macro-voxel per voxel layer, slices at twice the pixel band: no halo"),
 ]
 
 METHOD_ITEMS = [

@@ -108,6 +108,9 @@ def build_scene(bpy, head_path: Path, args) -> tuple:
     for pos, colour in HEAD_RAMP[1:]:
         ramp.elements.new(pos).color = colour
     s.k = 1.0
+    # High: slices at twice the pixel band, so no faint halo rings into the air around the
+    # dense head when the layer is laid over the scene (cheap at this on-screen size)
+    s.quality = "HIGH"
 
     add_mesh(bpy, "PLANE", "Floor", (0, 0, 0), 3.0, material(bpy, "Floor", (0.5, 0.5, 0.55)))
     add_mesh(bpy, "CUBE", "Cube", (0.22, 0.1, 0.05), 0.1, material(bpy, "Red", (0.8, 0.1, 0.08)))

@@ -14,25 +14,28 @@ OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0), (0.
 
 
 def _dense_images(plan, spec, phi):
-    """The dense path: one operator row per slice point, then ``irfft2`` of the ramped slice."""
+    """The dense path: one operator row per slice point, then ``irfft2`` of the ramped slice
+    on the (oversampled) grid, decimated."""
     g = fourier_projection._slice_exact(plan, spec)
     if plan.band is not None:
         g = g * plan.band
     S_r, S_c = plan.size
-    w_r = np.fft.fftfreq(S_r)
-    w_c = np.fft.rfftfreq(S_c)
+    o = plan.oversample
+    w_r = np.fft.fftfreq(o * S_r) * o
+    w_c = np.fft.rfftfreq(o * S_c) * o
     ramp = np.exp(2j * np.pi * phi[:, 1, None, None] * w_r[None, :, None])
     ramp = ramp * np.exp(2j * np.pi * phi[:, 0, None, None] * w_c[None, None, :])
-    return np.fft.irfft2(g * ramp[:, None], s=(S_r, S_c), axes=(2, 3))
+    img = np.fft.irfft2(g * ramp[:, None], s=(o * S_r, o * S_c), axes=(2, 3))
+    return o * o * img[:, :, ::o, ::o]
 
 
-def _case(view_dir, n, overlap, slabs, kernel, shape=(20, 18, 22)):
+def _case(view_dir, n, overlap, slabs, kernel, shape=(20, 18, 22), oversample=1):
     vol = blob_phantom(shape, seed=3)
     cv = codec.encode(as_volume(vol), codec.EncodeSettings(block=n, overlap=overlap, psnr=45.0))
     view = orthographic_view(shape, view_dir, pixel_size=0.8)
     fr = shear_warp.base_frame(view, shape, n)
     plan = fourier_projection.plan_projection(
-        fr.view, n, overlap, "exact", 3, slabs, kernel, oversample=1
+        fr.view, n, overlap, "exact", 3, slabs, kernel, oversample=oversample
     )
     ids = np.asarray(cv.block_ids)
     spec = codec.render_spectra(cv, ids)
@@ -74,6 +77,20 @@ def test_shared_and_per_subcube_phases_agree():
         np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("view_dir", OBLIQUE[:3])
+@pytest.mark.parametrize("oversample", [2, 3])
+def test_oversampled_separable_slice_equals_dense_operator(view_dir, oversample):
+    """The slice at o times the band, the image on the o times finer grid, decimated."""
+    plan, spec, own, fr = _case(view_dir, 4, 1, 2, "tent", oversample=oversample)
+    assert fourier_projection.separable_axes(plan) is not None
+    for origins in (own, own[:1].repeat(4, axis=0)):  # per-subcube and shared phases
+        img, starts = fourier_projection.project_blocks(plan, spec[: len(origins)], origins - 1)
+        T0 = plan.view.pixel_to_index[:3, 3]
+        q = ((origins - T0) @ plan.linv.T)[:, :2]
+        ref = _dense_images(plan, spec[: len(origins)], starts + 0.5 - q)
+        np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
+
+
 def test_general_views_are_not_separable():
     """Only views whose pixel rows and columns follow index axes take the separable path."""
     shape = (20, 18, 22)
@@ -81,12 +98,8 @@ def test_general_views_are_not_separable():
         plan = fourier_projection.plan_projection(view, 4, 1, "exact", 3, 1, "tent", 1)
         assert fourier_projection.separable_axes(plan) is None
     base = shear_warp.base_frame(orthographic_view(shape, (0.3, 0.5, 0.8)), shape, 4)
-    for kw in ({"oversample": 3}, {"scheme": "trilinear"}):
-        args = {"scheme": "exact", "oversample": 1} | kw
-        plan = fourier_projection.plan_projection(
-            base.view, 4, 1, args["scheme"], 3, 1, "tent", oversample=args["oversample"]
-        )
-        assert fourier_projection.separable_axes(plan) is None
+    plan = fourier_projection.plan_projection(base.view, 4, 1, "trilinear", 3, 1, "tent", 1)
+    assert fourier_projection.separable_axes(plan) is None
 
 
 def test_constant_and_zero_spectra():
