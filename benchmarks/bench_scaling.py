@@ -1,9 +1,9 @@
 """Scaling of render time and peak memory with volume size: CVR against ray casting.
 
-    python -m benchmarks.bench_scaling [--quick] [--out results/scaling]
+    python -m benchmarks.bench_scaling [--quick] [--sides 64 128 ...] [--out results/scaling]
 
 For synthetic CT-like phantoms (a smooth head-sized blob with a hard-edged shell and empty
-space around it) of side 64 .. 256, renders one oblique view (exponential opacity) three ways
+space around it) of side 64 .. 512, renders one oblique view (exponential opacity) three ways
 in the same run: CVR straight from the compressed data, the ground-truth ray caster on the
 raw volume, and decode-then-ray-cast (what a user of any other codec does).  Reports the
 median time of several runs after a warm-up, the peak traced memory (``tracemalloc``) of
@@ -58,8 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two small sizes, one run each")
     ap.add_argument("--out", default=str(ROOT / "results" / "scaling"))
+    ap.add_argument(
+        "--sides", type=int, nargs="+", default=[64, 128, 192, 256, 384, 512], help="phantom sides"
+    )
     a = ap.parse_args(argv)
-    sides = [32, 48] if a.quick else [64, 128, 192, 256]
+    sides = [32, 48] if a.quick else a.sides
     reps = 1 if a.quick else 3
     out = Path(a.out if not a.quick else ROOT / "results" / "tmp" / "scaling-quick")
     out.mkdir(parents=True, exist_ok=True)
