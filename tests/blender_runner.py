@@ -44,6 +44,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1] / "sample_scenes"))
+from blender_setup import set_image_format  # noqa: E402
 from blender_support import CheckResult, encode_result, headsq_path  # noqa: E402
 
 PKG_ID = "cvr"
@@ -126,17 +128,6 @@ class Check:
     needs: tuple[str, ...]
     groups: frozenset[str]
     rank: int
-
-
-def set_image_format(settings, file_format: str, multilayer: bool = False) -> None:
-    """Output format for Blender 4.2 to 5.x (5.0 split ``media_type`` from ``file_format``;
-    4.x calls multilayer EXR ``OPEN_EXR_MULTILAYER``)."""
-    if hasattr(settings, "media_type"):
-        settings.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
-        if not multilayer:
-            settings.file_format = file_format
-    else:
-        settings.file_format = "OPEN_EXR_MULTILAYER" if multilayer else file_format
 
 
 CHECKS: dict[str, Check] = {}
