@@ -128,11 +128,19 @@ def perspective_frame(
     corners = np.array(np.meshgrid(*zip(box_lo, box_hi, strict=True), indexing="ij"))
     vol = fr.to_plane(corners.reshape(3, -1).T)
     v_lo, v_hi = vol.min(axis=0), vol.max(axis=0)
-    # output pixels' rays on the plane (a 17 x 17 grid of sample pixels for the spacing)
+    # output pixels' rays on the plane, for the spacing: a 17 x 17 grid of sample pixels, the
+    # pixel nearest the volume's centre and those of its box corners (a volume small in the
+    # image may fall between grid points)
     K = view.pixel_to_ray
     gx = np.linspace(0.5, view.width - 0.5, 17)
     gy = np.linspace(0.5, view.height - 0.5, 17)
-    X, Y = np.meshgrid(gx, gy)
+    X, Y = (g.ravel() for g in np.meshgrid(gx, gy))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        centre = (np.asarray(shape, np.float64) - 1) / 2.0
+        pts = view.project(np.vstack([centre, corners.reshape(3, -1).T]))
+    pts = pts[np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)]
+    X = np.r_[X, np.clip(np.floor(pts[:, 0]) + 0.5, 0.5, view.width - 0.5)]
+    Y = np.r_[Y, np.clip(np.floor(pts[:, 1]) + 0.5, 0.5, view.height - 0.5)]
     eps = 0.5
 
     def hit(x, y):
@@ -148,7 +156,7 @@ def perspective_frame(
     py, oky = hit(X, Y + eps)
     inside = ok0 & okx & oky & np.all((p0 >= v_lo) & (p0 <= v_hi), axis=-1)
     if not inside.any():
-        return None
+        return None  # no output pixel's ray meets the volume
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
     smin = float(np.linalg.svd(J, compute_uv=False).min())
     h = max(spacing_factor * smin, 1.0 / MAX_Q_PER_VOXEL)
@@ -165,7 +173,6 @@ def perspective_frame(
         return None
     # Put a base pixel centre where the ray of the output pixel nearest the volume's
     # centre meets the plane: near the axis the warp then samples base pixel centres.
-    centre = (np.asarray(shape, np.float64) - 1) / 2.0
     ctr = view.project(centre[None])[0]
     x_ref = np.clip(np.floor(ctr[0]) + 0.5, 0.5, view.width - 0.5)
     y_ref = np.clip(np.floor(ctr[1]) + 0.5, 0.5, view.height - 0.5)

@@ -163,3 +163,29 @@ def test_far_eye_approaches_the_orthographic_error(blobs):
     pv = _camera(EYES[3], 500.0)
     ref = raycast.line_integrals(dens, pv, step=0.25)
     assert mse255(render.render(cv, pv, XRAY, quality="high").rgba[..., 0], ref) < 0.1
+
+
+def test_a_volume_small_in_the_image_is_rendered(blobs):
+    """A far volume covering a few pixels of a large image, between the sample pixels the
+    frame measures its spacing at, still gets a base plane and matches the ray caster."""
+    cv, dens = blobs
+    d = np.asarray(EYES[2], float)
+    d /= np.linalg.norm(d)
+    side = np.cross(d, (1.0, 0.0, 0.0))
+    side /= np.linalg.norm(side)
+    shift = 55.0 * side  # camera and target moved sideways: the volume lands off-centre
+    eye = CENTRE + d * 20 * DIAG + shift
+    pv = _look_at(eye, CENTRE + shift, 400, 300, 4.5 * DIAG)
+    ref = raycast.line_integrals(dens, pv, step=0.25)
+    rows, cols = np.nonzero(ref)
+    assert 0 < rows.size < 300  # about a 10 x 10 pixel spot of 120,000 pixels
+    grid_c = np.linspace(0.5, 399.5, 17)
+    grid_r = np.linspace(0.5, 299.5, 17)
+    hits = np.any(np.abs(cols[:, None] + 0.5 - grid_c) < 0.5, axis=1) & np.any(
+        np.abs(rows[:, None] + 0.5 - grid_r) < 0.5, axis=1
+    )
+    assert not hits.any()  # no sample pixel of the 17 x 17 grid sees the volume
+    img = render.render(cv, pv, XRAY, quality="high").rgba[..., 0]
+    assert img.sum() > 0
+    assert abs(img.sum() / ref.sum() - 1) < 0.02
+    assert mse255(img, ref) < 0.5
