@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import codec, composite, fourier_projection
+from . import codec, composite
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled
 from .transfer import TransferFunction
@@ -47,25 +47,26 @@ COMPACT_BELOW = 0.7
 class LayerSetup:
     """Everything the loop needs about where subcubes land and how rays cross layers.
 
-    Per subcube (B, in any order): ``ids``, own origins ``own`` (B, 3, index space),
-    window ``starts`` (B, 2: column, row) on the frame, plan ``keys`` into ``plans``,
-    ``own_px`` (B, 2) continuous frame position of the first own voxel (``None``: the
-    plan's affine map), ``rank`` front-to-back layer order.  Per frame pixel: the ray's
-    support interval ``lo_t``/``hi_t`` across the two other axes (H, W), the crossing of
-    plane ``i_a = x`` at ``t = (x - o_a) * inv_da`` and the index-space length
-    ``step_len`` of one unit of ``t`` (scalars for parallel rays, (H, W) arrays for
-    pinhole cameras).  ``lattice`` is the pitch (pixels) of a layer's windows when they sit
-    on one lattice (0: anywhere).
+    Per subcube (B, in any order): ``ids``, own origins ``own`` (B, 3, index space), window
+    ``starts`` (B, 2: column, row) on the frame and ``rank``, the front-to-back layer order.
+    ``windows`` gives the window size ``.size`` (rows, cols) and the depth slabs' own-voxel
+    ranges ``.slab_ranges()`` (front to back); ``project(indices, spectra)`` returns the
+    projections (B', slabs, S_r, S_c) and their starts of subcubes of one layer.  Per frame
+    pixel: the ray's support interval ``lo_t``/``hi_t`` across the two other axes (H, W),
+    the crossing of plane ``i_a = x`` at ``t = (x - o_a) * inv_da`` and the index-space
+    length ``step_len`` of one unit of ``t`` (scalars, or (H, W) arrays for pinhole
+    cameras); ``sum_scale`` (H, W), if given, turns the projected sums into line integrals.
+    ``lattice`` is the pitch (pixels) of a layer's windows when they sit on one lattice
+    (0: anywhere).
     """
 
     ids: np.ndarray
     own: np.ndarray
     starts: np.ndarray
-    keys: np.ndarray
-    plans: dict
-    own_px: np.ndarray | None
     rank: np.ndarray
     shape: tuple[int, int]
+    windows: object
+    project: Callable
     lo_t: np.ndarray | None
     hi_t: np.ndarray | None
     o_a: float
@@ -73,17 +74,7 @@ class LayerSetup:
     step_len: float | np.ndarray
     axis: int
     lattice: int = 0
-    #: ``project(indices, spectra) -> (images (B, slabs, S_r, S_c), starts (B, 2))`` for
-    #: subcubes of one layer, replacing the plans' affine projection (perspective base plane)
-    project: Callable | None = None
-    #: per-pixel factor (H, W) turning the projected sums into line integrals, if any
     sum_scale: np.ndarray | None = None
-
-    def sizes(self) -> np.ndarray:
-        """Window size (rows, cols) of every subcube, (B, 2)."""
-        table = np.array([self.plans[k].size for k in sorted(self.plans)], np.int64)
-        index = np.searchsorted(np.array(sorted(self.plans)), self.keys)
-        return table[index].reshape(len(self.keys), 2)
 
 
 def composite_layers(
@@ -105,7 +96,7 @@ def composite_layers(
     depth numerator and weight average each layer's mid-segment ``t`` weighted by the light
     it adds; the caller turns them into a depth image.
     """
-    n, ov = cv.settings.block, cv.settings.overlap
+    n = cv.settings.block
     xray = tf.kind == "xray"
     terminate = terminate and not xray
     C = 1 if tf.is_grey else 3
@@ -114,27 +105,20 @@ def composite_layers(
     acc_a = np.zeros((H, W), np.float32)
     dnum = np.zeros((H, W), np.float32)
     dw = np.zeros((H, W), np.float32)
-    ids, st, keys = setup.ids, setup.starts, setup.keys
+    ids, st = setup.ids, setup.starts
     if len(ids) == 0:
         return acc_rgb, acc_a, dnum, dw
-    sizes = setup.sizes()
+    S_r, S_c = setup.windows.size
     order = np.argsort(setup.rank, kind="stable")
     ranks, first = np.unique(setup.rank[order], return_index=True)
     bounds = np.r_[first, len(ids)]
-    any_plan = next(iter(setup.plans.values()))
-    ns = 1 if xray else len(any_plan.slab_ranges())
-    S_max = int(sizes[:, 0].max() * sizes[:, 1].max())
-    per = max(1, batch_pixels // (S_max * ns))
+    ns = 1 if xray else len(setup.windows.slab_ranges())
+    per = max(1, batch_pixels // (S_r * S_c * ns))
     N_a = cv.shape[setup.axis]
     stored = ~cv.empty[ids]
 
     def still_open(sel: np.ndarray) -> np.ndarray:
-        keep = np.ones(len(sel), bool)
-        for size in np.unique(sizes[sel], axis=0):
-            same = np.all(sizes[sel] == size, axis=1)
-            m = composite.window_min(acc_a, st[sel[same]], (int(size[0]), int(size[1])))
-            keep[same] = m < 1.0 - eps
-        return sel[keep]
+        return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
 
     # Entropy decoding advances all requested streams together, one token per step, so it
     # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
@@ -171,9 +155,9 @@ def composite_layers(
             ahead_pos[group] = np.arange(len(group))
             stats["t_decode"] += time.perf_counter() - t0
         r0 = int(max(0, st[sel, 1].min()))
-        r1 = int(min(H, (st[sel, 1] + sizes[sel, 0]).max()))
+        r1 = int(min(H, st[sel, 1].max() + S_r))
         c0 = int(max(0, st[sel, 0].min()))
-        c1 = int(min(W, (st[sel, 0] + sizes[sel, 1]).max()))
+        c1 = int(min(W, st[sel, 0].max() + S_c))
         if r1 <= r0 or c1 <= c0:  # the whole layer is off the frame (skip_offscreen off)
             continue
         box = (r0, r1, c0, c1)
@@ -184,21 +168,9 @@ def composite_layers(
             rows = ahead_rows[ahead_pos[part[stored[part]]]]
             spec = codec.render_spectra(cv, ids[part], rows=rows, dtype=np.float32)
             t1 = time.perf_counter()
-            t_proj = 0.0
-            if setup.project is not None:
-                img, starts = setup.project(part, spec)
-                t_proj = time.perf_counter() - t1
-                _overlap_add(img, starts, box, setup.lattice, sums)
-            for key in np.unique(keys[part]) if setup.project is None else ():
-                one = keys[part] == key
-                sub = part[one]
-                tp = time.perf_counter()
-                px = None if setup.own_px is None else setup.own_px[sub]
-                img, starts = fourier_projection.project_blocks(
-                    setup.plans[int(key)], spec[one], setup.own[sub] - ov, own_origin_px=px
-                )
-                t_proj += time.perf_counter() - tp
-                _overlap_add(img, starts, box, setup.lattice, sums)
+            img, starts = setup.project(part, spec)
+            t_proj = time.perf_counter() - t1
+            _overlap_add(img, starts, box, setup.lattice, sums)
             del spec
             stats["t_decode"] += t1 - t0
             stats["t_project"] += t_proj
@@ -211,8 +183,8 @@ def composite_layers(
             acc_rgb[0, r0:r1, c0:c1] += sums[0]
         else:
             _composite_layer(
-                tf, sums, any_plan, abs(int(k)) * n, N_a, setup, box, acc_rgb, acc_a, dnum, dw,
-                eps if terminate else None,
+                tf, sums, setup.windows, abs(int(k)) * n, N_a, setup, box, acc_rgb, acc_a, dnum,
+                dw, eps if terminate else None,
             )  # fmt: skip
         stats["t_composite"] += time.perf_counter() - t2
         if progress is not None:

@@ -394,11 +394,10 @@ def render_perspective(
     stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
     setup = layers.LayerSetup(
-        ids=ids, own=own, starts=st, keys=np.zeros(len(ids), np.int64),
-        plans={0: proj.windows()}, own_px=None, rank=rank, shape=(Hb, Wb),
-        lo_t=None if xray else lo_t, hi_t=None if xray else hi_t, o_a=float(frame.eye[a]),
-        inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len, axis=a, lattice=0,
-        project=proj, sum_scale=factor,
+        ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=proj.windows(),
+        project=proj, lo_t=None if xray else lo_t, hi_t=None if xray else hi_t,
+        o_a=float(frame.eye[a]), inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len,
+        axis=a, lattice=0, sum_scale=factor,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,

@@ -256,10 +256,14 @@ def render_layers(
     lo_t = hi_t = None
     if not xray:
         lo_t, hi_t = _support_t(frame, cv.shape)
+
+    def project(part: np.ndarray, spec: np.ndarray):
+        return fourier_projection.project_blocks(plan, spec, own[part] - ov)
+
     setup = layers.LayerSetup(
-        ids=ids, own=own, starts=st, keys=np.zeros(len(ids), np.int64), plans={0: plan},
-        own_px=None, rank=rank, shape=(Hb, Wb), lo_t=lo_t, hi_t=hi_t, o_a=0.0,
-        inv_da=1.0 / d[a], step_len=float(np.linalg.norm(d)), axis=a, lattice=frame.q,
+        ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=plan, project=project,
+        lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a], step_len=float(np.linalg.norm(d)),
+        axis=a, lattice=frame.q,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
