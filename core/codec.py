@@ -619,7 +619,7 @@ def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndar
             stored[np.minimum(rows_idx, len(stored) - 1)] != ids
         ):
             raise CvrSettingsError(
-                "decode_spectra: some requested subcubes are empty or out of range"
+                "entropy_rows: some requested subcubes are empty or out of range"
             )
     if len(rows_idx) == 0:
         return np.zeros((0, cv.encoded.row_length), dtype=np.int32)

@@ -156,7 +156,6 @@ def plan_projection(
     slabs: int = 1,
     kernel: str = "band",
     oversample: int | None = None,
-    slab_axis: int | None = None,
 ) -> ProjectionPlan:
     """Precompute what one view needs for all subcubes (window, slice points, operator).
 
@@ -182,9 +181,6 @@ def plan_projection(
         ``tent``, whose per-subcube images must not ring past their footprint, 1 for
         ``band``).  Layer compositing (:mod:`core.shear_warp`) sums the images of a whole
         layer before use, so there ``tent`` at 1 (truncated at the grid's Nyquist) suffices.
-    slab_axis : int, optional
-        Index axis the depth slabs cut (default: the one most parallel to the view).  Layer
-        compositing of a pinhole camera gives every tile's plan the layers' axis.
     """
     if scheme not in SCHEMES:
         raise CvrSettingsError(f"projection scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -228,8 +224,6 @@ def plan_projection(
         raise CvrSettingsError(f"slabs must be an integer in 1..n ({n}), got {slabs!r}")
     if scheme != "exact":
         slabs = 1
-    if slab_axis is not None and slab_axis not in (0, 1, 2):
-        raise CvrSettingsError(f"slab_axis must be 0, 1 or 2, got {slab_axis!r}")
     return ProjectionPlan(
         view=view,
         n=n,
@@ -243,7 +237,7 @@ def plan_projection(
         linv=linv,
         k_points=k,
         slabs=int(slabs),
-        slab_axis=int(np.argmax(np.abs(view.view_dir)) if slab_axis is None else slab_axis),
+        slab_axis=int(np.argmax(np.abs(view.view_dir))),
         band=band,
         oversample=over,
     )
@@ -394,7 +388,7 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     m, ov, n = plan.m, plan.overlap, plan.n
     k = plan.k_points
     xs = np.arange(ov, ov + n)
-    Ea = np.exp(2j * np.pi * np.outer(np.arange(m), xs) / m).astype(np.complex64)  # (u_a, x)
+    Ea = plane_idft(m, ov, n)  # (u_a, x)
     alpha = k[0, :, a]
     beta = k[:, 0, a] - k[0, 0, a]
     Dc = _dirichlet(k[0, :, c], m, ov, ov, n) * plan.scale  # (w_c, u_c)
@@ -403,7 +397,6 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     shift_r = np.exp(-2j * np.pi * np.outer(xs - ov, beta))  # (x, w_r)
     Dcx = (Dc.T[None] * shift_c[:, None, :]).astype(np.complex64)  # (x, u_c, w_c)
     Drx = (Dr.T[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, u_r, w_r)
-    S_r, S_c = plan.size
     band = None
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
         band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
@@ -450,6 +443,14 @@ def inverse_dft_half(g: np.ndarray, S_r: int, S_c: int, p_c: float = 0.0, p_r: f
     return img.reshape(B, ns, S_r, S_c)
 
 
+def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:
+    """``E[u, x] = exp(2 pi i u x / m)`` for the own voxel planes ``x = overlap ..
+    overlap + n - 1``, complex64 (m, n): right-multiplied onto DFT coefficients along one
+    axis, it gives each own plane's 2-D spectrum (Eq. 1 normalisation)."""
+    x = np.arange(overlap, overlap + n)
+    return np.exp(2j * np.pi * np.outer(np.arange(m), x) / m).astype(np.complex64)
+
+
 def _neg_index(m: int) -> np.ndarray:
     """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^3 block."""
     neg = (-np.arange(m)) % m
@@ -492,7 +493,7 @@ def _plane_ops(plan: ProjectionPlan) -> dict:
     b, c = (x for x in range(3) if x != a)
     k = plan.k_points.reshape(-1, 3)
     xs = np.arange(ov, ov + n)
-    Ea = np.exp(2j * np.pi * np.outer(np.arange(m), xs) / m).astype(np.complex64)  # (u_a, x)
+    Ea = plane_idft(m, ov, n)  # (u_a, x)
     Db = _dirichlet(k[:, b], m, ov, ov, n)  # (P, u_b)
     Dc = _dirichlet(k[:, c], m, ov, ov, n) * plan.scale  # (P, u_c)
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):

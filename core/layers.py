@@ -38,8 +38,10 @@ __all__ = ["LayerSetup", "composite_layers", "DECODE_AHEAD_VALUES", "COMPACT_BEL
 #: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
 DECODE_AHEAD_VALUES = 1 << 22
 
-#: Composite only the pixels still open when fewer than this fraction of the layer's box is
-#: (gathering them costs about as much as a third of the arithmetic).
+#: Composite only the pixels still open when fewer than this fraction of the layer's box is.
+#: Measured on the 256x256x128 CT at 512^2 (two views, 2 slabs, median of 5 interleaved
+#: runs, a one-off script): compositing 0.195 / 0.182 s never compacting, 0.175 / 0.167 s
+#: at 0.7, 0.185 / 0.175 s always compacting.
 COMPACT_BELOW = 0.7
 
 

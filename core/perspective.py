@@ -66,10 +66,11 @@ class PerspectiveView:
         object.__setattr__(self, "eye", e)
         object.__setattr__(self, "pixel_to_ray", k)
 
-    def ray_directions(self) -> np.ndarray:
-        """Unnormalised ray directions of all pixel centres, (H, W, 3) float64."""
+    def ray_directions(self, rows: slice | None = None) -> np.ndarray:
+        """Unnormalised ray directions of the pixel centres, (h, W, 3) float64: all rows, or
+        the image rows ``rows`` (row 0 the top scanline)."""
         c = np.arange(self.width) + 0.5
-        r = np.arange(self.height) + 0.5
+        r = np.arange(self.height)[rows if rows is not None else slice(None)] + 0.5
         h = np.stack(np.broadcast_arrays(c[None, :], r[:, None], np.ones((1, 1))), axis=-1)
         return h @ self.pixel_to_ray.T
 

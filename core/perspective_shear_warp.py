@@ -41,7 +41,7 @@ import numpy as np
 
 from . import blocks, codec, layers
 from .errors import CvrSettingsError
-from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half
+from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half, plane_idft
 from .perspective import PerspectiveView
 from .shear_warp import MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
 from .transfer import TransferFunction
@@ -236,8 +236,7 @@ class _Projector:
         span = np.ceil(hi - self.starts + self.margin).astype(int).max(axis=0) + 1
         S_c, S_r = (int(s) | 1 for s in span)
         self.size = (S_r, S_c)
-        self.Ea = np.exp(2j * np.pi * np.outer(np.arange(self.m), np.arange(ov, ov + n)) / self.m)
-        self.Ea = self.Ea.astype(np.complex64)
+        self.Ea = plane_idft(self.m, ov, n)
         o = self.o  # the slice spans o times the band; the image is decimated by o
         self.w_c = np.fft.rfftfreq(o * S_c) * o
         self.w_r = np.fft.fftfreq(o * S_r) * o

@@ -150,7 +150,7 @@ def ray_intervals(
 def _rays(view: View | PerspectiveView, rows: slice) -> tuple[np.ndarray, np.ndarray]:
     """Each ray's point at ``s = 0`` (R, 3) and unit direction ((3,) shared, or (R, 3))."""
     if isinstance(view, PerspectiveView):
-        d = view.ray_directions()[rows].reshape(-1, 3)
+        d = view.ray_directions(rows).reshape(-1, 3)
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         return np.broadcast_to(view.eye, d.shape).copy(), d
     return view.ray_origins(rows).reshape(-1, 3), view.view_dir

@@ -4,12 +4,12 @@ the per-subcube path and closed forms."""
 import numpy as np
 import pytest
 
-from benchmarks.common import blob_phantom
+from benchmarks.common import blob_phantom, look_at
 from core import codec, perspective_shear_warp, raycast, render
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
 from core.volume import as_volume
-from tests.test_raycast import _look_at, _unit_rays
+from tests.test_raycast import _unit_rays
 from tests.test_render import XRAY, density, encode, mse255
 
 SHAPE = (24, 20, 28)
@@ -23,7 +23,7 @@ def _camera(direction, distance=2.0, w=40, h=36):
     """Eye ``distance`` volume diagonals from the centre, framing the volume."""
     d = np.asarray(direction, float)
     eye = CENTRE + d / np.linalg.norm(d) * distance * DIAG
-    return _look_at(eye, CENTRE, w, h, 0.9 * distance * DIAG)
+    return look_at(eye, CENTRE, w, h, 0.9 * distance * DIAG)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_mass_of_single_voxels():
     c = np.full(3, 7.5)
     for eye in ([7.5, 7.5, -200.0], [-200.0, 7.5, 7.5], [7.5, 7.5, 60.0]):
         up = (1.0, 0.0, 0.0) if eye[0] == 7.5 else (0.0, 1.0, 0.0)
-        pv = _look_at(eye, c, 32, 32, 1.8 * np.linalg.norm(c - np.array(eye)), up=up)
+        pv = look_at(eye, c, 32, 32, 1.8 * np.linalg.norm(c - np.array(eye)), up=up)
         ref = raycast.line_integrals(density(cv), pv, step=0.1)
         img = render.render(cv, pv, XRAY, quality="high").rgba[..., 0]
         assert np.unravel_index(img.argmax(), img.shape) == np.unravel_index(
@@ -87,9 +87,9 @@ def test_opacity_close_to_perspective_ray_casting(blobs, eye, kind):
 def test_layer_axis_needs_the_eye_outside_the_support():
     pv = _camera(EYES[0])
     assert perspective_shear_warp.layer_axis(pv, SHAPE) == 0
-    beside = _look_at([11.5, 9.5, -35.0], CENTRE, 8, 8, 10.0)  # inside along 0 and 1
+    beside = look_at([11.5, 9.5, -35.0], CENTRE, 8, 8, 10.0)  # inside along 0 and 1
     assert perspective_shear_warp.layer_axis(beside, SHAPE) == 2
-    inside = _look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 8, 8, 10.0)
+    inside = look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 8, 8, 10.0)
     assert perspective_shear_warp.layer_axis(inside, SHAPE) is None
 
 
@@ -109,7 +109,7 @@ def test_base_plane_rays_meet_the_output_rays(blobs):
 
 def test_eye_inside_the_volume_falls_back_to_subcubes(blobs):
     cv, _ = blobs
-    inside = _look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 16, 16, 12.0)
+    inside = look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 16, 16, 12.0)
     tf = TransferFunction("exponential", 1.0)
     res = render.render(cv, inside, tf)
     assert res.stats["compositing"] == "subcubes"
@@ -122,7 +122,7 @@ def test_wide_field_of_view_has_no_nan():
     """Pixels whose rays point away from the volume (or along the layers) see nothing."""
     a = blob_phantom(SHAPE, seed=2)
     cv = encode(a, 4)
-    pv = _look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
+    pv = look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
     for tf in (XRAY, TransferFunction("exponential", 2.0), TransferFunction("linear", 0.5)):
         res = render.render(cv, pv, tf)
         assert res.stats["compositing"] == "layers"
@@ -136,7 +136,7 @@ def test_depth_is_the_distance_to_what_is_seen():
     a = np.zeros(SHAPE, np.float32)
     a[:, :, 16:18] = 1.0  # an opaque wall around i2 = 16.5
     cv = encode(a, 4)
-    pv = _look_at([11.5, 9.5, -30.0], [11.5, 9.5, 16.5], 24, 24, 30.0)
+    pv = look_at([11.5, 9.5, -30.0], [11.5, 9.5, 16.5], 24, 24, 30.0)
     res = render.render(cv, pv, TransferFunction("exponential", 20.0))
     seen = res.rgba[..., 3] > 0.5
     assert seen.sum() > 100
@@ -175,7 +175,7 @@ def test_a_volume_small_in_the_image_is_rendered(blobs):
     side /= np.linalg.norm(side)
     shift = 55.0 * side  # camera and target moved sideways: the volume lands off-centre
     eye = CENTRE + d * 20 * DIAG + shift
-    pv = _look_at(eye, CENTRE + shift, 400, 300, 4.5 * DIAG)
+    pv = look_at(eye, CENTRE + shift, 400, 300, 4.5 * DIAG)
     ref = raycast.line_integrals(dens, pv, step=0.25)
     rows, cols = np.nonzero(ref)
     assert 0 < rows.size < 300  # about a 10 x 10 pixel spot of 120,000 pixels

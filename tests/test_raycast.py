@@ -7,6 +7,7 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 import core.raycast as rc
+from benchmarks.common import look_at
 from core.camera import View, orthographic_view
 from core.errors import CvrInputError, CvrSettingsError
 from core.raycast import line_integrals, ray_intervals, raycast
@@ -362,13 +363,6 @@ def test_far_away_t0_plane_keeps_precision():
 # --------------------------------------------------------------------------- perspective
 
 
-def _look_at(eye, target, w, h, focal, up=(1.0, 0.0, 0.0)):
-    """Pinhole camera at ``eye`` looking at ``target``, ``focal`` pixels from the image."""
-    from benchmarks.common import look_at
-
-    return look_at(eye, target, w, h, focal, up=up)
-
-
 def _unit_rays(pv):
     d = pv.ray_directions()
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
@@ -382,7 +376,7 @@ def test_perspective_sphere_chords():
     vol = np.clip(radius + 0.5 - r, 0, 1).astype(np.float32)
     centre = np.full(3, (n - 1) / 2)
     for eye in ([-40.0, 30.0, 23.5], [23.5, 23.5, 110.0], [80.0, -50.0, 60.0]):
-        pv = _look_at(eye, centre, 40, 36, 0.8 * np.linalg.norm(centre - eye))
+        pv = look_at(eye, centre, 40, 36, 0.8 * np.linalg.norm(centre - eye))
         img = line_integrals(vol, pv, step=0.5)
         u = _unit_rays(pv)
         dvec = centre - pv.eye
@@ -399,7 +393,7 @@ def test_perspective_raycast_matches_oracle():
     """Front-to-back compositing along each pixel's own ray (SciPy samples, float64)."""
     rng = np.random.default_rng(4)
     vol = rng.random((14, 12, 16)).astype(np.float32)
-    pv = _look_at([-20.0, 3.0, 30.0], [6.5, 5.5, 7.5], 17, 13, 14.0)
+    pv = look_at([-20.0, 3.0, 30.0], [6.5, 5.5, 7.5], 17, 13, 14.0)
     step = 0.5
     u = _unit_rays(pv)
     s = np.arange(0, 80, step)
@@ -420,7 +414,7 @@ def test_perspective_raycast_matches_oracle():
 def test_perspective_eye_inside_sees_only_what_is_in_front():
     vol = np.ones((10, 10, 40), np.float32)
     eye = [4.5, 4.5, 15.0]  # inside, looking along +axis 2: 39 - 15 = 24 voxels ahead
-    pv = _look_at(eye, [4.5, 4.5, 30.0], 3, 3, 100.0)
+    pv = look_at(eye, [4.5, 4.5, 30.0], 3, 3, 100.0)
     img = line_integrals(vol, pv, step=0.25)
     # Riemann sum from the eye (s = 0, 0.25, ...): 97 samples of 1 up to the last voxel
     # (s = 24), then the trilinear ramp to zero one voxel later (0.75, 0.5, 0.25); nothing
@@ -432,7 +426,7 @@ def test_narrow_perspective_approaches_orthographic():
     """A far eye with a long lens: rays almost parallel, through (nearly) voxel columns."""
     rng = np.random.default_rng(5)
     vol = rng.random((12, 12, 12)).astype(np.float32)
-    pv = _look_at([5.5, 5.5, -1e5], [5.5, 5.5, 5.5], 12, 12, 1e5)
+    pv = look_at([5.5, 5.5, -1e5], [5.5, 5.5, 5.5], 12, 12, 1e5)
     b = line_integrals(vol, pv, step=0.25)
     u = _unit_rays(pv)
     hit = pv.eye + ((5.5 - pv.eye[2]) / u[..., 2])[..., None] * u  # where rays cross z = 5.5
