@@ -809,14 +809,14 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     arr = ct_like(shape)
     cv = encode(arr, 8)
     reps = 1 if quick else 3
-    margin, slabs, factor = render_mod.LAYER_QUALITIES["balanced"]
-    cases = {"default": {}}
+    margin, slabs, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
+    cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
     for sl in (1, 4, 8):
         cases[f"slabs={sl}"] = {"slabs": sl}
     for mg in (2, 6):
         cases[f"margin={mg}"] = {"margin": mg}
     for f in (0.75, 0.5):
-        cases[f"spacing={f}"] = {"spacing_factor": f}
+        cases[f"spacing={f}"] = {"spacing_factor": f, "min_spacing": 0.0}
     if quick:
         cases = {k: cases[k] for k in ("default", "slabs=4")}
     xray = TransferFunction("xray")
@@ -829,7 +829,8 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
         def call(kw, v=v, t=tf):
             st = collections.defaultdict(float)
-            args = {"margin": margin, "slabs": slabs, "spacing_factor": factor} | kw
+            args = {"margin": margin, "slabs": slabs, "spacing_factor": factor}
+            args = args | {"min_spacing": min_sp} | kw
             rgb, _, _ = shear_warp.render_layers(cv, v, t, stats=st, **args)
             return rgb[..., 0], st
 
@@ -1675,7 +1676,9 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             "**Layer compositing levers** (same large volume, n = 8, `balanced` = margin "
             f"{render_mod.LAYER_QUALITIES['balanced'][0]} px, "
             f"{render_mod.LAYER_QUALITIES['balanced'][1]} slabs, base spacing "
-            f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel; one warm-up, then "
+            f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
+            f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "
+            "one warm-up, then "
             "interleaved runs, median; stage times from one more run; X-ray MSE by the "
             "reference maximum at the default).",
             "",

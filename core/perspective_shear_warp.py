@@ -104,13 +104,17 @@ def perspective_frame(
     shape: tuple[int, int, int],
     spacing_factor: float = 1.0,
     margin: int = 4,
+    min_spacing: float = 0.0,
 ) -> PerspectiveFrame | None:
     """Choose the base plane, its spacing and extent; ``None`` if no layer axis exists or
     the image does not meet the volume.
 
     The spacing is ``spacing_factor`` times the smallest extent of an output pixel on the
     base plane, over the output pixels whose rays meet the volume (at most
-    :data:`~core.shear_warp.MAX_Q_PER_VOXEL` base pixels per voxel of the near face).
+    :data:`~core.shear_warp.MAX_Q_PER_VOXEL` base pixels per voxel of the near face), and at
+    least ``min_spacing`` voxels of the far face (planes shrink with distance from the eye,
+    so no voxel plane is sampled coarser than ``min_spacing`` of its own voxels; see
+    :func:`core.shear_warp.base_frame`).
     """
     a = layer_axis(view, shape)
     if a is None:
@@ -159,7 +163,8 @@ def perspective_frame(
         return None  # no output pixel's ray meets the volume
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
     smin = float(np.linalg.svd(J, compute_uv=False).min())
-    h = max(spacing_factor * smin, 1.0 / MAX_Q_PER_VOXEL)
+    sigma_far = (z0 - e[a]) / (far - e[a])  # base-plane length of one far-face voxel
+    h = max(spacing_factor * smin, min_spacing * sigma_far, 1.0 / MAX_Q_PER_VOXEL)
     # the image's footprint, when every corner ray meets the plane in front of the eye
     cx = np.array([0.0, view.width, 0.0, view.width])
     cy = np.array([0.0, 0.0, view.height, view.height])
@@ -342,6 +347,7 @@ def render_perspective(
     margin: int,
     slabs: int,
     spacing_factor: float = 1.0,
+    min_spacing: float = 0.0,
     oversample: int = 1,
     skip_empty: bool = True,
     skip_offscreen: bool = True,
@@ -368,7 +374,9 @@ def render_perspective(
         return None
     H, W = view.height, view.width
     C = 1 if tf.is_grey else 3
-    frame = perspective_frame(view, cv.shape, spacing_factor, margin=max(2, margin) + 1)
+    frame = perspective_frame(
+        view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing
+    )
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
     if frame is None:
         z = np.zeros((H, W), np.float32)

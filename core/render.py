@@ -57,11 +57,13 @@ QUALITIES = {
 }
 
 # Orthographic views (except "paper") use layer compositing on the base plane
-# (core.shear_warp): name -> (window margin px, depth slabs per layer (None: one per voxel),
-# base spacing / output pixel).  Measured on a 256x256x128 CT at 512^2, n = 8, exponential,
-# view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode + ray cast 1.51 s):
-# 1 slab 2.14 / 0.37 s, 2: 1.19 / 0.49 s, 4: 0.50 / 0.65 s, 8: 0.30 / 1.19 s
-# (`bench_render --part speed`, "Layer compositing levers", before balanced took 3 slabs).
+# (core.shear_warp; pinhole cameras: core.perspective_shear_warp): name -> (window margin px,
+# depth slabs per layer (None: one per voxel), base spacing / output pixel, smallest base
+# spacing in voxels).  Measured on a 256x256x128 CT at 512^2 (0.62-0.69 voxel per pixel),
+# n = 8, exponential, view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode +
+# ray cast 1.51 s), base spacing at the pixel: 1 slab 2.14 / 0.37 s, 2: 1.19 / 0.49 s,
+# 4: 0.50 / 0.65 s, 8: 0.30 / 1.19 s (`bench_render --part speed`, "Layer compositing
+# levers", before balanced took 3 slabs).
 # Three slabs keep the dense CT head (93x64x64, 1 voxel per pixel) below the paper's Table 4
 # figure at n = 8: MSE 8.37 / 12.6 (2 slabs) -> 3.68 / 5.64 (3) -> 1.65 / 2.44 (4) on
 # <0.48 0.1 0.95> / (0.3,0.5,0.81), at 46-50 / 52-55 / 52-54 ms (ray cast 63-69 ms); on the
@@ -69,15 +71,23 @@ QUALITIES = {
 # interleaved script calling shear_warp.render_layers, medians of 5 and 3 runs.  At this
 # zoom the margin is set by the 1.5-voxel floor in core.shear_warp (4 px), so margins 2
 # and 3 give the same image.
+# A base plane no finer than the voxels (smallest spacing 1, the classic shear-warp plane;
+# the warp's cubic interpolation brings it to finer pixels) costs little accuracy on the
+# large CT: 3 slabs 0.52-0.56 -> 0.37-0.42 s at MSE 0.78 / 0.07 -> 1.21 / 0.93 on
+# (0.3,0.5,0.81) / <0.48 0.1 0.95>; 1 slab 0.41-0.43 -> 0.30-0.35 s at 2.14 / 0.17 ->
+# 2.08 / 0.63 (one-off script, medians of 3; decode + ray cast 1.28-1.93 s).  Pinhole
+# cameras at 2.1 and 3 diagonals, 3 slabs: 0.81-1.03 -> 0.88-0.91 s (the floor sits at the
+# far face there; projection dominates), MSE 0.41-0.47 -> 0.54-0.64.  ``high`` keeps the
+# pixel's spacing.
 LAYER_QUALITIES = {
-    "fast": (2, 1, 1.0),
-    "balanced": (3, 3, 1.0),
+    "fast": (2, 1, 1.0, 1.0),
+    "balanced": (3, 3, 1.0, 1.0),
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
     # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
     # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
     # 1.4 % at 1.0 and 0.5; `bench_render --part layers`), not understood yet, so no preset
     # uses it
-    "high": (4, None, 1.0),
+    "high": (4, None, 1.0, 0.0),
 }
 
 # Slice band of the layer paths (orthographic and pinhole): the slice spans this many times
@@ -262,7 +272,7 @@ def render(
     layered = compositing == "layers" or (compositing == "auto" and quality in LAYER_QUALITIES)
     out = None
     if layered:
-        margin, slabs, factor = LAYER_QUALITIES[quality]
+        margin, slabs, factor, min_spacing = LAYER_QUALITIES[quality]
         slabs = cv.settings.block if slabs is None else slabs
         stats = _new_stats(cv)
         common = dict(
@@ -272,13 +282,13 @@ def render(
         )  # fmt: skip
         if isinstance(view, View):
             out = shear_warp.render_layers(
-                cv, view, tf, spacing_factor=factor, oversample=LAYER_OVERSAMPLE[quality],
-                **common,
+                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
+                oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
         else:
             out = perspective_shear_warp.render_perspective(
-                cv, view, tf, spacing_factor=factor, oversample=LAYER_OVERSAMPLE[quality],
-                **common,
+                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
+                oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
             if out is None and compositing == "layers":
                 raise CvrSettingsError(

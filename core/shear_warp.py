@@ -97,15 +97,24 @@ class BaseFrame:
 
 
 def base_frame(
-    view: View, shape: tuple[int, int, int], n: int, spacing_factor: float = 1.0, margin: int = 4
+    view: View,
+    shape: tuple[int, int, int],
+    n: int,
+    spacing_factor: float = 1.0,
+    margin: int = 4,
+    min_spacing: float = 0.0,
 ) -> BaseFrame | None:
     """Choose the base plane, its spacing and the region the output image needs.
 
-    The spacing ``h = n / q`` is the largest that is at most ``spacing_factor`` times the
-    output pixel's smallest extent on the base plane (in voxels), with at most
-    :data:`MAX_Q_PER_VOXEL` base pixels per voxel.  The base image covers the volume's
-    interpolation support ``[-1, N]`` and the output image's footprint (their
-    intersection, plus ``margin`` pixels).  Returns ``None`` when the two do not meet.
+    The spacing ``h = n / q`` is the largest that is at most ``max(spacing_factor * s,
+    min_spacing)``, ``s`` the output pixel's smallest extent on the base plane (in voxels),
+    with at most :data:`MAX_Q_PER_VOXEL` base pixels per voxel.  ``min_spacing = 1`` is the
+    classic shear-warp base plane when pixels are finer than voxels: every voxel plane is
+    sampled at its own spacing (in the base plane's sheared coordinates a plane's projection
+    is band-limited to the voxel grid's band) and the warp interpolates up to the pixels.
+    The base image covers the volume's interpolation support ``[-1, N]`` and the output
+    image's footprint (their intersection, plus ``margin`` pixels).  Returns ``None`` when
+    the two do not meet.
     """
     M = view.pixel_to_index
     d = M[:3, 2]
@@ -116,7 +125,7 @@ def base_frame(
         [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
     ).T  # columns: one output pixel right / down, rows: base c, b
     smin = float(np.linalg.svd(J, compute_uv=False).min())
-    h_target = max(spacing_factor * smin, 1.0 / MAX_Q_PER_VOXEL)
+    h_target = max(spacing_factor * smin, min_spacing, 1.0 / MAX_Q_PER_VOXEL)
     q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
     h = n / q
 
@@ -193,6 +202,7 @@ def render_layers(
     margin: int,
     slabs: int,
     spacing_factor: float,
+    min_spacing: float = 0.0,
     kernel: str = "auto",
     oversample: int = 1,
     skip_empty: bool = True,
@@ -222,7 +232,9 @@ def render_layers(
     stats["compositing"] = "layers"
     xray = tf.kind == "xray"
     slabs = 1 if xray else min(slabs, n)
-    frame = base_frame(view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1)
+    frame = base_frame(
+        view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing
+    )
     if frame is None:
         z = np.zeros((Hout, Wout), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)

@@ -4,7 +4,7 @@ the per-subcube path and closed forms."""
 import numpy as np
 import pytest
 
-from benchmarks.common import blob_phantom, look_at
+from benchmarks.common import blob_phantom, framing_camera, look_at
 from core import codec, perspective_shear_warp, raycast, render
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
@@ -105,6 +105,18 @@ def test_base_plane_rays_meet_the_output_rays(blobs):
     pts = P[::5, ::7].reshape(-1, 3)
     back = fr.to_plane(pv.eye + (pts - pv.eye) * 1.7)  # any point along the same ray
     np.testing.assert_allclose(back, pts[:, [fr.cols_axis, fr.rows_axis]], atol=1e-9)
+
+
+def test_min_spacing_is_met_on_the_far_face():
+    """Planes shrink away from the eye: the floor holds for the far face's voxels."""
+    pv = framing_camera(SHAPE, EYES[0], 1.0, 200)  # pixels much finer than the voxels
+    fine = perspective_shear_warp.perspective_frame(pv, SHAPE)
+    fr = perspective_shear_warp.perspective_frame(pv, SHAPE, min_spacing=1.0)
+    a = fr.axis
+    far = SHAPE[a] - 0.5 if fr.forward > 0 else -0.5
+    sigma_far = (fr.z0 - fr.eye[a]) / (far - fr.eye[a])
+    assert fine.h < fr.h
+    np.testing.assert_allclose(fr.h, sigma_far, rtol=1e-12)
 
 
 def test_eye_inside_the_volume_falls_back_to_subcubes(blobs):

@@ -58,6 +58,45 @@ def test_base_spacing_follows_the_pixel_size_level_of_detail():
     assert tiny.q == shear_warp.MAX_Q_PER_VOXEL * n
 
 
+def test_min_spacing_floors_the_base_plane_at_the_voxels_not_coarser():
+    shape, n = (32, 32, 32), 8
+    d = (0.3, 0.5, 0.8)
+    fine = orthographic_view(shape, d, pixel_size=0.5)
+    assert shear_warp.base_frame(fine, shape, n, min_spacing=1.0).q == n  # h = 1 voxel
+    assert shear_warp.base_frame(fine, shape, n, min_spacing=0.0).q == 2 * n
+    # pixels coarser than the floor keep their own spacing (level of detail)
+    coarse = orthographic_view(shape, d, pixel_size=3.0)
+    assert shear_warp.base_frame(coarse, shape, n, min_spacing=1.0).q == 3
+    assert render.LAYER_QUALITIES["balanced"][3] == 1.0
+    assert render.LAYER_QUALITIES["high"][3] == 0.0
+
+
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.05, -0.1, 1.0)])
+def test_voxel_spaced_base_plane_on_fine_pixels_is_as_good_as_voxel_sized_pixels(view_dir):
+    """Pixels of half a voxel with the base plane floored at one voxel (then the cubic warp):
+    against ray casting it is as close as a render at one voxel per pixel, and the X-ray
+    keeps the mass.  (Hard-edged phantom, measured: X-ray 0.03 / 0.99 against 0.04 / 1.31
+    at voxel-sized pixels, exponential 3.9 / 9.9 against 4.4 / 10.4; the pixel-spaced base
+    plane gets 0.006 / 0.02 and 3.1 / 3.4: it follows the trilinear interpolant's detail
+    beyond the voxel grid's band, which the floor gives up.)"""
+    a = phantom((24, 24, 24), edge=0.7)
+    cv = encode(a, 4)
+    fine = orthographic_view(a.shape, view_dir, pixel_size=0.5)
+    unit = orthographic_view(a.shape, view_dir, pixel_size=1.0)
+    for tf in (XRAY, TransferFunction("exponential", 1.0)):
+        err = {}
+        for name, view, floor in (("floor", fine, 1.0), ("unit", unit, 0.0)):
+            ref = raycast.raycast(density(cv), view, tf)[..., 0]
+            rgb, _, _ = shear_warp.render_layers(
+                cv, view, tf, margin=3, slabs=3, spacing_factor=1.0, min_spacing=floor
+            )
+            err[name] = mse255(rgb[..., 0], ref)
+            if tf.kind == "xray":
+                ps = view.pixel_to_index[:3, 0] @ view.pixel_to_index[:3, 0]
+                assert abs(rgb.sum() * ps / density(cv).sum() - 1) < 0.01
+        assert err["floor"] < 1.25 * err["unit"] + 0.05, err
+
+
 def test_base_image_too_large_is_refused_before_allocating():
     shape = (4096, 4096, 4096)
     v = orthographic_view(shape, (0.3, 0.5, 0.8), pixel_size=0.3, size=(60000, 60000))
