@@ -227,18 +227,28 @@ def _overlap_add(
 
 
 def _lattice_add(img, o, g, q, box, out) -> None:
+    """Overlap-add windows on a lattice of pitch ``q`` (see :func:`_overlap_add`).
+
+    The windows are cut into q x q tiles; for each tile offset the target lattice cells are
+    distinct, so one fancy-indexed add places all windows' tiles.  The canvas is laid out
+    cell-major, (cell, slab, q, q), so each add moves whole contiguous tiles.
+    """
     r0, r1, c0, c1 = box
     B, ns, S_r, S_c = img.shape
     tr, tc = -(-S_r // q), -(-S_c // q)
     Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
-    canvas = np.zeros((ns, Gr, q, Gc, q), np.float32)
+    canvas = np.zeros((Gr * Gc, ns, q, q), np.float32)
+    cell = g[:, 1] * Gc + g[:, 0]
     for ti in range(tr):
         hr = min(q, S_r - ti * q)
         for tj in range(tc):
             wc = min(q, S_c - tj * q)
             tile = img[:, :, ti * q : ti * q + hr, tj * q : tj * q + wc]
-            canvas[:, g[:, 1] + ti, :hr, g[:, 0] + tj, :wc] += tile
-    canvas = canvas.reshape(ns, Gr * q, Gc * q)
+            if hr == q and wc == q:
+                canvas[cell + (ti * Gc + tj)] += tile
+            else:
+                canvas[cell + (ti * Gc + tj), :, :hr, :wc] += tile
+    canvas = canvas.reshape(Gr, Gc, ns, q, q).transpose(2, 0, 3, 1, 4).reshape(ns, Gr * q, Gc * q)
     # canvas pixel (0, 0) is frame pixel (o_row, o_col); clip to the box
     rs, cs = int(o[1]), int(o[0])
     a0, a1 = max(r0, rs), min(r1, rs + Gr * q)

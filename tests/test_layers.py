@@ -1,0 +1,48 @@
+"""The layer loop's overlap-add (core.layers) against an independent per-window sum."""
+
+import numpy as np
+import pytest
+
+from core import layers
+
+
+def _naive(img, starts, box):
+    """Each window added on a canvas holding all of them, then the box cut out."""
+    r0, r1, c0, c1 = box
+    _, ns, S_r, S_c = img.shape
+    off = int(max(0, -starts.min()))
+    size = off + int(max(starts.max(), r1, c1)) + max(S_r, S_c)
+    full = np.zeros((ns, size, size), np.float64)
+    for w, (c, r) in zip(img, starts, strict=True):
+        full[:, off + r : off + r + S_r, off + c : off + c + S_c] += w
+    return full[:, off + r0 : off + r1, off + c0 : off + c1]
+
+
+@pytest.mark.parametrize("q, S", [(4, (9, 11)), (8, (17, 17)), (3, (3, 3)), (5, (12, 7))])
+@pytest.mark.parametrize("box", [(0, 60, 0, 70), (7, 31, 3, 29)])
+def test_lattice_overlap_add_equals_the_plain_sum(q, S, box):
+    """Windows on a lattice of pitch q (some cells missing, windows wider than q, reaching
+    past the box on every side): the lattice path and the bincount path both equal the
+    per-window sum."""
+    rng = np.random.default_rng(q)
+    cells = np.array([(i, j) for i in range(-2, 12) for j in range(-1, 14)])
+    cells = cells[rng.random(len(cells)) < 0.7]
+    starts = cells * q + np.array([1, -3])  # (col, row)
+    img = rng.standard_normal((len(starts), 2) + S).astype(np.float32)
+    r0, r1, c0, c1 = box
+    ref = _naive(img, starts, box)
+    for pitch in (q, 0):  # 0: the bincount path
+        out = np.zeros((2, r1 - r0, c1 - c0), np.float32)
+        layers._overlap_add(img, starts, box, pitch, out)
+        np.testing.assert_allclose(out, ref, atol=1e-4)
+
+
+def test_overlap_add_off_the_lattice_falls_back_to_bincount():
+    """Starts that are not on one lattice (a pinhole layer, or a shifted window) still sum."""
+    rng = np.random.default_rng(3)
+    starts = rng.integers(-5, 40, size=(30, 2))
+    img = rng.standard_normal((30, 1, 6, 5)).astype(np.float32)
+    box = (0, 40, 0, 40)
+    out = np.zeros((1, 40, 40), np.float32)
+    layers._overlap_add(img, starts, box, 4, out)
+    np.testing.assert_allclose(out, _naive(img, starts, box), atol=1e-4)
