@@ -55,6 +55,8 @@ from .transfer import TransferFunction
 
 __all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
 
+#: Output pixels the warp resamples per block (bounds its temporaries: about 40 bytes each).
+WARP_BLOCK_PIXELS = 1 << 18
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
@@ -334,11 +336,14 @@ def resample_base(
     bounds; ``base_depth`` (NaN where nothing is seen) bilinearly over the neighbours that
     see something (interpolating the opacity-weighted sums instead would divide overshooting
     lobes by tiny weights at edges).  Returns ``(rgb (H, W, C), alpha, depth)``; for
-    ``xray`` the opacity and depth inputs may be ``None`` (alpha 0, depth ``inf``).
+    ``xray`` the opacity and depth inputs may be ``None`` (alpha 0, depth ``inf``).  The
+    output is made in blocks of rows (:data:`WARP_BLOCK_PIXELS`), so the temporaries stay
+    small for large images.
     """
     H, W = u.shape
     Hb, Wb = acc_rgb.shape[1:]
-    planes = [acc_rgb[i] for i in range(acc_rgb.shape[0])]
+    C = acc_rgb.shape[0]
+    planes = [acc_rgb[i] for i in range(C)]
     if not xray:
         planes += [acc_a]
     npl = len(planes)
@@ -349,13 +354,36 @@ def resample_base(
     for k, pl in enumerate(planes):
         src[2:-2, 2:-2, k] = pl
     src = src.reshape(-1, npl)
-    fx = u - 0.5
-    fy = v - 0.5
+    bd = None
+    if not xray:
+        bd = np.full((Hp, Wp), np.nan, np.float32)
+        bd[2:-2, 2:-2] = base_depth
+        bd = bd.ravel()
+    rgb = np.zeros((H, W, C), np.float32)
+    alpha = np.zeros((H, W), np.float32)
+    depth = np.full((H, W), np.inf, np.float32)
+    step = max(1, WARP_BLOCK_PIXELS // max(W, 1))
+    for r0 in range(0, H, step):
+        r1 = min(H, r0 + step)
+        _resample_block(src, bd, (Hb, Wb), u[r0:r1], v[r0:r1], C, cubic,
+                        rgb[r0:r1], alpha[r0:r1], depth[r0:r1])  # fmt: skip
+    return rgb, alpha, depth
+
+
+def _resample_block(src, bd, base_shape, u, v, C, cubic, rgb_out, alpha_out, depth_out):
+    """One block of rows of :func:`resample_base`, written into the ``*_out`` views."""
+    Hb, Wb = base_shape
+    Wp = Wb + 4
+    npl = src.shape[1]
+    fx = (u - 0.5).ravel()
+    fy = (v - 0.5).ravel()
     with np.errstate(invalid="ignore"):
         inside = (fx > -1) & (fx < Wb) & (fy > -1) & (fy < Hb)
-    sel = np.flatnonzero(inside.ravel())
-    fx = fx.ravel()[sel]
-    fy = fy.ravel()[sel]
+    sel = np.flatnonzero(inside)
+    if sel.size == 0:
+        return
+    fx = fx[sel]
+    fy = fy[sel]
     x0 = np.floor(fx)
     y0 = np.floor(fy)
     wx = (fx - x0).astype(np.float32)
@@ -371,18 +399,14 @@ def resample_base(
         for ix, dx in enumerate(taps):
             row += np.take(src, idx0 + (dy * Wp + dx), axis=0) * kx[ix][:, None]
         acc += row * ky[iy][:, None]
-    out = np.zeros((H * W, npl), np.float32)
-    out[sel] = acc
-    out = np.moveaxis(out.reshape(H, W, npl), -1, 0)
-    C = acc_rgb.shape[0]
-    rgb = np.moveaxis(out[:C], 0, -1)
-    if xray:
-        return rgb, np.zeros((H, W), np.float32), np.full((H, W), np.inf, np.float32)
-    alpha = np.clip(out[C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
-    np.clip(rgb, 0.0, alpha[..., None], out=rgb)  # premultiplied colour: 0 <= C <= alpha
-    bd = np.full((Hp, Wp), np.nan, np.float32)
-    bd[2:-2, 2:-2] = base_depth
-    bd = bd.ravel()
+    rgb_flat = rgb_out.reshape(-1, C)
+    if bd is None:  # X-ray: colour only
+        rgb_flat[sel] = acc[:, :C]
+        return
+    a = np.clip(acc[:, C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
+    # premultiplied colour: 0 <= C <= alpha
+    rgb_flat[sel] = np.clip(acc[:, :C], 0.0, a[:, None])
+    alpha_out.reshape(-1)[sel] = a
     num = np.zeros(sel.size, np.float32)
     den = np.zeros(sel.size, np.float32)
     for dy, wgt_y in ((0, 1 - wy), (1, wy)):
@@ -392,8 +416,6 @@ def resample_base(
             w = np.where(ok, wgt_x * wgt_y + np.float32(1e-6), np.float32(0))
             num += w * np.where(ok, val, np.float32(0))
             den += w
-    depth = np.full(H * W, np.inf)
     with np.errstate(invalid="ignore", divide="ignore"):
-        depth[sel] = np.where(den > 0, num / np.maximum(den, 1e-30), np.inf)
-    depth = depth.reshape(H, W)
-    return rgb, alpha, np.where(alpha > 0, depth, np.inf).astype(np.float32)
+        d = np.where((den > 0) & (a > 0), num / np.maximum(den, 1e-30), np.inf)
+    depth_out.reshape(-1)[sel] = d

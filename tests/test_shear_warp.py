@@ -196,3 +196,19 @@ def test_plan_oversample_is_validated():
     assert fourier_projection.plan_projection(v, 4, 0, kernel="tent", oversample=1).oversample == 1
     with pytest.raises(CvrSettingsError, match="oversample"):
         fourier_projection.plan_projection(v, 4, 0, kernel="tent", oversample=0)
+
+
+@pytest.mark.parametrize("kind", ["xray", "exponential"])
+def test_warp_in_row_blocks_equals_one_block(monkeypatch, kind):
+    """The warp resamples the output in blocks of rows (bounded temporaries): any block size,
+    down to a single row, gives the same image, opacity and depth."""
+    a = phantom((20, 18, 22))
+    cv = encode(a, 4)
+    view = orthographic_view(a.shape, (0.3, 0.5, 0.8), pixel_size=0.7)
+    tf = TransferFunction(kind, 1.0)
+    one = render.render(cv, view, tf)
+    for block in (1, 37):
+        monkeypatch.setattr(shear_warp, "WARP_BLOCK_PIXELS", block)
+        got = render.render(cv, view, tf)
+        np.testing.assert_array_equal(got.rgba, one.rgba)
+        np.testing.assert_array_equal(got.depth, one.depth)
