@@ -31,10 +31,13 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    which subcube owns which voxel.
 3. **Composite** the layers front to back on the base plane (Eqs. 29-30, dense images,
    float32) and **warp** the premultiplied result to the output pixel grid with one
-   bilinear resample (an affine map for orthographic views).  The base spacing ``h`` is
-   at most the output pixel size (times a quality factor), so the warp adds no more
-   blur than the pixel grid itself; pixels larger than voxels make ``h`` larger and
-   every subcube's slice smaller (level of detail).
+   Keys cubic (or bilinear) resample (an affine map for orthographic views).  The base
+   spacing ``h`` is the output pixel size (times a quality factor), so the warp adds no
+   more blur than the pixel grid itself; pixels larger than voxels make ``h`` larger and
+   every subcube's slice smaller (level of detail).  ``min_spacing`` floors ``h`` (one
+   voxel for the ``fast`` and ``balanced`` presets): pixels finer than the voxels then
+   share a base plane at the voxel spacing, the classic shear-warp plane, and the warp
+   interpolates between its pixels.
 
 X-ray images need no layers: all subcube projections are summed into one base image.
 """
