@@ -24,7 +24,8 @@ Parts
     to the target, then zlib -9 of the int16/int32 codes).  Curves 30..60 dB.
 ``levers``
     One setting changed at a time from the defaults at 40 and 50 dB: overlap 0/1,
-    dead zone 0/0.1/0.2/0.3, frequency-table weight 0/0.5/1/2, zig-zag ranked/paper.
+    dead zone 0/0.1 (the default in PSNR mode)/0.2/0.3, frequency-table weight 0/0.5/1/2,
+    zig-zag ranked/paper.
 ``throughput``
     Encode and decode MB/s (raw source bytes per second) on a 256^3 smooth
     synthetic uint8 volume, n = 4, 8, 16 at the default PSNR target, median of 3
@@ -81,6 +82,8 @@ except ImportError:  # pragma: no cover - depends on the environment
 VOLUMES = ["neghip", "ironprot", "headsq_ct", "nucleon", "mni152_t1"]
 TABLE2_VOLUMES = ["neghip", "headsq_ct"]
 PARTS = ["table2", "rd", "levers", "throughput"]
+#: the dead zone PSNR-mode encodes use when none is given (the levers' baseline)
+_DEFAULT_DZ = codec.EncodeSettings(psnr=40.0).resolved().deadzone
 JSON_NAME = "codec_results.json"
 
 # The paper's Table 2: (original bytes, compressed bytes) per subcube size.
@@ -401,7 +404,7 @@ LEVER_DB = 2.0  # second default point, this many dB below the target (for the s
 LEVERS = [
     ("overlap", "overlap=1 (paper)", {"overlap": 1}),
     ("deadzone", "θ=0", {"deadzone": 0.0}),
-    ("deadzone", "θ=0.1", {"deadzone": 0.1}),
+    ("deadzone", "θ=0.2", {"deadzone": 0.2}),
     ("deadzone", "θ=0.3", {"deadzone": 0.3}),
     ("freq_weight", "w=0.5", {"freq_weight": 0.5}),
     ("freq_weight", "w=1", {"freq_weight": 1.0}),
@@ -920,10 +923,11 @@ def rd_summary(res: dict, t: float) -> dict:
 def report_rd(res: dict) -> str:
     L = ["## 2. Rate-distortion against zfp and a trivial codec", ""]
     L.append(
-        "CVR: PSNR mode, other settings default (overlap 0, dead zone 0.2, flat table, ranked "
-        "zig-zag); its global step moves in 1/16-octave codes, so it lands 0-0.4 dB above the "
-        "target (shown), which slightly *penalizes* CVR. zfp: zfpy fixed-accuracy on float32; "
-        "its tolerance only acts through floor(log2 tol), so bisection lands on the largest "
+        f"CVR: PSNR mode, other settings default (overlap 0, dead zone {_DEFAULT_DZ}, flat "
+        "table, ranked zig-zag); its global step moves in 1/16-octave codes, so it lands "
+        "0-0.4 dB above the target (shown), which slightly *penalizes* CVR. zfp: zfpy "
+        "fixed-accuracy on float32; its tolerance only acts through floor(log2 tol), so "
+        "bisection lands on the largest "
         'power-of-two tolerance meeting the target ("zfp ≥", its PSNR shown), and "zfp @t" '
         "interpolates bits/voxel linearly in log-rate between that point and the next failing "
         "one to exactly the target. Trivial: one global uniform quantizer (step bisected to "
@@ -1034,7 +1038,7 @@ def rd_goal_lines(summ: dict, ns: list[int]) -> list[str]:
 def report_levers(res: dict) -> str:
     L = ["## 3. Levers (one setting changed from the defaults)", ""]
     L.append(
-        "PSNR mode; defaults are overlap 0, dead zone θ = 0.2, frequency weight w = 0, "
+        f"PSNR mode; defaults are overlap 0, dead zone θ = {_DEFAULT_DZ}, frequency weight w = 0, "
         "ranked zig-zag. Each cell is the geometric mean over the volumes of "
         "file bytes(variant) / file bytes(default) at the same target (< 1: the lever "
         "helps). Every encode meets the target (PSNR mode searches the step for each "
@@ -1080,7 +1084,7 @@ def report_levers(res: dict) -> str:
             parts.append(f"{lab} → {vals}")
         base = {
             "overlap": "overlap=0",
-            "deadzone": "θ=0.2",
+            "deadzone": f"θ={_DEFAULT_DZ}",
             "freq_weight": "w=0",
             "zigzag": "ranked",
         }[group]
