@@ -403,9 +403,11 @@ LEVER_DB = 2.0  # second default point, this many dB below the target (for the s
 
 LEVERS = [
     ("overlap", "overlap=1 (paper)", {"overlap": 1}),
-    ("deadzone", "θ=0", {"deadzone": 0.0}),
-    ("deadzone", "θ=0.2", {"deadzone": 0.2}),
-    ("deadzone", "θ=0.3", {"deadzone": 0.3}),
+    *(
+        ("deadzone", f"θ={dz:g}", {"deadzone": dz})
+        for dz in (0.0, 0.1, 0.2, 0.3)
+        if dz != _DEFAULT_DZ
+    ),
     ("freq_weight", "w=0.5", {"freq_weight": 0.5}),
     ("freq_weight", "w=1", {"freq_weight": 1.0}),
     ("freq_weight", "w=2", {"freq_weight": 2.0}),

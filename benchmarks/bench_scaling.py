@@ -203,7 +203,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--part", choices=(*PARTS, "all"), default="all")
     ap.add_argument("--out", default=str(ROOT / "results" / "scaling"))
     ap.add_argument(
-        "--sides", type=int, nargs="+", default=[64, 128, 192, 256, 384, 512], help="phantom sides"
+        "--sides",
+        type=int,
+        nargs="+",
+        default=[64, 128, 192, 256, 384, 512],
+        help="phantom sides of the volume part",
     )
     a = ap.parse_args(argv)
     reps = 1 if a.quick else 3

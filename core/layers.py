@@ -217,9 +217,9 @@ def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int], q: 
     cols = np.clip(o[0] + np.arange(Gc * q), 0, W - 1)
     sub = image[rows[:, None], cols[None, :]].reshape(Gr, q, Gc, q)
     full = sub.min(axis=(1, 3))
-    part_r = sub[:, :hr].min(axis=(1, 3))
-    part_c = sub[:, :, :, :wc].min(axis=(1, 3))
-    part_rc = sub[:, :hr, :, :wc].min(axis=(1, 3))
+    part_r = full if hr == q else sub[:, :hr].min(axis=(1, 3))
+    part_c = full if wc == q else sub[:, :, :, :wc].min(axis=(1, 3))
+    part_rc = part_c if hr == q else (part_r if wc == q else sub[:, :hr, :, :wc].min(axis=(1, 3)))
     out = np.full(B, np.inf, dtype=image.dtype)
     gr, gc = g[:, 1], g[:, 0]
     for ti in range(tr):

@@ -72,13 +72,17 @@ QUALITIES = {
 # zoom the margin is set by the 1.5-voxel floor in core.shear_warp (4 px), so margins 2
 # and 3 give the same image.
 # A base plane no finer than the voxels (smallest spacing 1, the classic shear-warp plane;
-# the warp's cubic interpolation brings it to finer pixels) costs little accuracy on the
-# large CT: 3 slabs 0.52-0.56 -> 0.37-0.42 s at MSE 0.78 / 0.07 -> 1.21 / 0.93 on
-# (0.3,0.5,0.81) / <0.48 0.1 0.95>; 1 slab 0.41-0.43 -> 0.30-0.35 s at 2.14 / 0.17 ->
-# 2.08 / 0.63 (one-off script, medians of 3; decode + ray cast 1.28-1.93 s).  Pinhole
-# cameras at 2.1 and 3 diagonals, 3 slabs: 0.81-1.03 -> 0.88-0.91 s (the floor sits at the
-# far face there; projection dominates), MSE 0.41-0.47 -> 0.54-0.64.  ``high`` keeps the
-# pixel's spacing.
+# the warp's cubic interpolation brings it to finer pixels) trades accuracy for speed on the
+# large CT (`--part speed`, levers "pixel spacing" against "default"): 3 slabs 0.64 -> 0.41 s
+# and 0.47 -> 0.31 s at MSE 0.78 -> 1.21 and 0.07 -> 0.93 on (0.3,0.5,0.81) / <0.48 0.1 0.95>
+# (the near-axis view, whose ray-cast image carries the most detail beyond the voxel band,
+# loses 13x, still far below the paper's 7.07); 1 slab 0.41-0.43 -> 0.30-0.35 s at 2.14 / 0.17
+# -> 2.08 / 0.63.  With the floor, more slabs no longer help the near-axis view (1 / 3 / 8
+# slabs: 0.63 / 0.93 / 1.19); 3 slabs stay for the dense CT head at voxel-sized pixels,
+# where the floor does not act.  It is off for X-ray (11-15 % faster for X-ray MSE 0.0002 /
+# 0.0014 -> 0.0011 / 0.0133, a one-off script) and for pinhole cameras (their floor sits at
+# the far face, spacing 0.62-0.67 -> 0.70-0.77: 0.81-1.03 -> 0.88-0.91 s, not measurably
+# faster, at MSE 0.41-0.47 -> 0.54-0.64).  ``high`` keeps the pixel's spacing.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0, 1.0),
     "balanced": (3, 3, 1.0, 1.0),
@@ -280,14 +284,17 @@ def render(
             early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
             progress=progress, cancel=cancel, stats=stats,
         )  # fmt: skip
+        if tf.kind == "xray":
+            min_spacing = 0.0  # the floor's 11-15 % are not worth X-ray's exact sums
         if isinstance(view, View):
             out = shear_warp.render_layers(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
         else:
+            # no floor for pinhole cameras: measured no faster (see LAYER_QUALITIES)
             out = perspective_shear_warp.render_perspective(
-                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
+                cv, view, tf, spacing_factor=factor, min_spacing=0.0,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
             if out is None and compositing == "layers":

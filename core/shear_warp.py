@@ -32,12 +32,13 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
 3. **Composite** the layers front to back on the base plane (Eqs. 29-30, dense images,
    float32) and **warp** the premultiplied result to the output pixel grid with one
    Keys cubic (or bilinear) resample (an affine map for orthographic views).  The base
-   spacing ``h`` is the output pixel size (times a quality factor), so the warp adds no
-   more blur than the pixel grid itself; pixels larger than voxels make ``h`` larger and
-   every subcube's slice smaller (level of detail).  ``min_spacing`` floors ``h`` (one
-   voxel for the ``fast`` and ``balanced`` presets): pixels finer than the voxels then
-   share a base plane at the voxel spacing, the classic shear-warp plane, and the warp
-   interpolates between its pixels.
+   spacing ``h`` is at most the output pixel size (times a quality factor), so the warp
+   adds no more blur than the pixel grid itself; pixels larger than voxels make ``h``
+   larger and every subcube's slice smaller (level of detail).  ``min_spacing`` raises the
+   target (``h`` is the largest ``n / q`` at most ``max(factor * pixel, min_spacing)``;
+   with ``min_spacing = 1``, as the ``fast`` and ``balanced`` presets use for opacity,
+   ``h >= 1`` exactly): pixels finer than the voxels then share a base plane at the voxel
+   spacing, the classic shear-warp plane, and the warp interpolates between its pixels.
 
 X-ray images need no layers: all subcube projections are summed into one base image.
 """
@@ -58,7 +59,8 @@ from .transfer import TransferFunction
 
 __all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
 
-#: Output pixels the warp resamples per block (bounds its temporaries: about 40 bytes each).
+#: Output pixels the warp resamples per block (bounds its temporaries: about 160 bytes each,
+#: measured with tracemalloc; the full-size position arrays u, v, tau are made once).
 WARP_BLOCK_PIXELS = 1 << 18
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26

@@ -207,8 +207,25 @@ def test_warp_in_row_blocks_equals_one_block(monkeypatch, kind):
     view = orthographic_view(a.shape, (0.3, 0.5, 0.8), pixel_size=0.7)
     tf = TransferFunction(kind, 1.0)
     one = render.render(cv, view, tf)
-    for block in (1, 37):
+    for block in (1, 2 * view.width + 5, 3 * view.width):  # one row, 2 rows + a partial end
         monkeypatch.setattr(shear_warp, "WARP_BLOCK_PIXELS", block)
         got = render.render(cv, view, tf)
         np.testing.assert_array_equal(got.rgba, one.rgba)
         np.testing.assert_array_equal(got.depth, one.depth)
+
+
+def test_render_floors_the_base_plane_for_opacity_only():
+    """``render`` passes the presets' floor: balanced opacity on half-voxel pixels gets a
+    voxel-spaced base plane, X-ray and ``high`` the pixel's spacing, pinhole cameras none."""
+    from benchmarks.common import framing_camera
+
+    a = phantom((24, 24, 24))
+    cv = encode(a, 4)
+    view = orthographic_view(a.shape, (0.3, 0.5, 0.8), pixel_size=0.5)
+    tf = TransferFunction("exponential", 1.0)
+    assert render.render(cv, view, tf).stats["spacing"] == 1.0
+    assert render.render(cv, view, tf, quality="fast").stats["spacing"] == 1.0
+    assert render.render(cv, view, tf, quality="high").stats["spacing"] == 0.5
+    assert render.render(cv, view, XRAY).stats["spacing"] == 0.5
+    pv = framing_camera(a.shape, (0.3, 0.5, 0.8), 2.0, 160)  # pixels far finer than voxels
+    assert render.render(cv, pv, tf).stats["spacing"] < 0.5
