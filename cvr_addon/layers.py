@@ -17,7 +17,13 @@ detail below a voxel, so this loses little, costs fewer pixels, and avoids the
 Fourier projection's artefacts at sub-voxel pixel spacing.  Measured against ray
 casting at full size: CT head at 4x magnification 28.8 dB resampled vs 22.1 dB
 direct; a 256x256x128 brain at 1920x1080 (6.6x) 33.5 dB in 3.2 s vs 22.0 dB in
-14.1 s.  ``min_footprint=None`` renders at full size.
+14.1 s.  ``min_footprint=None`` renders at full size.  The Fourier method's ``FAST`` and
+``BALANCED`` qualities are always rendered at full size: the core keeps their base plane
+at the voxel spacing itself (orthographic cameras) and the layer paths no longer show those
+artefacts, so resampling stopped paying.  Measured on that brain at 1920x1080 in Blender
+(`sample_scenes/measure_blender.py`, balanced): orthographic 0.95 s at 38.4 dB full size
+against 1.59 s at 37.5 dB resampled, pinhole 1.61 s at 39.4 dB against 1.55 s at 36.2 dB.
+``HIGH`` and ray casting are still resampled.
 
 Several volumes are composited front to back per pixel, ordered by their depth at
 that pixel, with the premultiplied *over* operator.  This treats each volume as a
@@ -60,6 +66,8 @@ QUALITIES = ("FAST", "BALANCED", "HIGH")
 EMPTY_Z = 1e10
 #: Narrowest pixel (in voxels) rendered directly; narrower ones are resampled.
 DEFAULT_MIN_FOOTPRINT = 1.0
+#: Fourier qualities always rendered at full size (module docstring, "Magnified views").
+FULL_SIZE_QUALITIES = ("FAST", "BALANCED")
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
@@ -95,7 +103,9 @@ class VolumeJob:
 
     def render_mapping(self) -> ViewMapping:
         """The view actually rendered: the camera's, or a coarser one (module docstring)."""
-        if self.min_footprint is None:
+        if self.min_footprint is None or (
+            self.method == "FOURIER" and self.quality in FULL_SIZE_QUALITIES
+        ):
             return self.mapping
         fp = self.mapping.pixel_footprint(self.compressed.shape)
         if fp >= self.min_footprint or fp <= 0:

@@ -218,8 +218,8 @@ class CVRSceneSettings(bpy.types.PropertyGroup):
     resample_magnified: BoolProperty(
         name="Resample Magnified Views",
         description="Where the camera magnifies a volume (pixels narrower than a voxel), "
-        "render it with one-voxel pixels and resample the image: faster, and free of the "
-        "artefacts the Fourier method shows at sub-voxel pixel spacing",
+        "render it with one-voxel pixels and resample the image (ray casting and the High "
+        "quality; Fast and Balanced Fourier renders handle magnification themselves)",
         default=True,
     )
     compositing_mode: EnumProperty(

@@ -992,31 +992,11 @@ def index_to_world(obj, shape, spacing, points):
 
 
 def core_layer(cv, mapping, tf):
-    """What the layer must be, straight from core.render: the camera's view, or (where its
-    pixels are narrower than a voxel) the coarser view of one-voxel pixels, resampled.
-    Returns (rgba, [rendered width, height])."""
-    fp = mapping.pixel_footprint(cv.shape)
-    view_map = mapping.coarser(1.0 / fp) if fp < 1.0 else mapping
-    ref = core("render").render(cv, view_map.core_view(), tf, quality="balanced").rgba
-    if fp < 1.0:
-        ref = bilinear_up(ref, mapping.width, mapping.height, 1.0 / fp)
-    return ref, [view_map.width, view_map.height]
-
-
-def bilinear_up(img, width: int, height: int, factor: float):
-    """Plain bilinear upsampling (edge-clamped) of a coarse image to ``width x height``:
-    full pixel centre ``c`` samples the coarse image at ``(c + 0.5) / factor - 0.5``."""
-    import numpy as np
-
-    def axis(n_out, n_in):
-        x = np.clip((np.arange(n_out) + 0.5) / factor - 0.5, 0, n_in - 1)
-        i = np.minimum(np.floor(x).astype(int), max(n_in - 2, 0))
-        return i, np.minimum(i + 1, n_in - 1), (x - i)
-
-    c0, c1, wc = axis(width, img.shape[1])
-    r0, r1, wr = axis(height, img.shape[0])
-    rows = img[r0] * (1 - wr)[:, None, None] + img[r1] * wr[:, None, None]
-    return rows[:, c0] * (1 - wc)[None, :, None] + rows[:, c1] * wc[None, :, None]
+    """What the layer must be, straight from core.render: a balanced Fourier render of the
+    camera's view at full size (fast and balanced are never resampled, whatever the
+    magnification; see cvr_addon.layers).  Returns (rgba, [rendered width, height])."""
+    ref = core("render").render(cv, mapping.core_view(), tf, quality="balanced").rgba
+    return ref, [mapping.width, mapping.height]
 
 
 def bright_centroid(rgba):

@@ -376,6 +376,28 @@ def test_render_volume_depth_and_attributes(small_cv):
     assert rgba.shape == (36, 48, 4) and len(got) == 2
 
 
+def test_magnified_views_resample_only_high_and_ray_casting(small_cv):
+    """Pixels narrower than a voxel: ray casting and ``HIGH`` render a coarser view of
+    one-voxel pixels (then resample); ``FAST`` and ``BALANCED`` Fourier renders stay at full
+    size (the core floors their base plane itself); ``min_footprint=None`` never resamples."""
+    from core import transfer
+
+    m, *_ = mapping_for("ortho", 480, 360)
+    assert m.pixel_footprint(SHAPE) < 1.0
+    tf = transfer.TransferFunction("exponential", 1.0)
+
+    def size(**kw):
+        rm = layers.VolumeJob("v", small_cv, m, tf, **kw).render_mapping()
+        return rm.width, rm.height
+
+    assert size(quality="BALANCED") == size(quality="FAST") == (480, 360)
+    assert size(quality="BALANCED", min_footprint=None) == (480, 360)
+    for kw in ({"quality": "HIGH"}, {"method": "RAYCAST"}):
+        w, h = size(**kw)
+        assert w < 480 and h < 360, kw
+    assert size(quality="HIGH", min_footprint=None) == (480, 360)
+
+
 def test_render_all_cancel_and_empty(small_cv):
     from core import transfer
     from core.errors import CvrCancelled, CvrInputError
