@@ -79,10 +79,13 @@ QUALITIES = {
 # loses 13x, still far below the paper's 7.07); 1 slab 0.41-0.43 -> 0.30-0.35 s at 2.14 / 0.17
 # -> 2.08 / 0.63.  With the floor, more slabs no longer help the near-axis view (1 / 3 / 8
 # slabs: 0.63 / 0.93 / 1.19); 3 slabs stay for the dense CT head at voxel-sized pixels,
-# where the floor does not act.  It is off for X-ray (11-15 % faster for X-ray MSE 0.0002 /
-# 0.0014 -> 0.0011 / 0.0133, a one-off script) and for pinhole cameras (their floor sits at
-# the far face, spacing 0.62-0.67 -> 0.70-0.77: 0.81-1.03 -> 0.88-0.91 s, not measurably
-# faster, at MSE 0.41-0.47 -> 0.54-0.64).  ``high`` keeps the pixel's spacing.
+# where the floor does not act.  Pinhole cameras floor the far face's voxels (one-off
+# script, same CT, eyes 2.1 and 3 diagonals, 3 slabs, medians of 3): at 512^2 (spacing
+# 0.62-0.67 -> 0.70-0.77) 0.93-0.97 -> 0.77-0.81 s at MSE 0.41 / 0.47 -> 0.64 / 0.54
+# (decode + ray cast 1.07-1.25 s); magnified at 1536^2 (spacing 0.25, the quarter-voxel cap,
+# -> 0.70-0.77) 4.2-4.6 -> 1.2 s at MSE 0.17 / 0.47 -> 0.80 / 0.55 (decode + ray cast
+# 4.9-5.7 s).  It is off for X-ray (11-15 % faster for X-ray MSE 0.0002 / 0.0014 -> 0.0011 /
+# 0.0133, a one-off script).  ``high`` keeps the pixel's spacing.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0, 1.0),
     "balanced": (3, 3, 1.0, 1.0),
@@ -292,9 +295,8 @@ def render(
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
         else:
-            # no floor for pinhole cameras: measured no faster (see LAYER_QUALITIES)
             out = perspective_shear_warp.render_perspective(
-                cv, view, tf, spacing_factor=factor, min_spacing=0.0,
+                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
             if out is None and compositing == "layers":

@@ -12,8 +12,10 @@ extension built from this checkout):
 2. an orthographic (or, with ``--camera persp``, a pinhole) camera frames the volume at
    the given resolution and
    ``bpy.ops.cvr.render`` is timed with the exponential transfer function:
-   Fourier method with the default resampling of magnified views, Fourier at full
-   size (``--no-full-size`` skips it), and ray casting (decodes the whole volume);
+   Fourier method with the scene's default settings (Balanced renders magnified views at
+   full size; only High and ray casting resample them), Fourier with resampling switched
+   off (``--no-full-size`` skips it; for Balanced the same path, a repeat), and ray
+   casting at full size (decodes the whole volume);
 3. the decoded volume becomes a Blender Volume object (OpenVDB grid ``density`` =
    normalised density D) with an emission + absorption material matching CVR's
    exponential model, and Cycles renders it on the CPU at each sample count.

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from benchmarks.common import skewed_view
-from core import blocks, fourier_projection, raycast, render, shear_warp
+from core import blocks, fourier_projection, perspective_shear_warp, raycast, render, shear_warp
 from core.camera import View, orthographic_view
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
@@ -216,7 +216,8 @@ def test_warp_in_row_blocks_equals_one_block(monkeypatch, kind):
 
 def test_render_floors_the_base_plane_for_opacity_only():
     """``render`` passes the presets' floor: balanced opacity on half-voxel pixels gets a
-    voxel-spaced base plane, X-ray and ``high`` the pixel's spacing, pinhole cameras none."""
+    voxel-spaced base plane, X-ray and ``high`` the pixel's spacing; a pinhole camera's
+    floor is one voxel of the far face."""
     from benchmarks.common import framing_camera
 
     a = phantom((24, 24, 24))
@@ -228,4 +229,9 @@ def test_render_floors_the_base_plane_for_opacity_only():
     assert render.render(cv, view, tf, quality="high").stats["spacing"] == 0.5
     assert render.render(cv, view, XRAY).stats["spacing"] == 0.5
     pv = framing_camera(a.shape, (0.3, 0.5, 0.8), 2.0, 160)  # pixels far finer than voxels
-    assert render.render(cv, pv, tf).stats["spacing"] < 0.5
+    fr = perspective_shear_warp.perspective_frame(pv, a.shape)
+    far = a.shape[fr.axis] - 0.5 if fr.forward > 0 else -0.5
+    sigma_far = (fr.z0 - fr.eye[fr.axis]) / (far - fr.eye[fr.axis])
+    assert fr.h < 0.5 * sigma_far  # the pixels alone would give a finer plane
+    np.testing.assert_allclose(render.render(cv, pv, tf).stats["spacing"], sigma_far)
+    assert render.render(cv, pv, XRAY).stats["spacing"] == fr.h
