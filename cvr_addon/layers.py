@@ -19,11 +19,12 @@ casting at full size: CT head at 4x magnification 28.8 dB resampled vs 22.1 dB
 direct; a 256x256x128 brain at 1920x1080 (6.6x) 33.5 dB in 3.2 s vs 22.0 dB in
 14.1 s.  ``min_footprint=None`` renders at full size.  The Fourier method's ``FAST`` and
 ``BALANCED`` qualities are always rendered at full size: the core keeps their base plane
-at the voxel spacing itself (orthographic cameras) and the layer paths no longer show those
-artefacts, so resampling stopped paying.  Measured on that brain at 1920x1080 in Blender
-(`sample_scenes/measure_blender.py`, balanced): orthographic 0.95 s at 38.4 dB full size
-against 1.59 s at 37.5 dB resampled, pinhole 1.61 s at 39.4 dB against 1.55 s at 36.2 dB.
-``HIGH`` and ray casting are still resampled.
+at the voxel spacing itself (one voxel of the far face for pinhole cameras) and the layer
+paths no longer show those artefacts, so resampling stopped paying.  Measured on that brain
+at 1920x1080 in Blender (`sample_scenes/measure_blender.py`, balanced): orthographic 0.95 s
+at 38.4 dB full size against 1.59 s at 37.5 dB resampled; pinhole 1.61 s at 39.4 dB against
+1.55 s at 36.2 dB before its floor, 1.14-1.16 s at 38.9 dB with it.  ``HIGH`` and ray
+casting are still resampled.
 
 Several volumes are composited front to back per pixel, ordered by their depth at
 that pixel, with the premultiplied *over* operator.  This treats each volume as a
