@@ -59,6 +59,10 @@ from .transfer import TransferFunction
 
 __all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
 
+#: Opacity images magnified more than this (output pixels per base pixel) are warped with
+#: bilinear weights (see :func:`warp_kernel_is_cubic`).  On the 256x256x128 CT at 512^2
+#: (1.45-1.6 output pixels per base pixel) the warp stays cubic.
+BILINEAR_MAGNIFICATION = 2.0
 #: Output pixels the warp resamples per block (bounds its temporaries: about 160 bytes each,
 #: measured with tracemalloc; the full-size position arrays u, v, tau are made once).
 WARP_BLOCK_PIXELS = 1 << 18
@@ -308,8 +312,11 @@ def _keys_weights(f: np.ndarray) -> list[np.ndarray]:
     ]
 
 
-def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cubic: bool = True):
-    """Resample the base-plane result onto the output pixel grid (Keys cubic or bilinear)."""
+def _warp(
+    frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cubic: bool | None = None
+):
+    """Resample the base-plane result onto the output pixel grid (Keys cubic or bilinear;
+    ``None``: :func:`warp_kernel_is_cubic`)."""
     H, W = view.height, view.width
     A = frame.warp
     x = np.arange(W, dtype=np.float64) + 0.5
@@ -325,6 +332,32 @@ def _warp(frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cu
     return rgb, alpha, np.where(alpha > 0, depth - tau, np.inf).astype(np.float32)
 
 
+def warp_kernel_is_cubic(u: np.ndarray, v: np.ndarray, xray: bool) -> bool:
+    """The warp's kernel: Keys cubic, except for opacity images magnified more than
+    :data:`BILINEAR_MAGNIFICATION` times (base pixels per output pixel step, the median over
+    the image), where bilinear weights are used.
+
+    Keys' negative lobes overshoot at the silhouette of an opaque volume; once clipped to
+    premultiplied bounds (colour in ``[0, alpha]``) the overshoot is left as dark specks of
+    low opacity and no colour, spread over several output pixels when one base pixel covers
+    many.  Bilinear weights are non-negative, so colour / alpha stays a mix of its
+    neighbours'.  X-ray images have no such bound and keep the cubic."""
+    if xray or u.size < 4:
+        return True
+    H, W = u.shape
+    steps = []
+    r, c = H // 2, W // 2
+    if W > 1:
+        steps.append(np.hypot(np.diff(u[r]), np.diff(v[r])))
+    if H > 1:
+        steps.append(np.hypot(np.diff(u[:, c]), np.diff(v[:, c])))
+    step = np.concatenate(steps)
+    step = step[np.isfinite(step)]
+    if step.size == 0:
+        return True
+    return float(np.median(step)) * BILINEAR_MAGNIFICATION >= 1.0
+
+
 def resample_base(
     acc_rgb: np.ndarray,
     acc_a: np.ndarray | None,
@@ -332,14 +365,15 @@ def resample_base(
     u: np.ndarray,
     v: np.ndarray,
     xray: bool,
-    cubic: bool = True,
+    cubic: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample base-plane images at continuous base-pixel positions ``(u, v)`` (H, W; pixel
     ``j``'s centre at ``j + 1/2``; NaN: outside).
 
-    Colour and opacity by Keys cubic (or bilinear) interpolation, clipped to premultiplied
-    bounds; ``base_depth`` (NaN where nothing is seen) bilinearly over the neighbours that
-    see something (interpolating the opacity-weighted sums instead would divide overshooting
+    Colour and opacity by Keys cubic (or bilinear; ``None`` chooses by
+    :func:`warp_kernel_is_cubic`) interpolation, clipped to premultiplied bounds;
+    ``base_depth`` (NaN where nothing is seen) bilinearly over the neighbours that see
+    something (interpolating the opacity-weighted sums instead would divide overshooting
     lobes by tiny weights at edges).  Returns ``(rgb (H, W, C), alpha, depth)``; for
     ``xray`` the opacity and depth inputs may be ``None`` (alpha 0, depth ``inf``).  The
     output is made in blocks of rows (:data:`WARP_BLOCK_PIXELS`), so the temporaries stay
@@ -348,6 +382,8 @@ def resample_base(
     H, W = u.shape
     Hb, Wb = acc_rgb.shape[1:]
     C = acc_rgb.shape[0]
+    if cubic is None:
+        cubic = warp_kernel_is_cubic(u, v, xray)
     planes = [acc_rgb[i] for i in range(C)]
     if not xray:
         planes += [acc_a]

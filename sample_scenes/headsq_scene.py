@@ -37,7 +37,7 @@ import blender_setup  # noqa: E402
 # >= ~0.4 = bone); alpha is the opacity per voxel of path length.
 HEAD_RAMP = (
     (0.0, (0.0, 0.0, 0.0, 0.0)),
-    (0.2, (0.0, 0.0, 0.0, 0.0)),
+    (0.2, (0.85, 0.45, 0.35, 0.0)),
     (0.25, (0.85, 0.45, 0.35, 0.015)),
     (0.33, (0.9, 0.55, 0.45, 0.02)),
     (0.42, (1.0, 0.95, 0.85, 0.35)),
@@ -108,9 +108,10 @@ def build_scene(bpy, head_path: Path, args) -> tuple:
     for pos, colour in HEAD_RAMP[1:]:
         ramp.elements.new(pos).color = colour
     s.k = 1.0
-    # High: slices at twice the pixel band, so no faint halo rings into the air around the
-    # dense head when the layer is laid over the scene (cheap at this on-screen size)
-    s.quality = "HIGH"
+    # Balanced, at full size: the base plane stays at the voxels and the magnified warp is
+    # bilinear, so the head is sharp and its silhouette clean (High is resampled from a
+    # one-voxel-per-pixel render here, visibly blurrier, for the same 0.5 s)
+    s.quality = "BALANCED"
 
     add_mesh(bpy, "PLANE", "Floor", (0, 0, 0), 3.0, material(bpy, "Floor", (0.5, 0.5, 0.55)))
     add_mesh(bpy, "CUBE", "Cube", (0.22, 0.1, 0.05), 0.1, material(bpy, "Red", (0.8, 0.1, 0.08)))

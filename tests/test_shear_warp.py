@@ -235,3 +235,36 @@ def test_render_floors_the_base_plane_for_opacity_only():
     assert fr.h < 0.5 * sigma_far  # the pixels alone would give a finer plane
     np.testing.assert_allclose(render.render(cv, pv, tf).stats["spacing"], sigma_far)
     assert render.render(cv, pv, XRAY).stats["spacing"] == fr.h
+
+
+def test_magnified_warp_keeps_colour_a_mix_of_its_neighbours():
+    """An opaque edge magnified 20x: Keys cubic's negative lobes, clipped to premultiplied
+    bounds, leave pixels with opacity and no colour (dark specks at a volume's silhouette);
+    the automatic choice warps such images bilinearly, so colour / alpha stays within the
+    neighbours' 0.1 .. 0.9."""
+    Hb, Wb = 8, 12
+    a = np.zeros((Hb, Wb), np.float32)
+    a[:, 6:] = 1.0
+    a[:, 5] = 0.05
+    c = a * np.where(np.arange(Wb) >= 6, 0.9, 0.1)[None, :].astype(np.float32)
+    u, v = np.meshgrid(np.linspace(2.0, 10.0, 161), [4.5])  # 0.05 base pixel per pixel
+    depth = np.ones((Hb, Wb), np.float32)
+    assert not shear_warp.warp_kernel_is_cubic(u, v, False)
+    assert shear_warp.warp_kernel_is_cubic(u, v, True)  # X-ray sums keep the cubic
+    ratios = {}
+    for cubic in (None, True):
+        rgb, alpha, _ = shear_warp.resample_base(c[None], a, depth, u, v, False, cubic)
+        seen = alpha > 1e-3
+        ratios[cubic] = (rgb[..., 0][seen] / alpha[seen]).min()
+    assert ratios[None] >= 0.1 - 1e-6
+    assert ratios[True] < 0.05  # what the automatic choice avoids
+
+
+def test_warp_kernel_stays_cubic_near_one_base_pixel_per_pixel():
+    x = np.arange(40) * 0.7 + 0.3  # 0.7 base pixel per output pixel (1.4x magnified)
+    u, v = np.meshgrid(x, x[:30] * 0.9)
+    assert shear_warp.warp_kernel_is_cubic(u, v, False)
+    u2, v2 = np.meshgrid(np.arange(40) * 0.3, np.arange(30) * 0.3)  # 3.3x
+    assert not shear_warp.warp_kernel_is_cubic(u2, v2, False)
+    nan = np.full((5, 5), np.nan)
+    assert shear_warp.warp_kernel_is_cubic(nan, nan, False)  # nothing to judge: default
