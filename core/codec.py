@@ -309,16 +309,21 @@ def _dequantize_rows(
     order: np.ndarray,
     m: int,
     dtype: type = np.float64,
+    scale: float = 1.0,
 ) -> np.ndarray:
-    """Inverse of :func:`_quantize_rows`: (B, m, m, m) spectra of ``dtype``."""
+    """Inverse of :func:`_quantize_rows`: (B, m, m, m) spectra of ``dtype``, times ``scale``
+    (folded into the steps: one pass over the coefficients)."""
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
     # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7)
     flat = np.take(q_zz, inv, axis=1).astype(dtype)
-    dc = flat[:, 0] * dc_step
-    flat *= (ac_steps[:, None] * table.reshape(1, -1)).astype(dtype, copy=False)
+    dc = flat[:, 0] * (dc_step * scale)
+    if np.all(table == 1.0):  # the flat table (the default): one step per row
+        flat *= (ac_steps * scale).astype(dtype)[:, None]
+    else:
+        flat *= (ac_steps[:, None] * (table.reshape(1, -1) * scale)).astype(dtype, copy=False)
     flat[:, 0] = dc
     return flat.reshape(B, m, m, m)
 
@@ -588,17 +593,19 @@ def render_spectra(
     the stored subcubes among ``ids``, in order), decoded earlier in a larger batch.
     """
     ids = np.asarray(ids, dtype=np.int64)
-    spec = np.zeros((len(ids), cv.m, cv.m, cv.m), dtype=dtype)
     have = ~cv.empty[ids]
+    # normalised density, folded into the steps; a constant volume (range 0) projects zeros
+    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
+    if have.all() and len(ids):  # no empty subcube among them: no zero-filled copy
+        if rows is None:
+            rows = entropy_rows(cv, ids)
+        return crop_to_volume(cv, ids, spectra_from_rows(cv, rows, dtype, scale))
+    spec = np.zeros((len(ids), cv.m, cv.m, cv.m), dtype=dtype)
     if np.any(have):
         if rows is None:
             rows = entropy_rows(cv, ids[have])
-        deq = spectra_from_rows(cv, rows, dtype)
+        deq = spectra_from_rows(cv, rows, dtype, scale)
         spec[have] = crop_to_volume(cv, ids[have], deq)
-    if cv.value_range > 0:
-        spec *= dtype(1.0 / cv.value_range)
-    else:
-        spec[:] = 0.0
     return spec
 
 
@@ -629,14 +636,14 @@ def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndar
 
 
 def spectra_from_rows(
-    cv: CompressedVolume, rows: np.ndarray, dtype: type = np.float64
+    cv: CompressedVolume, rows: np.ndarray, dtype: type = np.float64, scale: float = 1.0
 ) -> np.ndarray:
-    """Dequantized DHT spectra (Eq. 12 coefficients, (B, m, m, m) of ``dtype``) of rows
-    from :func:`entropy_rows`."""
+    """Dequantized DHT spectra (Eq. 12 coefficients, (B, m, m, m) of ``dtype``, times
+    ``scale``) of rows from :func:`entropy_rows`."""
     if len(rows) == 0:
         return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
     return rows_to_spectra(
-        np.asarray(rows, dtype=np.int64), cv.step_base, cv.dc_step, cv.settings, dtype
+        np.asarray(rows, dtype=np.int64), cv.step_base, cv.dc_step, cv.settings, dtype, scale
     )
 
 
@@ -655,8 +662,10 @@ def rows_to_spectra(
     dc_step: float,
     settings: EncodeSettings,
     dtype: type = np.float64,
+    scale: float = 1.0,
 ) -> np.ndarray:
-    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra."""
+    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
+    (times ``scale``)."""
     m = settings.block + 2 * settings.overlap
     codes = step_base + rows[:, 0]
     if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
@@ -664,7 +673,7 @@ def rows_to_spectra(
     steps = quantize.step_from_code(codes)
     order = zigzag.coefficient_order(m, settings.zigzag)
     table = quantize.frequency_table(m, settings.freq_weight)
-    return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype)
+    return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype, scale)
 
 
 MAX_DECODE_VOXELS = 1 << 31  # 8 GiB of float32: decode() refuses larger outputs up front
