@@ -120,7 +120,7 @@ def composite_layers(
     stored = ~cv.empty[ids]
 
     def still_open(sel: np.ndarray) -> np.ndarray:
-        return sel[window_min(acc_a, st[sel], (S_r, S_c), setup.lattice) < 1.0 - eps]
+        return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
 
     # Entropy decoding advances all requested streams together, one token per step, so it
     # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
@@ -192,42 +192,6 @@ def composite_layers(
         if progress is not None:
             progress((li + 1) / len(ranks), "rendering layers")
     return acc_rgb, acc_a, dnum, dw
-
-
-def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int], q: int = 0):
-    """:func:`core.composite.window_min` (the smallest value over each window, parts outside
-    the image reading the nearest edge pixel), faster when the windows sit on a lattice of
-    pitch ``q``: the minima of the lattice's q x q tiles (and of the partial tiles at a
-    window's far edges) are taken once, and each window's minimum is the minimum of its
-    tiles'.  Same values, not a bound."""
-    B = len(starts)
-    S_r, S_c = size
-    if q <= 0 or B == 0:
-        return composite.window_min(image, starts, size)
-    o = starts.min(axis=0)
-    rel = starts - o
-    if np.any(rel % q):
-        return composite.window_min(image, starts, size)
-    g = rel // q
-    tr, tc = -(-S_r // q), -(-S_c // q)
-    hr, wc = S_r - (tr - 1) * q, S_c - (tc - 1) * q  # the last tile's rows / columns
-    Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
-    H, W = image.shape
-    rows = np.clip(o[1] + np.arange(Gr * q), 0, H - 1)
-    cols = np.clip(o[0] + np.arange(Gc * q), 0, W - 1)
-    sub = image[rows[:, None], cols[None, :]].reshape(Gr, q, Gc, q)
-    full = sub.min(axis=(1, 3))
-    part_r = full if hr == q else sub[:, :hr].min(axis=(1, 3))
-    part_c = full if wc == q else sub[:, :, :, :wc].min(axis=(1, 3))
-    part_rc = part_c if hr == q else (part_r if wc == q else sub[:, :hr, :, :wc].min(axis=(1, 3)))
-    out = np.full(B, np.inf, dtype=image.dtype)
-    gr, gc = g[:, 1], g[:, 0]
-    for ti in range(tr):
-        for tj in range(tc):
-            last_r, last_c = ti == tr - 1, tj == tc - 1
-            m = (part_rc if last_c else part_r) if last_r else (part_c if last_c else full)
-            np.minimum(out, m[gr + ti, gc + tj], out=out)
-    return out
 
 
 def _overlap_add(

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core import composite, layers
+from core import layers
 
 
 def _naive(img, starts, box):
@@ -46,21 +46,3 @@ def test_overlap_add_off_the_lattice_falls_back_to_bincount():
     out = np.zeros((1, 40, 40), np.float32)
     layers._overlap_add(img, starts, box, 4, out)
     np.testing.assert_allclose(out, _naive(img, starts, box), atol=1e-4)
-
-
-@pytest.mark.parametrize("q, S", [(4, (9, 11)), (8, (17, 17)), (3, (3, 3)), (5, (12, 7))])
-def test_lattice_window_min_equals_the_gathered_minimum(q, S):
-    """Windows on a lattice, some reaching past every edge of the image (edge pixels
-    repeat), some cells missing: the tiled minimum equals the gathered one."""
-    rng = np.random.default_rng(q + 10)
-    image = rng.random((37, 45)).astype(np.float32)
-    cells = np.array([(i, j) for i in range(-2, 12) for j in range(-1, 11)])
-    cells = cells[rng.random(len(cells)) < 0.6]
-    starts = cells * q + np.array([-1, 2])  # (col, row)
-    ref = composite.window_min(image, starts, S)
-    np.testing.assert_array_equal(layers.window_min(image, starts, S, q), ref)
-    # off the lattice: the gathered minimum itself
-    shifted = starts + np.r_[0, 1 if q > 1 else 0] * (np.arange(len(starts)) % 2)[:, None]
-    np.testing.assert_array_equal(
-        layers.window_min(image, shifted, S, q), composite.window_min(image, shifted, S)
-    )
