@@ -26,8 +26,9 @@ factorization, carried into the frequency domain):
 3. **Composite** the layers front to back on the base plane (:mod:`core.layers`; the rays
    ``p(t) = e + t (B - e)`` cross plane ``i_a = z`` at ``t = (z - e_a) / (z0 - e_a)``) and
    **warp** once to the image: each output pixel's ray meets the base plane at one point
-   (a 2-D projective map), sampled with the Keys cubic kernel (:func:`core.shear_warp.
-   resample_base`).  Depth is the distance from the eye.
+   (a 2-D projective map), sampled with Keys cubic weights, or bilinear ones where the
+   image is magnified (:func:`core.shear_warp.resample_base`,
+   :func:`core.shear_warp.warp_kernel_is_cubic`).  Depth is the distance from the eye.
 """
 
 from __future__ import annotations

@@ -57,7 +57,16 @@ from .camera import View, is_axis_aligned
 from .errors import CvrSettingsError
 from .transfer import TransferFunction
 
-__all__ = ["BaseFrame", "base_frame", "render_layers", "MAX_BASE_PIXELS", "MAX_Q_PER_VOXEL"]
+__all__ = [
+    "BaseFrame",
+    "base_frame",
+    "render_layers",
+    "resample_base",
+    "warp_kernel_is_cubic",
+    "BILINEAR_MAGNIFICATION",
+    "MAX_BASE_PIXELS",
+    "MAX_Q_PER_VOXEL",
+]
 
 #: Opacity images magnified more than this (output pixels per base pixel) are warped with
 #: bilinear weights (see :func:`warp_kernel_is_cubic`).  On the 256x256x128 CT at 512^2
@@ -69,7 +78,7 @@ WARP_BLOCK_PIXELS = 1 << 18
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
-#: resolves the trilinear interpolant's own smoothness; the cubic warp covers it).
+#: resolves the trilinear interpolant's own smoothness; the warp's interpolation covers it).
 MAX_Q_PER_VOXEL = 4
 
 
@@ -334,8 +343,9 @@ def _warp(
 
 def warp_kernel_is_cubic(u: np.ndarray, v: np.ndarray, xray: bool) -> bool:
     """The warp's kernel: Keys cubic, except for opacity images magnified more than
-    :data:`BILINEAR_MAGNIFICATION` times (base pixels per output pixel step, the median over
-    the image), where bilinear weights are used.
+    :data:`BILINEAR_MAGNIFICATION` times along either image axis, where bilinear weights
+    are used.  The magnification along an axis is one over the median length (in base
+    pixels) of one output-pixel step along the image's central row or column.
 
     Keys' negative lobes overshoot at the silhouette of an opaque volume; once clipped to
     premultiplied bounds (colour in ``[0, alpha]``) the overshoot is left as dark specks of
@@ -345,17 +355,16 @@ def warp_kernel_is_cubic(u: np.ndarray, v: np.ndarray, xray: bool) -> bool:
     if xray or u.size < 4:
         return True
     H, W = u.shape
-    steps = []
     r, c = H // 2, W // 2
-    if W > 1:
-        steps.append(np.hypot(np.diff(u[r]), np.diff(v[r])))
-    if H > 1:
-        steps.append(np.hypot(np.diff(u[:, c]), np.diff(v[:, c])))
-    step = np.concatenate(steps)
-    step = step[np.isfinite(step)]
-    if step.size == 0:
+    medians = []
+    for du, dv in ((np.diff(u[r]), np.diff(v[r])), (np.diff(u[:, c]), np.diff(v[:, c]))):
+        step = np.hypot(du, dv)
+        step = step[np.isfinite(step)]
+        if step.size:
+            medians.append(float(np.median(step)))
+    if not medians:
         return True
-    return float(np.median(step)) * BILINEAR_MAGNIFICATION >= 1.0
+    return min(medians) * BILINEAR_MAGNIFICATION >= 1.0
 
 
 def resample_base(

@@ -10,21 +10,23 @@ world units).  Where a pixel shows the volume but the renderer reports no depth
 (X-ray images, the ray caster) the Z of the volume's centre is used.
 
 Magnified views: where a pixel is narrower than ``min_footprint`` voxels (a camera
-close to a small volume) the volume is rendered, by either method, at a coarser
+close to a small volume) the volume is rendered (with the exceptions below) at a coarser
 resolution whose pixels are ``min_footprint`` voxels wide, and the image is
 resampled bilinearly to the full size (:func:`resample`).  A volume holds no
 detail below a voxel, so this loses little, costs fewer pixels, and avoids the
 Fourier projection's artefacts at sub-voxel pixel spacing.  Measured against ray
 casting at full size: CT head at 4x magnification 28.8 dB resampled vs 22.1 dB
 direct; a 256x256x128 brain at 1920x1080 (6.6x) 33.5 dB in 3.2 s vs 22.0 dB in
-14.1 s.  ``min_footprint=None`` renders at full size.  The Fourier method's ``FAST`` and
-``BALANCED`` qualities are always rendered at full size: the core keeps their base plane
-at the voxel spacing itself (one voxel of the far face for pinhole cameras) and the layer
-paths no longer show those artefacts, so resampling stopped paying.  Measured on that brain
-at 1920x1080 in Blender (`sample_scenes/measure_blender.py`, balanced): orthographic 0.95 s
-at 38.4 dB full size against 1.59 s at 37.5 dB resampled; pinhole 1.61 s at 39.4 dB against
-1.55 s at 36.2 dB before its floor, 1.14-1.16 s at 38.9 dB with it.  ``HIGH`` and ray
-casting are still resampled.
+14.1 s.  ``min_footprint=None`` renders at full size.  Fast and Balanced Fourier renders on
+the core's layer paths (orthographic cameras, and pinhole cameras with the eye outside the
+volume along some axis) are not resampled: the core keeps their base plane at the voxel
+spacing itself for opacity (one voxel of the far face for pinhole cameras; X-ray, a plain
+sum, is cheap at any size) and warps it to the pixels, so resampling stopped paying.
+Measured on that brain at 1920x1080 in Blender (`sample_scenes/measure_blender.py`,
+balanced, runs of session 4 with the cubic warp): orthographic 0.95 s at 38.4 dB at full
+size against 1.59 s at 37.5 dB resampled; pinhole 1.61 s at 39.4 dB against 1.55 s at
+36.2 dB before pinhole cameras got the floor.  ``HIGH``, ray casting and a pinhole eye
+inside the volume (per-subcube compositing at the pixels' resolution) are still resampled.
 
 Several volumes are composited front to back per pixel, ordered by their depth at
 that pixel, with the premultiplied *over* operator.  This treats each volume as a
@@ -102,11 +104,22 @@ class VolumeJob:
         centre = (np.asarray(self.compressed.shape, dtype=np.float64) - 1.0) / 2.0
         return float(self.mapping.index_to_pixel(centre)[2])
 
+    def core_handles_magnification(self) -> bool:
+        """Whether the core renders this job's magnified view well at full size: Fast and
+        Balanced Fourier renders on the layer paths (orthographic, or a pinhole eye outside
+        the volume along some axis), which keep the base plane at the voxels themselves.
+        A pinhole eye inside the volume falls back to per-subcube compositing at the full
+        pixel resolution, which is resampled as before."""
+        if self.method != "FOURIER" or self.quality not in FULL_SIZE_QUALITIES:
+            return False
+        if not self.mapping.is_perspective:
+            return True
+        psw = core_module("perspective_shear_warp")
+        return psw.layer_axis(self.mapping.core_view(), self.compressed.shape) is not None
+
     def render_mapping(self) -> ViewMapping:
         """The view actually rendered: the camera's, or a coarser one (module docstring)."""
-        if self.min_footprint is None or (
-            self.method == "FOURIER" and self.quality in FULL_SIZE_QUALITIES
-        ):
+        if self.min_footprint is None or self.core_handles_magnification():
             return self.mapping
         fp = self.mapping.pixel_footprint(self.compressed.shape)
         if fp >= self.min_footprint or fp <= 0:

@@ -110,7 +110,9 @@ def build_scene(bpy, head_path: Path, args) -> tuple:
     s.k = 1.0
     # Balanced, at full size: the base plane stays at the voxels and the magnified warp is
     # bilinear, so the head is sharp and its silhouette clean (High is resampled from a
-    # one-voxel-per-pixel render here, visibly blurrier, for the same 0.5 s)
+    # one-voxel-per-pixel render here, visibly blurrier, for the same 0.5 s).  Balanced's
+    # faint halo in the air (README, Qualities) shows here only as a barely visible stepped
+    # line at alpha 0.0005-0.01 (looked at in composited.png)
     s.quality = "BALANCED"
 
     add_mesh(bpy, "PLANE", "Floor", (0, 0, 0), 3.0, material(bpy, "Floor", (0.5, 0.5, 0.55)))

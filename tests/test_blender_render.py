@@ -398,6 +398,24 @@ def test_magnified_views_resample_only_high_and_ray_casting(small_cv):
     assert size(quality="HIGH", min_footprint=None) == (480, 360)
 
 
+def test_a_pinhole_eye_inside_the_volume_is_still_resampled(small_cv):
+    """Inside the volume the core falls back to per-subcube compositing at the pixels'
+    resolution (no base plane, no floor): the add-on keeps resampling that magnified view."""
+    from core import transfer
+
+    centre = index_to_world(np.array([[12.0, 14.0, 16.0]]))[0]
+    cam = look_at(tuple(centre), tuple(centre + np.array([1.0, 0.2, 0.1])))
+    corners = frame("PERSP", 0.4, 0.3, (0.0, 0.0), 1.0)
+    m = camera_map.build_mapping(cam, corners, "PERSP", 480, 360, OBJ, SHAPE, SPACING)
+    assert m.pixel_footprint(SHAPE) < 1.0
+    job = layers.VolumeJob("v", small_cv, m, transfer.TransferFunction("exponential", 1.0))
+    assert not job.core_handles_magnification()
+    rm = job.render_mapping()
+    assert rm.width < 480 and rm.height < 360
+    outside, *_ = mapping_for("persp", 480, 360)  # the eye outside: the layer path
+    assert layers.VolumeJob("v", small_cv, outside, job.tf).core_handles_magnification()
+
+
 def test_render_all_cancel_and_empty(small_cv):
     from core import transfer
     from core.errors import CvrCancelled, CvrInputError
