@@ -74,6 +74,10 @@ __all__ = [
 SCHEMES = ("exact", "trilinear")
 KERNELS = ("band", "tent")
 OPERATOR_BYTES = 256 << 20  # cache the view operator when it is at most this large
+#: Slice points of one view plan's window (its operator holds m^2 or m^3 complex values per
+#: point); larger windows are refused before anything is allocated.  The benchmark views
+#: use 10^3-10^4.
+MAX_SLICE_POINTS = 1 << 20
 #: Stored subcube sizes from which general views use :func:`_slice_planes` rather than the
 #: dense operator.  Measured (one script, 40x36x44 blobs, two oblique views, 1 or 3x
 #: oversampling): setting up a view 0.015-0.42 s -> 0.005-0.04 s at m = 8-10, the cached
@@ -205,6 +209,14 @@ def plan_projection(
     over = (3 if kernel == "tent" else 1) if oversample is None else int(oversample)
     if not 1 <= over <= 8:
         raise CvrSettingsError(f"oversample must be in 1..8, got {oversample!r}")
+    points = over * S_r * (over * S_c // 2 + 1)
+    if points > MAX_SLICE_POINTS:
+        raise CvrSettingsError(
+            f"one subcube's projection window would be {S_r}x{S_c} pixels ({points} slice "
+            f"points, limit {MAX_SLICE_POINTS}): the pixels are far smaller than a voxel, or "
+            "a pinhole eye is inside or next to the volume; move the camera back, render a "
+            "smaller image, or use the raycast method"
+        )
     # frequency spacing 1/S cycles per pixel; the tent kernel covers twice the band so that
     # the image is computed at half-pixel spacing and decimated (the paper's 2x slice)
     w_r = np.fft.fftfreq(over * S_r) * over  # cycles per pixel

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import blocks, codec, fourier_projection
 from .camera import View
+from .errors import CvrSettingsError
 from .perspective import PerspectiveView
 
 __all__ = ["Placement"]
@@ -62,8 +63,14 @@ class Placement:
             lo_b = t * self.tile
             hi_b = np.minimum(lo_b + self.tile, grid)
             centre = (lo_b + hi_b) / 2.0 * n - 0.5
-            J = self._jacobian(centre)
             d = centre - view.eye
+            if np.linalg.norm(d) < 1e-6 * n:
+                raise CvrSettingsError(
+                    f"the pinhole eye is at the centre {np.round(centre, 2).tolist()} of a tile "
+                    "of subcubes, where per-subcube compositing has no projection direction; "
+                    "move the camera out of the volume (or a little) or use the raycast method"
+                )
+            J = self._jacobian(centre)
             dn = d / np.linalg.norm(d)
             linv = np.vstack([J, dn])
             L = np.linalg.inv(linv)

@@ -201,3 +201,18 @@ def test_a_volume_small_in_the_image_is_rendered(blobs):
     assert img.sum() > 0
     assert abs(img.sum() / ref.sum() - 1) < 0.02
     assert mse255(img, ref) < 0.5
+
+
+@pytest.mark.parametrize(
+    "eye, words",
+    [((3.5, 3.5, 3.5), "centre"), ((12.0, 10.0, 14.0), "projection window")],
+)
+def test_eye_inside_that_per_subcube_compositing_cannot_place_is_refused_clearly(blobs, eye, words):
+    """Inside the volume the per-subcube fallback either has no direction (the eye at a tile's
+    centre) or would need enormous windows next to the eye (measured 10037 x 112279 pixels):
+    a clear error before anything large is allocated, not NaN images or a MemoryError."""
+    cv, _ = blobs
+    e = np.array(eye)
+    pv = look_at(e, e + np.array([1.0, 0.3, 0.2]), 64, 48, 40.0)
+    with pytest.raises(CvrSettingsError, match=words):
+        render.render(cv, pv, TransferFunction("exponential", 1.0))
