@@ -178,6 +178,14 @@ def ct_like(shape=(128, 256, 256)) -> np.ndarray:
     return ndimage.zoom(a, [s / t for s, t in zip(shape, a.shape, strict=True)], order=1)
 
 
+def large_ct(quick: bool) -> tuple[tuple[int, int, int], int, np.ndarray, int]:
+    """The speed parts' volume and image: headsq_ct resampled to 128x256x256 at 512^2 with 3
+    timed runs (quick mode: 32x64x64 at 128^2, one run).  Returns ``(shape, side, array,
+    reps)``."""
+    shape = (32, 64, 64) if quick else (128, 256, 256)
+    return shape, (128 if quick else 512), ct_like(shape), (1 if quick else 3)
+
+
 def head(quick: bool) -> np.ndarray:
     """headsq_ct, or in quick mode its 32^3 centre crop (a fast smoke test of the code)."""
     a = load("headsq_ct")
@@ -741,12 +749,9 @@ def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
     (:mod:`core.perspective_shear_warp`) and per-subcube compositing against perspective ray
     casting, the runs interleaved; the ray caster both on the decoded data (decode + ray
     cast) and on the raw volume (ray cast only)."""
-    shape = (32, 64, 64) if quick else (128, 256, 256)
-    side = 128 if quick else 512
-    arr = ct_like(shape)
+    shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
     dens = density(cv)
-    reps = 1 if quick else 3
     cases = {
         "layers fast": {"quality": "fast"},
         "layers balanced (default)": {"quality": "balanced"},
@@ -804,11 +809,8 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     """
     from core import shear_warp
 
-    shape = (32, 64, 64) if quick else (128, 256, 256)
-    side = 128 if quick else 512
-    arr = ct_like(shape)
+    shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
-    reps = 1 if quick else 3
     margin, slabs, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
     for sl in (1, 4, 8):
@@ -868,10 +870,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
 
 def _speed_large(quick: bool, tf: TransferFunction) -> list:
-    shape = (32, 64, 64) if quick else (128, 256, 256)
-    side = 128 if quick else 512
-    arr = ct_like(shape)
-    reps = 1 if quick else 3
+    shape, side, arr, reps = large_ct(quick)
     rows = []
     # (quality, batch_pixels or None for the default)
     configs = (
@@ -1824,12 +1823,9 @@ def peers(quick: bool) -> dict:
     a quarter-voxel step."""
     from benchmarks.fvr import WholeVolumeFVR
 
-    shape = (32, 64, 64) if quick else (128, 256, 256)
-    side = 128 if quick else 512
-    arr = ct_like(shape)
+    shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
     dens = density(cv)
-    reps = 1 if quick else 3
     xray = TransferFunction("xray")
     t0 = time.perf_counter()
     fvr = {"FVR trilinear": WholeVolumeFVR(dens, precompensate=False)}
