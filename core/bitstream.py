@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import CvrInputError
 
-__all__ = ["pack_bits", "payload_words", "peek_windows"]
+__all__ = ["pack_bits", "concat_bits", "payload_words", "peek_windows"]
 
 _U64 = np.uint64
 
@@ -73,6 +73,33 @@ def pack_bits(values: np.ndarray, nbits: np.ndarray) -> tuple[np.ndarray, int]:
         words[word[spill] + 1] |= aligned[spill] << (_U64(64) - off[spill])
     payload = words[:n_words].astype(">u8").view(np.uint8)[: (total + 7) // 8]
     return payload.copy(), total
+
+
+def concat_bits(parts: list[tuple[np.ndarray, int]]) -> tuple[np.ndarray, int]:
+    """Join packed streams ``(payload, total_bits)`` back to back without byte alignment.
+
+    The result is what :func:`pack_bits` gives for all the parts' fields in one call:
+    each part's bytes are shifted right by the bit count written so far modulo 8 and the
+    boundary bytes ORed.  O(total bytes), one vectorized shift per part.
+    """
+    total = sum(int(t) for _, t in parts)
+    out = np.zeros((total + 7) // 8, dtype=np.uint8)
+    pos = 0
+    for payload, bits in parts:
+        bits = int(bits)
+        if bits == 0:
+            continue
+        p = np.asarray(payload, dtype=np.uint8)[: (bits + 7) // 8].astype(np.uint16)
+        byte, sh = pos >> 3, pos & 7
+        if sh == 0:
+            out[byte : byte + p.size] = p
+        else:
+            out[byte : byte + p.size] |= (p >> sh).astype(np.uint8)
+            spill = ((p << (8 - sh)) & 0xFF).astype(np.uint8)
+            end = min(out.size, byte + 1 + p.size)
+            out[byte + 1 : end] |= spill[: end - byte - 1]
+        pos += bits
+    return out, total
 
 
 def payload_words(payload: np.ndarray) -> np.ndarray:

@@ -24,6 +24,8 @@ __all__ = [
     "check_block",
     "block_grid",
     "split",
+    "slab_windows",
+    "slab_rows",
     "assemble",
     "block_origins",
 ]
@@ -87,6 +89,49 @@ def split(
         return win.reshape(-1, m, m, m).astype(dtype, copy=True)
     b = np.unravel_index(np.asarray(ids, dtype=np.int64), grid)
     return win[b].astype(dtype, copy=False)
+
+
+def slab_rows(shape: tuple[int, int, int], n: int, max_voxels: int) -> list[tuple[int, int]]:
+    """Ranges ``(b0, b1)`` of block rows along axis 0, each covering at most ``max_voxels``
+    voxels (at least one block row), that together cover the block grid in order."""
+    grid = block_grid(shape, n)
+    per = max(1, int(max_voxels) // max(1, n * int(shape[1]) * int(shape[2])))
+    return [(b, min(b + per, grid[0])) for b in range(0, grid[0], per)]
+
+
+def slab_windows(
+    data: np.ndarray,
+    n: int,
+    overlap: int,
+    rows: tuple[int, int],
+    offset: float = 0.0,
+    dtype=np.float64,
+) -> np.ndarray:
+    """The (expanded) subcubes of block rows ``b0 <= b < b1`` along axis 0, reading only
+    voxel rows ``[b0*n - overlap, b1*n + overlap)`` of ``data`` (so a memory-mapped volume
+    is read one slab at a time).
+
+    Values are ``data - offset`` (in ``dtype``), zero outside the volume: block for block
+    equal to ``split(data - offset, n, overlap)`` restricted to those rows.  Returns a
+    read-only view of shape ``(b1 - b0, g1, g2, m, m, m)``, block ``(b, i1, i2)`` being flat
+    block ``(b0 + b) * g1 * g2 + i1 * g2 + i2``.
+    """
+    check_block(n, overlap)
+    grid = block_grid(data.shape, n)
+    b0, b1 = int(rows[0]), int(rows[1])
+    if not 0 <= b0 < b1 <= grid[0]:
+        raise CvrSettingsError(f"block rows {rows} outside the grid's 0..{grid[0]}")
+    m = n + 2 * overlap
+    lo, hi = b0 * n - overlap, b1 * n + overlap
+    padded = np.zeros((hi - lo, grid[1] * n + 2 * overlap, grid[2] * n + 2 * overlap), dtype)
+    s0, s1 = max(lo, 0), min(hi, data.shape[0])
+    part = padded[
+        s0 - lo : s1 - lo, overlap : overlap + data.shape[1], overlap : overlap + data.shape[2]
+    ]
+    part[...] = data[s0:s1]
+    if offset:
+        part -= offset
+    return sliding_window_view(padded, (m, m, m))[::n, ::n, ::n]
 
 
 def assemble(

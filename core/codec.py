@@ -35,8 +35,10 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from . import __version__, blocks, hartley, quantize, zigzag
-from .entropy import EncodedRows, decode_rows, encode_rows
+from .entropy import EncodedRows, decode_rows, encode_token_parts, join_encoded
 from .errors import CvrCancelled, CvrFormatError, CvrSettingsError
+from .huffman import HuffmanTable
+from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
 from .volume import Volume
 
 __all__ = [
@@ -58,6 +60,15 @@ DEFAULT_BLOCK = 8
 DEFAULT_PSNR = 45.0
 DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2^16
 BATCH_VOXELS = 1 << 22  # expanded-subcube voxels per FFT batch (32 MiB of float64)
+# The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
+# voxels (a memory-mapped volume larger than memory is read once per pass, never whole) ...
+SLAB_VOXELS = 1 << 23
+# ... and keeps the spectra of every non-empty subcube for the step search and the coding
+# pass while they hold at most this many coefficients (256 MiB of float64).  Above it the
+# search runs on a fixed random sample of SAMPLE_COEFFICIENTS, the Huffman table comes from
+# that sample's tokens, and the coding pass transforms, codes and packs slab by slab.
+SEARCH_COEFFICIENTS = 1 << 25
+SAMPLE_COEFFICIENTS = 1 << 23
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
@@ -238,48 +249,81 @@ def _check_cancel(cancel: Cancel | None) -> None:
         raise CvrCancelled("encoding cancelled; nothing was written")
 
 
-def _nonzero_blocks(data: np.ndarray, n: int, overlap: int) -> np.ndarray:
-    """Flat ids of blocks whose (expanded) region holds any nonzero voxel."""
+def _value_range(data: np.ndarray) -> tuple[float, float]:
+    """Minimum and maximum of the volume, read one slab of ``SLAB_VOXELS`` at a time."""
+    per = max(1, SLAB_VOXELS // max(1, int(data.shape[1]) * int(data.shape[2])))
+    lo, hi = np.inf, -np.inf
+    for i in range(0, data.shape[0], per):
+        part = data[i : i + per]
+        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+    return lo, hi
+
+
+def _slab_ids(rows: tuple[int, int], grid: tuple[int, int, int], local: np.ndarray) -> np.ndarray:
+    """Flat block ids of the slab's blocks numbered ``local`` (C order within the slab)."""
+    return rows[0] * grid[1] * grid[2] + np.asarray(local, dtype=np.int64)
+
+
+def _nonzero_blocks(
+    data: np.ndarray, vmin: float, n: int, overlap: int, slabs: list, cancel: Cancel | None
+) -> np.ndarray:
+    """Flat ids of blocks whose (expanded) region holds a voxel other than ``vmin``."""
     grid = blocks.block_grid(data.shape, n)
-    full = [g * n for g in grid]
-    nz = np.zeros(full, dtype=bool)
-    nz[: data.shape[0], : data.shape[1], : data.shape[2]] = data != 0
-    own = nz.reshape(grid[0], n, grid[1], n, grid[2], n).any(axis=(1, 3, 5))
-    if overlap:
-        # A block also sees one voxel layer of each neighbour: dilate by one block,
-        # then confirm on the expanded region itself.
-        cand = own.copy()
-        for ax in range(3):
-            cand |= np.roll(own, 1, ax) | np.roll(own, -1, ax)
-        ids = np.flatnonzero(cand)
-        keep = [
-            b[np.abs(blocks.split(data, n, 1, b, np.float32)).reshape(len(b), -1).max(1) > 0]
-            for b in _batches(ids, n + 2)
-        ]
-        return np.concatenate(keep) if keep else ids
-    return np.flatnonzero(own)
+    out = []
+    for rows in slabs:
+        _check_cancel(cancel)
+        win = blocks.slab_windows(data, n, overlap, rows, vmin, np.float32)
+        live = (win != 0).any(axis=(3, 4, 5)).reshape(-1)
+        out.append(_slab_ids(rows, grid, np.flatnonzero(live)))
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+
+def _slab_spectra(
+    data: np.ndarray, vmin: float, n: int, overlap: int, rows: tuple[int, int], ids: np.ndarray
+) -> np.ndarray:
+    """DHT (Eq. 12) of subcubes ``ids`` (all inside the slab ``rows``), float64 (B, m, m, m)."""
+    grid = blocks.block_grid(data.shape, n)
+    m = n + 2 * overlap
+    win = blocks.slab_windows(data, n, overlap, rows, vmin).reshape(-1, m, m, m)
+    local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    out = np.empty((len(ids), m, m, m), dtype=np.float64)
+    per = max(1, BATCH_VOXELS // (m**3))
+    for i in range(0, len(ids), per):
+        out[i : i + per] = hartley.dht3(win[local[i : i + per]])
+    return out
+
+
+def _in_slab(ids: np.ndarray, rows: tuple[int, int], grid: tuple[int, int, int]) -> slice:
+    """The run of sorted ``ids`` lying in block rows ``rows``."""
+    per_row = grid[1] * grid[2]
+    lo, hi = np.searchsorted(ids, [rows[0] * per_row, rows[1] * per_row])
+    return slice(int(lo), int(hi))
 
 
 def _spectra(
     data: np.ndarray,
+    vmin: float,
     n: int,
     overlap: int,
     ids: np.ndarray,
+    slabs: list,
     cancel: Cancel | None,
     progress: Progress | None,
     frac: tuple[float, float],
 ) -> np.ndarray:
-    """DHT (Eq. 12) of the given subcubes, float64 (B, m, m, m), in FFT batches."""
+    """DHT (Eq. 12) of the given (sorted) subcubes, float64 (B, m, m, m), slab by slab."""
     m = n + 2 * overlap
+    grid = blocks.block_grid(data.shape, n)
     out = np.empty((len(ids), m, m, m), dtype=np.float64)
-    done = 0
-    for b in _batches(ids, m):
+    for rows in slabs:
         _check_cancel(cancel)
-        out[done : done + len(b)] = hartley.dht3(blocks.split(data, n, overlap, b))
-        done += len(b)
+        sl = _in_slab(ids, rows, grid)
+        if sl.stop > sl.start:
+            out[sl] = _slab_spectra(data, vmin, n, overlap, rows, ids[sl])
         if progress is not None:
             progress(
-                frac[0] + (frac[1] - frac[0]) * done / max(1, len(ids)), "transforming subcubes"
+                frac[0] + (frac[1] - frac[0]) * sl.stop / max(1, len(ids)),
+                "transforming subcubes",
             )
     return out
 
@@ -385,28 +429,41 @@ def encode(
     n, ov = s.block, s.overlap
     m = n + 2 * ov
     data = volume.data
-    vmin = float(data.min())
-    vmax = float(data.max())
+    vmin, vmax = _value_range(data)
     vrange = vmax - vmin
-    shifted = data.astype(np.float64) - vmin if vrange > 0 else np.zeros(data.shape)
     grid = blocks.block_grid(data.shape, n)
     nblocks = int(np.prod(grid))
+    slabs = blocks.slab_rows(data.shape, n, SLAB_VOXELS)
     order = zigzag.coefficient_order(m, s.zigzag)
     table = quantize.frequency_table(m, s.freq_weight)
     if progress:
         progress(0.0, "finding empty subcubes")
-    ids = _nonzero_blocks(shifted, n, ov) if vrange > 0 else np.zeros(0, dtype=np.int64)
-    spec = _spectra(shifted, n, ov, ids, cancel, progress, (0.02, 0.5))
+    ids = (
+        _nonzero_blocks(data, vmin, n, ov, slabs, cancel)
+        if vrange > 0
+        else np.zeros(0, dtype=np.int64)
+    )
+    # Every non-empty subcube's spectrum while they fit the search budget (the usual case);
+    # above it a fixed random sample for the step search, and the coding pass below
+    # transforms each slab again.
+    whole = len(ids) * m**3 <= SEARCH_COEFFICIENTS
+    if whole:
+        sample = ids
+    else:
+        pick = np.random.default_rng(0).choice(
+            len(ids), max(1, min(len(ids), SAMPLE_COEFFICIENTS // m**3)), replace=False
+        )
+        sample = ids[np.sort(pick)]
+    spec = _spectra(data, vmin, n, ov, sample, slabs, cancel, progress, (0.02, 0.5))
+
+    def slab_spectra(rows: tuple[int, int], sl: slice) -> np.ndarray:
+        if whole:
+            return spec[sl]
+        return _slab_spectra(data, vmin, n, ov, rows, ids[sl])
 
     if s.mode == "bits":
         R = quantize.ac_range(spec)
-        with np.errstate(divide="ignore"):
-            codes = np.where(
-                R > 0, quantize.code_for_step(np.where(R > 0, R, 1.0) / 2.0**s.bits), 0
-            )
-        live = R > 0
-        base = int(np.median(codes[live])) if live.any() else 0
-        codes = np.where(live, codes, base).astype(np.int64)
+        base = int(np.median(_bits_codes(R, s.bits)[R > 0])) if np.any(R > 0) else 0
         dc_step = (
             float(quantize.step_from_code(quantize.code_for_step(vrange * 2.0**-DC_BITS_REFERENCE)))
             if vrange > 0
@@ -414,41 +471,45 @@ def encode(
         )
     else:
         base, dc_step = _search_step(
-            spec, s, table, order, ids, grid, data.shape, vrange, cancel, progress
+            spec,
+            s,
+            table,
+            order,
+            sample,
+            grid,
+            data.shape,
+            vrange,
+            cancel,
+            progress,
+            # the sample stands for all non-empty subcubes (empty ones have no error)
+            nvox=float(np.prod(data.shape)) * len(sample) / max(1, len(ids)),
         )
-        codes = np.full(len(ids), base, dtype=np.int64)
+    huff = None
+    if not whole:  # one table for all slabs, from the sample (every symbol gets a code)
+        huff = _sample_table(spec, base, dc_step, table, order, s)
+        del spec  # the coding pass transforms slab by slab
     _check_cancel(cancel)
     if progress:
         progress(0.8, "entropy coding")
     target = s.psnr if s.mode == "psnr" and vrange > 0 else None
+    nvox = float(np.prod(data.shape))
     for attempt in range(49):
-        steps = quantize.step_from_code(codes)
-        q = _quantize_rows(spec, steps, table, dc_step, s.deadzone, order)
-        rows = np.concatenate([(codes - base)[:, None], q], axis=1)
-        stored = np.any(rows != 0, axis=1)
-        empty = np.ones(nblocks, dtype=bool)
-        empty[ids[stored]] = False
-        enc = encode_rows(rows[stored].astype(np.int64))
-        cv = CompressedVolume(
-            shape=volume.shape,
-            spacing=volume.spacing,
-            origin=volume.origin,
-            source_dtype=volume.source_dtype,
-            source=volume.source,
-            value_min=vmin,
-            value_max=vmax,
-            settings=s,
-            grid=grid,
-            empty=empty,
-            step_base=int(base),
-            dc_step=float(dc_step),
-            encoded=enc,
-            stats={},
-        )
-        # Verify on what decode() really returns (float32, with the value offset): its
-        # rounding can matter when the offset dwarfs the range.
-        err = decode(cv).astype(np.float64) - data
-        mse = float(np.mean(err**2))
+        parts, stored_ids, sq_err, max_err = [], [], 0.0, 0.0
+        for rows in slabs:
+            _check_cancel(cancel)
+            sl = _in_slab(ids, rows, grid)
+            sp = slab_spectra(rows, sl) if sl.stop > sl.start else np.zeros((0, m, m, m))
+            q_rows = _coded_rows(sp, base, dc_step, table, order, s)
+            keep = np.any(q_rows != 0, axis=1)
+            stored_ids.append(ids[sl][keep])
+            tokens = tokenize_rows(q_rows[keep])
+            parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
+            e2, emax = _slab_error(data, vmin, q_rows[keep], ids[sl][keep], rows, base, dc_step, s)
+            sq_err += e2
+            max_err = max(max_err, emax)
+            if progress is not None and not whole:
+                progress(0.8 + 0.18 * sl.stop / max(1, len(ids)), "quantizing and coding")
+        mse = sq_err / nvox
         p = (
             float("inf")
             if mse == 0
@@ -462,10 +523,29 @@ def encode(
                 f"(value offset {vmin:g}, range {vrange:g}) to about {p:.1f} dB"
             )
         base -= 1
-        codes = np.full(len(ids), base, dtype=np.int64)
         dc_step = float(quantize.step_from_code(base))
-    del spec
-    max_err = float(np.max(np.abs(err)))
+    if whole:
+        del spec
+    stored = np.concatenate(stored_ids) if stored_ids else np.zeros(0, dtype=np.int64)
+    empty = np.ones(nblocks, dtype=bool)
+    empty[stored] = False
+    enc = encode_token_parts(parts, m**3 + 1) if huff is None else join_encoded(parts)
+    cv = CompressedVolume(
+        shape=volume.shape,
+        spacing=volume.spacing,
+        origin=volume.origin,
+        source_dtype=volume.source_dtype,
+        source=volume.source,
+        value_min=vmin,
+        value_max=vmax,
+        settings=s,
+        grid=grid,
+        empty=empty,
+        step_base=int(base),
+        dc_step=float(dc_step),
+        encoded=enc,
+        stats={},
+    )
     stats = {
         "psnr_db": p if np.isfinite(p) else None,
         "max_abs_error": max_err,
@@ -481,8 +561,72 @@ def encode(
     return replace(cv, stats=stats)
 
 
+def _coded_rows(
+    spec: np.ndarray, base: int, dc_step: float, table, order, s: EncodeSettings
+) -> np.ndarray:
+    """Integer rows ``[step_delta, dc_q, ac_q...]`` (int64, (B, m^3 + 1)) of spectra: one
+    step code ``base`` in PSNR mode, each subcube's own Eq. 4 code in bits mode."""
+    if s.mode == "bits":
+        R = quantize.ac_range(spec)
+        codes = np.where(R > 0, _bits_codes(R, s.bits), base).astype(np.int64)
+    else:
+        codes = np.full(len(spec), base, dtype=np.int64)
+    q = _quantize_rows(spec, quantize.step_from_code(codes), table, dc_step, s.deadzone, order)
+    return np.concatenate([(codes - base)[:, None], q], axis=1)
+
+
+def _sample_table(
+    spec: np.ndarray, base: int, dc_step: float, table, order, s: EncodeSettings
+) -> HuffmanTable:
+    """The Huffman code for a volume coded slab by slab: token frequencies of the sampled
+    subcubes, weighted 4096 to 1 against every valid symbol, so that any row of any slab
+    can be coded while symbols the sample never saw take the long codes."""
+    freqs = np.bincount(
+        tokenize_rows(_coded_rows(spec, base, dc_step, table, order, s)).symbols,
+        minlength=NUM_SYMBOLS,
+    )
+    return HuffmanTable.from_frequencies(4096 * freqs + valid_symbol_mask())
+
+
+def _bits_codes(R: np.ndarray, bits: int) -> np.ndarray:
+    """Reference (bits) mode step codes of Eq. 4: each subcube's AC range over ``2^bits``."""
+    with np.errstate(divide="ignore"):
+        return quantize.code_for_step(np.where(R > 0, R, 1.0) / 2.0**bits)
+
+
+def _slab_error(
+    data: np.ndarray,
+    vmin: float,
+    q_rows: np.ndarray,
+    ids: np.ndarray,
+    rows: tuple[int, int],
+    base: int,
+    dc_step: float,
+    s: EncodeSettings,
+) -> tuple[float, float]:
+    """Summed squared and largest voxel error over the slab's true voxels of what
+    :func:`decode` returns for these stored rows (float32, with the value offset: its
+    rounding can matter when the offset dwarfs the range)."""
+    n, ov = s.block, s.overlap
+    m = n + 2 * ov
+    grid = blocks.block_grid(data.shape, n)
+    z0, z1 = rows[0] * n, min(rows[1] * n, data.shape[0])
+    slab_shape = (z1 - z0, int(data.shape[1]), int(data.shape[2]))
+    out = np.zeros(slab_shape, dtype=np.float32)
+    local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    per = max(1, BATCH_VOXELS // (m**3))
+    for i in range(0, len(ids), per):
+        spec = rows_to_spectra(q_rows[i : i + per].astype(np.int64), base, dc_step, s)
+        blocks.assemble(hartley.idht3(spec), slab_shape, n, ov, local[i : i + per], out)
+    if vmin != 0:
+        out += np.float32(vmin)
+    err = out.astype(np.float64)
+    err -= data[z0:z1]
+    return float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
+
+
 def _search_step(
-    spec, s: EncodeSettings, table, order, ids, grid, shape, vrange, cancel, progress
+    spec, s: EncodeSettings, table, order, ids, grid, shape, vrange, cancel, progress, nvox=None
 ) -> tuple[int, float]:
     """Find the largest global step code meeting the PSNR target.
 
@@ -494,10 +638,12 @@ def _search_step(
     is safe.  (2) A few exact evaluations (inverse DHT of the error, own voxels inside
     the volume only) push the step up while the target still holds.  High-rate theory,
     ``MSE ~ m^3 Q^2 / 12`` per voxel, gives the start.  Returns (step code, DC step).
+    ``spec`` may be a sample of the non-empty subcubes (``ids`` naming them); ``nvox``
+    is then the voxel count they stand for (default: the whole volume's).
     """
     n, ov = s.block, s.overlap
     m = n + 2 * ov
-    nvox = float(np.prod(shape))
+    nvox = float(np.prod(shape)) if nvox is None else float(nvox)
     if vrange <= 0 or len(ids) == 0:
         return 0, 1.0
     target_mse = vrange**2 / 10.0 ** (s.psnr / 10.0)

@@ -31,19 +31,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bitstream import pack_bits, payload_words, peek_windows
+from .bitstream import concat_bits, pack_bits, payload_words, peek_windows
 from .errors import CvrFormatError, CvrInputError
 from .huffman import HuffmanTable
 from .rle import (
     EOB,
     NUM_SYMBOLS,
+    Tokens,
     symbol_advance,
     symbol_size,
     tokenize_rows,
     valid_symbol_mask,
 )
 
-__all__ = ["EncodedRows", "encode_rows", "decode_rows", "bit_offsets_from_lengths"]
+__all__ = [
+    "EncodedRows",
+    "encode_rows",
+    "encode_token_parts",
+    "join_encoded",
+    "decode_rows",
+    "bit_offsets_from_lengths",
+]
 
 _U64 = np.uint64
 
@@ -110,33 +118,68 @@ def encode_rows(rows: np.ndarray, table: HuffmanTable | None = None) -> EncodedR
     CvrInputError
         On a bad ``rows`` array, or a ``table`` lacking a code the rows need.
     """
-    tokens = tokenize_rows(rows)
-    length = int(np.shape(rows)[1])
-    sym = tokens.symbols
+    return encode_token_parts([tokenize_rows(rows)], int(np.shape(rows)[1]), table)
+
+
+def encode_token_parts(
+    parts: list[Tokens], row_length: int, table: HuffmanTable | None = None
+) -> EncodedRows:
+    """Huffman code the run-length tokens of several batches of rows as one set of rows.
+
+    ``parts`` are :func:`core.rle.tokenize_rows` results of consecutive batches (for
+    example the slabs of a volume too large to hold whole); the result is exactly
+    :func:`encode_rows` of all their rows stacked: one table built from the summed token
+    frequencies (unless ``table`` is given), every row's stream addressable alone.
+    """
     if table is None:
-        freqs = np.bincount(sym, minlength=NUM_SYMBOLS)
-        if sym.size == 0:
-            freqs[EOB] = 1  # B == 0: keep the table valid and serializable
+        freqs = np.zeros(NUM_SYMBOLS, dtype=np.int64)
+        for t in parts:
+            freqs += np.bincount(t.symbols, minlength=NUM_SYMBOLS)
+        if not freqs.any():
+            freqs[EOB] = 1  # no rows: keep the table valid and serializable
         table = HuffmanTable.from_frequencies(freqs)
     elif table.n_symbols != NUM_SYMBOLS:
         raise CvrInputError(f"table has {table.n_symbols} symbols, expected {NUM_SYMBOLS}")
-    code_len = table.lengths[sym]
-    if sym.size and not code_len.all():
-        missing = np.unique(sym[code_len == 0])
-        raise CvrInputError(
-            f"the Huffman table has no code for token symbols {missing[:8].tolist()}; "
-            "build the table from these rows (table=None)"
-        )
-    sizes = symbol_size(sym)
-    fields = (table.codes[sym].astype(_U64) << sizes.astype(_U64)) | tokens.extra.astype(_U64)
-    nbits = code_len.astype(np.int64) + sizes
-    payload, _ = pack_bits(fields, nbits)
-    row_bits = np.zeros(tokens.row_counts.size, dtype=_U64)
-    if sym.size:
-        cum = np.cumsum(nbits)
-        row_end = cum[np.cumsum(tokens.row_counts) - 1]
-        row_bits[:] = np.diff(row_end, prepend=0)
-    return EncodedRows(payload=payload, bit_lengths=row_bits, table=table, row_length=length)
+    packed, row_bits = [], []
+    for tokens in parts:
+        sym = tokens.symbols
+        code_len = table.lengths[sym]
+        if sym.size and not code_len.all():
+            missing = np.unique(sym[code_len == 0])
+            raise CvrInputError(
+                f"the Huffman table has no code for token symbols {missing[:8].tolist()}; "
+                "build the table from these rows (table=None)"
+            )
+        sizes = symbol_size(sym)
+        fields = (table.codes[sym].astype(_U64) << sizes.astype(_U64)) | tokens.extra.astype(_U64)
+        nbits = code_len.astype(np.int64) + sizes
+        packed.append(pack_bits(fields, nbits))
+        bits = np.zeros(tokens.row_counts.size, dtype=_U64)
+        if sym.size:
+            cum = np.cumsum(nbits)
+            row_end = cum[np.cumsum(tokens.row_counts) - 1]
+            bits[:] = np.diff(row_end, prepend=0)
+        row_bits.append(bits)
+    payload = packed[0][0] if len(packed) == 1 else concat_bits(packed)[0]
+    lengths = np.concatenate(row_bits) if row_bits else np.zeros(0, dtype=_U64)
+    return EncodedRows(payload=payload, bit_lengths=lengths, table=table, row_length=row_length)
+
+
+def join_encoded(parts: list[EncodedRows]) -> EncodedRows:
+    """Rows of several :class:`EncodedRows` that share one table, as one set (in order)."""
+    if not parts:
+        raise CvrInputError("join_encoded needs at least one part")
+    table, length = parts[0].table, parts[0].row_length
+    for p in parts[1:]:
+        if p.row_length != length or not np.array_equal(p.table.lengths, table.lengths):
+            raise CvrInputError("join_encoded: the parts use different tables or row lengths")
+    lengths = [np.asarray(p.bit_lengths, dtype=_U64) for p in parts]
+    payload, _ = concat_bits(
+        [(p.payload, int(b.sum())) for p, b in zip(parts, lengths, strict=True)]
+    )
+    return EncodedRows(
+        payload=payload, bit_lengths=np.concatenate(lengths), table=table, row_length=length
+    )
 
 
 def _as_payload(payload: np.ndarray | bytes) -> np.ndarray:

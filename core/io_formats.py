@@ -439,7 +439,8 @@ def _read_raw(
             f"check raw_shape, raw_dtype and raw_offset{hint}"
         )
     with _library_errors(path, "raw"):
-        data = np.fromfile(path, dtype=dt, count=n, offset=offset).reshape(shape)
+        # mapped, not read: a volume larger than memory is encoded slab by slab
+        data = np.memmap(path, dtype=dt, mode="r", offset=offset, shape=tuple(shape))
     # A raw file stores no geometry: NaN spacing is reported as defaulted (1.0).
     return _Parsed(
         data, [math.nan] * 3, [0.0] * 3, {"raw_endian": raw_endian, "raw_offset": offset}

@@ -17,7 +17,22 @@ import numpy as np
 
 from .errors import CvrInputError
 
-__all__ = ["Volume", "as_volume"]
+__all__ = ["Volume", "as_volume", "MAPPED_DTYPES"]
+
+# Memory-mapped data of these dtypes (float32 holds their values exactly) and at least this
+# many voxels (512 MiB as float32) stays mapped; smaller maps are read into float32 as usual.
+MAPPED_DTYPES = ("float32", "uint8", "int8", "uint16", "int16")
+MAP_MIN_VOXELS = 1 << 27
+_CHECK_VOXELS = 1 << 24  # finiteness is checked this many voxels at a time
+
+
+def _count_nonfinite(a: np.ndarray) -> int:
+    """Number of NaN/Inf values, counted slab by slab (no full-size temporary)."""
+    per = max(1, _CHECK_VOXELS // max(1, int(np.prod(a.shape[1:]))))
+    return sum(
+        int(a[i : i + per].size - np.count_nonzero(np.isfinite(a[i : i + per])))
+        for i in range(0, a.shape[0], per)
+    )
 
 
 @dataclass(frozen=True)
@@ -27,7 +42,10 @@ class Volume:
     Attributes
     ----------
     data : ndarray, float32, shape (n0, n1, n2)
-        Voxel values in array-index order.
+        Voxel values in array-index order.  A memory-mapped file (``np.memmap``, e.g.
+        ``np.load(path, mmap_mode="r")``) of float32 or of an integer type that float32
+        holds exactly (``MAPPED_DTYPES``) is kept as it is: the encoder reads it one slab
+        at a time, so a volume larger than memory can be compressed.
     spacing : tuple of 3 floats
         Physical voxel spacing along axes 0, 1, 2 (> 0).
     origin : tuple of 3 floats
@@ -51,7 +69,9 @@ class Volume:
             raise CvrInputError(
                 f"a volume must be a 3-D array, got {getattr(a, 'shape', type(a).__name__)}"
             )
-        if a.dtype != np.float32:
+        if a.dtype != np.float32 and not (
+            isinstance(a, np.memmap) and a.dtype.name in MAPPED_DTYPES
+        ):
             raise CvrInputError(f"Volume.data must be float32, got {a.dtype} (use as_volume)")
         if min(a.shape) < 1:
             raise CvrInputError(f"volume has an empty axis: shape {a.shape}")
@@ -83,6 +103,10 @@ def as_volume(
 ) -> Volume:
     """Wrap any numeric 3-D array as a :class:`Volume` (float32), checking its values.
 
+    A C-ordered, native-endian memory map (``np.memmap``) of a ``MAPPED_DTYPES`` type with
+    at least ``MAP_MIN_VOXELS`` voxels is wrapped as it is, without a copy (finiteness is
+    checked slab by slab), so that volumes larger than memory can be encoded.
+
     ``nan_policy`` is ``"raise"`` (default: NaN/Inf are rejected with a message
     giving their count) or ``"zero"`` (non-finite voxels become 0, only when the
     user asks for it).
@@ -94,22 +118,29 @@ def as_volume(
         raise CvrInputError(f"volume values must be numeric, got dtype {a.dtype}")
     src_dtype = a.dtype.str.lstrip("<>=|") if a.dtype.kind != "b" else "uint8"
     src_dtype = np.dtype(a.dtype).name if a.dtype.kind != "b" else "uint8"
+    bad = _count_nonfinite(a) if a.dtype.kind == "f" else 0
+    if bad and nan_policy not in ("raise", "zero"):
+        raise CvrInputError(f"unknown nan_policy {nan_policy!r} (use 'raise' or 'zero')")
+    if bad and nan_policy == "raise":
+        raise CvrInputError(
+            f"volume contains {bad} NaN/Inf voxel(s); clean the data or pass "
+            "nan_policy='zero' to replace them with 0"
+        )
+    if bad:
+        a = np.where(np.isfinite(a), a, 0)
+    elif (
+        isinstance(array, np.memmap)
+        and a.size >= MAP_MIN_VOXELS
+        and a.dtype.name in MAPPED_DTYPES
+        and a.flags.c_contiguous
+        and a.dtype.isnative
+    ):
+        # a memory-mapped file stays mapped: the encoder reads it slab by slab
+        return Volume(array, spacing, origin, src_dtype, source)
     if a.dtype.kind == "f":
-        finite = np.isfinite(a)
-        if not finite.all():
-            bad = int(a.size - np.count_nonzero(finite))
-            if nan_policy == "zero":
-                a = np.where(finite, a, 0)
-            elif nan_policy == "raise":
-                raise CvrInputError(
-                    f"volume contains {bad} NaN/Inf voxel(s); clean the data or pass "
-                    "nan_policy='zero' to replace them with 0"
-                )
-            else:
-                raise CvrInputError(f"unknown nan_policy {nan_policy!r} (use 'raise' or 'zero')")
         with np.errstate(over="ignore"):
             f32 = a.astype(np.float32)
-        if not np.isfinite(f32).all():
+        if a.dtype.itemsize > 4 and _count_nonfinite(f32):
             raise CvrInputError(
                 "volume values overflow float32 (|value| > 3.4e38); rescale the data first"
             )
