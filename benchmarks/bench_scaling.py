@@ -1,6 +1,6 @@
 """Scaling of render time and peak memory: CVR against ray casting.
 
-    python -m benchmarks.bench_scaling [--quick] [--part volume|image|empty|all]
+    python -m benchmarks.bench_scaling [--quick] [--part volume|image|empty|large|all]
         [--sides 64 128 ...] [--out results/scaling]
 
 Synthetic CT-like phantoms (a smooth head-sized blob with a hard-edged shell and empty space
@@ -16,7 +16,9 @@ Parts:
 * ``image``: a 256^3 phantom at 128^2 .. 2048^2, the image always holding the volume (so the
   pixel shrinks as the image grows);
 * ``empty``: a 256^3 phantom with a growing fraction of its subcubes made empty (whole
-  subcube slabs along axis 0 set to zero), 512x512.
+  subcube slabs along axis 0 set to zero), 512x512;
+* ``large``: one 1024^3 run that does not fit the old way (:mod:`benchmarks.bench_large`):
+  encoded and rendered under a memory limit that decode + ray casting cannot run in.
 
 Each part writes ``<part>.json``; ``report.md`` holds every part measured so far.
 """
@@ -37,17 +39,28 @@ from core.transfer import TransferFunction
 from core.volume import as_volume
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("volume", "image", "empty")
+PARTS = ("volume", "image", "empty", "large")
 N = 8
 
 
-def phantom(side: int) -> np.ndarray:
-    """A CT-like test volume: soft blob, hard-edged shell, empty corners (uint8 range)."""
-    g = np.indices((side, side, side), dtype=np.float32) / side - 0.5
-    r = np.sqrt((g**2).sum(0))
-    vol = 120 * np.exp(-((r / 0.25) ** 2)) + 200 * ((r > 0.3) & (r < 0.34))
-    vol += 40 * np.sin(g[0] * 40) * np.exp(-((r / 0.2) ** 2))
-    return np.clip(vol, 0, 255).astype(np.uint8)
+def phantom(side: int, out: np.ndarray | None = None, rows: int = 32) -> np.ndarray:
+    """A CT-like test volume: soft blob, hard-edged shell, empty corners (uint8 range).
+
+    Computed ``rows`` planes of axis 0 at a time into ``out`` (default: a new array), so a
+    memory-mapped ``out`` larger than memory can be filled.
+    """
+    if out is None:
+        out = np.empty((side, side, side), dtype=np.uint8)
+    g1 = (np.arange(side, dtype=np.float32) / side - np.float32(0.5))[None, :, None]
+    g2 = (np.arange(side, dtype=np.float32) / side - np.float32(0.5))[None, None, :]
+    for z in range(0, side, rows):
+        g0 = np.arange(z, min(z + rows, side), dtype=np.float32) / side - np.float32(0.5)
+        g0 = g0[:, None, None]
+        r = np.sqrt(g0**2 + g1**2 + g2**2)
+        vol = 120 * np.exp(-((r / 0.25) ** 2)) + 200 * ((r > 0.3) & (r < 0.34))
+        vol += 40 * np.sin(g0 * 40) * np.exp(-((r / 0.2) ** 2))
+        out[z : z + rows] = np.clip(vol, 0, 255).astype(np.uint8)
+    return out
 
 
 def _measure(fn, reps: int):
@@ -194,6 +207,7 @@ HEAD = {
     "image": "Against image size (the image holds the volume; pixel = side * 1.8 / size voxels)",
     "empty": "Against the fraction of empty subcubes (whole subcube slabs zeroed along axis 0; "
     "512x512)",
+    "large": "One run that does not fit the old way (`python -m benchmarks.bench_large`)",
 }
 
 
@@ -209,12 +223,20 @@ def main(argv: list[str] | None = None) -> int:
         default=[64, 128, 192, 256, 384, 512],
         help="phantom sides of the volume part",
     )
+    ap.add_argument(
+        "--report-only", action="store_true", help="rebuild report.md from the saved JSON"
+    )
     a = ap.parse_args(argv)
     reps = 1 if a.quick else 3
     out = Path(a.out if not a.quick else ROOT / "results" / "tmp" / "scaling-quick")
     out.mkdir(parents=True, exist_ok=True)
-    parts = PARTS if a.part == "all" else (a.part,)
+    parts = () if a.report_only else PARTS if a.part == "all" else (a.part,)
     for part in parts:
+        if part == "large":
+            from benchmarks import bench_large
+
+            bench_large.main(["--out", str(out)] + (["--quick"] if a.quick else []))
+            continue
         if part == "volume":
             rows, key = part_volume([32, 48] if a.quick else a.sides, reps)
         elif part == "image":
@@ -242,6 +264,11 @@ def main(argv: list[str] | None = None) -> int:
         if not f.is_file():
             continue
         data = json.loads(f.read_text())
+        if part == "large":
+            from benchmarks import bench_large
+
+            lines += [f"## {HEAD[part]}", ""] + bench_large.table(data)
+            continue
         lines += [f"## {HEAD[part]}", "", f"Run {data.get('date', '?')}, "
                   f"medians of {data.get('reps', '?')}.", ""]  # fmt: skip
         lines += _table(part, data)

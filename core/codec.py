@@ -62,13 +62,13 @@ DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2
 BATCH_VOXELS = 1 << 22  # expanded-subcube voxels per FFT batch (32 MiB of float64)
 # The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
 # voxels (a memory-mapped volume larger than memory is read once per pass, never whole) ...
-SLAB_VOXELS = 1 << 23
+SLAB_VOXELS = 1 << 22
 # ... and keeps the spectra of every non-empty subcube for the step search and the coding
 # pass while they hold at most this many coefficients (256 MiB of float64).  Above it the
 # search runs on a fixed random sample of SAMPLE_COEFFICIENTS, the Huffman table comes from
 # that sample's tokens, and the coding pass transforms, codes and packs slab by slab.
 SEARCH_COEFFICIENTS = 1 << 25
-SAMPLE_COEFFICIENTS = 1 << 23
+SAMPLE_COEFFICIENTS = 1 << 22
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
@@ -456,11 +456,6 @@ def encode(
         sample = ids[np.sort(pick)]
     spec = _spectra(data, vmin, n, ov, sample, slabs, cancel, progress, (0.02, 0.5))
 
-    def slab_spectra(rows: tuple[int, int], sl: slice) -> np.ndarray:
-        if whole:
-            return spec[sl]
-        return _slab_spectra(data, vmin, n, ov, rows, ids[sl])
-
     if s.mode == "bits":
         R = quantize.ac_range(spec)
         base = int(np.median(_bits_codes(R, s.bits)[R > 0])) if np.any(R > 0) else 0
@@ -498,15 +493,13 @@ def encode(
         for rows in slabs:
             _check_cancel(cancel)
             sl = _in_slab(ids, rows, grid)
-            sp = slab_spectra(rows, sl) if sl.stop > sl.start else np.zeros((0, m, m, m))
-            q_rows = _coded_rows(sp, base, dc_step, table, order, s)
-            keep = np.any(q_rows != 0, axis=1)
-            stored_ids.append(ids[sl][keep])
-            tokens = tokenize_rows(q_rows[keep])
-            parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
-            e2, emax = _slab_error(data, vmin, q_rows[keep], ids[sl][keep], rows, base, dc_step, s)
-            sq_err += e2
-            max_err = max(max_err, emax)
+            coded = _code_slab(
+                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s, huff
+            )
+            parts += coded[0]
+            stored_ids.append(coded[1])
+            sq_err += coded[2]
+            max_err = max(max_err, coded[3])
             if progress is not None and not whole:
                 progress(0.8 + 0.18 * sl.stop / max(1, len(ids)), "quantizing and coding")
         mse = sq_err / nvox
@@ -594,35 +587,57 @@ def _bits_codes(R: np.ndarray, bits: int) -> np.ndarray:
         return quantize.code_for_step(np.where(R > 0, R, 1.0) / 2.0**bits)
 
 
-def _slab_error(
+def _code_slab(
     data: np.ndarray,
     vmin: float,
-    q_rows: np.ndarray,
-    ids: np.ndarray,
     rows: tuple[int, int],
+    ids: np.ndarray,
+    spec: np.ndarray | None,
     base: int,
     dc_step: float,
     s: EncodeSettings,
-) -> tuple[float, float]:
-    """Summed squared and largest voxel error over the slab's true voxels of what
-    :func:`decode` returns for these stored rows (float32, with the value offset: its
-    rounding can matter when the offset dwarfs the range)."""
+    huff: HuffmanTable | None,
+) -> tuple[list, np.ndarray, float, float]:
+    """Quantize and code the non-empty subcubes ``ids`` of one slab, batch by batch.
+
+    ``spec`` holds their spectra, or None to transform them here from the slab's voxels.
+    Returns the coded parts (run-length tokens, or rows packed with ``huff``), the ids of
+    the subcubes stored, and the summed squared and the largest voxel error over the
+    slab's true voxels of what :func:`decode` returns (float32, with the value offset: its
+    rounding can matter when the offset dwarfs the range).
+    """
     n, ov = s.block, s.overlap
     m = n + 2 * ov
     grid = blocks.block_grid(data.shape, n)
+    order = zigzag.coefficient_order(m, s.zigzag)
+    table = quantize.frequency_table(m, s.freq_weight)
     z0, z1 = rows[0] * n, min(rows[1] * n, data.shape[0])
     slab_shape = (z1 - z0, int(data.shape[1]), int(data.shape[2]))
     out = np.zeros(slab_shape, dtype=np.float32)
     local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    win = None
+    if spec is None and len(ids):
+        win = blocks.slab_windows(data, n, ov, rows, vmin).reshape(-1, m, m, m)
+    parts, stored = [], []
     per = max(1, BATCH_VOXELS // (m**3))
     for i in range(0, len(ids), per):
-        spec = rows_to_spectra(q_rows[i : i + per].astype(np.int64), base, dc_step, s)
-        blocks.assemble(hartley.idht3(spec), slab_shape, n, ov, local[i : i + per], out)
+        sp = spec[i : i + per] if spec is not None else hartley.dht3(win[local[i : i + per]])
+        q_rows = _coded_rows(sp, base, dc_step, table, order, s)
+        keep = np.any(q_rows != 0, axis=1)
+        q_rows = q_rows[keep]
+        stored.append(ids[i : i + per][keep])
+        tokens = tokenize_rows(q_rows)
+        parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
+        deq = rows_to_spectra(q_rows, base, dc_step, s)
+        blocks.assemble(hartley.idht3(deq), slab_shape, n, ov, local[i : i + per][keep], out)
     if vmin != 0:
         out += np.float32(vmin)
     err = out.astype(np.float64)
+    del out
     err -= data[z0:z1]
-    return float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
+    sq, mx = float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
+    ids_out = np.concatenate(stored) if stored else np.zeros(0, dtype=np.int64)
+    return parts, ids_out, sq, mx
 
 
 def _search_step(

@@ -74,7 +74,15 @@ def test_scaling_benchmark_quick_run():
     from benchmarks import bench_scaling
 
     assert bench_scaling.main(["--quick"]) == 0
-    assert (bench_scaling.ROOT / "results" / "tmp" / "scaling-quick" / "report.md").is_file()
+    out = bench_scaling.ROOT / "results" / "tmp" / "scaling-quick"
+    report = (out / "report.md").read_text()
+    assert "does not fit the old way" in report
+    large = json.loads((out / "large.json").read_text())
+    # every step ran in its own process and reported back; the quick run's limit is ample
+    for step in ("encode", "render", "decode_raycast", "raycast", "reference"):
+        assert large[step]["ok"], (step, large[step])
+        assert large[step]["maxrss_MB"] > 0
+    assert large["encode"]["psnr_db"] >= 45.0 and large["mse"] < 100
 
 
 def test_bench_render_quick(tmp_path):
