@@ -31,10 +31,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
 from . import __version__, blocks, hartley, quantize, zigzag
+from .bitstream import payload_words
 from .entropy import EncodedRows, decode_rows, encode_token_parts, join_encoded
 from .errors import CvrCancelled, CvrFormatError, CvrSettingsError
 from .huffman import HuffmanTable
@@ -193,16 +195,30 @@ class CompressedVolume:
     def value_range(self) -> float:
         return float(self.value_max - self.value_min)
 
-    @property
+    # Both are computed once per volume (read-only): the renderer asks for them in every
+    # layer, and at 2^21 subcubes each took 9 ms (1 s of a 1024^3 render).
+    @cached_property
     def block_ids(self) -> np.ndarray:
         """Subcube numbers of the non-empty subcubes (the rows of ``encoded``), int64."""
-        return np.flatnonzero(~self.empty)
+        ids = np.flatnonzero(~self.empty)
+        ids.setflags(write=False)
+        return ids
 
-    @property
+    @cached_property
     def bit_offsets(self) -> np.ndarray:
         """Bit offset of each stored row in the payload, uint64 (B,)."""
         bl = np.asarray(self.encoded.bit_lengths, dtype=np.uint64)
-        return np.concatenate([[0], np.cumsum(bl)[:-1]]).astype(np.uint64) if bl.size else bl
+        off = np.zeros(bl.size, dtype=np.uint64)
+        np.cumsum(bl[:-1], out=off[1:])
+        off.setflags(write=False)
+        return off
+
+    @cached_property
+    def payload_words(self) -> np.ndarray:
+        """The payload as the decoder's 64-bit words (computed once, read-only)."""
+        w = payload_words(np.asarray(self.encoded.payload, dtype=np.uint8))
+        w.setflags(write=False)
+        return w
 
     def header(self) -> dict:
         """JSON-serialisable description (the .cvr header)."""
@@ -793,7 +809,14 @@ def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndar
         return np.zeros((0, cv.encoded.row_length), dtype=np.int32)
     offs = cv.bit_offsets[rows_idx]
     lens = np.asarray(cv.encoded.bit_lengths, dtype=np.uint64)[rows_idx]
-    return decode_rows(cv.encoded.payload, offs, cv.encoded.table, cv.encoded.row_length, lens)
+    return decode_rows(
+        cv.encoded.payload,
+        offs,
+        cv.encoded.table,
+        cv.encoded.row_length,
+        lens,
+        words=cv.payload_words,
+    )
 
 
 def spectra_from_rows(

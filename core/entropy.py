@@ -269,6 +269,7 @@ def decode_rows(
     table: HuffmanTable,
     row_length: int,
     bit_lengths: np.ndarray | None = None,
+    words: np.ndarray | None = None,
 ) -> np.ndarray:
     """Decode any subset of rows, all at once in parallel lanes.
 
@@ -287,6 +288,9 @@ def decode_rows(
         Exact stream lengths of the requested rows (``EncodedRows.bit_lengths``
         at the same rows).  When given, a stream must end exactly there;
         otherwise it must only stay inside the payload.
+    words : ndarray of uint64, optional
+        ``core.bitstream.payload_words(payload)``, when the caller keeps it between
+        calls (it costs a pass over the whole payload).
 
     Returns
     -------
@@ -330,7 +334,10 @@ def decode_rows(
     if outside.size:
         raise _corrupt("offset lies past the payload end", int(outside[0]), offsets, total_bits)
 
-    words = payload_words(buf)
+    if words is None:
+        words = payload_words(buf)
+    elif words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
+        raise CvrInputError("words must be payload_words(payload)")
     out = np.zeros((n, length), dtype=np.int32)
     for first in range(0, n, _LANES_PER_PASS):
         lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
