@@ -1,4 +1,4 @@
-"""``python -m benchmarks [codec|render|scaling|entropy|all] [--quick] [more args for that suite]``.
+"""``python -m benchmarks [codec|render|scaling|entropy|blender|all] [--quick] [more args]``.
 
 Runs one benchmark suite (or all) and writes its report under results/.  ``--quick``
 is a small configuration that finishes in minutes; without it the full figures are
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-SUITES = ("codec", "render", "scaling", "entropy")
+SUITES = ("codec", "render", "scaling", "entropy", "blender")
 
 
 def main(argv: list[str] | None = None) -> int:

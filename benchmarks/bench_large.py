@@ -128,6 +128,38 @@ def _child(name: str, d: Path, side: int, reps: int, cap_mb: int) -> None:
     (d / f"{name}.json").write_text(json.dumps(out))
 
 
+def _run_step(name: str, d: Path, side: int, reps: int, cap_mb: int) -> dict:
+    """One step in a fresh process (capped if it is one of ``CAPPED`` and ``cap_mb``)."""
+    print(f"[large] {side}^3 {name} ...", flush=True)
+    cmd = [sys.executable, "-m", "benchmarks.bench_large", "--step", name, "--dir", str(d),
+           "--side", str(side), "--reps", str(reps), "--cap-mb", str(cap_mb)]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    f = d / f"{name}.json"
+    if proc.returncode != 0 or not f.is_file():
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        r = {"ok": False, "error": f"exit {proc.returncode}: " + " | ".join(tail)}
+    else:
+        r = json.loads(f.read_text())
+        f.unlink()
+    print(f"[large] {side}^3 {name}: {json.dumps(r)}", flush=True)
+    return r
+
+
+MEMORY_STEPS = ("make", "encode", "render", "decode_raycast_free")
+
+
+def memory(sides: list[int], d: Path, reps: int) -> list[dict]:
+    """Peak RSS of encode, render from the .cvr and decode + ray cast (no limit) against
+    the volume size: one row per side, each step in a fresh process."""
+    rows = []
+    for side in sides:
+        sd = d / f"mem{side}"
+        sd.mkdir(parents=True, exist_ok=True)
+        r = {name: _run_step(name, sd, side, reps, 0) for name in MEMORY_STEPS}
+        rows.append({"side": side, "raw_MB": side**3 / 1e6, "float32_MB": 4 * side**3 / 1e6} | r)
+    return rows
+
+
 def run(side: int, cap_mb: int, d: Path, reps: int, out: Path) -> dict:
     """All steps, each in a fresh process; returns (and writes) ``out/large.json``."""
     d.mkdir(parents=True, exist_ok=True)
@@ -140,18 +172,7 @@ def run(side: int, cap_mb: int, d: Path, reps: int, out: Path) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M"),
     }
     for name in STEPS:
-        print(f"[large] {name} ...", flush=True)
-        cmd = [sys.executable, "-m", "benchmarks.bench_large", "--step", name, "--dir", str(d),
-               "--side", str(side), "--reps", str(reps), "--cap-mb", str(cap_mb)]  # fmt: skip
-        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        f = d / f"{name}.json"
-        if proc.returncode != 0 or not f.is_file():
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-            res[name] = {"ok": False, "error": f"exit {proc.returncode}: " + " | ".join(tail)}
-        else:
-            res[name] = json.loads(f.read_text())
-            f.unlink()
-        print(f"[large] {name}: {json.dumps(res[name])}", flush=True)
+        res[name] = _run_step(name, d, side, reps, cap_mb)
     if (d / "cvr.npy").is_file() and (d / "reference.npy").is_file():
         a, ref = np.load(d / "cvr.npy"), np.load(d / "reference.npy")
         scale = 255 / max(float(ref[..., 0].max()), 1e-9)
@@ -195,6 +216,42 @@ def table(res: dict) -> list[str]:
     if "mse" in res:
         L += ["", f"MSE of the CVR render against the reference ray casting: {res['mse']:.1f} "
               "(0..255 by the reference maximum)."]  # fmt: skip
+    return L + [""] + memory_table(res)
+
+
+def memory_table(res: dict) -> list[str]:
+    """Markdown lines: peak RSS against volume size (the memory rows plus the large run)."""
+    rows = list(res.get("memory", []))
+    if res.get("encode", {}).get("ok"):
+        rows.append({"side": res["side"], "raw_MB": res["side"] ** 3 / 1e6,
+                     "float32_MB": res["float32_MB"]} | res)  # fmt: skip
+    if not rows:
+        return []
+
+    def rss(r: dict, step: str) -> str:
+        x = r.get(step, {})
+        if not x.get("ok"):
+            return "fails"
+        return f"{x['maxrss_MB']:.0f} MB ({x.get('first_s', x['seconds']):.1f} s)"
+
+    L = [
+        "Peak resident memory (`ru_maxrss` of a fresh process per step, the interpreter's "
+        "~50-70 MB included) against the volume size, the step's wall time in brackets (the "
+        "render: its first run, the .cvr read included); encode reads the memory-mapped uint8 "
+        "file, and the pages of it that were read count in its RSS (up to the raw size).",
+        "",
+        "| volume | raw uint8 MB | float32 MB | .cvr MB | encode | CVR render | "
+        "decode + ray cast |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: r["side"]):
+        cvr = r.get("encode", {}).get("cvr_MB")
+        L.append(
+            f"| {r['side']}^3 | {r['raw_MB']:.0f} | {r['float32_MB']:.0f} | {cvr:.1f} | "
+            if cvr is not None
+            else f"| {r['side']}^3 | - | - | - | "
+        )
+        L[-1] += f"{rss(r, 'encode')} | {rss(r, 'render')} | {rss(r, 'decode_raycast_free')} |"
     return L + [""]
 
 
@@ -206,16 +263,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=2, help="timed renders after the first")
     ap.add_argument("--out", default=str(ROOT / "results" / "scaling"))
     ap.add_argument("--quick", action="store_true", help="a 96^3 run, 160 MiB limit")
+    ap.add_argument(
+        "--memory-sides",
+        type=int,
+        nargs="*",
+        default=[128, 256, 512],
+        help="also measure peak RSS (no limit) at these sides",
+    )
+    ap.add_argument(
+        "--memory-only",
+        action="store_true",
+        help="only the peak-RSS rows, added to the saved large.json",
+    )
     ap.add_argument("--step", choices=STEPS, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.step:
         _child(a.step, Path(a.dir), a.side, a.reps, a.cap_mb)
         return 0
     if a.quick:
-        a.side, a.cap_mb, a.reps = 96, 1024, 1
+        a.side, a.cap_mb, a.reps, a.memory_sides = 96, 1024, 1, [48]
         if a.out == ap.get_default("out"):
             a.out = str(ROOT / "results" / "tmp" / "scaling-quick")
-    res = run(a.side, a.cap_mb, Path(a.dir), a.reps, Path(a.out))
+    saved = Path(a.out) / "large.json"
+    if a.memory_only and saved.is_file():
+        res = json.loads(saved.read_text())
+    else:
+        res = run(a.side, a.cap_mb, Path(a.dir), a.reps, Path(a.out))
+    res["memory"] = memory(a.memory_sides, Path(a.dir), a.reps)
+    (Path(a.out) / "large.json").write_text(json.dumps(res, indent=1))
     print("\n".join(table(res)))
     return 0
 

@@ -106,3 +106,25 @@ def test_bench_render_quick(tmp_path):
     levers = data["speed"]["levers"]
     assert levers[0]["case"] == "default" and levers[0]["xray_mse_refmax"] is not None
     assert {r["case"] for r in levers} >= {"default", "slabs=4"}
+
+
+@pytest.mark.blender
+def test_blender_benchmark_quick_run():
+    """Both cameras' Blender sessions run and report; CVR's layer is close to its ray casting."""
+    import importlib.util
+
+    from blender_support import shared_data_dir
+
+    if importlib.util.find_spec("bpy") is None:
+        pytest.skip("the bpy module is not installed in this Python (pip install bpy)")
+    if not (shared_data_dir() / "mni152_t1").is_dir():
+        pytest.skip(f"the MNI152 sample volume is not in {shared_data_dir()}")
+    from benchmarks import bench_blender
+
+    assert bench_blender.main(["--quick"]) == 0
+    out = bench_blender.ROOT / "results" / "tmp" / "blender-quick"
+    for cam in bench_blender.CAMERAS:
+        d = json.loads((out / f"measurements_{cam}.json").read_text())
+        assert d["cvr_fourier"]["psnr_db"] > 30, (cam, d["cvr_fourier"])
+        assert d["cycles"] and d["cycles"][0]["samples"] == 1
+    assert (out / "report.md").read_text().count("| 320x180 |") == 2
