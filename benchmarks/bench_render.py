@@ -326,7 +326,7 @@ def table4(quick: bool) -> dict:
                 tf = TransferFunction(kind, 1.0)
                 truth = raycast.raycast(D, v, tf, early_exit=0.0)[..., 0]
                 ref = macrovoxel_render(D, v, tf, n)[..., 0]
-                sl = min(quality_slabs("balanced"), n)
+                sl = min(render_mod.layer_slabs("balanced", n), n)
                 ref_sl = macrovoxel_render(D, v, tf, n, slabs=sl)[..., 0]
                 row = {
                     "n": n,

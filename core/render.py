@@ -88,7 +88,7 @@ QUALITIES = {
 # 0.0133, a one-off script).  ``high`` keeps the pixel's spacing.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0, 1.0),
-    "balanced": (3, 3, 1.0, 1.0),
+    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, none thicker than BALANCED_SLAB_VOXELS
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
     # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
     # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
@@ -96,6 +96,30 @@ LAYER_QUALITIES = {
     # uses it
     "high": (4, None, 1.0, 0.0),
 }
+
+# Balanced keeps its depth slabs at most this many voxels thick (3 at n <= 8, 6 at n = 16, 12
+# at n = 32): the macro-voxel colour of a thick slab is what departs from voxel compositing
+# on hard edges.  Table 4 on the CT head (93x64x64, one voxel per pixel, exponential /
+# linear), 3 slabs -> these: n = 16 37.7 / 41.4, 13.2 / 14.1 and 24.3 / 26.1 -> 11.4 / 13.7,
+# 3.6 / 4.0 and 5.6 / 6.1 on <0.5 0 1>, <0.48 0.1 0.95> and (0.3,0.5,0.81) (the paper: 16.8-
+# 19.4); n = 32 134.6 / 142.4, 57.2 / 59.6, 54.5 / 55.6 -> 11.3 / 13.5, 3.5 / 3.9, 5.8 / 6.1
+# (the paper: 25.8-28.3), for 0-5 % more time there; on the 256x256x128 CT at 512^2 n = 16
+# takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
+# 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
+BALANCED_SLAB_VOXELS = 8 / 3
+
+
+def layer_slabs(quality: str, n: int) -> int:
+    """Depth slabs per layer of subcubes for a layer-compositing ``quality`` and subcube size
+    ``n``: ``fast`` one, ``balanced`` at least three and none thicker than
+    ``BALANCED_SLAB_VOXELS``, ``high`` one per voxel layer."""
+    slabs = LAYER_QUALITIES[quality][1]
+    if slabs is None:
+        return int(n)
+    if quality == "balanced":
+        return max(int(slabs), int(np.ceil(n / BALANCED_SLAB_VOXELS - 1e-9)))
+    return int(slabs)
+
 
 # Slice band of the layer paths (orthographic and pinhole): the slice spans this many times
 # the pixel grid's band and the image is decimated.  At 1 the tent spectrum is cut at the
@@ -235,8 +259,8 @@ def render(
     quality : {"paper", "fast", "balanced", "high"}
         ``paper`` is the paper's trilinear frequency-domain interpolation with per-subcube
         compositing; the others evaluate the slice exactly, with growing window margins,
-        depth slabs and (layer compositing) finer base planes: LAYER_QUALITIES for
-        layer compositing, QUALITIES for per-subcube compositing.
+        depth slabs and (layer compositing) finer base planes: LAYER_QUALITIES and
+        :func:`layer_slabs` for layer compositing, QUALITIES for per-subcube compositing.
     skip_empty, skip_offscreen, early_termination : bool
         The skips of the module docstring (on by default).
     eps : float
@@ -279,8 +303,8 @@ def render(
     layered = compositing == "layers" or (compositing == "auto" and quality in LAYER_QUALITIES)
     out = None
     if layered:
-        margin, slabs, factor, min_spacing = LAYER_QUALITIES[quality]
-        slabs = cv.settings.block if slabs is None else slabs
+        margin, _, factor, min_spacing = LAYER_QUALITIES[quality]
+        slabs = layer_slabs(quality, cv.settings.block)
         stats = _new_stats(cv)
         common = dict(
             margin=margin, slabs=slabs, skip_empty=skip_empty, skip_offscreen=skip_offscreen,

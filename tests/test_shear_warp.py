@@ -4,10 +4,19 @@ import numpy as np
 import pytest
 
 from benchmarks.common import skewed_view
-from core import blocks, fourier_projection, perspective_shear_warp, raycast, render, shear_warp
+from core import (
+    blocks,
+    codec,
+    fourier_projection,
+    perspective_shear_warp,
+    raycast,
+    render,
+    shear_warp,
+)
 from core.camera import View, orthographic_view
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
+from core.volume import as_volume
 from tests.test_render import XRAY, density, encode, mse255, phantom
 
 OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0)]
@@ -69,6 +78,32 @@ def test_min_spacing_floors_the_base_plane_at_the_voxels_not_coarser():
     assert shear_warp.base_frame(coarse, shape, n, min_spacing=1.0).q == 3
     assert render.LAYER_QUALITIES["balanced"][3] == 1.0
     assert render.LAYER_QUALITIES["high"][3] == 0.0
+
+
+def test_layer_slabs_per_quality_and_subcube_size():
+    """balanced: at least three slabs, none thicker than 8/3 voxels."""
+    assert [render.layer_slabs("balanced", n) for n in (2, 4, 8, 16, 32, 64)] == [
+        3, 3, 3, 6, 12, 24,
+    ]  # fmt: skip
+    assert [render.layer_slabs("fast", n) for n in (4, 16)] == [1, 1]
+    assert [render.layer_slabs("high", n) for n in (4, 16)] == [4, 16]
+
+
+def test_render_passes_the_balanced_slabs_on(monkeypatch):
+    seen = []
+    real = shear_warp.render_layers
+
+    def spy(*args, **kw):
+        seen.append(kw["slabs"])
+        return real(*args, **kw)
+
+    monkeypatch.setattr(shear_warp, "render_layers", spy)
+    a = np.zeros((32, 32, 32), np.float32)
+    a[8:24, 8:24, 8:24] = 1.0
+    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=16))
+    view = orthographic_view(a.shape, (0.3, 0.5, 0.8))
+    render.render(cv, view, TransferFunction("exponential", 1.0))
+    assert seen == [6]
 
 
 @pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.05, -0.1, 1.0)])
