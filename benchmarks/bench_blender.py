@@ -4,11 +4,12 @@
 
 Two Blender sessions (the ``bpy`` module of this environment, the extension built from this
 checkout): an orthographic camera with Cycles at 1, 4 and 16 samples per pixel, and a pinhole
-camera with Cycles at 1.  Each writes ``measurements_<camera>.json`` into ``--out``;
-``report.md`` there tabulates both (CVR's layer render, CVR's own ray casting, Cycles; PSNR
-against the ray-cast image).  ``--quick``: 320x180, one Cycles sample, into
-``results/tmp/blender-quick``.  See the script's docstring for the scene and the matching
-emission + absorption material.
+camera with Cycles at 1 (the first sample count is rendered twice: the first render, which
+syncs the scene and loads the grid, and a re-render).  Each writes
+``measurements_<camera>.json`` into ``--out``; ``report.md`` there tabulates both (CVR's
+layer render, CVR's own ray casting, Cycles; PSNR against the ray-cast image).
+``--quick``: 320x180, one Cycles sample, into ``results/tmp/blender-quick``.  See the
+script's docstring for the scene and the matching emission + absorption material.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ def _row(cam: str, d: dict) -> str:
     ]
     for s in (1, 4, 16):
         c = cyc.get(s)
-        cells.append(f"{c['seconds']:.2f} s, {c['psnr_db']:.1f} dB" if c else "")
+        again = f" (re-render {c['rerender_s']:.2f} s)" if c and "rerender_s" in c else ""
+        cells.append(f"{c['seconds']:.2f} s{again}, {c['psnr_db']:.1f} dB" if c else "")
     return "| " + " | ".join(cells) + " |"
 
 

@@ -18,7 +18,8 @@ extension built from this checkout):
    casting at full size (decodes the whole volume);
 3. the decoded volume becomes a Blender Volume object (OpenVDB grid ``density`` =
    normalised density D) with an emission + absorption material matching CVR's
-   exponential model, and Cycles renders it on the CPU at each sample count.
+   exponential model, and Cycles renders it on the CPU at each sample count (the first
+   count twice: the first render, which syncs the scene and loads the grid, and a re-render).
 
 CVR's model (per unit of index-space length, one voxel here): extinction
 ``sigma = k D`` and emitted colour ``C(D) sigma`` with ``C(D) = D``, composited
@@ -245,6 +246,10 @@ def run(args) -> dict:
             t0 = time.perf_counter()
             bpy.ops.render.render(write_still=True)
             entry = {"samples": n, "seconds": time.perf_counter() - t0}
+            if not res["cycles"]:  # the first render syncs the scene and loads the grid
+                t0 = time.perf_counter()
+                bpy.ops.render.render(write_still=True)
+                entry["rerender_s"] = time.perf_counter() - t0
             img = read_rgba(exr, out / f"cycles_{n}spp.exr")
             entry.update(compare(img, ref))
             entry["mean_ratio"] = float(img[..., :3].mean() / max(ref[..., :3].mean(), 1e-12))
