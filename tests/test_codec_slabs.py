@@ -5,9 +5,11 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from core import bitstream, blocks, codec, entropy, rle, volume
-from core.errors import CvrInputError
+from core.errors import CvrCancelled, CvrInputError
 from core.volume import as_volume
 
 
@@ -97,7 +99,10 @@ def test_many_slabs_give_the_same_file(monkeypatch, settings):
     monkeypatch.setattr(codec, "SLAB_VOXELS", 1)  # one block row per slab
     many = codec.encode(vol, settings)
     _same(one, many)
-    assert many.stats["psnr_db"] == pytest.approx(one.stats["psnr_db"], rel=1e-12)
+    if one.stats["psnr_db"] is None:  # exact (constant or lossless)
+        assert many.stats["psnr_db"] is None
+    else:
+        assert many.stats["psnr_db"] == pytest.approx(one.stats["psnr_db"], rel=1e-12)
 
 
 def test_overlap_counts_diagonal_neighbours():
@@ -226,3 +231,53 @@ def test_raw_files_are_mapped(tmp_path, monkeypatch):
     v = io_formats.read(path, raw_shape=(6, 7, 8), raw_dtype="uint16")
     assert isinstance(v.data, np.memmap)
     np.testing.assert_array_equal(v.data, a)
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    shape=st.tuples(*[st.integers(1, 21)] * 3),
+    n=st.sampled_from([2, 3, 4, 8]),
+    overlap=st.sampled_from([0, 1]),
+    bits=st.one_of(st.none(), st.integers(2, 10)),
+    seed=st.integers(0, 2**16),
+    offset=st.sampled_from([0.0, -7.5, 1e4]),
+)
+def test_property_slabs_never_change_the_file(monkeypatch, shape, n, overlap, bits, seed, offset):
+    """Any slab size codes exactly the same file (payload, steps, empty flags, PSNR)."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(0, 30, shape) * (rng.random(shape) < 0.6) + offset
+    vol = as_volume(a.astype(np.float32))
+    s = codec.EncodeSettings(block=n, overlap=overlap, bits=bits, psnr=None if bits else 40.0)
+    one = codec.encode(vol, s)
+    monkeypatch.setattr(codec, "SLAB_VOXELS", 1)
+    many = codec.encode(vol, s)
+    monkeypatch.undo()
+    _same(one, many)
+    # (the squared errors are summed slab by slab: the last digit may differ)
+    if one.stats["psnr_db"] is None:  # exact (constant or lossless)
+        assert many.stats["psnr_db"] is None
+    else:
+        assert many.stats["psnr_db"] == pytest.approx(one.stats["psnr_db"], rel=1e-12)
+    assert many.stats["max_abs_error"] == one.stats["max_abs_error"]
+
+
+def test_constant_and_cancelled_mapped_volumes(tmp_path, monkeypatch):
+    monkeypatch.setattr(volume, "MAP_MIN_VOXELS", 10)
+    monkeypatch.setattr(codec, "SLAB_VOXELS", 1)
+    path = tmp_path / "c.npy"
+    np.save(path, np.full((9, 10, 11), 7, np.uint8))
+    cv = codec.encode(as_volume(np.load(path, mmap_mode="r")), codec.EncodeSettings(block=4))
+    assert cv.empty.all() and cv.value_min == 7.0
+    np.testing.assert_array_equal(codec.decode(cv), np.full((9, 10, 11), 7, np.float32))
+    np.save(path, blobs((24, 10, 11)))
+    calls = []
+
+    def cancel():
+        calls.append(1)
+        return len(calls) > 3  # mid-way through the slabs
+
+    with pytest.raises(CvrCancelled):
+        codec.encode(as_volume(np.load(path, mmap_mode="r")), codec.EncodeSettings(block=4),
+                     cancel=cancel)  # fmt: skip
