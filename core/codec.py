@@ -21,6 +21,14 @@ subcube of Fig. 3: the padded spectrum is an exact linear function
 ``((m+Z)/m)^3`` times the coefficients on no extra information.  The padding
 ``Z`` is recorded as the renderer's default and applied at render time.
 
+The encoder reads the volume in slabs of whole subcube rows along axis 0
+(``SLAB_VOXELS``), so a memory-mapped volume larger than memory (see
+:class:`core.volume.Volume`) is compressed in bounded memory: up to
+``SEARCH_COEFFICIENTS`` stored coefficients the PSNR step search sees every spectrum;
+above it a fixed random sample, whose tokens also give the Huffman table, and every slab
+is then transformed, coded and checked on its own.  The PSNR reached is always measured
+exactly, on what :func:`decode` returns.
+
 The DFT of Eq. 1 is not offered as a storage transform: for real data it
 carries exactly the same information as the DHT, and the renderer obtains it
 exactly from the DHT with one flip per block (:func:`core.hartley.dht_to_dft`).
