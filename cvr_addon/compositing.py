@@ -194,6 +194,10 @@ def build(
         links.new(colour, mix.inputs[2])
         links.new(depth, mix.inputs[3])
         _set_input(mix, ("Use Alpha",), "use_alpha", True)
+        # Z Combine's anti-aliasing blends the two inputs across a depth edge without their
+        # alpha; at the rim of the volume layer (alpha 1e-4..1e-2, the layer's depth set,
+        # the scene's farther) it drew a dark dotted outline.  The layer is anti-aliased.
+        _set_input(mix, ("Anti-Alias",), "use_antialias_z", False)
     target = out.inputs[0]
     for link in list(target.links):
         links.remove(link)

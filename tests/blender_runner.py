@@ -1368,6 +1368,17 @@ def check_compositing(s: Session) -> None:
         np.allclose(comp[inner_geo, :3], scene_rgba[inner_geo, :3], atol=2e-3), "cube not in front"
     )
     expect(np.allclose(comp[front_vol, :3], layer[front_vol, :3], atol=2e-2), "ball not in front")
+    # The layer's faint rim in front of the scene is laid over it, not darkened: Z Combine's
+    # anti-aliasing (off) blended the inputs there without their alpha (a dark outline).
+    zc = next(n for n in tree.nodes if n.bl_idname == "CompositorNodeZcombine")
+    aa = zc.inputs["Anti-Alias"].default_value if "Anti-Alias" in zc.inputs else zc.use_antialias_z
+    expect(not aa, "Z Combine anti-aliasing is on")
+    over = layer + (1.0 - layer[..., 3:4]) * scene_rgba
+    rim = (layer[..., 3] > 1e-4) & (layer[..., 3] < 0.05) & (layer_z < scene_z)
+    rim &= scene_rgba[..., 3] > 0.99
+    expect(rim.sum() > 20, f"only {rim.sum()} faint rim pixels in front of the scene")
+    err = float(np.abs(comp[rim, :3] - over[rim, :3]).max())
+    expect(err < 2e-2, f"the layer's rim differs from layer over scene by {err}")
     # The layer's OpenEXR file as the source: Combined and Depth passes of the file.
     expect(
         b.ops.cvr.setup_compositing(mode="Z_COMBINE", source="FILE") == {"FINISHED"},
