@@ -687,30 +687,38 @@ def _search_step(
         return 0, 1.0
     target_mse = vrange**2 / 10.0 ** (s.psnr / 10.0)
 
-    def deq_for(code: int):
-        _check_cancel(cancel)
-        step = float(quantize.step_from_code(code))
-        st = np.full(len(ids), step)
-        q = _quantize_rows(spec, st, table, step, s.deadzone, order)
-        return _dequantize_rows(q, st, table, step, order, m)
-
+    # Both error measures run in batches of rows, so the search holds the spectra and one
+    # batch of temporaries (it held four spectrum-sized arrays: 805 MB at 256^3).
     flat = spec.reshape(len(ids), m**3)
-    absx = np.abs(flat)
     tab = table.reshape(1, -1)
     dz = np.full((1, m**3), 0.5 - s.deadzone)
     dz[0, 0] = 0.5  # the DC is plainly rounded
+    per = max(1, BATCH_VOXELS // m**3)
 
     def mse_parseval(code: int) -> float:
         # |x - Q round(x / Q)| in natural coefficient order: no zig-zag, no signs needed.
         _check_cancel(cancel)
         st = float(quantize.step_from_code(code)) * tab
-        err = np.floor(absx / st + dz)
-        err *= st
-        err -= absx
-        return float(m**3 * np.einsum("ij,ij->", err, err)) / nvox
+        total = 0.0
+        for i in range(0, len(ids), per):
+            absx = np.abs(flat[i : i + per])
+            err = np.floor(absx / st + dz)
+            err *= st
+            err -= absx
+            total += float(np.einsum("ij,ij->", err, err))
+        return m**3 * total / nvox
 
     def mse_exact(code: int) -> float:
-        return _volume_sq_error(spec, deq_for(code), n, ov, ids, grid, shape) / nvox
+        _check_cancel(cancel)
+        step = float(quantize.step_from_code(code))
+        total = 0.0
+        for i in range(0, len(ids), per):
+            sp = spec[i : i + per]
+            st = np.full(len(sp), step)
+            q = _quantize_rows(sp, st, table, step, s.deadzone, order)
+            deq = _dequantize_rows(q, st, table, step, order, m)
+            total += _volume_sq_error(sp, deq, n, ov, ids[i : i + per], grid, shape)
+        return total / nvox
 
     def largest_passing(lo: int, hi: int, mse) -> int:
         """Largest code in [lo, hi) passing, given that lo passes and hi fails."""
