@@ -293,15 +293,14 @@ class _Projector:
         ph_c = np.exp(-2j * np.pi * phi[..., 0, None] * self.w_c).astype(np.complex64)
         ph_r = np.exp(-2j * np.pi * phi[..., 1, None] * self.w_r).astype(np.complex64)
         R2 *= ph_c.transpose(1, 0, 2)[:, :, None, :]
-        R2 = np.ascontiguousarray(R2.transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
-        # rows and the sum over planes in one product per subcube: its own row matrix
-        # K_b[(x, u_r), w_r] = Drx[x, u_r, w_r] ph_r[b, x, w_r], one slab's planes at a time
-        K = Drx[None] * ph_r[:, :, None, :]  # (b, x, u_r, w_r)
+        R2 = np.ascontiguousarray(R2.transpose(0, 1, 3, 2))  # (x, b, w_c, u_r)
+        # rows: one product per plane with the layer's shared row matrix (BLAS over all the
+        # layer's subcubes), then each subcube's row phase and the sum over a slab's planes
+        T = np.matmul(R2.reshape(n, B * Sc2, m), Drx).reshape(n, B, Sc2, Sr_o)
+        T *= ph_r.transpose(1, 0, 2)[:, :, None, :]  # (x, b, 1, w_r)
         G = np.empty((B, len(self.ranges), Sc2, Sr_o), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
-            G[:, j] = np.matmul(
-                R2[:, :, lo:hi].reshape(B, Sc2, -1), K[:, lo:hi].reshape(B, -1, Sr_o)
-            )
+            G[:, j] = T[lo:hi].sum(axis=0)
         # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray
         d = self.dirs[idx]
         s_mid = self.sigma[idx, n // 2]
