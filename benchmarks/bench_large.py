@@ -262,7 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", default="/tmp/cvr-large", help="scratch folder (volume, .cvr)")
     ap.add_argument("--reps", type=int, default=2, help="timed renders after the first")
     ap.add_argument("--out", default=str(ROOT / "results" / "scaling"))
-    ap.add_argument("--quick", action="store_true", help="a 96^3 run, 160 MiB limit")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="a 96^3 run under a 1 GiB limit (a smoke run: nothing fails)",
+    )
     ap.add_argument(
         "--memory-sides",
         type=int,
@@ -275,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="only the peak-RSS rows, added to the saved large.json",
     )
+    ap.add_argument("--keep", action="store_true", help="keep the scratch folder's files")
     ap.add_argument("--step", choices=STEPS, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.step:
@@ -292,7 +297,21 @@ def main(argv: list[str] | None = None) -> int:
     res["memory"] = memory(a.memory_sides, Path(a.dir), a.reps)
     (Path(a.out) / "large.json").write_text(json.dumps(res, indent=1))
     print("\n".join(table(res)))
+    if not a.keep:  # the volumes (1 GiB at 1024^3), the .cvr files and the images
+        _clean(Path(a.dir), a.memory_sides)
     return 0
+
+
+SCRATCH = ("volume.npy", "volume.cvr", "cvr.npy", "reference.npy")
+
+
+def _clean(d: Path, sides: list[int]) -> None:
+    """Remove the files the steps wrote into the scratch folder ``d`` (and nothing else)."""
+    for folder in [d] + [d / f"mem{side}" for side in sides]:
+        for name in SCRATCH:
+            (folder / name).unlink(missing_ok=True)
+        if folder != d and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
 
 
 if __name__ == "__main__":

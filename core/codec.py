@@ -75,10 +75,17 @@ BATCH_VOXELS = 1 << 22  # expanded-subcube voxels per FFT batch (32 MiB of float
 SLAB_VOXELS = 1 << 22
 # ... and keeps the spectra of every non-empty subcube for the step search and the coding
 # pass while they hold at most this many coefficients (256 MiB of float64).  Above it the
-# search runs on a fixed random sample of SAMPLE_COEFFICIENTS, the Huffman table comes from
-# that sample's tokens, and the coding pass transforms, codes and packs slab by slab.
+# search runs on a fixed random sample of SAMPLE_COEFFICIENTS and the coding pass
+# transforms and codes slab by slab.
 SEARCH_COEFFICIENTS = 1 << 25
 SAMPLE_COEFFICIENTS = 1 << 22
+# A sampled volume keeps its run-length tokens (6 bytes each) for one optimal Huffman
+# table while they take at most this much; beyond it, slabs are packed with the table of
+# the sample's tokens as they are coded (0.1-0.3 % larger payloads on the shared volumes).
+TOKEN_BYTES = 1 << 28
+# A sampled volume's first coding pass may land this far above the target; further off
+# (either way), the step is searched once more on the sample against the measured error.
+SAMPLE_TOLERANCE_DB = 0.3
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
@@ -273,11 +280,23 @@ def _check_cancel(cancel: Cancel | None) -> None:
         raise CvrCancelled("encoding cancelled; nothing was written")
 
 
-def _value_range(data: np.ndarray) -> tuple[float, float]:
+def _monotone(progress: Progress) -> Progress:
+    """``progress`` that never goes back (a retried coding pass reports its slabs again)."""
+    done = [0.0]
+
+    def report(fraction: float, message: str) -> None:
+        done[0] = max(done[0], float(fraction))
+        progress(done[0], message)
+
+    return report
+
+
+def _value_range(data: np.ndarray, cancel: Cancel | None = None) -> tuple[float, float]:
     """Minimum and maximum of the volume, read one slab of ``SLAB_VOXELS`` at a time."""
     per = max(1, SLAB_VOXELS // max(1, int(data.shape[1]) * int(data.shape[2])))
     lo, hi = np.inf, -np.inf
     for i in range(0, data.shape[0], per):
+        _check_cancel(cancel)
         part = data[i : i + per]
         lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
     return lo, hi
@@ -453,7 +472,9 @@ def encode(
     n, ov = s.block, s.overlap
     m = n + 2 * ov
     data = volume.data
-    vmin, vmax = _value_range(data)
+    if progress is not None:
+        progress = _monotone(progress)
+    vmin, vmax = _value_range(data, cancel)
     vrange = vmax - vmin
     grid = blocks.block_grid(data.shape, n)
     nblocks = int(np.prod(grid))
@@ -479,6 +500,8 @@ def encode(
         )
         sample = ids[np.sort(pick)]
     spec = _spectra(data, vmin, n, ov, sample, slabs, cancel, progress, (0.02, 0.5))
+    # the sample stands for all non-empty subcubes (empty ones have no error)
+    eff_nvox = float(np.prod(data.shape)) * len(sample) / max(1, len(ids))
 
     if s.mode == "bits":
         R = quantize.ac_range(spec)
@@ -500,27 +523,35 @@ def encode(
             vrange,
             cancel,
             progress,
-            # the sample stands for all non-empty subcubes (empty ones have no error)
-            nvox=float(np.prod(data.shape)) * len(sample) / max(1, len(ids)),
+            nvox=eff_nvox,
         )
-    huff = None
-    if not whole:  # one table for all slabs, from the sample (every symbol gets a code)
-        huff = _sample_table(spec, base, dc_step, table, order, s)
-        del spec  # the coding pass transforms slab by slab
+    # One table for all slabs of a sampled volume, from the sample (every symbol gets a
+    # code), rebuilt whenever the step changes.
+    huff = None if whole else _sample_table(spec, base, dc_step, table, order, s)
     _check_cancel(cancel)
     if progress:
         progress(0.8, "entropy coding")
     target = s.psnr if s.mode == "psnr" and vrange > 0 else None
+    target_mse = vrange**2 / 10.0 ** (target / 10.0) if target is not None else 0.0
     nvox = float(np.prod(data.shape))
+    calibrated = whole
     for attempt in range(49):
         parts, stored_ids, sq_err, max_err = [], [], 0.0, 0.0
+        token_bytes, packed = 0, False  # run-length tokens are kept while they fit
         for rows in slabs:
             _check_cancel(cancel)
             sl = _in_slab(ids, rows, grid)
             coded = _code_slab(
-                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s, huff
-            )
+                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s,
+                huff if packed else None,
+            )  # fmt: skip
             parts += coded[0]
+            if not packed:
+                token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in coded[0])
+                if not whole and token_bytes > TOKEN_BYTES:
+                    # too many to keep: code them with the sample's table, as the rest
+                    parts = [encode_token_parts([t], m**3 + 1, huff) for t in parts]
+                    packed = True
             stored_ids.append(coded[1])
             sq_err += coded[2]
             max_err = max(max_err, coded[3])
@@ -532,21 +563,43 @@ def encode(
             if mse == 0
             else (10 * np.log10(vrange**2 / mse) if vrange > 0 else float("inf"))
         )
-        if target is None or p >= target:
+        if target is None or (p >= target and (calibrated or p - target <= SAMPLE_TOLERANCE_DB)):
             break
         if attempt == 48:
             raise CvrSettingsError(
                 f"cannot reach {target} dB: float32 output precision limits this volume "
                 f"(value offset {vmin:g}, range {vrange:g}) to about {p:.1f} dB"
             )
-        base -= 1
+        if not calibrated:
+            # The sample misjudged the whole volume's error (by more than the tolerance,
+            # either way): search the sample again for the target scaled by the measured
+            # ratio, once; after that, misses only lower the step.
+            calibrated = True
+            est = _exact_mse(spec, base, s, table, order, sample, grid, data.shape, eff_nvox)
+            if est > 0 and mse > 0:
+                new_base, _ = _search_step(
+                    spec, s, table, order, sample, grid, data.shape, vrange, cancel, None,
+                    nvox=eff_nvox, target_mse=target_mse * est / mse,
+                )  # fmt: skip
+                if new_base != base:
+                    base = new_base
+                    dc_step = float(quantize.step_from_code(base))
+                    huff = _sample_table(spec, base, dc_step, table, order, s)
+                    continue
+            if p >= target:
+                break
+        # MSE grows as the step squared: 8 codes (half an octave) per doubling of the MSE
+        drop = 1 if whole else max(1, int(np.ceil(8 * np.log2(mse / target_mse))))
+        base -= drop
         dc_step = float(quantize.step_from_code(base))
-    if whole:
-        del spec
+        if not whole:
+            huff = _sample_table(spec, base, dc_step, table, order, s)
+    del spec
     stored = np.concatenate(stored_ids) if stored_ids else np.zeros(0, dtype=np.int64)
     empty = np.ones(nblocks, dtype=bool)
     empty[stored] = False
-    enc = encode_token_parts(parts, m**3 + 1) if huff is None else join_encoded(parts)
+    # the optimal table of all the tokens, unless a sampled volume had too many to keep
+    enc = join_encoded(parts) if packed else encode_token_parts(parts, m**3 + 1)
     cv = CompressedVolume(
         shape=volume.shape,
         spacing=volume.spacing,
@@ -664,8 +717,37 @@ def _code_slab(
     return parts, ids_out, sq, mx
 
 
+def _exact_mse(spec, code: int, s: EncodeSettings, table, order, ids, grid, shape, nvox):
+    """Per-voxel MSE over ``nvox`` voxels of the subcubes ``spec`` (ids ``ids``) quantized
+    with step code ``code``: the inverse DHT of the error, own voxels inside the volume,
+    in batches of rows."""
+    n, ov = s.block, s.overlap
+    m = n + 2 * ov
+    step = float(quantize.step_from_code(code))
+    total = 0.0
+    per = max(1, BATCH_VOXELS // m**3)
+    for i in range(0, len(ids), per):
+        sp = spec[i : i + per]
+        st = np.full(len(sp), step)
+        q = _quantize_rows(sp, st, table, step, s.deadzone, order)
+        deq = _dequantize_rows(q, st, table, step, order, m)
+        total += _volume_sq_error(sp, deq, n, ov, ids[i : i + per], grid, shape)
+    return total / nvox
+
+
 def _search_step(
-    spec, s: EncodeSettings, table, order, ids, grid, shape, vrange, cancel, progress, nvox=None
+    spec,
+    s: EncodeSettings,
+    table,
+    order,
+    ids,
+    grid,
+    shape,
+    vrange,
+    cancel,
+    progress,
+    nvox=None,
+    target_mse=None,
 ) -> tuple[int, float]:
     """Find the largest global step code meeting the PSNR target.
 
@@ -678,14 +760,16 @@ def _search_step(
     the volume only) push the step up while the target still holds.  High-rate theory,
     ``MSE ~ m^3 Q^2 / 12`` per voxel, gives the start.  Returns (step code, DC step).
     ``spec`` may be a sample of the non-empty subcubes (``ids`` naming them); ``nvox``
-    is then the voxel count they stand for (default: the whole volume's).
+    is then the voxel count they stand for (default: the whole volume's), and
+    ``target_mse`` (default: from ``s.psnr``) the per-voxel MSE to meet.
     """
     n, ov = s.block, s.overlap
     m = n + 2 * ov
     nvox = float(np.prod(shape)) if nvox is None else float(nvox)
     if vrange <= 0 or len(ids) == 0:
         return 0, 1.0
-    target_mse = vrange**2 / 10.0 ** (s.psnr / 10.0)
+    if target_mse is None:
+        target_mse = vrange**2 / 10.0 ** (s.psnr / 10.0)
 
     # Both error measures run in batches of rows, so the search holds the spectra and one
     # batch of temporaries (it held four spectrum-sized arrays: 805 MB at 256^3).
@@ -710,15 +794,7 @@ def _search_step(
 
     def mse_exact(code: int) -> float:
         _check_cancel(cancel)
-        step = float(quantize.step_from_code(code))
-        total = 0.0
-        for i in range(0, len(ids), per):
-            sp = spec[i : i + per]
-            st = np.full(len(sp), step)
-            q = _quantize_rows(sp, st, table, step, s.deadzone, order)
-            deq = _dequantize_rows(q, st, table, step, order, m)
-            total += _volume_sq_error(sp, deq, n, ov, ids[i : i + per], grid, shape)
-        return total / nvox
+        return _exact_mse(spec, code, s, table, order, ids, grid, shape, nvox)
 
     def largest_passing(lo: int, hi: int, mse) -> int:
         """Largest code in [lo, hi) passing, given that lo passes and hi fails."""

@@ -83,6 +83,10 @@ class Volume:
             raise CvrInputError(f"origin must be 3 finite numbers, got {org}")
         object.__setattr__(self, "spacing", sp)
         object.__setattr__(self, "origin", org)
+        if a.dtype != np.float32 and self.source_dtype == "float32":
+            # a mapped integer file: its values are stored in its own dtype (the size that
+            # compression ratios are measured against)
+            object.__setattr__(self, "source_dtype", a.dtype.name)
 
     @property
     def shape(self) -> tuple[int, int, int]:

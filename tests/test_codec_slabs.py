@@ -140,6 +140,47 @@ def test_sampled_step_search_meets_the_target(monkeypatch, overlap):
     assert 0.9 < size(sampled) / size(whole) < 1.1
 
 
+@pytest.mark.parametrize("token_bytes", [1 << 28, 1])
+def test_sampled_path_tables(monkeypatch, token_bytes):
+    """Kept tokens get the optimal table: the same file as the whole-volume search when the
+    step agrees; packed with the sample's table, a slightly larger file that decodes the
+    same."""
+    vol = as_volume(blobs((64, 48, 48), seed=7))
+    s = codec.EncodeSettings(block=4, psnr=40.0)
+    whole = codec.encode(vol, s)
+    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 100)
+    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 1500 * 64)
+    monkeypatch.setattr(codec, "TOKEN_BYTES", token_bytes)
+    sampled = codec.encode(vol, s)
+    assert sampled.step_base == whole.step_base
+    if token_bytes > 1:
+        _same(sampled, whole)
+    else:
+        np.testing.assert_array_equal(codec.decode(sampled), codec.decode(whole))
+        assert 1.0 < sampled.encoded.payload.size / whole.encoded.payload.size < 1.05
+
+
+def test_sampled_misses_are_recalibrated_and_progress_never_goes_back(monkeypatch):
+    """A sample that misjudges the error: the step is searched once more against the
+    measured error, the target is met in a few coding passes, progress stays monotone."""
+    rng = np.random.default_rng(8)
+    a = np.zeros((48, 48, 48), np.float32)
+    g = np.indices(a.shape).sum(0).astype(np.float32)
+    a[:] = 50 + 20 * np.sin(g / 9)
+    a[16:32, 16:32, 16:32] += rng.normal(0, 40, (16, 16, 16))  # one textured subcube
+    vol = as_volume(a)
+    s = codec.EncodeSettings(block=16, psnr=45.0)
+    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 100)
+    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 4 * 16**3)
+    passes, seen = [], []
+    real = codec._code_slab
+    monkeypatch.setattr(codec, "_code_slab", lambda *a, **k: passes.append(1) or real(*a, **k))
+    cv = codec.encode(vol, s, progress=lambda f, m: seen.append(f))
+    assert cv.stats["psnr_db"] >= 45.0
+    assert len(passes) <= 3 * len(codec.blocks.slab_rows(a.shape, 16, codec.SLAB_VOXELS))
+    assert seen == sorted(seen) and seen[-1] == 1.0
+
+
 def test_sampled_bits_mode_decodes_the_same(monkeypatch):
     """In bits mode the sample only sets the base code the per-subcube codes are stored
     against: the decoded volume is the same."""
@@ -216,6 +257,7 @@ def test_encoding_a_mapped_volume_stays_in_bounded_memory(tmp_path, monkeypatch)
     monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 64 * 512)
     monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 64 * 512)
     monkeypatch.setattr(codec, "BATCH_VOXELS", 64 * 512)
+    monkeypatch.setattr(codec, "TOKEN_BYTES", 1)  # pack every slab at once (sample's table)
     small, large = _encode_peak(tmp_path, 64), _encode_peak(tmp_path, 512)
     assert large < 1.3 * small, f"peak {small / 1e6:.2f} MB -> {large / 1e6:.2f} MB"
     assert large < 2 * 512 * 64 * 64  # under half a byte per voxel of the large volume
