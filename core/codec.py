@@ -25,9 +25,11 @@ The encoder reads the volume in slabs of whole subcube rows along axis 0
 (``SLAB_VOXELS``), so a memory-mapped volume larger than memory (see
 :class:`core.volume.Volume`) is compressed in bounded memory: up to
 ``SEARCH_COEFFICIENTS`` stored coefficients the PSNR step search sees every spectrum;
-above it a fixed random sample, whose tokens also give the Huffman table, and every slab
-is then transformed, coded and checked on its own.  The PSNR reached is always measured
-exactly, on what :func:`decode` returns.
+above it a fixed random sample (searched once more against the measured error when the
+first coding pass misses), and every slab is then transformed, coded and checked on its
+own.  The PSNR reached is always measured exactly, on what :func:`decode` returns.  The
+Huffman table is the optimal one for all tokens while they fit ``TOKEN_BYTES``, else the
+sample's.
 
 The DFT of Eq. 1 is not offered as a storage transform: for real data it
 carries exactly the same information as the DHT, and the renderer obtains it
