@@ -85,9 +85,12 @@ SAMPLE_COEFFICIENTS = 1 << 22
 # table while they take at most this much; beyond it, slabs are packed with the table of
 # the sample's tokens as they are coded (0.1-0.3 % larger payloads on the shared volumes).
 TOKEN_BYTES = 1 << 28
-# A sampled volume's first coding pass may land this far above the target; further off
-# (either way), the step is searched once more on the sample against the measured error.
-SAMPLE_TOLERANCE_DB = 0.3
+# A sampled volume's first coding pass may land this far above the target (about 2.7 step
+# codes, 8 % of the file); below the target or further above, the step is searched once
+# more on the sample against the measured error, at the cost of a second coding pass (at
+# 0.3 dB the 1024^3 phantom's 45.43 dB pass was redone for 45.14 dB: 1.7 % smaller, in
+# 400 s against 135 s, on a machine running 1.5x slower that time).
+SAMPLE_TOLERANCE_DB = 1.0
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
