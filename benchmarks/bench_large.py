@@ -36,20 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.bench_scaling import IMAGE, VIEW_DIR, cube_view, phantom
+
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ("make", "encode", "render", "decode_raycast", "raycast", "reference",
          "decode_raycast_free")  # fmt: skip
 CAPPED = ("encode", "render", "decode_raycast", "raycast")
-IMAGE = 512
-VIEW_DIR = (0.3, 0.5, 0.8)
-
-
-def _view(side: int):
-    from core.camera import orthographic_view
-
-    return orthographic_view(
-        (side,) * 3, VIEW_DIR, size=(IMAGE, IMAGE), pixel_size=max(1.0, side * 1.8 / IMAGE)
-    )
 
 
 def _tf():
@@ -64,8 +56,6 @@ def _step(name: str, d: Path, side: int, reps: int) -> dict:
 
     vol_path, cvr_path = d / "volume.npy", d / "volume.cvr"
     if name == "make":
-        from benchmarks.bench_scaling import phantom
-
         out = np.lib.format.open_memmap(vol_path, "w+", np.uint8, (side,) * 3)
         phantom(side, out)
         out.flush()
@@ -81,7 +71,7 @@ def _step(name: str, d: Path, side: int, reps: int) -> dict:
             "psnr_db": cv.stats["psnr_db"],
             "empty_fraction": float(cv.empty.mean()),
         }
-    view, tf = _view(side), _tf()
+    view, tf = cube_view(side), _tf()
     if name == "render":
         t = time.perf_counter()
         res = render.render(cvrfile.read(cvr_path), view, tf)

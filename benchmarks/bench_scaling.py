@@ -116,14 +116,23 @@ def _encode(arr):
     return codec.encode(as_volume(arr), codec.EncodeSettings(block=N))
 
 
+VIEW_DIR = (0.3, 0.5, 0.8)
+IMAGE = 512
+
+
+def cube_view(side: int):
+    """The volume and empty-space parts' view of a side^3 phantom: 512x512, the pixel
+    max(1 voxel, side * 1.8 / 512)."""
+    return orthographic_view(
+        (side,) * 3, VIEW_DIR, size=(IMAGE, IMAGE), pixel_size=max(1.0, side * 1.8 / IMAGE)
+    )
+
+
 def part_volume(sides, reps):
     rows = []
     for side in sides:
         arr = phantom(side)
-        view = orthographic_view(
-            arr.shape, (0.3, 0.5, 0.8), size=(512, 512), pixel_size=max(1.0, side * 1.8 / 512)
-        )
-        rows.append({"side": side} | _three_ways(arr, _encode(arr), view, reps))
+        rows.append({"side": side} | _three_ways(arr, _encode(arr), cube_view(side), reps))
         print(json.dumps(rows[-1]), flush=True)
     return rows, "voxels"
 
@@ -147,11 +156,8 @@ def part_empty(side, fractions, reps):
         arr = base.copy()
         k = int(round(f * slabs))
         arr[: k * N] = 0  # whole subcube slabs along axis 0: those subcubes are empty
-        view = orthographic_view(
-            arr.shape, (0.3, 0.5, 0.8), size=(512, 512), pixel_size=max(1.0, side * 1.8 / 512)
-        )
         row = {"side": side, "zeroed_fraction": k / slabs} | _three_ways(
-            arr, _encode(arr), view, reps
+            arr, _encode(arr), cube_view(side), reps
         )
         row["nonempty_fraction"] = 1.0 - row["empty_fraction"]
         rows.append(row)

@@ -79,16 +79,12 @@ def split(
     -------
     ndarray, shape (B, m, m, m), ``m = n + 2*overlap``
     """
-    check_block(n, overlap)
     grid = block_grid(data.shape, n)
-    m = n + 2 * overlap
-    pad = [(overlap, g * n - s + overlap) for g, s in zip(grid, data.shape, strict=True)]
-    padded = np.pad(data, pad)
-    win = sliding_window_view(padded, (m, m, m))[::n, ::n, ::n]  # (g0, g1, g2, m, m, m) view
+    win = slab_windows(data, n, overlap, (0, grid[0]), 0.0, dtype)  # (g0, g1, g2, m, m, m)
     if ids is None:
-        return win.reshape(-1, m, m, m).astype(dtype, copy=True)
-    b = np.unravel_index(np.asarray(ids, dtype=np.int64), grid)
-    return win[b].astype(dtype, copy=False)
+        m = n + 2 * overlap
+        return np.array(win.reshape(-1, m, m, m), copy=True)
+    return win[np.unravel_index(np.asarray(ids, dtype=np.int64), grid)]
 
 
 def slab_rows(shape: tuple[int, int, int], n: int, max_voxels: int) -> list[tuple[int, int]]:

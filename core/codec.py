@@ -86,7 +86,8 @@ SAMPLE_COEFFICIENTS = 1 << 22
 # the sample's tokens as they are coded (0.1-0.3 % larger payloads on the shared volumes).
 TOKEN_BYTES = 1 << 28
 # A sampled volume's first coding pass may land this far above the target (about 2.7 step
-# codes, 8 % of the file); below the target or further above, the step is searched once
+# codes; measured: 0.29 dB above cost the 1024^3 phantom 1.7 % of its file, 2 dB a 320^3
+# volume at n = 32 28 %); below the target or further above, the step is searched once
 # more on the sample against the measured error, at the cost of a second coding pass (at
 # 0.3 dB the 1024^3 phantom's 45.43 dB pass was redone for 45.14 dB: 1.7 % smaller, in
 # 400 s against 135 s, on a machine running 1.5x slower that time).
@@ -215,8 +216,9 @@ class CompressedVolume:
     def value_range(self) -> float:
         return float(self.value_max - self.value_min)
 
-    # Both are computed once per volume (read-only): the renderer asks for them in every
-    # layer, and at 2^21 subcubes each took 9 ms (1 s of a 1024^3 render).
+    # These three are computed once per volume (read-only): the renderer asks for them in
+    # every layer; at 2^21 subcubes the offsets took 9 ms a call (1 s of a 1024^3 render)
+    # and the payload's words 0.5 s in all.
     @cached_property
     def block_ids(self) -> np.ndarray:
         """Subcube numbers of the non-empty subcubes (the rows of ``encoded``), int64."""
@@ -429,24 +431,19 @@ def _volume_sq_error(
     grid: tuple[int, int, int],
     shape: tuple[int, int, int],
 ) -> float:
-    """Exact sum of squared voxel errors over the true volume (inverse DHT of the error)."""
-    total = 0.0
-    m = n + 2 * overlap
-    origins = blocks.block_origins(grid, n, ids)
+    """Exact sum of squared voxel errors of one batch of subcubes ``ids`` over their own
+    voxels inside the true volume (inverse DHT of the error)."""
     r = np.arange(n)
-    per = max(1, BATCH_VOXELS // m**3)
-    for i in range(0, len(ids), per):
-        err = hartley.idht3(spec[i : i + per] - deq[i : i + per])
-        err = err[:, overlap : overlap + n, overlap : overlap + n, overlap : overlap + n]
-        o = origins[i : i + err.shape[0]]
-        # Only voxels inside the true shape count (blocks at the far edges are padded).
-        inside = (
-            ((o[:, 0, None, None, None] + r[None, :, None, None]) < shape[0])
-            & ((o[:, 1, None, None, None] + r[None, None, :, None]) < shape[1])
-            & ((o[:, 2, None, None, None] + r[None, None, None, :]) < shape[2])
-        )
-        total += float(np.sum(np.where(inside, err, 0.0) ** 2))
-    return total
+    err = hartley.idht3(spec - deq)
+    err = err[:, overlap : overlap + n, overlap : overlap + n, overlap : overlap + n]
+    o = blocks.block_origins(grid, n, ids)
+    # Only voxels inside the true shape count (blocks at the far edges are padded).
+    inside = (
+        ((o[:, 0, None, None, None] + r[None, :, None, None]) < shape[0])
+        & ((o[:, 1, None, None, None] + r[None, None, :, None]) < shape[1])
+        & ((o[:, 2, None, None, None] + r[None, None, None, :]) < shape[2])
+    )
+    return float(np.sum(np.where(inside, err, 0.0) ** 2))
 
 
 def encode(
@@ -530,9 +527,6 @@ def encode(
             progress,
             nvox=eff_nvox,
         )
-    # One table for all slabs of a sampled volume, from the sample (every symbol gets a
-    # code), rebuilt whenever the step changes.
-    huff = None if whole else _sample_table(spec, base, dc_step, table, order, s)
     _check_cancel(cancel)
     if progress:
         progress(0.8, "entropy coding")
@@ -542,21 +536,20 @@ def encode(
     calibrated = whole
     for attempt in range(49):
         parts, stored_ids, sq_err, max_err = [], [], 0.0, 0.0
-        token_bytes, packed = 0, False  # run-length tokens are kept while they fit
+        token_bytes, huff = 0, None  # run-length tokens are kept while they fit
         for rows in slabs:
             _check_cancel(cancel)
             sl = _in_slab(ids, rows, grid)
             coded = _code_slab(
-                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s,
-                huff if packed else None,
-            )  # fmt: skip
+                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s, huff
+            )
             parts += coded[0]
-            if not packed:
+            if huff is None:
                 token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in coded[0])
                 if not whole and token_bytes > TOKEN_BYTES:
-                    # too many to keep: code them with the sample's table, as the rest
+                    # too many to keep: these and the rest are coded with the sample's table
+                    huff = _sample_table(spec, base, dc_step, table, order, s)
                     parts = [encode_token_parts([t], m**3 + 1, huff) for t in parts]
-                    packed = True
             stored_ids.append(coded[1])
             sq_err += coded[2]
             max_err = max(max_err, coded[3])
@@ -589,7 +582,6 @@ def encode(
                 if new_base != base:
                     base = new_base
                     dc_step = float(quantize.step_from_code(base))
-                    huff = _sample_table(spec, base, dc_step, table, order, s)
                     continue
             if p >= target:
                 break
@@ -597,14 +589,12 @@ def encode(
         drop = 1 if whole else max(1, int(np.ceil(8 * np.log2(mse / target_mse))))
         base -= drop
         dc_step = float(quantize.step_from_code(base))
-        if not whole:
-            huff = _sample_table(spec, base, dc_step, table, order, s)
     del spec
     stored = np.concatenate(stored_ids) if stored_ids else np.zeros(0, dtype=np.int64)
     empty = np.ones(nblocks, dtype=bool)
     empty[stored] = False
     # the optimal table of all the tokens, unless a sampled volume had too many to keep
-    enc = join_encoded(parts) if packed else encode_token_parts(parts, m**3 + 1)
+    enc = join_encoded(parts) if huff is not None else encode_token_parts(parts, m**3 + 1)
     cv = CompressedVolume(
         shape=volume.shape,
         spacing=volume.spacing,

@@ -88,7 +88,7 @@ QUALITIES = {
 # 0.0133, a one-off script).  ``high`` keeps the pixel's spacing.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0, 1.0),
-    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, none thicker than BALANCED_SLAB_VOXELS
+    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, see LAYER_SLAB_VOXELS
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
     # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
     # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
@@ -97,7 +97,7 @@ LAYER_QUALITIES = {
     "high": (4, None, 1.0, 0.0),
 }
 
-# Balanced keeps its depth slabs at most this many voxels thick (3 at n <= 8, 6 at n = 16, 12
+# Balanced keeps its depth slabs at most 8/3 voxels thick (3 at n <= 8, 6 at n = 16, 12
 # at n = 32): the macro-voxel colour of a thick slab is what departs from voxel compositing
 # on hard edges.  Table 4 on the CT head (93x64x64, one voxel per pixel, exponential /
 # linear), 3 slabs -> these: n = 16 37.7 / 41.4, 13.2 / 14.1 and 24.3 / 26.1 -> 11.4 / 13.7,
@@ -106,19 +106,21 @@ LAYER_QUALITIES = {
 # (the paper: 25.8-28.3), for 0-5 % more time there; on the 256x256x128 CT at 512^2 n = 16
 # takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
 # 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
-BALANCED_SLAB_VOXELS = 8 / 3
+LAYER_SLAB_VOXELS = {"fast": None, "balanced": 8 / 3, "high": None}  # None: no bound
 
 
 def layer_slabs(quality: str, n: int) -> int:
     """Depth slabs per layer of subcubes for a layer-compositing ``quality`` and subcube size
-    ``n``: ``fast`` one, ``balanced`` at least three and none thicker than
-    ``BALANCED_SLAB_VOXELS``, ``high`` one per voxel layer."""
+    ``n``: ``LAYER_QUALITIES``' count (None: one per voxel layer), raised until no slab is
+    thicker than ``LAYER_SLAB_VOXELS`` (``fast`` one, ``balanced`` at least three and none
+    thicker than 8/3 voxels, ``high`` one per voxel layer)."""
     slabs = LAYER_QUALITIES[quality][1]
     if slabs is None:
         return int(n)
-    if quality == "balanced":
-        return max(int(slabs), int(np.ceil(n / BALANCED_SLAB_VOXELS - 1e-9)))
-    return int(slabs)
+    thickest = LAYER_SLAB_VOXELS[quality]
+    if thickest is None:
+        return int(slabs)
+    return max(int(slabs), int(np.ceil(n / thickest - 1e-9)))
 
 
 # Slice band of the layer paths (orthographic and pinhole): the slice spans this many times
