@@ -411,7 +411,10 @@ def _dequantize_rows(
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
-    # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7)
+    # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7); gathering
+    # the rows' own integers (int32 from the entropy decoder) before one conversion, 2.5x
+    # faster again than widening them to int64 first (43 against 110 ms for 11,540 rows of
+    # 8^3, float32, median of 7)
     flat = np.take(q_zz, inv, axis=1).astype(dtype)
     dc = flat[:, 0] * (dc_step * scale)
     if np.all(table == 1.0):  # the flat table (the default): one step per row
@@ -914,7 +917,7 @@ def spectra_from_rows(
     if len(rows) == 0:
         return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
     return rows_to_spectra(
-        np.asarray(rows, dtype=np.int64), cv.step_base, cv.dc_step, cv.settings, dtype, scale
+        np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale
     )
 
 
@@ -938,7 +941,7 @@ def rows_to_spectra(
     """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
     (times ``scale``)."""
     m = settings.block + 2 * settings.overlap
-    codes = step_base + rows[:, 0]
+    codes = step_base + rows[:, 0].astype(np.int64)
     if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
         raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
     steps = quantize.step_from_code(codes)

@@ -412,7 +412,15 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     band = None
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
         band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
-    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band}
+    # From voxel values (blocks without overlap) the Dirichlet factor is a plain phase:
+    # sum_u e^{-2 pi i u y / m} / m * D(kappa, u) = e^{-2 pi i kappa (y - ov)} at voxel y, so
+    # the column factor meets the real planes directly (re, im interleaved: one real product).
+    Ec = np.exp(-2j * np.pi * np.outer(xs - ov, k[0, :, c])) * plan.scale  # (y_c, w_c)
+    Ecx = (Ec[None] * shift_c[:, None, :]).astype(np.complex64)  # (x, y_c, w_c)
+    Ecx_ri = np.ascontiguousarray(Ecx.view(np.float32).reshape(n, n, -1))  # (x, y_c, 2 w_c)
+    Er = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, 0, r]))  # (y_r, w_r)
+    Erx = (Er[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, y_r, w_r)
+    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band, "Ecx_ri": Ecx_ri, "Erx": Erx}
 
 
 def dft_from_dht(h: np.ndarray, order: tuple[int, int, int]) -> np.ndarray:
@@ -469,12 +477,16 @@ def _neg_index(m: int) -> np.ndarray:
     return np.ravel_multi_index(np.meshgrid(neg, neg, neg, indexing="ij"), (m, m, m)).ravel()
 
 
-def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int]):
+def _slice_separable(
+    plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], voxels: bool = False
+):
     """Slice values of every depth slab, complex64 (B, slabs, S_c//2+1, S_r) -- note the
     transposed (column frequency, row frequency) layout -- by :func:`_separable_ops`.
 
     Same values as :func:`_slice_exact` (measured 2e-7 relative), in a few small matrix
-    products whose cost does not grow with the number of slabs.
+    products whose cost does not grow with the number of slabs.  With ``voxels`` the
+    blocks ``h`` are voxel values (B, n, n, n) of blocks without overlap, which meet the
+    slice's phases directly (no transform).
     """
     if plan._separable is None:
         plan._separable = _separable_ops(plan, axes)
@@ -482,16 +494,26 @@ def _slice_separable(plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, 
     a, r, c = axes
     B, m, n = h.shape[0], plan.m, plan.n
     S_r, Sc2 = plan.k_points.shape[:2]  # the slice's grid (oversampled: o times the window)
-    F = dft_from_dht(h, (r, c, a))
-    # inverse DFT along a: the 2-D spectrum of each own voxel plane x
-    R1 = F.reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
-    R1 = np.ascontiguousarray(R1.reshape(B, m, m, n).transpose(3, 0, 1, 2)).reshape(n, B * m, m)
-    R2 = np.matmul(R1, ops["Dcx"])  # (x, (b, u_r), w_c)
+    if voxels:  # voxel values: real planes, plain phases (_separable_ops)
+        if plan.overlap or h.shape[1] != n:
+            raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
+        planes = np.asarray(h, np.float32).transpose(1 + a, 0, 1 + r, 1 + c)  # (x, b, y_r, y_c)
+        planes = np.ascontiguousarray(planes).reshape(n, B * n, n)
+        R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (b, y_r), w_c)
+        Kr, m = ops["Erx"], n
+    else:
+        F = dft_from_dht(h, (r, c, a))
+        # inverse DFT along a: the 2-D spectrum of each own voxel plane x
+        R1 = F.reshape(-1, m) @ ops["Ea"]  # ((b, u_r, u_c), x)
+        R1 = R1.reshape(B, m, m, n).transpose(3, 0, 1, 2)
+        R1 = np.ascontiguousarray(R1).reshape(n, B * m, m)
+        R2 = np.matmul(R1, ops["Dcx"])  # (x, (b, u_r), w_c)
+        Kr = ops["Drx"]
     R2 = np.ascontiguousarray(R2.reshape(n, B, m, Sc2).transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
     ranges = plan.slab_ranges()
     out = np.empty((B, len(ranges), Sc2, S_r), np.complex64)
     for j, (lo, hi) in enumerate(ranges):
-        K = ops["Drx"][lo:hi].reshape(-1, S_r)
+        K = Kr[lo:hi].reshape(-1, S_r)
         out[:, j] = (R2[:, :, lo:hi, :].reshape(B * Sc2, -1) @ K).reshape(B, Sc2, S_r)
     if ops["band"] is not None:
         out *= ops["band"]
@@ -583,6 +605,7 @@ def project_blocks(
     local_origins: np.ndarray,
     with_coverage: bool = False,
     own_origin_px: np.ndarray | None = None,
+    voxels: bool = False,
 ) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Projection images of a batch of subcubes on the view's pixel grid.
 
@@ -590,7 +613,9 @@ def project_blocks(
     ----------
     plan : ProjectionPlan
     spectra : ndarray, float, shape (B, m, m, m)
-        DHT coefficients (Eq. 12) of the stored subcubes, in units of normalized density.
+        DHT coefficients (Eq. 12) of the stored subcubes, in units of normalized density;
+        with ``voxels``, the voxel values of blocks without overlap (coarse super-blocks,
+        :mod:`core.lod`), projected on the separable path only.
     local_origins : ndarray, shape (B, 3)
         Array-index position of each stored subcube's local voxel (0, 0, 0).
     own_origin_px : ndarray, shape (B, 2), optional
@@ -624,8 +649,10 @@ def project_blocks(
     phi = starts + 0.5 - q  # (B, 2) columns, rows
     axes = separable_axes(plan) if not with_coverage else None
     if axes is not None:
-        img = _inverse_dft(plan, _slice_separable(plan, spectra, axes), phi)
+        img = _inverse_dft(plan, _slice_separable(plan, spectra, axes, voxels), phi)
         return img, starts
+    if voxels:
+        raise CvrSettingsError("voxel blocks need a separable view (the base plane)")
     if plan.scheme == "exact" and plan.m >= PLANES_MIN_M:
         g = _slice_planes(plan, spectra)  # band weights included
     else:

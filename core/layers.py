@@ -28,9 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import codec, composite
+from . import composite
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled
+from .lod import BlockSource
 from .transfer import TransferFunction
 
 __all__ = ["LayerSetup", "composite_layers", "DECODE_AHEAD_VALUES", "COMPACT_BELOW"]
@@ -80,7 +81,7 @@ class LayerSetup:
 
 
 def composite_layers(
-    cv: codec.CompressedVolume,
+    source: BlockSource,
     tf: TransferFunction,
     setup: LayerSetup,
     *,
@@ -98,7 +99,7 @@ def composite_layers(
     depth numerator and weight average each layer's mid-segment ``t`` weighted by the light
     it adds; the caller turns them into a depth image.
     """
-    n = cv.settings.block
+    n = source.n
     xray = tf.kind == "xray"
     terminate = terminate and not xray
     C = 1 if tf.is_grey else 3
@@ -115,9 +116,9 @@ def composite_layers(
     ranks, first = np.unique(setup.rank[order], return_index=True)
     bounds = np.r_[first, len(ids)]
     ns = 1 if xray else len(setup.windows.slab_ranges())
-    per = max(1, batch_pixels // (S_r * S_c * ns))
-    N_a = cv.shape[setup.axis]
-    stored = ~cv.empty[ids]
+    per = min(source.max_batch, max(1, batch_pixels // (S_r * S_c * ns)))
+    N_a = source.shape[setup.axis]
+    stored = ~source.empty[ids]
 
     def still_open(sel: np.ndarray) -> np.ndarray:
         return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
@@ -126,8 +127,8 @@ def composite_layers(
     # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
     # subcubes of the group that are still open now: opacity only grows, so a subcube
     # closed now stays closed when its layer comes.
-    ahead_end, ahead_rows, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
-    per_group = max(1, DECODE_AHEAD_VALUES // max(1, cv.encoded.row_length))
+    ahead_end, ahead, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
+    per_group = max(1, DECODE_AHEAD_VALUES // max(1, source.values_per_block))
     for li, k in enumerate(ranks):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
@@ -151,7 +152,7 @@ def composite_layers(
                 g += 1
             ahead_end = g
             group = np.concatenate(group)
-            ahead_rows = codec.entropy_rows(cv, ids[group])
+            ahead = source.decode(ids[group])
             stats["decoded"] = stats.get("decoded", 0) + len(group)
             ahead_pos[:] = -1
             ahead_pos[group] = np.arange(len(group))
@@ -167,8 +168,8 @@ def composite_layers(
         for s0 in range(0, len(sel), per):
             part = sel[s0 : s0 + per]
             t0 = time.perf_counter()
-            rows = ahead_rows[ahead_pos[part[stored[part]]]]
-            spec = codec.render_spectra(cv, ids[part], rows=rows, dtype=np.float32)
+            pos = np.where(stored[part], ahead_pos[part], -1)
+            spec = source.spectra(ids[part], ahead, pos)
             t1 = time.perf_counter()
             img, starts = setup.project(part, spec)
             t_proj = time.perf_counter() - t1

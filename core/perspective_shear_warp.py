@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, layers
+from . import blocks, codec, layers, lod
 from .errors import CvrSettingsError
 from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half, plane_idft
 from .perspective import PerspectiveView
@@ -82,6 +82,7 @@ class PerspectiveFrame:
     lo: np.ndarray
     shape: tuple[int, int]
     forward: int
+    capped: bool = False  # max_spacing made the plane finer than the pixels: the warp averages
 
     def to_plane(self, p: np.ndarray) -> np.ndarray:
         """Index points (..., 3) -> (c, b) where their ray from the eye meets the plane."""
@@ -106,6 +107,7 @@ def perspective_frame(
     spacing_factor: float = 1.0,
     margin: int = 4,
     min_spacing: float = 0.0,
+    max_spacing: float = np.inf,
 ) -> PerspectiveFrame | None:
     """Choose the base plane, its spacing and extent; ``None`` if no layer axis exists or
     the image does not meet the volume.
@@ -115,7 +117,8 @@ def perspective_frame(
     :data:`~core.shear_warp.MAX_Q_PER_VOXEL` base pixels per voxel of the near face), and at
     least ``min_spacing`` voxels of the far face (planes shrink with distance from the eye,
     so no voxel plane is sampled coarser than ``min_spacing`` of its own voxels; see
-    :func:`core.shear_warp.base_frame`).
+    :func:`core.shear_warp.base_frame`), and at most ``max_spacing`` far-face voxels (no
+    plane sampled coarser than ``max_spacing`` of its own voxels).
     """
     a = layer_axis(view, shape)
     if a is None:
@@ -165,7 +168,9 @@ def perspective_frame(
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
     smin = float(np.linalg.svd(J, compute_uv=False).min())
     sigma_far = (z0 - e[a]) / (far - e[a])  # base-plane length of one far-face voxel
-    h = max(spacing_factor * smin, min_spacing * sigma_far, 1.0 / MAX_Q_PER_VOXEL)
+    h = max(spacing_factor * smin, min_spacing * sigma_far)
+    capped = h > max_spacing * sigma_far
+    h = max(min(h, max_spacing * sigma_far), 1.0 / MAX_Q_PER_VOXEL)
     # the image's footprint, when every corner ray meets the plane in front of the eye
     cx = np.array([0.0, view.width, 0.0, view.width])
     cy = np.array([0.0, 0.0, view.height, view.height])
@@ -192,7 +197,7 @@ def perspective_frame(
             f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
             "use a coarser output pixel or render in tiles"
         )
-    return PerspectiveFrame(e, a, b, c, z0, h, lo, (H, W), forward)
+    return PerspectiveFrame(e, a, b, c, z0, h, lo, (H, W), forward, capped)
 
 
 @dataclass
@@ -348,6 +353,7 @@ def render_perspective(
     slabs: int,
     spacing_factor: float = 1.0,
     min_spacing: float = 0.0,
+    max_spacing: float = np.inf,
     oversample: int = 1,
     skip_empty: bool = True,
     skip_offscreen: bool = True,
@@ -375,8 +381,9 @@ def render_perspective(
     H, W = view.height, view.width
     C = 1 if tf.is_grey else 3
     frame = perspective_frame(
-        view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing
-    )
+        view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
+        max_spacing=max_spacing,
+    )  # fmt: skip
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
     if frame is None:
         z = np.zeros((H, W), np.float32)
@@ -407,8 +414,8 @@ def render_perspective(
         axis=a, lattice=0, sum_scale=factor,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
-        stats=stats, progress=progress, cancel=cancel,
+        lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,
+        batch_pixels=batch_pixels, stats=stats, progress=progress, cancel=cancel,
     )  # fmt: skip
     t2 = time.perf_counter()
     # each output pixel's ray meets the base plane at one point (a projective map)
@@ -422,7 +429,7 @@ def render_perspective(
         base_depth = (
             None if xray else np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30) * step_len, np.nan)
         )
-    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray)
+    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped)
     stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb = rgb * np.float32(tf.k)

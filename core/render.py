@@ -22,7 +22,11 @@ Work the image does not need is skipped, each switch measurable on its own:
   already opaque beyond ``1 - eps`` are dropped (everything behind them there is
   invisible);
 * level of detail: the slice only holds the frequencies the pixel grid can show,
-  so coarse pixels cost fewer frequencies (always on; see fourier_projection).
+  so coarse pixels cost fewer frequencies (always on; see fourier_projection), and
+  orthographic layer renders whose base plane is coarse enough project super-blocks of
+  box-filtered subcubes instead (:mod:`core.lod`: X-ray and ``fast``; opacity renders keep
+  their base plane at most ``LAYER_MAX_SPACING`` voxels apart and the warp averages it
+  down to the pixels).
 
 Memory: one batch of subcube spectra, projections and fragments plus the image;
 never the decompressed volume.
@@ -107,6 +111,14 @@ LAYER_QUALITIES = {
 # takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
 # 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
 LAYER_SLAB_VOXELS = {"fast": None, "balanced": 8 / 3, "high": None}  # None: no bound
+
+# Opacity renders keep the base plane at most this many voxels apart, however coarse the
+# output pixels, and the warp averages it down to them.
+LAYER_MAX_SPACING = {"fast": 2.0, "balanced": 1.0, "high": 1.0}
+
+# Orthographic layer renders use coarse super-blocks (core.lod) of level s once the base
+# spacing is at least s * ratio voxels; 0: never.
+LAYER_LOD_RATIO = {"fast": 1.0, "balanced": 2.0, "high": 0.0}
 
 
 def layer_slabs(quality: str, n: int) -> int:
@@ -313,16 +325,21 @@ def render(
             early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
             progress=progress, cancel=cancel, stats=stats,
         )  # fmt: skip
+        max_spacing = LAYER_MAX_SPACING[quality]
         if tf.kind == "xray":
             min_spacing = 0.0  # the floor's 11-15 % are not worth X-ray's exact sums
+            max_spacing = np.inf  # sums are linear: averaging them is exact
         if isinstance(view, View):
             out = shear_warp.render_layers(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
-                oversample=LAYER_OVERSAMPLE[quality], **common,
+                max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality],
+                lod_ratio=LAYER_LOD_RATIO[quality],
+                **common,
             )  # fmt: skip
         else:
             out = perspective_shear_warp.render_perspective(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
+                max_spacing=max_spacing,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
             if out is None and compositing == "layers":

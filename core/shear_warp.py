@@ -34,11 +34,16 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    Keys cubic (or bilinear) resample (an affine map for orthographic views).  The base
    spacing ``h`` is at most the output pixel size (times a quality factor), so the warp
    adds no more blur than the pixel grid itself; pixels larger than voxels make ``h``
-   larger and every subcube's slice smaller (level of detail).  ``min_spacing`` raises the
-   target (``h`` is the largest ``n / q`` at most ``max(factor * pixel, min_spacing)``;
-   with ``min_spacing = 1``, as the ``fast`` and ``balanced`` presets use for opacity,
-   ``h >= 1`` exactly): pixels finer than the voxels then share a base plane at the voxel
-   spacing, the classic shear-warp plane, and the warp interpolates between its pixels.
+   larger and every subcube's slice smaller (level of detail), and once ``h`` is at least
+   twice a coarse level's voxels the layers are made of super-blocks (:mod:`core.lod`).
+   ``max_spacing`` caps ``h`` for opacity: the opacity of a density averaged over a coarse
+   pixel is not the average opacity (Eqs. 24-28 are not linear), so an opaque edge seen
+   through coarse pixels is composited on a plane of voxel spacing and the warp averages it
+   down (``results/scaling``, part ``zoom``).  ``min_spacing`` raises the target (``h`` is
+   the largest ``n / q`` at most ``max(factor * pixel, min_spacing)``; with ``min_spacing =
+   1``, as the ``fast`` and ``balanced`` presets use for opacity, ``h >= 1`` exactly):
+   pixels finer than the voxels then share a base plane at the voxel spacing, the classic
+   shear-warp plane, and the warp interpolates between its pixels.
 
 X-ray images need no layers: all subcube projections are summed into one base image.
 """
@@ -52,7 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, fourier_projection, layers
+from . import blocks, codec, fourier_projection, layers, lod
 from .camera import View, is_axis_aligned
 from .errors import CvrSettingsError
 from .transfer import TransferFunction
@@ -75,6 +80,8 @@ BILINEAR_MAGNIFICATION = 2.0
 #: Output pixels the warp resamples per block (bounds its temporaries: about 160 bytes each,
 #: measured with tracemalloc; the full-size position arrays u, v, tau are made once).
 WARP_BLOCK_PIXELS = 1 << 18
+#: At most this many warp samples per output pixel and axis when minifying.
+MAX_MINIFY = 16
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
@@ -101,6 +108,9 @@ class BaseFrame:
         Maps output ``[c + 1/2, r + 1/2, 1]`` to base ``(u, v, tau)``: the output ray
         through that pixel is the base ray through ``(u, v)``, and output ``t`` equals
         base ``t - tau``.
+    capped : bool
+        ``max_spacing`` made the plane finer than the output pixels: the warp averages it
+        down (:func:`resample_base` with ``minify``).
     """
 
     view: View
@@ -110,6 +120,7 @@ class BaseFrame:
     q: int
     spacing: float
     warp: np.ndarray
+    capped: bool = False
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -123,15 +134,19 @@ def base_frame(
     spacing_factor: float = 1.0,
     margin: int = 4,
     min_spacing: float = 0.0,
+    max_spacing: float = np.inf,
 ) -> BaseFrame | None:
     """Choose the base plane, its spacing and the region the output image needs.
 
-    The spacing ``h = n / q`` is the largest that is at most ``max(spacing_factor * s,
-    min_spacing)``, ``s`` the output pixel's smallest extent on the base plane (in voxels),
-    with at most :data:`MAX_Q_PER_VOXEL` base pixels per voxel.  ``min_spacing = 1`` is the
-    classic shear-warp base plane when pixels are finer than voxels: every voxel plane is
-    sampled at its own spacing (in the base plane's sheared coordinates a plane's projection
-    is band-limited to the voxel grid's band) and the warp interpolates up to the pixels.
+    The spacing ``h = n / q`` is the largest that is at most ``min(max(spacing_factor * s,
+    min_spacing), max_spacing)``, ``s`` the output pixel's smallest extent on the base plane
+    (in voxels), with at most :data:`MAX_Q_PER_VOXEL` base pixels per voxel.  ``max_spacing``
+    keeps opacity renders of pixels coarser than voxels on a plane no coarser than
+    ``max_spacing`` voxels (the warp then averages it down, :func:`resample_base`).
+    ``min_spacing = 1`` is the classic shear-warp base plane when pixels are finer than
+    voxels: every voxel plane is sampled at its own spacing (in the base plane's sheared
+    coordinates a plane's projection is band-limited to the voxel grid's band) and the warp
+    interpolates up to the pixels.
     The base image covers the volume's interpolation support ``[-1, N]`` and the output
     image's footprint (their intersection, plus ``margin`` pixels).  Returns ``None`` when
     the two do not meet.
@@ -145,7 +160,9 @@ def base_frame(
         [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
     ).T  # columns: one output pixel right / down, rows: base c, b
     smin = float(np.linalg.svd(J, compute_uv=False).min())
-    h_target = max(spacing_factor * smin, min_spacing, 1.0 / MAX_Q_PER_VOXEL)
+    h_target = max(spacing_factor * smin, min_spacing)
+    capped = h_target > max_spacing
+    h_target = max(min(h_target, max_spacing), 1.0 / MAX_Q_PER_VOXEL)
     q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
     h = n / q
 
@@ -186,7 +203,9 @@ def base_frame(
     inv = np.linalg.inv(Mb[:3, :3])
     # output pixel (x, y) -> point p0 = M @ [x, y, 0, 1] -> base (u, v, tau) = inv (p0 - O)
     A = inv @ np.column_stack([M[:3, 0], M[:3, 1], M[:3, 3] - Mb[:3, 3]])
-    return BaseFrame(view=bview, axis=a, rows_axis=b, cols_axis=c, q=q, spacing=h, warp=A)
+    return BaseFrame(
+        view=bview, axis=a, rows_axis=b, cols_axis=c, q=q, spacing=h, warp=A, capped=capped
+    )
 
 
 def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
@@ -223,6 +242,7 @@ def render_layers(
     slabs: int,
     spacing_factor: float,
     min_spacing: float = 0.0,
+    max_spacing: float = np.inf,
     kernel: str = "auto",
     oversample: int = 1,
     skip_empty: bool = True,
@@ -230,11 +250,16 @@ def render_layers(
     early_termination: bool = True,
     eps: float = 1e-3,
     batch_pixels: int = 1 << 20,
+    lod_ratio: float = 0.0,
+    max_level: int = 8,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render an orthographic view by layer compositing on the base plane (module docstring).
+
+    ``lod_ratio > 0`` renders coarse super-blocks (:mod:`core.lod`) of the largest level
+    ``s <= max_level`` with ``s * lod_ratio`` at most the base spacing (voxels); 0: never.
 
     Returns ``(rgb, alpha, depth)`` on the output grid: premultiplied colour (H, W, C) with
     C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray parameter ``t`` of
@@ -244,7 +269,7 @@ def render_layers(
     ``t_decode``, ``t_project``, ``t_composite``; a ``defaultdict(float)`` will do) plus the
     base plane's size, spacing and ``q``.
     """
-    n, ov = cv.settings.block, cv.settings.overlap
+    n = cv.settings.block
     Hout, Wout = view.height, view.width
     C = 1 if tf.is_grey else 3
     if stats is None:
@@ -253,12 +278,28 @@ def render_layers(
     xray = tf.kind == "xray"
     slabs = 1 if xray else min(slabs, n)
     frame = base_frame(
-        view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing
-    )
+        view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
+        max_spacing=max_spacing,
+    )  # fmt: skip
+    source, level = lod.stored_blocks(cv), 1
+    if frame is not None:
+        level = lod.choose_level(frame.spacing, n, lod_ratio, max_level)
+    if level > 1:
+        # the same render in the index frame of the coarse voxels (side `level`)
+        source = lod.coarse_blocks(cv, level)
+        view = lod.coarse_view(view, level)
+        frame = base_frame(
+            view, source.shape, n, spacing_factor, margin=max(2, margin) + 1,
+            min_spacing=min_spacing / level, max_spacing=max_spacing / level,
+        )  # fmt: skip
+    stats["level"] = level
+    if level > 1 and not xray:
+        slabs = lod.coarse_slabs(slabs, n, level)
     if frame is None:
         z = np.zeros((Hout, Wout), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
+    ov = source.overlap
     if kernel == "auto":
         kernel = "band" if is_axis_aligned(view) else "tent"
     # The margin holds the tent's spread (one voxel past the subcube) and the ringing of the
@@ -270,11 +311,12 @@ def render_layers(
     Hb, Wb = frame.shape
     S_r, S_c = plan.size
     stats.update(
-        window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing, q=frame.q, plans=1, scheme="exact"
-    )
+        window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing * level, q=frame.q, plans=1,
+        scheme="exact",
+    )  # fmt: skip
     a = frame.axis
-    ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
-    own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
+    ids = np.arange(source.empty.size) if not skip_empty else source.block_ids
+    own = blocks.block_origins(source.grid, n, ids).astype(np.float64)
     T0 = frame.view.pixel_to_index[:3, 3]
     q_px = ((own - T0) @ plan.linv.T)[:, :2]
     st = fourier_projection.window_starts(plan, q_px)
@@ -287,18 +329,19 @@ def render_layers(
     rank = (own[:, a] // n).astype(np.int64) * (1 if d[a] > 0 else -1)
     lo_t = hi_t = None
     if not xray:
-        lo_t, hi_t = _support_t(frame, cv.shape)
+        lo_t, hi_t = _support_t(frame, source.shape)
 
     def project(part: np.ndarray, spec: np.ndarray):
-        return fourier_projection.project_blocks(plan, spec, own[part] - ov)
+        return fourier_projection.project_blocks(plan, spec, own[part] - ov, voxels=source.voxels)
 
     setup = layers.LayerSetup(
         ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=plan, project=project,
-        lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a], step_len=float(np.linalg.norm(d)),
+        lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a],
+        step_len=float(np.linalg.norm(d)) * level,  # path lengths in fine voxels
         axis=a, lattice=frame.q,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        cv, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
+        source, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
         stats=stats, progress=progress, cancel=cancel,
     )  # fmt: skip
     t2 = time.perf_counter()
@@ -337,7 +380,9 @@ def _warp(
     if not xray:
         with np.errstate(invalid="ignore", divide="ignore"):
             base_depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.nan)
-    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, cubic)
+    rgb, alpha, depth = resample_base(
+        acc_rgb, acc_a, base_depth, u, v, xray, cubic, minify=frame.capped
+    )
     return rgb, alpha, np.where(alpha > 0, depth - tau, np.inf).astype(np.float32)
 
 
@@ -375,6 +420,7 @@ def resample_base(
     v: np.ndarray,
     xray: bool,
     cubic: bool | None = None,
+    minify: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample base-plane images at continuous base-pixel positions ``(u, v)`` (H, W; pixel
     ``j``'s centre at ``j + 1/2``; NaN: outside).
@@ -386,8 +432,65 @@ def resample_base(
     lobes by tiny weights at edges).  Returns ``(rgb (H, W, C), alpha, depth)``; for
     ``xray`` the opacity and depth inputs may be ``None`` (alpha 0, depth ``inf``).  The
     output is made in blocks of rows (:data:`WARP_BLOCK_PIXELS`), so the temporaries stay
-    small for large images.
+    small for large images.  With ``minify``, an output pixel that spans more than one base
+    pixel (:func:`minify_samples`) is the mean of that many bilinear samples over its
+    footprint (a base plane made finer than the pixels on purpose); without, every output
+    pixel is a point sample.
     """
+    kx, ky = minify_samples(u, v) if minify else (1, 1)
+    if kx * ky == 1:
+        return _resample_points(acc_rgb, acc_a, base_depth, u, v, xray, cubic)
+    # Minification: the mean of kx x ky bilinear samples spread over each output pixel's
+    # footprint (a box filter of the base image), colour and opacity alike; depth is the
+    # opacity-weighted mean of the samples' depths.
+    dudx, dudy, dvdx, dvdy = (
+        np.nan_to_num(np.gradient(w, axis=ax), nan=0.0) if w.shape[ax] > 1 else np.zeros_like(w)
+        for w in (u, v) for ax in (1, 0)
+    )  # fmt: skip
+    rgb = np.zeros((*u.shape, acc_rgb.shape[0]), np.float32)
+    alpha = np.zeros(u.shape, np.float32)
+    num = np.zeros(u.shape, np.float32)
+    den = np.zeros(u.shape, np.float32)
+    for i in range(kx):
+        ox = (i + 0.5) / kx - 0.5
+        for j in range(ky):
+            oy = (j + 0.5) / ky - 0.5
+            us = u + ox * dudx + oy * dudy
+            vs = v + ox * dvdx + oy * dvdy
+            r, a, d = _resample_points(acc_rgb, acc_a, base_depth, us, vs, xray, False)
+            rgb += r
+            alpha += a
+            seen = np.isfinite(d) & (a > 0)
+            num += a * np.where(seen, d, np.float32(0))
+            den += np.where(seen, a, np.float32(0))
+    k = np.float32(kx * ky)
+    rgb /= k
+    alpha /= k
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.where(den > 0, num / np.maximum(den, np.float32(1e-30)), np.float32(np.inf))
+    return rgb, alpha, depth.astype(np.float32)
+
+
+def minify_samples(u: np.ndarray, v: np.ndarray) -> tuple[int, int]:
+    """Samples per output pixel along its columns and rows for :func:`resample_base`: the
+    median length (base pixels) of one output-pixel step along the image's central row /
+    column, rounded, at most :data:`MAX_MINIFY` (1, 1 up to 1.5 base pixels per output pixel:
+    point samples, cubic or bilinear by :func:`warp_kernel_is_cubic`)."""
+    H, W = u.shape
+    out = []
+    for du, dv in (
+        (np.diff(u[H // 2]), np.diff(v[H // 2])),
+        (np.diff(u[:, W // 2]), np.diff(v[:, W // 2])),
+    ):
+        step = np.hypot(du, dv)
+        step = step[np.isfinite(step)]
+        k = float(np.median(step)) if step.size else 1.0
+        out.append(int(min(MAX_MINIFY, max(1, np.floor(k + 0.5)))))
+    return out[0], out[1]
+
+
+def _resample_points(acc_rgb, acc_a, base_depth, u, v, xray, cubic):
+    """Point samples of :func:`resample_base` at ``(u, v)`` (no minification)."""
     H, W = u.shape
     Hb, Wb = acc_rgb.shape[1:]
     C = acc_rgb.shape[0]

@@ -1,0 +1,228 @@
+"""Coarse levels of detail (core.lod) and the minifying warp (core.shear_warp)."""
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from benchmarks.common import blob_phantom as phantom
+from core import blocks, codec, fourier_projection, hartley, lod, raycast, render, shear_warp
+from core.camera import orthographic_view
+from core.errors import CvrSettingsError
+from core.transfer import TransferFunction
+from core.volume import as_volume
+from tests.test_render import XRAY, density, mse255
+
+EXP = TransferFunction("exponential", 1.0)
+
+
+def _encode(a, n=8, overlap=0):
+    return codec.encode(as_volume(a), codec.EncodeSettings(block=n, overlap=overlap))
+
+
+def _box_mean(dens: np.ndarray, shape_blocks, s: int) -> np.ndarray:
+    """The independent reference: zero-pad, then average s^3 cubes in space."""
+    P = np.zeros(tuple(np.asarray(shape_blocks) * s))
+    P[: dens.shape[0], : dens.shape[1], : dens.shape[2]] = dens
+    g0, g1, g2 = (x // s for x in P.shape)
+    return P.reshape(g0, s, g1, s, g2, s).mean(axis=(1, 3, 5))
+
+
+@pytest.mark.parametrize("overlap", [0, 1])
+@pytest.mark.parametrize("s", [2, 4, 8])
+def test_super_blocks_are_the_box_filtered_decoded_volume(s, overlap):
+    rng = np.random.default_rng(s + overlap)
+    a = (rng.random((37, 29, 45)) * 100).astype(np.float32)
+    a[:, :, 30:] = 0  # some empty subcubes
+    cv = _encode(a, 8, overlap)
+    dens = density(cv)
+    src = lod.coarse_blocks(cv, s)
+    assert src.scale == s and src.n == 8 and src.overlap == 0 and src.voxels
+    assert src.shape == tuple(-(-np.asarray(a.shape) // s))
+    ids = src.block_ids
+    got = src.spectra(ids, src.decode(ids), np.arange(len(ids))) / s
+    full = np.zeros(tuple(np.asarray(src.grid) * 8))
+    for b, o in zip(got, blocks.block_origins(src.grid, 8, ids), strict=True):
+        full[o[0] : o[0] + 8, o[1] : o[1] + 8, o[2] : o[2] + 8] = b
+    ref = _box_mean(dens, np.asarray(src.grid) * 8, s)
+    np.testing.assert_allclose(full, ref, atol=2e-6 * max(1.0, np.abs(ref).max()))
+    # a super-block is empty exactly when every subcube under it is
+    fine = cv.empty.reshape(cv.grid)
+    for J in np.argwhere(src.empty.reshape(src.grid)):
+        assert fine[tuple(slice(j * s, (j + 1) * s) for j in J)].all()
+
+
+def test_box_filter_matches_the_inverse_transform():
+    rng = np.random.default_rng(3)
+    h = rng.normal(size=(6, 10, 10, 10))
+    vox = hartley.idht3(h)[:, 1:9, 1:9, 1:9]
+    ref = vox.reshape(6, 4, 2, 4, 2, 4, 2).mean(axis=(2, 4, 6))
+    np.testing.assert_allclose(lod.box_filter(h, 1, 8, 2), ref, atol=1e-4)
+
+
+def test_empty_positions_give_zero_blocks_and_batches_keep_order():
+    a = np.zeros((32, 32, 32), np.float32)
+    a[2:14, 3:30, 5:9] = 7.0
+    cv = _encode(a)
+    src = lod.coarse_blocks(cv, 2)
+    ids = np.arange(src.empty.size)
+    stored = ids[~src.empty]
+    dec = src.decode(stored)
+    pos = np.full(len(ids), -1)
+    pos[~src.empty] = np.arange(len(stored))
+    allb = src.spectra(ids, dec, pos)
+    assert not allb[src.empty].any()
+    part = stored[::-1]  # any order, any subset of the decoded group
+    np.testing.assert_array_equal(
+        src.spectra(part, dec, np.arange(len(stored))[::-1]), allb[part]
+    )
+
+
+def test_level_choice_and_slabs():
+    assert lod.choose_level(2.67, 8, 1.0, 8) == 2
+    assert lod.choose_level(4.0, 8, 1.0, 8) == 4
+    assert lod.choose_level(9.0, 8, 1.0, 4) == 4  # capped
+    assert lod.choose_level(9.0, 4, 1.0, 8) == 4  # must divide n
+    assert lod.choose_level(1.9, 8, 1.0, 8) == 1
+    assert lod.choose_level(9.0, 8, 0.0, 8) == 1  # ratio 0: never
+    assert [lod.coarse_slabs(3, 8, s) for s in (2, 4)] == [8, 8]
+    assert [lod.coarse_slabs(1, 8, s) for s in (2, 4, 8)] == [2, 4, 8]
+    assert lod.coarse_slabs(6, 16, 2) == 16
+    with pytest.raises(CvrSettingsError, match="power of two"):
+        lod.coarse_blocks(_encode(np.ones((16, 16, 16), np.float32)), 3)
+
+
+def test_coarse_view_keeps_pixels_rays_and_t():
+    shape = (40, 30, 50)
+    view = orthographic_view(shape, (0.3, 0.5, 0.8), pixel_size=2.5)
+    cview = lod.coarse_view(view, 4)
+    c, r, t = np.array([3.0, 10.5]), np.array([7.0, 2.0]), np.array([5.0, 40.0])
+    fine = view.pixel_to_point(c, r, t)
+    coarse = cview.pixel_to_point(c, r, t)
+    np.testing.assert_allclose(fine, 4 * coarse + 1.5, atol=1e-9)  # i = s y + (s - 1)/2
+
+
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (-0.6, 0.2, 0.7)])
+def test_voxel_blocks_project_like_their_spectra(view_dir):
+    rng = np.random.default_rng(4)
+    f = rng.random((5, 8, 8, 8))
+    view = orthographic_view((40, 40, 40), view_dir, size=(64, 64), pixel_size=1.3)
+    fr = shear_warp.base_frame(view, (40, 40, 40), 8, 1.0, margin=4)
+    org = rng.integers(0, 30, (5, 3)).astype(float)
+    for slabs in (1, 3):
+        plans = [
+            fourier_projection.plan_projection(fr.view, 8, 0, "exact", 3, slabs, "tent", 1)
+            for _ in range(2)
+        ]
+        a, sa = fourier_projection.project_blocks(plans[0], hartley.dht3(f), org)
+        b, sb = fourier_projection.project_blocks(plans[1], f, org, voxels=True)
+        np.testing.assert_array_equal(sa, sb)
+        np.testing.assert_allclose(b, a, atol=1e-5 * np.abs(a).max())
+    with pytest.raises(CvrSettingsError, match="overlap"):
+        p1 = fourier_projection.plan_projection(fr.view, 8, 1, "exact", 3, 1, "tent", 1)
+        fourier_projection.project_blocks(p1, f, org, voxels=True)
+
+
+def _zoomed_out(a, ps, view_dir=(0.3, 0.5, 0.8)):
+    size = int(np.ceil(np.linalg.norm(a.shape) / ps))
+    return orthographic_view(a.shape, view_dir, size=(size, size), pixel_size=ps)
+
+
+def _supersampled(dens, view, tf, k=4):
+    M = view.pixel_to_index.copy()
+    M[:3, :2] /= k
+    fine = type(view)(M, view.width * k, view.height * k)
+    img = raycast.raycast(dens, fine, tf)
+    return img.reshape(view.height, k, view.width, k, -1).mean(axis=(1, 3))
+
+
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.9, -0.2, 0.3)])
+def test_coarse_xray_keeps_the_mass_and_the_antialiased_image(view_dir):
+    """X-ray sums are linear, so a coarse level changes only the detail finer than its
+    voxels: the mass is kept and the image stays about as close to a 4x4-supersampled ray
+    casting as the stored subcubes' render (on this small hard-edged phantom; on MNI and a
+    256^3 phantom at 4.5 and 9 voxels per pixel, levels of half the base spacing halved the
+    error: 0.24 / 1.62 -> 0.13 / 0.65 and 1.23 / 6.42 -> 0.62 / 2.85)."""
+    a = phantom((64, 56, 72), edge=0.7)
+    cv = _encode(a)
+    dens = density(cv)
+    for ps, levels in ((4.0, (1, 2)), (8.0, (1, 2, 4))):
+        view = _zoomed_out(a, ps, view_dir)
+        ref = _supersampled(dens, view, XRAY)[..., 0]
+        err = {}
+        for level in levels:
+            rgb, _, _ = shear_warp.render_layers(
+                cv, view, XRAY, margin=3, slabs=1, spacing_factor=1.0,
+                lod_ratio=2.0 if level > 1 else 0.0, max_level=level,
+                stats=(st := defaultdict(float)),
+            )  # fmt: skip
+            assert st["level"] == level
+            mass = rgb.sum() * ps * ps / dens.sum()
+            assert abs(mass - 1) < 0.02, (level, mass)
+            err[level] = mse255(rgb[..., 0], ref)
+        assert max(err.values()) < 1.5 * err[1] + 0.05, (ps, err)
+
+
+def test_render_uses_coarse_levels_for_xray_and_fast_only():
+    a = phantom((48, 48, 48), edge=0.7)
+    cv = _encode(a)
+    view = _zoomed_out(a, 4.0)
+    assert render.render(cv, view, XRAY).stats["level"] >= 2
+    assert render.render(cv, view, EXP, quality="fast").stats["level"] == 2
+    bal = render.render(cv, view, EXP).stats
+    assert bal["level"] == 1 and bal["spacing"] == pytest.approx(1.0)
+
+
+def test_opacity_on_a_voxel_plane_averaged_down_beats_a_pixel_spaced_plane():
+    """Opacity is not linear in density: averaging density over a coarse pixel before
+    compositing (a base plane at the pixel) darkens and thickens opaque edges.  Against a
+    4x4-supersampled ray casting, the voxel-spaced plane that the warp averages down is
+    closer (measured on MNI at 4.5 / 9 voxels per pixel: MSE 318 / 750 -> 41 / 34)."""
+    a = phantom((48, 48, 48), edge=0.7) * 4.0
+    cv = _encode(a)
+    dens = density(cv)
+    view = _zoomed_out(a, 4.0)
+    ref = _supersampled(dens, view, EXP)
+    err = {}
+    for name, cap in (("pixel", np.inf), ("voxel", 1.0)):
+        rgb, al, _ = shear_warp.render_layers(
+            cv, view, EXP, margin=3, slabs=3, spacing_factor=1.0, min_spacing=1.0,
+            max_spacing=cap, stats=(st := defaultdict(float)),
+        )  # fmt: skip
+        assert st["spacing"] == (pytest.approx(1.0) if cap == 1.0 else 4.0)
+        err[name] = mse255(rgb[..., 0], ref[..., 0])
+    assert err["voxel"] < 0.5 * err["pixel"], err
+
+
+def test_minifying_warp_is_a_box_filter():
+    """A base image of 1-pixel stripes seen through output pixels 4 base pixels wide:
+    point sampling aliases to 0 or 1, the minifying warp gives the mean, 1/2."""
+    Hb, Wb = 64, 64
+    base = np.zeros((1, Hb, Wb), np.float32)
+    base[0, :, ::2] = 1.0
+    alpha = base[0].copy()
+    depth = np.where(alpha > 0, 5.0, np.nan).astype(np.float32)
+    y, x = np.mgrid[0:12, 0:12] + 0.5
+    u, v = 8 + 4.0 * x, 8 + 4.0 * y  # output pixel centres, 4 base pixels apart
+    assert shear_warp.minify_samples(u, v) == (4, 4)
+    rgb, a, d = shear_warp.resample_base(base, alpha, depth, u, v, xray=False, minify=True)
+    np.testing.assert_allclose(a, 0.5, atol=1e-6)
+    np.testing.assert_allclose(rgb[..., 0], 0.5, atol=1e-6)
+    np.testing.assert_allclose(d, 5.0, atol=1e-5)
+    # without minify (a plane finer than the pixels on request): point samples alias
+    _, a_pt, _ = shear_warp.resample_base(base, alpha, depth, u + 0.5, v, xray=False)
+    assert set(np.round(np.unique(a_pt), 6)) == {1.0}  # every sample on an even column
+    # no minification at one base pixel per output pixel: the plain samples
+    assert shear_warp.minify_samples(u / 4, v / 4) == (1, 1)
+
+
+def test_minified_render_edges_stay_finite_and_premultiplied():
+    a = np.zeros((40, 40, 40), np.float32)
+    a[10:30, 10:30, 10:30] = 1e6  # opaque cube, huge range
+    cv = _encode(a)
+    for q in ("fast", "balanced"):
+        res = render.render(cv, _zoomed_out(a, 5.0), EXP, quality=q)
+        rgba = res.rgba
+        assert np.isfinite(rgba).all()
+        assert (rgba[..., 3] <= 1 + 1e-6).all() and (rgba[..., :3] <= rgba[..., 3:] + 1e-6).all()
+        assert np.isfinite(res.depth[rgba[..., 3] > 0.01]).all()
