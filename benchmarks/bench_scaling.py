@@ -18,7 +18,11 @@ Parts:
 * ``empty``: a 256^3 phantom with a growing fraction of its subcubes made empty (whole
   subcube slabs along axis 0 set to zero), 512x512;
 * ``large``: one 1024^3 run that does not fit the old way (:mod:`benchmarks.bench_large`):
-  encoded and rendered under a memory limit that decode + ray casting cannot run in.
+  encoded and rendered under a memory limit that decode + ray casting cannot run in;
+* ``zoom``: zoomed-out views (1 to 9 voxels per pixel) of the 256^3 phantom and of MNI T1
+  (when the shared data is there), exponential and X-ray, every quality preset and the
+  session-5 renderer's choice (base plane at the pixel, no coarse levels), against a
+  4x4-supersampled ray casting (the antialiased image) and the plain one.
 
 Each part writes ``<part>.json``; ``report.md`` holds every part measured so far.
 """
@@ -26,20 +30,23 @@ Each part writes ``<part>.json``; ``report.md`` holds every part measured so far
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 import tracemalloc
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import load_shared
 from core import codec, cvrfile, raycast, render
 from core.camera import orthographic_view
 from core.transfer import TransferFunction
 from core.volume import as_volume
 
 ROOT = Path(__file__).resolve().parents[1]
-PARTS = ("volume", "image", "empty", "large")
+PARTS = ("volume", "image", "empty", "large", "zoom")
 N = 8
 
 
@@ -165,6 +172,89 @@ def part_empty(side, fractions, reps):
     return rows, "nonempty_fraction"
 
 
+ZOOM_PIXELS = (1.0, 2.0, 4.5, 9.0)
+ZOOM_VIEW = (0.3, 0.5, 0.81)
+
+
+@contextlib.contextmanager
+def _preset(quality: str, max_spacing: float, lod_ratio: float):
+    """Temporarily give ``quality`` another base-plane cap and coarse-level ratio."""
+    old = render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality]
+    render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality] = max_spacing, lod_ratio
+    try:
+        yield
+    finally:
+        render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality] = old
+
+
+def _mse(img, ref):
+    return float(np.mean(((img[..., 0] - ref[..., 0]) * 255 / max(ref[..., 0].max(), 1e-9)) ** 2))
+
+
+def part_zoom(quick: bool, reps: int):
+    """Zoomed-out views: time and MSE against supersampled and plain ray casting."""
+    vols = [("phantom", phantom(48 if quick else 256).astype(np.float32))]
+    mni = None if quick else load_shared("mni152_t1")
+    if mni is not None:
+        vols.append(("MNI T1", np.asarray(mni, np.float32)))
+    else:
+        print("zoom: MNI T1 not found (set CVR_SHARED_DATA); phantom only", flush=True)
+    ss = 2 if quick else 4
+    rows = []
+    for name, arr in vols:
+        cv = _encode(arr)
+        dens = (arr - np.float32(cv.value_min)) / np.float32(max(cv.value_range, 1e-30))
+        diag = float(np.linalg.norm(arr.shape))
+        for kind in ("exponential", "xray"):
+            tf = TransferFunction(kind, 1.0)
+            for ps in ZOOM_PIXELS[:2] if quick else ZOOM_PIXELS:
+                size = int(np.ceil(diag / ps))
+                view = orthographic_view(arr.shape, ZOOM_VIEW, size=(size, size), pixel_size=ps)
+                fine = orthographic_view(
+                    arr.shape, ZOOM_VIEW, size=(size * ss, size * ss), pixel_size=ps / ss
+                )
+                ref = raycast.raycast(dens, fine, tf)
+                ref = ref.reshape(size, ss, size, ss, -1).mean(axis=(1, 3))
+                t_rc, _, point = _measure(partial(raycast.raycast, dens, view, tf), reps)
+                base = {"volume": name, "shape": list(arr.shape), "tf": kind, "pixel": ps,
+                        "size": size, "t_raycast": t_rc}  # fmt: skip
+                rows.append(base | {"method": "ray cast", "t": t_rc, "mse_ss": _mse(point, ref),
+                                    "mse_rc": 0.0})  # fmt: skip
+                if kind == "xray":
+                    methods = [("balanced", "balanced", None), ("balanced, stored subcubes",
+                               "balanced", (np.inf, 0.0))]  # fmt: skip
+                else:
+                    methods = [(q, q, None) for q in ("fast", "balanced", "high")]
+                    methods.append(("balanced, plane at the pixel", "balanced", (np.inf, 0.0)))
+                for label, q, alt in methods:
+                    ctx = _preset(q, *alt) if alt else contextlib.nullcontext()
+                    with ctx:
+                        t, _, res = _measure(partial(render.render, cv, view, tf, quality=q), reps)
+                    rows.append(base | {
+                        "method": label, "t": t, "mse_ss": _mse(res.rgba, ref),
+                        "mse_rc": _mse(res.rgba, point), "level": res.stats.get("level", 1),
+                        "spacing": res.stats.get("spacing"),
+                    })  # fmt: skip
+                    print(json.dumps(rows[-1]), flush=True)
+    return rows, "pixel"
+
+
+def _zoom_table(data: dict) -> list[str]:
+    L = [
+        "| volume | TF | voxels / pixel | image | method | level | base spacing | time s "
+        "| vs ray cast | MSE vs 4x4 supersampled ray cast | MSE vs ray cast |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in data["rows"]:
+        sp = r.get("spacing")
+        L.append(
+            f"| {r['volume']} | {r['tf']} | {r['pixel']:g} | {r['size']}^2 | {r['method']} | "
+            f"{r.get('level', '')} | {'' if sp is None else f'{sp:.2f}'} | {r['t']:.3f} | "
+            f"{r['t_raycast'] / r['t']:.2f}x | {r['mse_ss']:.2f} | {r['mse_rc']:.2f} |"
+        )
+    return L + [""]
+
+
 def _fit(rows, key):
     ok = [r for r in rows if r[key] > 0]
     if len(ok) < 2:
@@ -214,6 +304,9 @@ HEAD = {
     "empty": "Against the fraction of empty subcubes (whole subcube slabs zeroed along axis 0; "
     "512x512)",
     "large": "One run that does not fit the old way (`python -m benchmarks.bench_large`)",
+    "zoom": "Zoomed-out views: accuracy against an antialiased reference (view (0.3, 0.5, "
+    "0.81), the image holds the volume; `level`: coarse super-blocks of core.lod; the "
+    "reference is the ray caster at 4x4 samples per pixel, averaged)",
 }
 
 
@@ -243,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
 
             bench_large.main(["--out", str(out)] + (["--quick"] if a.quick else []))
             continue
-        if part == "volume":
+        if part == "zoom":
+            rows, key = part_zoom(a.quick, reps)
+        elif part == "volume":
             rows, key = part_volume([32, 48] if a.quick else a.sides, reps)
         elif part == "image":
             rows, key = part_image(32 if a.quick else 256, [64, 128] if a.quick else
@@ -251,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             rows, key = part_empty(32 if a.quick else 256, [0.0, 0.5] if a.quick else
                                    [0.0, 0.25, 0.5, 0.75, 0.875], reps)  # fmt: skip
-        data = {"rows": rows, "key": key, "exponents": _fit(rows, key), "reps": reps,
+        fit = {} if part == "zoom" else _fit(rows, key)
+        data = {"rows": rows, "key": key, "exponents": fit, "reps": reps,
                 "date": time.strftime("%Y-%m-%d %H:%M")}  # fmt: skip
         (out / f"{part}.json").write_text(json.dumps(data, indent=1))
     lines = [
@@ -277,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         lines += [f"## {HEAD[part]}", "", f"Run {data.get('date', '?')}, "
                   f"medians of {data.get('reps', '?')}.", ""]  # fmt: skip
-        lines += _table(part, data)
+        lines += _zoom_table(data) if part == "zoom" else _table(part, data)
     (out / "report.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0

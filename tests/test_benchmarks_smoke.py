@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks import bench_codec
@@ -83,6 +84,13 @@ def test_scaling_benchmark_quick_run():
         assert large[step]["ok"], (step, large[step])
         assert large[step]["maxrss_MB"] > 0
     assert large["encode"]["psnr_db"] >= 45.0 and large["mse"] < 100
+    # the zoom part: every method at every pixel size, against the supersampled reference
+    assert "Zoomed-out views" in report
+    zoom = json.loads((out / "zoom.json").read_text())["rows"]
+    methods = {(r["tf"], r["method"]) for r in zoom}
+    assert ("exponential", "balanced, plane at the pixel") in methods
+    assert ("xray", "balanced, stored subcubes") in methods
+    assert all(np.isfinite(r["mse_ss"]) and r["t"] > 0 for r in zoom)
 
 
 def test_bench_render_quick(tmp_path):

@@ -73,9 +73,7 @@ def test_empty_positions_give_zero_blocks_and_batches_keep_order():
     allb = src.spectra(ids, dec, pos)
     assert not allb[src.empty].any()
     part = stored[::-1]  # any order, any subset of the decoded group
-    np.testing.assert_array_equal(
-        src.spectra(part, dec, np.arange(len(stored))[::-1]), allb[part]
-    )
+    np.testing.assert_array_equal(src.spectra(part, dec, np.arange(len(stored))[::-1]), allb[part])
 
 
 def test_level_choice_and_slabs():
@@ -226,3 +224,33 @@ def test_minified_render_edges_stay_finite_and_premultiplied():
         assert np.isfinite(rgba).all()
         assert (rgba[..., 3] <= 1 + 1e-6).all() and (rgba[..., :3] <= rgba[..., 3:] + 1e-6).all()
         assert np.isfinite(res.depth[rgba[..., 3] > 0.01]).all()
+
+
+def test_far_pinhole_camera_caps_the_plane_and_averages_down():
+    """A pinhole camera whose pixels are several voxels wide: opacity is composited on a
+    plane of one far-face voxel (capped) and averaged down, closer to a supersampled
+    perspective ray casting than the plane at the pixel."""
+    from benchmarks.common import framing_camera
+    from core import perspective_shear_warp
+
+    a = phantom((40, 36, 44), edge=0.7) * 4.0
+    cv = _encode(a)
+    dens = density(cv)
+    pv = framing_camera(a.shape, (0.4, 0.5, 0.8), 3.0, 16)  # about 5 voxels per pixel
+    k = 4
+    K = pv.pixel_to_ray.copy()
+    K[:, :2] /= k
+    fine = type(pv)(pv.eye, K, pv.width * k, pv.height * k)
+    ref = raycast.raycast(dens, fine, EXP)
+    ref = ref.reshape(pv.height, k, pv.width, k, -1).mean(axis=(1, 3))
+    fr = perspective_shear_warp.perspective_frame(pv, a.shape, min_spacing=1.0, max_spacing=1.0)
+    assert fr.capped
+    err = {}
+    for name, cap in (("pixel", np.inf), ("voxel", 1.0)):
+        st = defaultdict(float)
+        rgb, al, depth = perspective_shear_warp.render_perspective(
+            cv, pv, EXP, margin=3, slabs=3, min_spacing=1.0, max_spacing=cap, stats=st
+        )
+        assert np.isfinite(rgb).all() and np.isfinite(depth[al > 0.01]).all()
+        err[name] = mse255(rgb[..., 0], ref[..., 0])
+    assert err["voxel"] < 0.7 * err["pixel"], err
