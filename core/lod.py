@@ -7,19 +7,22 @@ the work per subcube stays while the useful output shrinks (measured on a 256^3 
 128^2, 3.6 voxels per pixel: 17,000 subcubes in 13x13-pixel windows, the render slower than
 ray casting).  A *coarse level* ``s`` (a power of two dividing ``n``) instead renders
 *super-blocks*: each is ``s^3`` neighbouring subcubes, every one of them box-filtered to
-``(n/s)^3`` voxels of side ``s`` in the frequency domain, assembled into one ``n^3`` block
-and transformed once (Eq. 12).  The layer pipeline then runs unchanged on ``s^3`` times fewer
-blocks of the same size, in the index frame of the coarse voxels (:func:`coarse_view`).
+``(n/s)^3`` voxels of side ``s`` straight from its DHT coefficients (:func:`box_filter`) and
+assembled into one ``n^3`` block of voxel values, which the separable projection meets with
+plain phases (:func:`core.fourier_projection.project_blocks` with ``voxels``).  The layer
+pipeline then runs unchanged on ``s^3`` times fewer blocks of the same size, in the index
+frame of the coarse voxels (:func:`coarse_view`).  Where it is used (X-ray, ``fast``) and
+where not (``balanced`` opacity) is measured in ``results/render/findings.md`` (session 6).
 
 A :class:`BlockSource` is what the layer loop (:mod:`core.layers`) needs from either: the
 block grid, which blocks are empty, how to entropy-decode a group of blocks and how to turn
-decoded blocks into DHT spectra (normalised density).  :func:`stored_blocks` is the codec's
-own subcubes; :func:`coarse_blocks` the super-blocks of level ``s``.  Neither ever holds more
-than one batch of spectra; neither reconstructs the volume.
+decoded blocks into what is projected (normalised density): DHT spectra, or voxel values.
+:func:`stored_blocks` is the codec's own subcubes; :func:`coarse_blocks` the super-blocks of
+level ``s``.  Neither ever holds more than one batch; neither reconstructs the volume.
 
 Coarse voxel ``y`` (index frame of level ``s``) is the mean of the fine voxels
 ``s y + [0, s)^3`` (zero outside the volume) and sits at fine index ``s y + (s - 1) / 2``.
-Its spectra carry the factor ``s`` (:attr:`BlockSource.scale`): projected sums are line
+Its values carry the factor ``s`` (:attr:`BlockSource.scale`): projected sums are line
 integrals in fine-voxel units, as the opacity of Eqs. 24-28 needs, when path lengths are
 measured in fine voxels too.
 """
@@ -185,8 +188,8 @@ def box_filter(spectra: np.ndarray, overlap: int, n: int, s: int) -> np.ndarray:
 
 def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     """Super-blocks of level ``s``: ``s^3`` neighbouring subcubes, each box-filtered to
-    ``(n/s)^3`` voxels of side ``s`` (:func:`box_filter`), assembled into one ``n^3`` block
-    without overlap and transformed (Eq. 12).  Empty where all its subcubes are."""
+    ``(n/s)^3`` voxels of side ``s`` (:func:`box_filter`), assembled into one ``n^3`` block of
+    voxel values without overlap (times ``s``).  Empty where all its subcubes are."""
     n, ov = cv.settings.block, cv.settings.overlap
     if s < 2 or n % s or s & (s - 1):
         raise CvrSettingsError(f"coarse level must be a power of two >= 2 dividing n={n}, got {s}")
@@ -198,9 +201,9 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     empty = emp.reshape(Gc[0], s, Gc[1], s, Gc[2], s).all(axis=(1, 3, 5)).ravel()
     delta = np.stack(np.unravel_index(np.arange(s**3), (s, s, s)), axis=-1)  # (s^3, 3)
 
-    def children(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Stored fine subcubes of super-blocks ``ids``: (K,) fine ids and (K,) the index
-        of their super-block in ``ids``, and (K,) their offset within it (0..s^3-1)."""
+    def children(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Stored fine subcubes of super-blocks ``ids``: (K,) fine ids, (K,) the index of
+        their super-block in ``ids`` (ascending) and (K,) their offset in it (0..s^3-1)."""
         J = np.stack(np.unravel_index(ids, tuple(Gc)), axis=-1)  # (B, 3)
         g = J[:, None, :] * s + delta[None]  # (B, s^3, 3)
         inside = np.all(g < G, axis=-1)
@@ -228,9 +231,9 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
             owner = np.repeat(have, counts)
             spec = codec.render_spectra(cv, fine[k], rows=rows[k], dtype=np.float32)
             tiles = box_filter(spec, ov, n, s)  # (K, t, t, t)
-            d = delta[off[k]] * t
-            view = out.reshape(B, s, t, s, t, s, t).transpose(0, 1, 3, 5, 2, 4, 6)
-            view[owner, d[:, 0] // t, d[:, 1] // t, d[:, 2] // t] = tiles
+            d = delta[off[k]]  # the child's place in its super-block, in tiles
+            tiled = out.reshape(B, s, t, s, t, s, t).transpose(0, 1, 3, 5, 2, 4, 6)
+            tiled[owner, d[:, 0], d[:, 1], d[:, 2]] = tiles  # writes through into `out`
         out *= np.float32(s)
         return out
 
