@@ -876,9 +876,13 @@ def render_spectra(
     return spec
 
 
-def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
+def entropy_rows(
+    cv: CompressedVolume, ids: np.ndarray | None = None, stop: int | None = None
+) -> np.ndarray:
     """Entropy-decoded integer rows ``[step_delta, dc_q, ac_q...]`` of stored subcubes,
     int32 (B, row_length); ``ids`` must be non-empty subcubes (default: all stored ones).
+    With ``stop``, only the first ``stop`` row entries are decoded (the rest are zero): the
+    zig-zag prefix a coarse level of detail needs (:mod:`core.lod`).
 
     The decoder advances every requested stream one token per step, so its cost per call
     is set by the longest stream: decode many subcubes per call (thousands), not a few.
@@ -906,6 +910,7 @@ def entropy_rows(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndar
         cv.encoded.row_length,
         lens,
         words=cv.payload_words,
+        stop=stop,
     )
 
 
@@ -948,6 +953,25 @@ def rows_to_spectra(
     order = zigzag.coefficient_order(m, settings.zigzag)
     table = quantize.frequency_table(m, settings.freq_weight)
     return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype, scale)
+
+
+def prefix_coefficients(
+    cv: CompressedVolume, rows: np.ndarray, count: int, scale: float = 1.0
+) -> np.ndarray:
+    """The first ``count`` dequantized coefficients of each row in zig-zag order (DC
+    first), float32 (B, count), times ``scale``: what :func:`rows_to_spectra` puts at those
+    zig-zag positions, without scattering whole spectra."""
+    m = cv.m
+    codes = cv.step_base + rows[:, 0].astype(np.int64)
+    if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
+        raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
+    steps = quantize.step_from_code(codes) * scale
+    order = zigzag.coefficient_order(m, cv.settings.zigzag)[:count]
+    table = quantize.frequency_table(m, cv.settings.freq_weight).reshape(-1)[order]
+    out = rows[:, 1 : 1 + count].astype(np.float32)
+    out *= (steps[:, None] * table[None, :]).astype(np.float32)
+    out[:, 0] = rows[:, 1] * np.float32(cv.dc_step * scale)
+    return out
 
 
 MAX_DECODE_VOXELS = 1 << 31  # 8 GiB of float32: decode() refuses larger outputs up front

@@ -270,6 +270,7 @@ def decode_rows(
     row_length: int,
     bit_lengths: np.ndarray | None = None,
     words: np.ndarray | None = None,
+    stop: int | None = None,
 ) -> np.ndarray:
     """Decode any subset of rows, all at once in parallel lanes.
 
@@ -291,6 +292,11 @@ def decode_rows(
     words : ndarray of uint64, optional
         ``core.bitstream.payload_words(payload)``, when the caller keeps it between
         calls (it costs a pass over the whole payload).
+    stop : int, optional
+        Decode each row only up to this many values: a lane stops at the first token that
+        reaches position ``stop`` (the rest of its stream is not read), and the returned
+        rows hold zeros from ``stop`` on.  The end-of-stream check then applies only to
+        rows that end before ``stop``.
 
     Returns
     -------
@@ -338,10 +344,15 @@ def decode_rows(
         words = payload_words(buf)
     elif words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
         raise CvrInputError("words must be payload_words(payload)")
+    if stop is not None and not (isinstance(stop, int | np.integer) and 1 <= stop):
+        raise CvrInputError(f"stop must be a positive int, got {stop!r}")
+    limit = length if stop is None else min(int(stop), length)
     out = np.zeros((n, length), dtype=np.int32)
     for first in range(0, n, _LANES_PER_PASS):
         lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
-        _decode_lanes(words, lut, peek, offsets, ends, total_bits, lanes, out)
+        _decode_lanes(words, lut, peek, offsets, ends, total_bits, lanes, out, limit)
+    if limit < length:
+        out[:, limit:] = 0  # the last token of a stopped lane may lie past the stop
     return out
 
 
@@ -354,13 +365,16 @@ def _decode_lanes(
     total_bits: int,
     lane: np.ndarray,
     out: np.ndarray,
+    limit: int | None = None,
 ) -> None:
     """Decode the requested rows ``lane`` (int64 indices into ``offsets``) into ``out``.
 
     One iteration per token: all unfinished lanes peek 64 bits, look up their
-    token, write its value and advance; finished lanes are dropped.
+    token, write its value and advance; finished lanes are dropped, and so are lanes
+    whose position reached ``limit`` (default: the row length).
     """
     length = out.shape[1]
+    limit = length if limit is None else limit
     flat_out = out.reshape(-1)
     end = _U64(total_bits) if ends is None else ends[lane]
     base = lane * length  # flat index of each lane's row start
@@ -393,9 +407,15 @@ def _decode_lanes(
             raise _corrupt(reason, int(lane[j]), offsets, int(bitpos[j]))
         flat_out[base + pos + ((entry >> _U64(16)) & byte).view(np.int64)] = value
         done = (adv == 0) | (newpos == length)
+        stopped = None
+        if limit < length:
+            stopped = newpos >= limit
+            done |= stopped
         if done.any():
             if ends is not None:
                 short = done & (newbit != end)
+                if stopped is not None:
+                    short &= ~stopped
                 if short.any():
                     j = int(np.flatnonzero(short)[0])
                     raise _corrupt(

@@ -31,11 +31,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
-from . import codec
+from . import blocks, codec, zigzag
 from .camera import View
 from .errors import CvrSettingsError
 
@@ -46,7 +46,9 @@ __all__ = [
     "coarse_view",
     "coarse_slabs",
     "choose_level",
+    "prefix_length",
     "CHILD_VALUES",
+    "PREFIX_RANKS",
 ]
 
 #: Child coefficients dequantized per batch of super-blocks (float32: 16 MiB).
@@ -186,6 +188,41 @@ def box_filter(spectra: np.ndarray, overlap: int, n: int, s: int) -> np.ndarray:
     return np.ascontiguousarray((X.real + X.imag).transpose(0, 3, 2, 1))  # (b, y0, y1, y2)
 
 
+#: Zig-zag prefix a coarse level reads of each interior subcube: the coefficients whose
+#: signed-frequency ranks (0, +1, -1, +2, ...; :func:`core.zigzag.frequency_rank`) sum to at
+#: most ``ceil(PREFIX_RANKS * m)`` (6 at m = 8: 84 of 512 positions).  Measured (X-ray at
+#: levels 2 and 4, 4-9 voxels per pixel, against a 4x4-supersampled ray casting of the
+#: decoded volume; MNI T1, the 256^3 phantom and a 64x56x72 hard-edged blob phantom, m = 8):
+#: rank sums up to 6 change the MSE by -6 % .. +2 % (0.126 -> 0.126, 0.626 -> 0.588, 1.050
+#: -> 1.072; 0.643 -> 0.641, 2.835 -> 2.822, 13.29 -> 13.41), up to 5 by up to +15 %, up to
+#: 4 by up to +79 %.
+PREFIX_RANKS = 0.75
+
+
+def prefix_length(m: int, mode: str = "ranked") -> int:
+    """Zig-zag positions a coarse level reads of an interior ``m^3`` subcube
+    (:data:`PREFIX_RANKS`); all ``m^3`` for the ``paper`` order, which does not put low
+    frequencies first."""
+    if mode != "ranked":
+        return m**3
+    zz = zigzag.zigzag_3d(m)
+    ranks = zigzag.frequency_rank(m)[zz].sum(axis=1)  # the ranked order's rank sums, sorted
+    return int(np.count_nonzero(ranks <= int(np.ceil(PREFIX_RANKS * m))))
+
+
+@lru_cache(maxsize=32)
+def _prefix_box(m: int, overlap: int, n: int, s: int, mode: str, count: int) -> np.ndarray:
+    """Real (count, (n/s)^3) matrix: the box means of :func:`box_filter` from the first
+    ``count`` zig-zag coefficients (``cas`` = the real plus the imaginary part of the
+    separable exponential means)."""
+    W = _box_matrix(m, overlap, n, s).astype(np.complex128)
+    u = np.stack(np.unravel_index(zigzag.coefficient_order(m, mode)[:count], (m,) * 3), -1)
+    E = W[u[:, 0], :, None, None] * W[u[:, 1], None, :, None] * W[u[:, 2], None, None, :]
+    B = (E.real + E.imag).reshape(count, -1).astype(np.float32)
+    B.setflags(write=False)
+    return B
+
+
 def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     """Super-blocks of level ``s``: ``s^3`` neighbouring subcubes, each box-filtered to
     ``(n/s)^3`` voxels of side ``s`` (:func:`box_filter`), assembled into one ``n^3`` block of
@@ -212,13 +249,30 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
         sup, off = np.nonzero(keep)
         return fine[sup, off], sup, off
 
+    m = cv.m
+    P = prefix_length(m, cv.settings.zigzag)
+    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
+    shape = np.asarray(cv.shape)
+
     def decode(ids):
+        """Interior subcubes: their zig-zag prefix only; subcubes crossing the volume's
+        faces: whole rows, so that :func:`core.codec.crop_to_volume` can cut their noise
+        outside the volume."""
         fine, sup, off = children(ids)
         starts = np.searchsorted(sup, np.arange(len(ids) + 1))
-        return codec.entropy_rows(cv, fine), fine, off, starts
+        lo = blocks.block_origins(cv.grid, n, fine) - ov
+        edge = np.any(lo < 0, axis=1) | np.any(lo + m > shape, axis=1)
+        if P >= m**3:
+            edge[:] = True
+        slot = np.empty(len(fine), np.int64)
+        slot[~edge] = np.arange(np.count_nonzero(~edge))
+        slot[edge] = np.arange(np.count_nonzero(edge))
+        inner = codec.entropy_rows(cv, fine[~edge], stop=1 + P)[:, : 1 + P]
+        outer = codec.entropy_rows(cv, fine[edge])
+        return inner, outer, edge, slot, fine, off, starts
 
     def spectra(ids, decoded, pos):
-        rows, fine, off, starts = decoded
+        inner, outer, edge, slot, fine, off, starts = decoded
         B = len(ids)
         out = np.zeros((B, n, n, n), np.float32)
         have = np.flatnonzero(pos >= 0)
@@ -227,17 +281,25 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
             counts = starts[p + 1] - starts[p]
             k = np.repeat(starts[p] - np.cumsum(np.r_[0, counts[:-1]]), counts) + np.arange(
                 counts.sum()
-            )  # the children's rows, super-block by super-block
+            )  # the children, super-block by super-block
             owner = np.repeat(have, counts)
-            spec = codec.render_spectra(cv, fine[k], rows=rows[k], dtype=np.float32)
-            tiles = box_filter(spec, ov, n, s)  # (K, t, t, t)
+            tiles = np.empty((len(k), t, t, t), np.float32)
+            e = edge[k]
+            if np.any(~e):
+                vals = codec.prefix_coefficients(cv, inner[slot[k[~e]]], P, scale)
+                B_ = _prefix_box(m, ov, n, s, cv.settings.zigzag, P)
+                tiles[~e] = (vals @ B_).reshape(-1, t, t, t)
+            if np.any(e):
+                spec = codec.render_spectra(
+                    cv, fine[k[e]], rows=outer[slot[k[e]]], dtype=np.float32
+                )
+                tiles[e] = box_filter(spec, ov, n, s)
             d = delta[off[k]]  # the child's place in its super-block, in tiles
             tiled = out.reshape(B, s, t, s, t, s, t).transpose(0, 1, 3, 5, 2, 4, 6)
             tiled[owner, d[:, 0], d[:, 1], d[:, 2]] = tiles  # writes through into `out`
         out *= np.float32(s)
         return out
 
-    m = cv.m
     return BlockSource(
         n=n, overlap=0, shape=tuple(int(x) for x in -(-np.asarray(cv.shape) // s)),
         grid=tuple(int(x) for x in Gc), empty=empty, scale=s,

@@ -6,9 +6,19 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom as phantom
-from core import blocks, codec, fourier_projection, hartley, lod, raycast, render, shear_warp
+from core import (
+    blocks,
+    codec,
+    fourier_projection,
+    hartley,
+    lod,
+    raycast,
+    render,
+    shear_warp,
+    zigzag,
+)
 from core.camera import orthographic_view
-from core.errors import CvrSettingsError
+from core.errors import CvrInputError, CvrSettingsError
 from core.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, mse255
@@ -30,7 +40,9 @@ def _box_mean(dens: np.ndarray, shape_blocks, s: int) -> np.ndarray:
 
 @pytest.mark.parametrize("overlap", [0, 1])
 @pytest.mark.parametrize("s", [2, 4, 8])
-def test_super_blocks_are_the_box_filtered_decoded_volume(s, overlap):
+def test_super_blocks_are_the_box_filtered_decoded_volume(s, overlap, monkeypatch):
+    """With every zig-zag position read (no prefix), exactly the spatial box filter."""
+    monkeypatch.setattr(lod, "PREFIX_RANKS", 100.0)
     rng = np.random.default_rng(s + overlap)
     a = (rng.random((37, 29, 45)) * 100).astype(np.float32)
     a[:, :, 30:] = 0  # some empty subcubes
@@ -50,6 +62,66 @@ def test_super_blocks_are_the_box_filtered_decoded_volume(s, overlap):
     fine = cv.empty.reshape(cv.grid)
     for J in np.argwhere(src.empty.reshape(src.grid)):
         assert fine[tuple(slice(j * s, (j + 1) * s) for j in J)].all()
+
+
+@pytest.mark.parametrize("overlap", [0, 1])
+def test_prefix_matrix_and_coefficients_match_the_full_path(overlap):
+    """The prefix route (dequantize the first zig-zag positions, one real matrix) equals
+    the full route (scatter the spectrum, :func:`lod.box_filter`) on those positions."""
+    rng = np.random.default_rng(5)
+    a = (rng.random((32, 24, 40)) * 50).astype(np.float32)
+    cv = _encode(a, 8, overlap)
+    m, n = cv.m, 8
+    rows = codec.entropy_rows(cv)
+    P = lod.prefix_length(m)
+    assert 0 < P < m**3
+    assert lod.prefix_length(m, "paper") == m**3
+    order = zigzag.coefficient_order(m)
+    full = codec.spectra_from_rows(cv, rows, np.float64, 0.5).reshape(len(rows), -1)
+    vals = codec.prefix_coefficients(cv, rows, P, 0.5)
+    np.testing.assert_allclose(vals, full[:, order[:P]], rtol=1e-6, atol=1e-7)
+    cut = np.zeros_like(full)
+    cut[:, order[:P]] = full[:, order[:P]]
+    for s in (2, 4):
+        ref = lod.box_filter(cut.reshape(-1, m, m, m), overlap, n, s).reshape(len(rows), -1)
+        got = vals @ lod._prefix_box(m, overlap, n, s, "ranked", P)
+        np.testing.assert_allclose(got, ref, atol=1e-5 * np.abs(ref).max())
+
+
+def test_default_prefix_keeps_a_smooth_volume_and_edge_subcubes_exact():
+    """Interior subcubes of a smooth volume lose little to the prefix; subcubes crossing
+    the volume's faces are read whole (their noise outside the volume is cropped)."""
+    g = np.mgrid[0:40, 0:36, 0:44].astype(np.float32)
+    a = 100 * np.exp(-(((g[0] - 20) / 9) ** 2 + ((g[1] - 17) / 8) ** 2 + ((g[2] - 22) / 10) ** 2))
+    cv = _encode(a)
+    dens = density(cv)
+    src = lod.coarse_blocks(cv, 2)
+    ids = src.block_ids
+    got = src.spectra(ids, src.decode(ids), np.arange(len(ids))) / 2
+    full = np.zeros(tuple(np.asarray(src.grid) * 8))
+    for b, o in zip(got, blocks.block_origins(src.grid, 8, ids), strict=True):
+        full[o[0] : o[0] + 8, o[1] : o[1] + 8, o[2] : o[2] + 8] = b
+    ref = _box_mean(dens, np.asarray(src.grid) * 8, 2)
+    rel = np.sqrt(np.mean((full - ref) ** 2) / np.mean(ref**2))
+    assert rel < 0.03, rel  # measured 0.021: what the prefix drops is the blocks' own edges
+    # the subcubes crossing the far faces (axis 1 from 32, axis 2 from 40) are exact
+    edge = np.zeros(full.shape, bool)
+    edge[:, 16:, :] = edge[:, :, 20:] = True
+    np.testing.assert_allclose(full[edge], ref[edge], atol=1e-5)
+
+
+def test_decoder_stop_reads_only_the_prefix():
+    rng = np.random.default_rng(6)
+    a = (rng.random((24, 24, 24)) * 50).astype(np.float32)
+    cv = _encode(a)
+    rows = codec.entropy_rows(cv)
+    for stop in (1, 2, 30, cv.encoded.row_length, 10**6):
+        part = codec.entropy_rows(cv, stop=stop)
+        k = min(stop, rows.shape[1])
+        np.testing.assert_array_equal(part[:, :k], rows[:, :k])
+        assert not part[:, k:].any()
+    with pytest.raises(CvrInputError, match="stop"):
+        codec.entropy_rows(cv, stop=0)
 
 
 def test_box_filter_matches_the_inverse_transform():
