@@ -11,8 +11,13 @@ ray casting).  A *coarse level* ``s`` (a power of two dividing ``n``) instead re
 assembled into one ``n^3`` block of voxel values, which the separable projection meets with
 plain phases (:func:`core.fourier_projection.project_blocks` with ``voxels``).  The layer
 pipeline then runs unchanged on ``s^3`` times fewer blocks of the same size, in the index
-frame of the coarse voxels (:func:`coarse_view`).  Where it is used (X-ray, ``fast``) and
-where not (``balanced`` opacity) is measured in ``results/render/findings.md`` (session 6).
+frame of the coarse voxels (:func:`coarse_view`).  A coarse voxel needs little of a
+subcube's spectrum, so interior subcubes are read only up to a zig-zag prefix
+(:data:`PREFIX_RANKS`: the entropy decoder stops there, and one real matrix takes the
+dequantized prefix to the box means); subcubes crossing the volume's faces are read whole, so
+that their noise outside the volume is cropped as :func:`core.codec.render_spectra` does.
+Where coarse levels are used (X-ray, ``fast``) and where not (``balanced`` opacity) is
+measured in ``results/render/findings.md`` (session 6).
 
 A :class:`BlockSource` is what the layer loop (:mod:`core.layers`) needs from either: the
 block grid, which blocks are empty, how to entropy-decode a group of blocks and how to turn
