@@ -296,7 +296,8 @@ def decode_rows(
         Decode each row only up to this many values: a lane stops at the first token that
         reaches position ``stop`` (the rest of its stream is not read), and the returned
         rows hold zeros from ``stop`` on.  The end-of-stream check then applies only to
-        rows that end before ``stop``.
+        rows that end before ``stop``: damage past the stop goes unnoticed (a full decode,
+        or :func:`core.codec.decode`, still finds it).
 
     Returns
     -------
@@ -344,7 +345,9 @@ def decode_rows(
         words = payload_words(buf)
     elif words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
         raise CvrInputError("words must be payload_words(payload)")
-    if stop is not None and not (isinstance(stop, int | np.integer) and 1 <= stop):
+    if stop is not None and (
+        isinstance(stop, bool) or not isinstance(stop, int | np.integer) or stop < 1
+    ):
         raise CvrInputError(f"stop must be a positive int, got {stop!r}")
     limit = length if stop is None else min(int(stop), length)
     out = np.zeros((n, length), dtype=np.int32)

@@ -272,7 +272,7 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
         slot = np.empty(len(fine), np.int64)
         slot[~edge] = np.arange(np.count_nonzero(~edge))
         slot[edge] = np.arange(np.count_nonzero(edge))
-        inner = codec.entropy_rows(cv, fine[~edge], stop=1 + P)[:, : 1 + P]
+        inner = np.ascontiguousarray(codec.entropy_rows(cv, fine[~edge], stop=1 + P)[:, : 1 + P])
         outer = codec.entropy_rows(cv, fine[edge])
         return inner, outer, edge, slot, fine, off, starts
 

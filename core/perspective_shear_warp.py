@@ -44,7 +44,7 @@ from . import blocks, codec, layers, lod
 from .errors import CvrSettingsError
 from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half, plane_idft
 from .perspective import PerspectiveView
-from .shear_warp import MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
+from .shear_warp import CAPPED_BASE_PIXELS, MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
 from .transfer import TransferFunction
 
 __all__ = ["PerspectiveFrame", "layer_axis", "perspective_frame", "render_perspective"]
@@ -168,30 +168,35 @@ def perspective_frame(
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
     smin = float(np.linalg.svd(J, compute_uv=False).min())
     sigma_far = (z0 - e[a]) / (far - e[a])  # base-plane length of one far-face voxel
-    h = max(spacing_factor * smin, min_spacing * sigma_far)
-    capped = h > max_spacing * sigma_far
-    h = max(min(h, max_spacing * sigma_far), 1.0 / MAX_Q_PER_VOXEL)
+    h_free = max(spacing_factor * smin, min_spacing * sigma_far, 1.0 / MAX_Q_PER_VOXEL)
+    capped = h_free > max_spacing * sigma_far
+    h = max(min(h_free, max_spacing * sigma_far), 1.0 / MAX_Q_PER_VOXEL)
     # the image's footprint, when every corner ray meets the plane in front of the eye
     cx = np.array([0.0, view.width, 0.0, view.width])
     cy = np.array([0.0, 0.0, view.height, view.height])
     pc, okc = hit(cx, cy)
-    lo, hi = v_lo.copy(), v_hi.copy()
+    lo0, hi0 = v_lo.copy(), v_hi.copy()
     if okc.all():
-        lo = np.maximum(lo, pc.min(axis=0))
-        hi = np.minimum(hi, pc.max(axis=0))
-    lo, hi = lo - margin * h, hi + margin * h
-    if np.any(hi <= lo):
-        return None
+        lo0 = np.maximum(lo0, pc.min(axis=0))
+        hi0 = np.minimum(hi0, pc.max(axis=0))
     # Put a base pixel centre where the ray of the output pixel nearest the volume's
     # centre meets the plane: near the axis the warp then samples base pixel centres.
     ctr = view.project(centre[None])[0]
     x_ref = np.clip(np.floor(ctr[0]) + 0.5, 0.5, view.width - 0.5)
     y_ref = np.clip(np.floor(ctr[1]) + 0.5, 0.5, view.height - 0.5)
     p_ref, ok_ref = hit(np.array([x_ref]), np.array([y_ref]))
-    if ok_ref[0]:
-        p_ref = p_ref[0]
-        lo = p_ref - h * (np.ceil((p_ref - lo) / h - 0.5) + 0.5)
-    W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+    while True:
+        lo, hi = lo0 - margin * h, hi0 + margin * h
+        if np.any(hi <= lo):
+            return None
+        if ok_ref[0]:
+            lo = p_ref[0] - h * (np.ceil((p_ref[0] - lo) / h - 0.5) + 0.5)
+        W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+        # as core.shear_warp.base_frame: a capped plane stays within CAPPED_BASE_PIXELS
+        if not capped or W * H <= CAPPED_BASE_PIXELS or h >= h_free:
+            break
+        h = min(h_free, h * max(1.05, np.sqrt(W * H / CAPPED_BASE_PIXELS)))
+    capped = capped and h < h_free
     if W * H > MAX_BASE_PIXELS:
         raise CvrSettingsError(
             f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "

@@ -81,7 +81,11 @@ BILINEAR_MAGNIFICATION = 2.0
 #: measured with tracemalloc; the full-size position arrays u, v, tau are made once).
 WARP_BLOCK_PIXELS = 1 << 18
 #: At most this many warp samples per output pixel and axis when minifying.
-MAX_MINIFY = 16
+MAX_MINIFY = 32
+#: Base planes that ``max_spacing`` made finer than the output pixels are kept to about this
+#: many pixels (their spacing is raised until they fit; about 40 bytes each while rendering):
+#: every benchmark view fits (the 1024^3 phantom at 3.6 voxels per pixel: 2.4M).
+CAPPED_BASE_PIXELS = 1 << 22
 #: Base-plane images larger than this are refused (they would need ~40 bytes per pixel).
 MAX_BASE_PIXELS = 1 << 26
 #: Base pixels per voxel are capped at this (finer detail than a quarter voxel only
@@ -160,11 +164,11 @@ def base_frame(
         [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
     ).T  # columns: one output pixel right / down, rows: base c, b
     smin = float(np.linalg.svd(J, compute_uv=False).min())
-    h_target = max(spacing_factor * smin, min_spacing)
-    capped = h_target > max_spacing
-    h_target = max(min(h_target, max_spacing), 1.0 / MAX_Q_PER_VOXEL)
+    h_free = max(spacing_factor * smin, min_spacing)
+    capped = h_free > max_spacing
+    h_target = max(min(h_free, max_spacing), 1.0 / MAX_Q_PER_VOXEL)
     q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
-    h = n / q
+    q_free = int(np.clip(np.ceil(n / max(h_free, 1.0 / MAX_Q_PER_VOXEL) - 1e-9), 1, q))
 
     def to_plane(p: np.ndarray) -> np.ndarray:  # index points -> (c, b) on plane i_a = 0
         p = np.asarray(p, np.float64)
@@ -178,15 +182,24 @@ def base_frame(
     img_c = np.array([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]], float)
     out_pts = img_c[:, 0, None] * M[:3, 0] + img_c[:, 1, None] * M[:3, 1] + M[:3, 3]
     out = to_plane(out_pts)
-    lo = np.maximum(vol.min(axis=0), out.min(axis=0)) - margin * h
-    hi = np.minimum(vol.max(axis=0), out.max(axis=0)) + margin * h
-    if np.any(hi <= lo):
-        return None
-    # Put the first output pixel centre on a base pixel centre: with h equal to the output
-    # pixel (axis-aligned views) the warp then samples the base image without interpolation.
+    lo0 = np.maximum(vol.min(axis=0), out.min(axis=0))
+    hi0 = np.minimum(vol.max(axis=0), out.max(axis=0))
     p00 = to_plane(0.5 * M[:3, 0] + 0.5 * M[:3, 1] + M[:3, 3])
-    lo = p00 - h * (np.ceil((p00 - lo) / h - 0.5) + 0.5)
-    W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+    while True:
+        h = n / q
+        lo, hi = lo0 - margin * h, hi0 + margin * h
+        if np.any(hi <= lo):
+            return None
+        # Put the first output pixel centre on a base pixel centre: with h equal to the output
+        # pixel (axis-aligned views) the warp then samples the base image without interpolation.
+        lo = p00 - h * (np.ceil((p00 - lo) / h - 0.5) + 0.5)
+        W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+        # A plane the cap made finer than the pixels stays within CAPPED_BASE_PIXELS: a large
+        # volume far away is averaged on a coarser plane rather than one of its voxels.
+        if not capped or W * H <= CAPPED_BASE_PIXELS or q <= q_free:
+            break
+        q -= 1
+    capped = capped and q > q_free
     if W * H > MAX_BASE_PIXELS:
         raise CvrSettingsError(
             f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
@@ -438,8 +451,9 @@ def resample_base(
     pixel is a point sample.
     """
     kx, ky = minify_samples(u, v) if minify else (1, 1)
+    src = _padded_sources(acc_rgb, acc_a, base_depth, xray)
     if kx * ky == 1:
-        return _resample_points(acc_rgb, acc_a, base_depth, u, v, xray, cubic)
+        return _resample_points(src, acc_rgb.shape, u, v, xray, cubic)
     # Minification: the mean of kx x ky bilinear samples spread over each output pixel's
     # footprint (a box filter of the base image), colour and opacity alike; depth is the
     # opacity-weighted mean of the samples' depths.
@@ -457,7 +471,7 @@ def resample_base(
             oy = (j + 0.5) / ky - 0.5
             us = u + ox * dudx + oy * dudy
             vs = v + ox * dvdx + oy * dvdy
-            r, a, d = _resample_points(acc_rgb, acc_a, base_depth, us, vs, xray, False)
+            r, a, d = _resample_points(src, acc_rgb.shape, us, vs, xray, False)
             rgb += r
             alpha += a
             seen = np.isfinite(d) & (a > 0)
@@ -489,13 +503,10 @@ def minify_samples(u: np.ndarray, v: np.ndarray) -> tuple[int, int]:
     return out[0], out[1]
 
 
-def _resample_points(acc_rgb, acc_a, base_depth, u, v, xray, cubic):
-    """Point samples of :func:`resample_base` at ``(u, v)`` (no minification)."""
-    H, W = u.shape
+def _padded_sources(acc_rgb, acc_a, base_depth, xray):
+    """The base images as :func:`_resample_block` reads them: ``(src, bd)``."""
     Hb, Wb = acc_rgb.shape[1:]
     C = acc_rgb.shape[0]
-    if cubic is None:
-        cubic = warp_kernel_is_cubic(u, v, xray)
     planes = [acc_rgb[i] for i in range(C)]
     if not xray:
         planes += [acc_a]
@@ -512,6 +523,17 @@ def _resample_points(acc_rgb, acc_a, base_depth, u, v, xray, cubic):
         bd = np.full((Hp, Wp), np.nan, np.float32)
         bd[2:-2, 2:-2] = base_depth
         bd = bd.ravel()
+    return src, bd
+
+
+def _resample_points(sources, base_shape, u, v, xray, cubic):
+    """Point samples of :func:`resample_base` at ``(u, v)`` from :func:`_padded_sources`
+    of images of ``base_shape`` (C, Hb, Wb)."""
+    src, bd = sources
+    C, Hb, Wb = base_shape
+    H, W = u.shape
+    if cubic is None:
+        cubic = warp_kernel_is_cubic(u, v, xray)
     rgb = np.zeros((H, W, C), np.float32)
     alpha = np.zeros((H, W), np.float32)
     depth = np.full((H, W), np.inf, np.float32)

@@ -120,8 +120,9 @@ def test_decoder_stop_reads_only_the_prefix():
         k = min(stop, rows.shape[1])
         np.testing.assert_array_equal(part[:, :k], rows[:, :k])
         assert not part[:, k:].any()
-    with pytest.raises(CvrInputError, match="stop"):
-        codec.entropy_rows(cv, stop=0)
+    for bad in (0, True, 2.5):
+        with pytest.raises(CvrInputError, match="stop"):
+            codec.entropy_rows(cv, stop=bad)
 
 
 def test_box_filter_matches_the_inverse_transform():
@@ -326,3 +327,52 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
         assert np.isfinite(rgb).all() and np.isfinite(depth[al > 0.01]).all()
         err[name] = mse255(rgb[..., 0], ref[..., 0])
     assert err["voxel"] < 0.7 * err["pixel"], err
+
+
+@pytest.mark.parametrize(
+    "tf",
+    [
+        TransferFunction("linear", 0.3),
+        EXP,
+        TransferFunction("table", 1.0, opacity_table=np.array([0, 0.05, 0.3, 0.8])),
+    ],
+    ids=["linear", "exponential", "table"],
+)
+def test_coarse_opacity_keeps_the_light_of_fine_voxels(tf):
+    """Opacity at a coarse level: sums and path lengths both in fine voxels (a path length
+    in coarse voxels would take 1.85x the light away from these renders, measured), and
+    depth slabs as thin as the fine level's."""
+    a = phantom((64, 56, 72), edge=0.7) * 4.0
+    cv = _encode(a)
+    dens = density(cv)
+    view = _zoomed_out(a, 4.0)
+    ref = _supersampled(dens, view, tf)[..., 0]
+    out = {}
+    for level in (1, 2):
+        rgb, _, _ = shear_warp.render_layers(
+            cv, view, tf, margin=3, slabs=3, spacing_factor=1.0, min_spacing=1.0,
+            max_spacing=2.0, lod_ratio=1.0 if level > 1 else 0.0, max_level=level,
+            stats=(st := defaultdict(float)),
+        )  # fmt: skip
+        assert st["level"] == level
+        out[level] = (mse255(rgb[..., 0], ref), float(rgb[..., 0].sum() / ref.sum()))
+    assert 0.85 < out[2][1] < 1.1, out
+    assert out[2][0] < 3.0 * out[1][0] + 10.0, out
+
+
+def test_capped_plane_stays_within_its_pixel_budget(monkeypatch):
+    """A large volume far away: the cap would make a plane of its voxels; the budget raises
+    the spacing until the plane fits, and the plane stays capped (averaged down) while it is
+    still finer than the pixels."""
+    shape, n = (64, 512, 512), 8
+    view = orthographic_view(shape, (0.3, 0.5, 0.8), size=(48, 48), pixel_size=16.0)
+    free = shear_warp.base_frame(view, shape, n, min_spacing=1.0)
+    full = shear_warp.base_frame(view, shape, n, min_spacing=1.0, max_spacing=1.0)
+    assert full.q == n and full.capped and not free.capped
+    monkeypatch.setattr(shear_warp, "CAPPED_BASE_PIXELS", 100_000)
+    fr = shear_warp.base_frame(view, shape, n, min_spacing=1.0, max_spacing=1.0)
+    assert fr.view.width * fr.view.height <= 100_000 < full.view.width * full.view.height
+    assert free.q < fr.q < n and fr.capped
+    monkeypatch.setattr(shear_warp, "CAPPED_BASE_PIXELS", 10)  # nothing fits: the pixel plane
+    fr = shear_warp.base_frame(view, shape, n, min_spacing=1.0, max_spacing=1.0)
+    assert fr.q == free.q and not fr.capped
