@@ -273,6 +273,8 @@ def render_layers(
 
     ``lod_ratio > 0`` renders coarse super-blocks (:mod:`core.lod`) of the largest level
     ``s <= max_level`` with ``s * lod_ratio`` at most the base spacing (voxels); 0: never.
+    ``stats["level"]`` is that level; ``stats["spacing"]`` stays in fine voxels, while
+    ``q`` and ``window`` count base pixels per super-block and per window.
 
     Returns ``(rgb, alpha, depth)`` on the output grid: premultiplied colour (H, W, C) with
     C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray parameter ``t`` of
