@@ -946,13 +946,18 @@ def rows_to_spectra(
     """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
     (times ``scale``)."""
     m = settings.block + 2 * settings.overlap
-    codes = step_base + rows[:, 0].astype(np.int64)
-    if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
-        raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
-    steps = quantize.step_from_code(codes)
+    steps = _row_steps(step_base, rows)
     order = zigzag.coefficient_order(m, settings.zigzag)
     table = quantize.frequency_table(m, settings.freq_weight)
     return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype, scale)
+
+
+def _row_steps(step_base: int, rows: np.ndarray) -> np.ndarray:
+    """Each row's AC quantization step from its step code (row column 0), float64."""
+    codes = step_base + rows[:, 0].astype(np.int64)
+    if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
+        raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
+    return quantize.step_from_code(codes)
 
 
 def prefix_coefficients(
@@ -962,10 +967,7 @@ def prefix_coefficients(
     first), float32 (B, count), times ``scale``: what :func:`rows_to_spectra` puts at those
     zig-zag positions, without scattering whole spectra."""
     m = cv.m
-    codes = cv.step_base + rows[:, 0].astype(np.int64)
-    if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
-        raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
-    steps = quantize.step_from_code(codes) * scale
+    steps = _row_steps(cv.step_base, rows) * scale
     order = zigzag.coefficient_order(m, cv.settings.zigzag)[:count]
     table = quantize.frequency_table(m, cv.settings.freq_weight).reshape(-1)[order]
     out = rows[:, 1 : 1 + count].astype(np.float32)
