@@ -121,6 +121,17 @@ def composite_layers(
     stored = ~source.empty[ids]
 
     def still_open(sel: np.ndarray) -> np.ndarray:
+        if len(sel) == 0:
+            return sel
+        # Nothing under these windows is opaque yet (the front layers): every window is open,
+        # without gathering each one's pixels.  The box holds every pixel window_min reads
+        # (it reads the nearest edge pixel for parts of a window outside the frame).  Same
+        # image; on the 256x256x128 CT at 512^2, where opacity saturates early, 0.285 / 0.294
+        # -> 0.277 / 0.289 s (two alternating runs, medians of 5).
+        r0, r1 = (int(np.clip(x, 0, H - 1)) for x in (st[sel, 1].min(), st[sel, 1].max() + S_r - 1))
+        c0, c1 = (int(np.clip(x, 0, W - 1)) for x in (st[sel, 0].min(), st[sel, 0].max() + S_c - 1))
+        if acc_a[r0 : r1 + 1, c0 : c1 + 1].max() < 1.0 - eps:
+            return sel
         return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
 
     # Entropy decoding advances all requested streams together, one token per step, so it
