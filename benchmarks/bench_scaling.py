@@ -210,11 +210,7 @@ def part_zoom(quick: bool, reps: int):
             for ps in ZOOM_PIXELS[:2] if quick else ZOOM_PIXELS:
                 size = int(np.ceil(diag / ps))
                 view = orthographic_view(arr.shape, ZOOM_VIEW, size=(size, size), pixel_size=ps)
-                fine = orthographic_view(
-                    arr.shape, ZOOM_VIEW, size=(size * ss, size * ss), pixel_size=ps / ss
-                )
-                ref = raycast.raycast(dens, fine, tf)
-                ref = ref.reshape(size, ss, size, ss, -1).mean(axis=(1, 3))
+                ref = raycast.supersampled(dens, view, tf, ss)
                 t_rc, _, point = _measure(partial(raycast.raycast, dens, view, tf), reps)
                 base = {"volume": name, "shape": list(arr.shape), "tf": kind, "pixel": ps,
                         "size": size, "t_raycast": t_rc}  # fmt: skip

@@ -45,7 +45,7 @@ from .errors import CvrInputError, CvrSettingsError
 from .perspective import PerspectiveView
 from .transfer import TransferFunction
 
-__all__ = ["MAX_PIXELS", "line_integrals", "raycast", "ray_intervals"]
+__all__ = ["MAX_PIXELS", "line_integrals", "raycast", "ray_intervals", "supersampled"]
 
 #: Rays per chunk (about 10 MiB of scratch buffers).
 CHUNK_RAYS = 1 << 16
@@ -458,3 +458,57 @@ def raycast(
         acc_rgb_img[batch.ids] = acc_rgb
         acc_a_img[batch.ids] = acc_a
     return finish_rgba(tf, acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w))
+
+
+#: Fine pixels ray cast per band of output rows by :func:`supersampled`.
+SUPERSAMPLE_BAND_PIXELS = 1 << 22
+
+
+def _sub_view(view: View | PerspectiveView, k: int, r0: int, r1: int):
+    """The ``k`` times finer grid of output rows ``[r0, r1)``: fine pixel ``(c', r')`` has its
+    centre at output pixel coordinates ``((c' + 1/2) / k, r0 + (r' + 1/2) / k)``."""
+    if isinstance(view, View):
+        M = view.pixel_to_index.copy()
+        M[:3, :2] /= k
+        M[:3, 3] += M[:3, 1] * (r0 * k)
+        return View(M, view.width * k, (r1 - r0) * k)
+    K = view.pixel_to_ray.copy()
+    K[:, :2] /= k
+    K[:, 2] += K[:, 1] * (r0 * k)
+    return PerspectiveView(view.eye, K, view.width * k, (r1 - r0) * k)
+
+
+def supersampled(
+    density: np.ndarray,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    samples: int = 4,
+    step: float = 1.0,
+    early_exit: float = 1e-4,
+) -> np.ndarray:
+    """:func:`raycast` at ``samples x samples`` rays per pixel on a regular grid, averaged:
+    the antialiased ground truth (a box filter over each pixel) for views whose pixels are
+    wider than the voxels, where one ray per pixel aliases.
+
+    Premultiplied RGBA float32 (H, W, 4), as :func:`raycast`.  The fine rays are cast in
+    bands of output rows (about :data:`SUPERSAMPLE_BAND_PIXELS` fine pixels each), so memory
+    stays that of one band; the time is ``samples^2`` that of :func:`raycast`.
+    """
+    if (
+        isinstance(samples, bool)
+        or not isinstance(samples, int | np.integer)
+        or not (1 <= samples <= 16)
+    ):
+        raise CvrSettingsError(f"samples must be an integer in 1..16, got {samples!r}")
+    _check_view(view)
+    _check_image_size(view)
+    k = int(samples)
+    if k == 1:
+        return raycast(density, view, tf, step, early_exit)
+    out = np.zeros((view.height, view.width, 4), np.float32)
+    rows = max(1, SUPERSAMPLE_BAND_PIXELS // (view.width * k * k))
+    for r0 in range(0, view.height, rows):
+        r1 = min(view.height, r0 + rows)
+        img = raycast(density, _sub_view(view, k, r0, r1), tf, step, early_exit)
+        out[r0:r1] = img.reshape(r1 - r0, k, view.width, k, 4).mean(axis=(1, 3))
+    return out

@@ -200,11 +200,7 @@ def _zoomed_out(a, ps, view_dir=(0.3, 0.5, 0.8)):
 
 
 def _supersampled(dens, view, tf, k=4):
-    M = view.pixel_to_index.copy()
-    M[:3, :2] /= k
-    fine = type(view)(M, view.width * k, view.height * k)
-    img = raycast.raycast(dens, fine, tf)
-    return img.reshape(view.height, k, view.width, k, -1).mean(axis=(1, 3))
+    return raycast.supersampled(dens, view, tf, k)
 
 
 @pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.9, -0.2, 0.3)])
@@ -310,12 +306,7 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
     cv = _encode(a)
     dens = density(cv)
     pv = framing_camera(a.shape, (0.4, 0.5, 0.8), 3.0, 16)  # about 5 voxels per pixel
-    k = 4
-    K = pv.pixel_to_ray.copy()
-    K[:, :2] /= k
-    fine = type(pv)(pv.eye, K, pv.width * k, pv.height * k)
-    ref = raycast.raycast(dens, fine, EXP)
-    ref = ref.reshape(pv.height, k, pv.width, k, -1).mean(axis=(1, 3))
+    ref = raycast.supersampled(dens, pv, EXP, 4)
     fr = perspective_shear_warp.perspective_frame(pv, a.shape, min_spacing=1.0, max_spacing=1.0)
     assert fr.capped
     err = {}

@@ -434,3 +434,52 @@ def test_narrow_perspective_approaches_orthographic():
     assert np.abs(hit[..., :2] - ij).max() < 1e-3  # pixel centres on voxel columns
     # off-column by < 1e-3 voxel: the random volume changes by up to that per sample
     np.testing.assert_allclose(b, vol.sum(axis=2)[ij[..., 0], ij[..., 1]], atol=1e-2)
+
+
+def _manual_supersample(dens, view, tf, k):
+    """The independent construction: one k-times finer image, then k x k means."""
+    if isinstance(view, View):
+        M = view.pixel_to_index.copy()
+        M[:3, :2] /= k
+        fine = View(M, view.width * k, view.height * k)
+    else:
+        K = view.pixel_to_ray.copy()
+        K[:, :2] /= k
+        fine = type(view)(view.eye, K, view.width * k, view.height * k)
+    img = rc.raycast(dens, fine, tf)
+    return img.reshape(view.height, k, view.width, k, -1).mean(axis=(1, 3))
+
+
+@pytest.mark.parametrize("kind", ["xray", "exponential"])
+def test_supersampled_is_the_mean_of_a_finer_image_in_any_band_size(kind, monkeypatch):
+    from benchmarks.common import framing_camera
+
+    rng = np.random.default_rng(3)
+    dens = rng.random((20, 18, 22)).astype(np.float32)
+    tf = TransferFunction(kind, 1.0)
+    for view in (
+        orthographic_view(dens.shape, (0.3, 0.5, 0.8), size=(9, 7), pixel_size=3.0),
+        framing_camera(dens.shape, (0.4, -0.5, 0.8), 2.0, 8),
+    ):
+        ref = _manual_supersample(dens, view, tf, 3)
+        monkeypatch.setattr(rc, "SUPERSAMPLE_BAND_PIXELS", 50)  # bands of one row
+        np.testing.assert_allclose(rc.supersampled(dens, view, tf, 3), ref, atol=1e-5)
+        monkeypatch.setattr(rc, "SUPERSAMPLE_BAND_PIXELS", 1 << 22)
+        np.testing.assert_allclose(rc.supersampled(dens, view, tf, 3), ref, atol=1e-5)
+        np.testing.assert_array_equal(
+            rc.supersampled(dens, view, tf, 1), rc.raycast(dens, view, tf)
+        )
+
+
+def test_supersampled_uniform_slab_and_bad_samples():
+    """A slab seen face-on through pixels 4 voxels wide: every sample sees the same
+    thickness, so the antialiased image equals the single-ray one; bad counts are refused."""
+    dens = np.zeros((16, 16, 16), np.float32)
+    dens[4:12] = 0.5
+    view = orthographic_view(dens.shape, (1, 0, 0), size=(3, 3), pixel_size=4.0)
+    tf = TransferFunction("exponential", 1.0)
+    one = rc.raycast(dens, view, tf)
+    np.testing.assert_allclose(rc.supersampled(dens, view, tf, 4)[1, 1], one[1, 1], atol=1e-6)
+    for bad in (0, 17, True, 2.0):
+        with pytest.raises(CvrSettingsError, match="samples"):
+            rc.supersampled(dens, view, tf, bad)
