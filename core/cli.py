@@ -106,7 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--k", type=float, default=1.0)
     r.add_argument("--table", help="transfer-function table file (CSV/JSON: D,R,G,B,A)")
     r.add_argument("--method", choices=("fourier", "raycast"), default="fourier")
-    r.add_argument("--quality", choices=("fast", "balanced", "high"), default="balanced")
+    r.add_argument("--quality", choices=("paper", "fast", "balanced", "high"), default="balanced")
+    r.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="with --method raycast: K x K rays per pixel, averaged (antialiased ground truth)",
+    )
     r.add_argument("--half", action="store_true", help="write half-float channels")
     r.add_argument("--preview", help="also write an 8-bit PNG preview here")
     return p

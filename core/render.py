@@ -559,11 +559,16 @@ def _fragments(
 
 
 def render_raycast(
-    cv: codec.CompressedVolume, view: View | PerspectiveView, tf: TransferFunction, **kwargs
+    cv: codec.CompressedVolume,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    samples: int = 1,
+    **kwargs,
 ) -> RenderResult:
     """Ground truth for comparison: decode the whole volume, then voxel ray casting (Eqs. 19-20),
-    orthographic or pinhole (:func:`core.raycast.raycast`).  ``depth`` is not computed
-    (``inf``)."""
+    orthographic or pinhole (:func:`core.raycast.raycast`; with ``samples > 1``,
+    :func:`core.raycast.supersampled`: ``samples x samples`` rays per pixel, averaged, the
+    antialiased image for pixels wider than voxels).  ``depth`` is not computed (``inf``)."""
     from . import raycast
 
     t0 = time.perf_counter()
@@ -572,7 +577,10 @@ def render_raycast(
     if cv.value_range > 0:
         dens *= np.float32(1.0 / cv.value_range)
     t1 = time.perf_counter()
-    rgba = raycast.raycast(dens, view, tf, **kwargs)
+    if samples == 1:
+        rgba = raycast.raycast(dens, view, tf, **kwargs)
+    else:
+        rgba = raycast.supersampled(dens, view, tf, samples, **kwargs)
     return RenderResult(
         rgba=rgba,
         depth=np.full(rgba.shape[:2], np.inf, np.float32),

@@ -37,13 +37,17 @@ def render_file(
     tf: TransferFunction | None = None,
     method: str = "fourier",
     quality: str = "balanced",
+    samples: int = 1,
 ):
     """Open a .cvr, frame the default orthographic view and render it.
 
     Returns ``(result, view, cv, seconds)`` where ``seconds`` is the wall time from
     opening the file to the finished image in memory (entropy decoding included for
-    ``fourier``, full decoding for ``raycast``; file writing excluded).
+    ``fourier``, full decoding for ``raycast``; file writing excluded).  ``samples`` rays
+    per pixel and axis (``raycast`` only) give the antialiased ground truth.
     """
+    if samples != 1 and method != "raycast":
+        raise CvrSettingsError("--supersample applies to --method raycast only")
     t0 = time.perf_counter()
     cv = cvrfile.read(path)
     tf = tf or TransferFunction("exponential", 1.0)
@@ -51,7 +55,7 @@ def render_file(
     if method == "fourier":
         res = render(cv, view, tf, quality=quality)
     elif method == "raycast":
-        res = render_raycast(cv, view, tf)
+        res = render_raycast(cv, view, tf, samples=samples)
     else:
         raise CvrSettingsError(f"method must be 'fourier' or 'raycast', got {method!r}")
     return res, view, cv, time.perf_counter() - t0
@@ -71,6 +75,7 @@ def render_command(a) -> int:
         tf=tf,
         method=a.method,
         quality=a.quality,
+        samples=a.supersample,
     )
     attrs = {
         "cvr.pixel_to_index": view.pixel_to_index,
@@ -82,6 +87,7 @@ def render_command(a) -> int:
         "cvr.block": int(cv.settings.block),
         "cvr.source": Path(a.input).name,
         "cvr.render_seconds": float(seconds),
+        "cvr.supersample": int(a.supersample),
     }
     depth = np.where(np.isfinite(res.depth), res.depth, np.float32(1e10)).astype(np.float32)
     exr.write_exr(a.output, res.rgba, depth=depth, attributes=attrs, half=a.half)

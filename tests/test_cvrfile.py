@@ -225,3 +225,37 @@ def test_cli_errors_are_one_line(tmp_path, monkeypatch, capsys, argv, message):
     import re
 
     assert re.search(message, err), err
+
+
+def test_cli_render_fourier_raycast_and_supersampled(tmp_path, capsys):
+    """``python -m core render``: both methods write a self-describing EXR (and a PNG
+    preview); ``--supersample`` gives the raycast method's antialiased ground truth."""
+    from core import exr
+    from core.cli import main
+
+    g = np.mgrid[0:24, 0:20, 0:28].astype(np.float32)
+    a = 200 * np.exp(-(((g[0] - 12) / 5) ** 2 + ((g[1] - 10) / 4) ** 2 + ((g[2] - 14) / 6) ** 2))
+    src, cvr = tmp_path / "a.npy", tmp_path / "a.cvr"
+    np.save(src, a)
+    assert main(["encode", str(src), "-o", str(cvr), "--block", "8"]) == 0
+    common = ["--view-dir", "0.3,0.5,0.8", "--pixel-size", "3", "--size", "14,12"]
+    img = {}
+    for name, extra in (
+        ("fourier", []),
+        ("raycast", ["--method", "raycast"]),
+        ("super", ["--method", "raycast", "--supersample", "3"]),
+    ):
+        out = tmp_path / f"{name}.exr"
+        argv = ["render", str(cvr), "-o", str(out), *common, *extra]
+        assert main([*argv, "--preview", str(tmp_path / f"{name}.png")]) == 0
+        channels, attrs = exr.read_exr(out)
+        assert attrs["cvr.method"] == ("fourier" if name == "fourier" else "raycast")
+        assert attrs["cvr.supersample"] == (3 if name == "super" else 1)
+        assert attrs["cvr.render_seconds"] > 0 and (tmp_path / f"{name}.png").stat().st_size > 0
+        img[name] = channels["A"]
+        assert img[name].shape == (12, 14)
+    assert not np.array_equal(img["super"], img["raycast"])  # more rays per pixel
+    assert np.abs(img["super"] - img["raycast"]).max() < 0.2  # of the same smooth blob
+    capsys.readouterr()
+    assert main(["render", str(cvr), "-o", str(tmp_path / "x.exr"), "--supersample", "2"]) != 0
+    assert "--method raycast only" in capsys.readouterr().err
