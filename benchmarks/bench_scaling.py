@@ -86,6 +86,11 @@ def _measure(fn, reps: int):
     return float(np.median(times)), peak, out
 
 
+def _mse(img: np.ndarray, ref: np.ndarray) -> float:
+    """MSE of the first channel, both scaled to 0..255 by the reference's maximum."""
+    return float(np.mean(((img[..., 0] - ref[..., 0]) * 255 / max(ref[..., 0].max(), 1e-9)) ** 2))
+
+
 def _three_ways(arr: np.ndarray, cv, view, reps: int) -> dict:
     """CVR, ray cast (raw) and decode + ray cast on one view: times, peaks, MSE."""
     tf = TransferFunction("exponential", 1.0)
@@ -98,9 +103,7 @@ def _three_ways(arr: np.ndarray, cv, view, reps: int) -> dict:
         return raycast.raycast(d, view, tf)
 
     t_dr, m_dr, _ = _measure(decode_then_raycast, reps)
-    mse = float(
-        np.mean(((res.rgba[..., 0] - ref[..., 0]) * 255 / max(ref[..., 0].max(), 1e-9)) ** 2)
-    )
+    mse = _mse(res.rgba, ref)
     return {
         "voxels": int(arr.size),
         "raw_MB": arr.nbytes / 1e6,
@@ -185,10 +188,6 @@ def _preset(quality: str, max_spacing: float, lod_ratio: float):
         yield
     finally:
         render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality] = old
-
-
-def _mse(img, ref):
-    return float(np.mean(((img[..., 0] - ref[..., 0]) * 255 / max(ref[..., 0].max(), 1e-9)) ** 2))
 
 
 def part_zoom(quick: bool, reps: int):

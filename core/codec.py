@@ -822,6 +822,13 @@ def _search_step(
     return code, float(quantize.step_from_code(code))
 
 
+def edge_subcubes(cv: CompressedVolume, ids: np.ndarray) -> np.ndarray:
+    """Which subcubes ``ids`` have stored voxels outside the volume (bool (B,)): the ones
+    :func:`crop_to_volume` crops."""
+    lo = blocks.block_origins(cv.grid, cv.settings.block, ids) - cv.settings.overlap
+    return np.any(lo + cv.m > np.asarray(cv.shape), axis=1) | np.any(lo < 0, axis=1)
+
+
 def crop_to_volume(cv: CompressedVolume, ids: np.ndarray, spectra: np.ndarray) -> np.ndarray:
     """Zero the part of edge subcubes that lies outside the volume, in place; returns ``spectra``.
 
@@ -834,7 +841,7 @@ def crop_to_volume(cv: CompressedVolume, ids: np.ndarray, spectra: np.ndarray) -
     n, ov = cv.settings.block, cv.settings.overlap
     m = cv.m
     lo = blocks.block_origins(cv.grid, n, ids) - ov  # stored local origin
-    edge = np.any(lo + m > np.asarray(cv.shape), axis=1) | np.any(lo < 0, axis=1)
+    edge = edge_subcubes(cv, ids)
     if not edge.any():
         return spectra
     sel = np.flatnonzero(edge)

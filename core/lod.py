@@ -40,7 +40,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from . import blocks, codec, zigzag
+from . import codec, zigzag
 from .camera import View
 from .errors import CvrSettingsError
 
@@ -257,7 +257,6 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     m = cv.m
     P = prefix_length(m, cv.settings.zigzag)
     scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
-    shape = np.asarray(cv.shape)
 
     def decode(ids):
         """Interior subcubes: their zig-zag prefix only; subcubes crossing the volume's
@@ -265,8 +264,7 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
         outside the volume."""
         fine, sup, off = children(ids)
         starts = np.searchsorted(sup, np.arange(len(ids) + 1))
-        lo = blocks.block_origins(cv.grid, n, fine) - ov
-        edge = np.any(lo < 0, axis=1) | np.any(lo + m > shape, axis=1)
+        edge = codec.edge_subcubes(cv, fine)
         if P >= m**3:
             edge[:] = True
         slot = np.empty(len(fine), np.int64)

@@ -414,17 +414,23 @@ def warp_kernel_is_cubic(u: np.ndarray, v: np.ndarray, xray: bool) -> bool:
     neighbours'.  X-ray images have no such bound and keep the cubic."""
     if xray or u.size < 4:
         return True
-    H, W = u.shape
-    r, c = H // 2, W // 2
-    medians = []
-    for du, dv in ((np.diff(u[r]), np.diff(v[r])), (np.diff(u[:, c]), np.diff(v[:, c]))):
-        step = np.hypot(du, dv)
-        step = step[np.isfinite(step)]
-        if step.size:
-            medians.append(float(np.median(step)))
+    medians = [m for m in _median_steps(u, v) if m is not None]
     if not medians:
         return True
     return min(medians) * BILINEAR_MAGNIFICATION >= 1.0
+
+
+def _median_steps(u: np.ndarray, v: np.ndarray) -> list[float | None]:
+    """Median length (base pixels) of one output-pixel step along the image's central row
+    and along its central column (``None`` where no step is finite)."""
+    H, W = u.shape
+    r, c = H // 2, W // 2
+    out = []
+    for du, dv in ((np.diff(u[r]), np.diff(v[r])), (np.diff(u[:, c]), np.diff(v[:, c]))):
+        step = np.hypot(du, dv)
+        step = step[np.isfinite(step)]
+        out.append(float(np.median(step)) if step.size else None)
+    return out
 
 
 def resample_base(
@@ -492,17 +498,11 @@ def minify_samples(u: np.ndarray, v: np.ndarray) -> tuple[int, int]:
     median length (base pixels) of one output-pixel step along the image's central row /
     column, rounded, at most :data:`MAX_MINIFY` (1, 1 up to 1.5 base pixels per output pixel:
     point samples, cubic or bilinear by :func:`warp_kernel_is_cubic`)."""
-    H, W = u.shape
-    out = []
-    for du, dv in (
-        (np.diff(u[H // 2]), np.diff(v[H // 2])),
-        (np.diff(u[:, W // 2]), np.diff(v[:, W // 2])),
-    ):
-        step = np.hypot(du, dv)
-        step = step[np.isfinite(step)]
-        k = float(np.median(step)) if step.size else 1.0
-        out.append(int(min(MAX_MINIFY, max(1, np.floor(k + 0.5)))))
-    return out[0], out[1]
+    kx, ky = (
+        1 if m is None else int(min(MAX_MINIFY, max(1, np.floor(m + 0.5))))
+        for m in _median_steps(u, v)
+    )
+    return kx, ky
 
 
 def _padded_sources(acc_rgb, acc_a, base_depth, xray):

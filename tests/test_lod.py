@@ -199,10 +199,6 @@ def _zoomed_out(a, ps, view_dir=(0.3, 0.5, 0.8)):
     return orthographic_view(a.shape, view_dir, size=(size, size), pixel_size=ps)
 
 
-def _supersampled(dens, view, tf, k=4):
-    return raycast.supersampled(dens, view, tf, k)
-
-
 @pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.9, -0.2, 0.3)])
 def test_coarse_xray_keeps_the_mass_and_the_antialiased_image(view_dir):
     """X-ray sums are linear, so a coarse level changes only the detail finer than its
@@ -215,7 +211,7 @@ def test_coarse_xray_keeps_the_mass_and_the_antialiased_image(view_dir):
     dens = density(cv)
     for ps, levels in ((4.0, (1, 2)), (8.0, (1, 2, 4))):
         view = _zoomed_out(a, ps, view_dir)
-        ref = _supersampled(dens, view, XRAY)[..., 0]
+        ref = raycast.supersampled(dens, view, XRAY)[..., 0]
         err = {}
         for level in levels:
             rgb, _, _ = shear_warp.render_layers(
@@ -249,7 +245,7 @@ def test_opacity_on_a_voxel_plane_averaged_down_beats_a_pixel_spaced_plane():
     cv = _encode(a)
     dens = density(cv)
     view = _zoomed_out(a, 4.0)
-    ref = _supersampled(dens, view, EXP)
+    ref = raycast.supersampled(dens, view, EXP)
     err = {}
     for name, cap in (("pixel", np.inf), ("voxel", 1.0)):
         rgb, al, _ = shear_warp.render_layers(
@@ -330,14 +326,14 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
     ids=["linear", "exponential", "table"],
 )
 def test_coarse_opacity_keeps_the_light_of_fine_voxels(tf):
-    """Opacity at a coarse level: sums and path lengths both in fine voxels (a path length
-    in coarse voxels would take 1.85x the light away from these renders, measured), and
-    depth slabs as thin as the fine level's."""
+    """Opacity at a coarse level: sums and path lengths both in fine voxels (with path
+    lengths in coarse voxels all three cases fail these bounds, checked on a mutated copy),
+    and depth slabs as thin as the fine level's."""
     a = phantom((64, 56, 72), edge=0.7) * 4.0
     cv = _encode(a)
     dens = density(cv)
     view = _zoomed_out(a, 4.0)
-    ref = _supersampled(dens, view, tf)[..., 0]
+    ref = raycast.supersampled(dens, view, tf)[..., 0]
     out = {}
     for level in (1, 2):
         rgb, _, _ = shear_warp.render_layers(
