@@ -63,6 +63,7 @@ from benchmarks.common import (
     framing_camera,
     git_state,
     load_shared,
+    look_at,
     machine_info,
     machine_md,
     md_table,
@@ -1590,6 +1591,31 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 ),
                 "",
             ]
+    ins = res.get("inside")
+    if ins:
+        L += [
+            "## Pinhole eye inside the volume",
+            "",
+            f"headsq_ct resampled to {tuple(ins['shape'])}; the eye inside, 400 px focal "
+            "length at 512^2 (a 65-degree view). `core.perspective_split`: the near box "
+            "(two subcubes around the eye) decoded and ray cast, the rest in depth zones "
+            "of layers. Interleaved runs, median; MSE by the reference maximum against "
+            "decode + ray casting. Peak traced memory while rendering.",
+            "",
+            md_table(
+                ["tf", "eye", "quality", "render s", "near s", "zones", "decode+RC s",
+                 "RC only s", "speed-up", "MSE refmax", "peak MiB"],
+                [
+                    [r["tf"], "(" + ", ".join(f"{x:.0f}" for x in r["eye"]) + ")",
+                     r["quality"], _f(r["t_render"], 3), _f(r["t_near"], 3), r["zones"],
+                     _f(r["t_raycast"], 3), _f(r["t_raycast_raw"], 3), _f(r["speedup"]),
+                     _f(r["mse_refmax"], 3), _f(r["peak_render_bytes"] / 2**20, 0)]
+                    for r in ins["rows"]
+                ],
+            ),  # fmt: skip
+            f"Raw float32 volume: {ins['raw_bytes'] / 2**20:.0f} MiB.",
+            "",
+        ]
     pe = res.get("peers")
     if pe:
         L += [
@@ -1882,6 +1908,60 @@ def peers(quick: bool) -> dict:
     }
 
 
+#: Pinhole eyes inside the speed parts' volume (index space): (eye, a point it looks at).
+INSIDE_EYES = [
+    ((64.0, 128.0, 20.0), (64.0, 128.0, 200.0)),  # near a face, along an axis
+    ((70.0, 120.0, 128.0), (30.0, 200.0, 60.0)),  # the middle, oblique
+]
+
+
+def inside(quick: bool) -> dict:
+    """Pinhole eyes inside the volume (core.perspective_split: near box ray cast, layers
+    beyond), against decode + ray casting and the ray caster on the raw volume, the runs
+    interleaved; exponential k = 1 and X-ray (k = 0.02)."""
+    shape, side, arr, reps = large_ct(quick)
+    cv = encode(arr, 8)
+    dens = density(cv)
+    scale = np.asarray(shape, float) / np.asarray((128, 256, 256), float)
+    rows = []
+    for tfk, k in (("exponential", 1.0), ("xray", 0.02)):
+        tf = TransferFunction(tfk, k)
+        for eye, target in INSIDE_EYES:
+            e, t = np.asarray(eye) * scale, np.asarray(target) * scale
+            pv = look_at(e, t, side, side, 400.0 * side / 512)
+            fns = {
+                "raycast": lambda pv=pv, tf=tf: render_mod.render_raycast(cv, pv, tf),
+                "raycast raw": lambda pv=pv, tf=tf: raycast.raycast(dens, pv, tf),
+            }
+            for q in ("fast", "balanced"):
+                fns[q] = lambda pv=pv, tf=tf, q=q: render_mod.render(cv, pv, tf, quality=q)
+            tm = interleaved(fns, reps, warmup=0 if quick else 1)
+            ref = render_mod.render_raycast(cv, pv, tf).rgba[..., 0]
+            for q in ("fast", "balanced"):
+                res = render_mod.render(cv, pv, tf, quality=q)
+                row = {
+                    "tf": tfk,
+                    "eye": [float(x) for x in e],
+                    "image": [side, side],
+                    "quality": q,
+                    "t_render": tm[q][0],
+                    "t_raycast": tm["raycast"][0],
+                    "t_raycast_raw": tm["raycast raw"][0],
+                    "speedup": tm["raycast"][0] / tm[q][0],
+                    "mse_refmax": mse_refmax(res.rgba[..., 0], ref),
+                    "t_near": res.stats.get("t_near"),
+                    "zones": res.stats.get("zones"),
+                    "peak_render_bytes": _peak_mem(fns[q]),
+                }
+                rows.append(row)
+                log(
+                    f"inside {tfk} eye {tuple(round(x) for x in e)} {q}: "
+                    f"{row['t_render']:.2f} s (decode + ray cast {row['t_raycast']:.2f} s) "
+                    f"MSE {row['mse_refmax']:.3f}"
+                )
+    return {"shape": list(shape), "rows": rows, "raw_bytes": int(np.prod(shape)) * 4}
+
+
 PARTS = {
     "table3": table3,
     "table4": table4,
@@ -1890,6 +1970,7 @@ PARTS = {
     "skips": skips,
     "layers": layers,
     "peers": peers,
+    "inside": inside,
 }
 
 

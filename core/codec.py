@@ -58,6 +58,7 @@ __all__ = [
     "CompressedVolume",
     "encode",
     "decode",
+    "decode_box",
     "decode_spectra",
     "entropy_rows",
     "spectra_from_rows",
@@ -981,6 +982,35 @@ def prefix_coefficients(
     out *= (steps[:, None] * table[None, :]).astype(np.float32)
     out[:, 0] = rows[:, 1] * np.float32(cv.dc_step * scale)
     return out
+
+
+def decode_box(cv: CompressedVolume, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Normalised density ``(value - value_min) / value_range`` of the voxels ``[lo, hi)``
+    (index box, clipped to the volume), float32 of shape ``hi - lo``: only the subcubes
+    that meet the box are decoded, so a renderer can read a small region (the near field
+    of a pinhole eye inside the volume, :mod:`core.perspective_split`) without the volume.
+    The same voxels as ``decode`` (then normalised) gives there."""
+    shape = np.asarray(cv.shape, np.int64)
+    lo = np.clip(np.asarray(lo, np.int64), 0, shape)
+    hi = np.clip(np.asarray(hi, np.int64), lo, shape)
+    n, ov = cv.settings.block, cv.settings.overlap
+    g_lo, g_hi = lo // n, -(-hi // n)
+    local = tuple(int(x) for x in g_hi - g_lo)
+    out = np.zeros(tuple(int(x) * n for x in local), np.float32)
+    if min(local) > 0:
+        gi = np.meshgrid(*(np.arange(a, b) for a, b in zip(g_lo, g_hi, strict=True)), indexing="ij")
+        ids = np.ravel_multi_index(tuple(g.ravel() for g in gi), cv.grid)
+        have = ~cv.empty[ids]
+        if have.any():
+            vox = hartley.idht3(render_spectra(cv, ids[have], dtype=np.float64))
+            core = vox[:, ov : ov + n, ov : ov + n, ov : ov + n].astype(np.float32)
+            lb = [g.ravel()[have] - g0 for g, g0 in zip(gi, g_lo, strict=True)]
+            view = out.reshape(local[0], n, local[1], n, local[2], n)
+            view[lb[0], :, lb[1], :, lb[2], :] = core
+    o = lo - g_lo * n
+    return np.ascontiguousarray(
+        out[o[0] : o[0] + hi[0] - lo[0], o[1] : o[1] + hi[1] - lo[1], o[2] : o[2] + hi[2] - lo[2]]
+    )
 
 
 MAX_DECODE_VOXELS = 1 << 31  # 8 GiB of float32: decode() refuses larger outputs up front

@@ -108,9 +108,19 @@ def perspective_frame(
     margin: int = 4,
     min_spacing: float = 0.0,
     max_spacing: float = np.inf,
+    *,
+    axis: int | None = None,
+    z_range: tuple[float, float] | None = None,
+    pixel_mask: np.ndarray | None = None,
 ) -> PerspectiveFrame | None:
     """Choose the base plane, its spacing and extent; ``None`` if no layer axis exists or
     the image does not meet the volume.
+
+    By default the layers run along :func:`layer_axis` through the whole volume.  With
+    ``axis`` and ``z_range = (z_near, z_far)`` (half-integer plane coordinates along
+    ``axis``, the eye on the near side of ``z_near``) only that slice of the volume is
+    rendered, its base plane at ``z_near``; with ``pixel_mask`` (H, W) only those output
+    pixels are served (:mod:`core.perspective_split`).
 
     The spacing is ``spacing_factor`` times the smallest extent of an output pixel on the
     base plane, over the output pixels whose rays meet the volume (at most
@@ -120,14 +130,21 @@ def perspective_frame(
     :func:`core.shear_warp.base_frame`), and at most ``max_spacing`` far-face voxels (no
     plane sampled coarser than ``max_spacing`` of its own voxels).
     """
-    a = layer_axis(view, shape)
-    if a is None:
-        return None
-    b, c = (x for x in range(3) if x != a)
     e = np.asarray(view.eye, np.float64)
-    forward = 1 if e[a] < 0 else -1
-    z0 = -0.5 if forward > 0 else shape[a] - 0.5
-    far = shape[a] - 0.5 if forward > 0 else -0.5
+    if axis is None:
+        a = layer_axis(view, shape)
+        if a is None:
+            return None
+        forward = 1 if e[a] < 0 else -1
+        z0 = -0.5 if forward > 0 else shape[a] - 0.5
+        far = shape[a] - 0.5 if forward > 0 else -0.5
+    else:
+        a = int(axis)
+        z0, far = (float(z) for z in z_range)
+        forward = 1 if far > z0 else -1
+        if not (z0 - e[a]) * forward > 0:
+            raise CvrSettingsError("the eye must lie on the near side of the base plane")
+    b, c = (x for x in range(3) if x != a)
     fr = PerspectiveFrame(e, a, b, c, z0, 1.0, np.zeros(2), (1, 1), forward)
     # the volume's footprint: its voxel extent along a and support [-1, N] across
     box_lo = np.array([-1.0, -1.0, -1.0])
@@ -140,9 +157,16 @@ def perspective_frame(
     # pixel nearest the volume's centre and those of its box corners (a volume small in the
     # image may fall between grid points)
     K = view.pixel_to_ray
-    gx = np.linspace(0.5, view.width - 0.5, 17)
-    gy = np.linspace(0.5, view.height - 0.5, 17)
-    X, Y = (g.ravel() for g in np.meshgrid(gx, gy))
+    if pixel_mask is None:
+        gx = np.linspace(0.5, view.width - 0.5, 17)
+        gy = np.linspace(0.5, view.height - 0.5, 17)
+        X, Y = (g.ravel() for g in np.meshgrid(gx, gy))
+    else:  # every served pixel (their hits bound the plane below), some for the spacing
+        mr, mc = np.nonzero(pixel_mask)
+        if mr.size == 0:
+            return None
+        every = max(1, mr.size // 1024)
+        X, Y = mc[::every] + 0.5, mr[::every] + 0.5
     with np.errstate(divide="ignore", invalid="ignore"):
         centre = (np.asarray(shape, np.float64) - 1) / 2.0
         pts = view.project(np.vstack([centre, corners.reshape(3, -1).T]))
@@ -176,7 +200,13 @@ def perspective_frame(
     cy = np.array([0.0, 0.0, view.height, view.height])
     pc, okc = hit(cx, cy)
     lo0, hi0 = v_lo.copy(), v_hi.copy()
-    if okc.all():
+    if pixel_mask is not None:  # the served pixels' rays, which all meet the plane
+        pm, okm = hit(mc + 0.5, mr + 0.5)
+        if not okm.any():
+            return None
+        lo0 = np.maximum(lo0, pm[okm].min(axis=0))
+        hi0 = np.minimum(hi0, pm[okm].max(axis=0))
+    elif okc.all():
         lo0 = np.maximum(lo0, pc.min(axis=0))
         hi0 = np.minimum(hi0, pc.max(axis=0))
     # Put a base pixel centre where the ray of the output pixel nearest the volume's
@@ -227,6 +257,7 @@ class _Projector:
         slabs: int,
         margin: int,
         oversample: int = 1,
+        z_range: tuple[float, float] | None = None,
     ):
         self.fr = frame
         self.o = int(oversample)
@@ -239,6 +270,14 @@ class _Projector:
         self.ranges = ranges if frame.forward > 0 else ranges[::-1]
         # per subcube and own plane x: scale and the (col, row) base position of voxel y = 0
         z = own[:, a, None] + np.arange(n)[None, :]  # (B, n)
+        # planes outside z_range weigh nothing; their scale is that of the nearest one in it
+        self.plane_w = None
+        if z_range is not None:
+            z_lo, z_hi = sorted(z_range)
+            inside = (z > z_lo) & (z < z_hi)
+            if not inside.all():
+                self.plane_w = inside.astype(np.float32)
+            z = np.clip(z, np.ceil(z_lo), np.floor(z_hi))
         self.sigma = (frame.z0 - e[a]) / (z - e[a])
         bc = np.stack([own[:, frame.cols_axis], own[:, frame.rows_axis]], axis=-1)  # (B, 2)
         e_bc = np.array([e[frame.cols_axis], e[frame.rows_axis]])
@@ -308,6 +347,8 @@ class _Projector:
         # layer's subcubes), then each subcube's row phase and the sum over a slab's planes
         T = np.matmul(R2.reshape(n, B * Sc2, m), Drx).reshape(n, B, Sc2, Sr_o)
         T *= ph_r.transpose(1, 0, 2)[:, :, None, :]  # (x, b, 1, w_r)
+        if self.plane_w is not None:
+            T *= self.plane_w[idx].T[:, :, None, None]
         G = np.empty((B, len(self.ranges), Sc2, Sr_o), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
             G[:, j] = T[lo:hi].sum(axis=0)
@@ -328,12 +369,17 @@ class _Projector:
         return img, self.starts[idx]
 
 
-def _base_rays(fr: PerspectiveFrame, shape):
-    """Per base pixel: support interval across ``a`` (``t >= 0``), ``|dir|`` and the factor
-    ``|dir| / |dir_a|`` (float32 (Hb, Wb)); rays ``e + t dir``, ``dir = B - e``."""
+def _base_rays(fr: PerspectiveFrame, shape, z_range: tuple[float, float] | None = None):
+    """Per base pixel: support interval across ``a`` (``t >= 0``; with ``z_range``, also
+    within those planes along ``a``), ``|dir|`` and the factor ``|dir| / |dir_a|`` (float32
+    (Hb, Wb)); rays ``e + t dir``, ``dir = B - e``."""
     dirs = fr.pixel_points() - fr.eye
     lo_t = np.zeros(fr.shape)
     hi_t = np.full(fr.shape, np.inf)
+    if z_range is not None:  # p_a = e_a + t (z0 - e_a): the same t on the whole plane
+        t_a = [(z - fr.eye[fr.axis]) / (fr.z0 - fr.eye[fr.axis]) for z in z_range]
+        lo_t[:] = max(0.0, min(t_a))
+        hi_t[:] = max(t_a)
     for ax in (fr.rows_axis, fr.cols_axis):
         o, da = fr.eye[ax], dirs[..., ax]
         flat = da == 0
@@ -368,26 +414,31 @@ def render_perspective(
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict | None = None,
+    axis: int | None = None,
+    z_range: tuple[float, float] | None = None,
+    pixel_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Render a pinhole view by perspective shear-warp (module docstring).
 
     Returns ``(rgb, alpha, depth)`` like :func:`core.shear_warp.render_layers` (``depth``:
     the distance from the eye, ``inf`` where nothing is seen), or ``None`` when the eye is
-    inside the volume along every axis.
+    inside the volume along every axis.  ``axis``, ``z_range`` and ``pixel_mask`` render
+    only the planes ``z_range`` along ``axis`` for the masked pixels (the others are left
+    empty; see :func:`perspective_frame` and :mod:`core.perspective_split`).
     """
     n = cv.settings.block
     if stats is None:
         stats = defaultdict(float)
     xray = tf.kind == "xray"
     slabs = 1 if xray else min(slabs, n)
-    a = layer_axis(view, cv.shape)
+    a = layer_axis(view, cv.shape) if axis is None else int(axis)
     if a is None:
         return None
     H, W = view.height, view.width
     C = 1 if tf.is_grey else 3
     frame = perspective_frame(
         view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
-        max_spacing=max_spacing,
+        max_spacing=max_spacing, axis=axis, z_range=z_range, pixel_mask=pixel_mask,
     )  # fmt: skip
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
     if frame is None:
@@ -397,7 +448,11 @@ def render_perspective(
     t0 = time.perf_counter()
     ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
     own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
-    proj = _Projector(frame, cv, own, slabs, margin, oversample)
+    if z_range is not None:  # subcubes with an own plane inside the range
+        z_lo, z_hi = sorted(z_range)
+        keep = (own[:, a] + n - 1 > z_lo) & (own[:, a] < z_hi)
+        ids, own = ids[keep], own[keep]
+    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
     Hb, Wb = frame.shape
     st = proj.starts
     S_r, S_c = proj.size
@@ -406,10 +461,10 @@ def render_perspective(
         stats["offscreen"] = int(np.count_nonzero(~on))
         keep = np.flatnonzero(on)
         ids, own = ids[keep], own[keep]
-        proj = _Projector(frame, cv, own, slabs, margin, oversample)
+        proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward
-    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)
+    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape, z_range)
     stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
     setup = layers.LayerSetup(
@@ -429,12 +484,17 @@ def render_perspective(
         s = (frame.z0 - frame.eye[a]) / d[..., a]
         pc = frame.eye[frame.cols_axis] + s * d[..., frame.cols_axis]
         pr = frame.eye[frame.rows_axis] + s * d[..., frame.rows_axis]
-        u = np.where(s > 0, (pc - frame.lo[0]) / frame.h, np.nan)
-        v = np.where(s > 0, (pr - frame.lo[1]) / frame.h, np.nan)
+        ok = s > 0 if pixel_mask is None else (s > 0) & pixel_mask  # others: not sampled
+        u = np.where(ok, (pc - frame.lo[0]) / frame.h, np.nan)
+        v = np.where(ok, (pr - frame.lo[1]) / frame.h, np.nan)
         base_depth = (
             None if xray else np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30) * step_len, np.nan)
         )
     rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped)
+    if pixel_mask is not None:
+        rgb[~pixel_mask] = 0.0
+        alpha[~pixel_mask] = 0.0
+        depth[~pixel_mask] = np.inf
     stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb = rgb * np.float32(tf.k)

@@ -45,7 +45,7 @@ from .errors import CvrInputError, CvrSettingsError
 from .perspective import PerspectiveView
 from .transfer import TransferFunction
 
-__all__ = ["MAX_PIXELS", "line_integrals", "raycast", "ray_intervals", "supersampled"]
+__all__ = ["MAX_PIXELS", "line_integrals", "march", "raycast", "ray_intervals", "supersampled"]
 
 #: Rays per chunk (about 10 MiB of scratch buffers).
 CHUNK_RAYS = 1 << 16
@@ -285,13 +285,25 @@ class _Batch:
     """
 
     def __init__(
-        self, view: View | PerspectiveView, rows: slice, shape: tuple[int, int, int], step: float
+        self,
+        view: View | PerspectiveView,
+        rows: slice,
+        shape: tuple[int, int, int],
+        step: float,
+        s_max: np.ndarray | None = None,
     ):
         w = view.width
         o, u = _rays(view, rows)
         s_in, s_out = ray_intervals(o, u, shape)  # s = 0 at the ray origins (or the eye)
+        at_eye = None
         if u.ndim == 2:  # perspective: only what lies in front of the eye
+            at_eye = (s_in < 0.0) & (s_out > 0.0)  # rays that start at an eye inside
             s_in = np.maximum(s_in, 0.0)
+        limited = None
+        if s_max is not None:  # rays stop there (NaN: no limit)
+            lim = s_max[rows].reshape(-1).astype(np.float64)
+            limited = lim < s_out
+            s_out = np.where(limited, lim, s_out)
         k0 = np.ceil(s_in / step)
         nst = np.maximum(np.floor(s_out / step) - k0 + 1, 0).astype(np.int64)
         k0[nst == 0] = 0
@@ -311,6 +323,29 @@ class _Batch:
         self.u = np.ascontiguousarray(np.reshape(uo.T, (3, -1)), dtype=np.float32)
         self.nst = nst[order]
         self.neg_tmax = neg_tmax[order]
+        self.s0 = (k0[order] * step).astype(np.float32)  # distance of each ray's first sample
+        # A sample stands for the step centred on it.  A ray stopped by s_max gives its last
+        # sample the length up to s_max instead, so that what lies behind can start exactly
+        # there (no seam of half a step that comes and goes with the ray's angle).
+        # Likewise a ray that starts at an eye inside the volume starts there, not half a
+        # step before it: its first sample stands for [0, step / 2].  (Rays entering the
+        # support from outside meet the interpolant's zero there, so they keep whole steps.)
+        self.first_len = self.last_len = None
+        eye_in = at_eye is not None and bool(at_eye.any())
+        if eye_in or limited is not None:
+            h = 0.5 * step
+            s_first, s_last = k0 * step, (k0 + nst - 1) * step
+            lo_first = np.where(at_eye, s_in, s_first - h) if eye_in else s_first - h
+            hi_last = np.where(limited, s_out, s_last + h) if limited is not None else s_last + h
+            one = nst == 1  # one sample: it stands for the whole interval
+
+            def length(x):
+                return np.where(nst > 0, np.clip(x, 0.0, 2 * step), step).astype(np.float32)
+
+            if eye_in:
+                self.first_len = length(np.where(one, hi_last, s_first + h) - lo_first)[order]
+            if limited is not None:
+                self.last_len = length(hi_last - np.where(one, lo_first, s_last - h))[order]
 
     def samples(self, sampler: _Trilinear, step: float):
         """Yield ``(m, D)`` per depth step: the first ``m`` rays' samples ``D`` (m,) float32."""
@@ -329,12 +364,30 @@ class _Batch:
         """Keep only the rays at positions ``keep`` (ascending), preserving the order."""
         self.ids, self.nst = self.ids[keep], self.nst[keep]
         self.neg_tmax, self.o = self.neg_tmax[keep], self.o[:, keep]
+        self.s0 = self.s0[keep]
+        if self.first_len is not None:
+            self.first_len = self.first_len[keep]
+        if self.last_len is not None:
+            self.last_len = self.last_len[keep]
         if self.u.shape[1] > 1:
             self.u = self.u[:, keep]
 
+    def lengths(self, m: int, j: int, step: np.float32) -> np.float32 | np.ndarray:
+        """Path length of sample ``j`` of the first ``m`` rays: ``step``, but for the first
+        sample of rays from an eye inside the volume and the last of rays stopped by
+        ``s_max`` (the part of its step inside the ray's interval)."""
+        if j == 0 and self.first_len is not None:
+            return self.first_len[:m]  # a ray of one sample: first and last are the same
+        if self.last_len is None:
+            return step
+        return np.where(self.nst[:m] - 1 == j, self.last_len[:m], step)
+
 
 def line_integrals(
-    density: np.ndarray, view: View | PerspectiveView, step: float = 1.0
+    density: np.ndarray,
+    view: View | PerspectiveView,
+    step: float = 1.0,
+    s_max: np.ndarray | None = None,
 ) -> np.ndarray:
     """X-ray image: the line integral of the density along every pixel's ray (Eq. 17).
 
@@ -348,6 +401,8 @@ def line_integrals(
     view : View or PerspectiveView
     step : float
         Sample spacing in voxels of index-space length, ``>= 0.001``.
+    s_max : ndarray, shape (H, W), optional
+        Each ray's integral stops at this distance (NaN: no limit), as in :func:`march`.
 
     Returns
     -------
@@ -369,10 +424,14 @@ def line_integrals(
     sampler = _Trilinear(d, _max_chunk(view))
     flat_out = out.reshape(-1)
     for rows in _chunks(view):
-        batch = _Batch(view, rows, d.shape, step)
+        batch = _Batch(view, rows, d.shape, step, s_max)
         acc = np.zeros(batch.ids.shape[0], np.float64)
-        for m, dv in batch.samples(sampler, step):
-            acc[:m] += dv
+        step32 = np.float32(step)
+        for j, (m, dv) in enumerate(batch.samples(sampler, step)):
+            if batch.last_len is None and batch.first_len is None:
+                acc[:m] += dv
+            else:
+                acc[:m] += dv * (batch.lengths(m, j, step32) / step32)
         flat_out[batch.ids] = acc * step
     return out
 
@@ -431,19 +490,52 @@ def raycast(
 
     d = _check_density(density)
     step = _check_step(step)
+    rgb, alpha, _ = march(d, view, tf, step, ee)
+    return finish_rgba(tf, rgb, alpha)
+
+
+def march(
+    density: np.ndarray,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    step: float = 1.0,
+    early_exit: float = 1e-4,
+    s_max: np.ndarray | None = None,
+    depth: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The compositing loop of :func:`raycast` (opacity transfer functions), its
+    accumulators returned: premultiplied colour (H, W, C), opacity (H, W) and, with
+    ``depth``, the opacity-weighted mean sample distance ``s`` (index-space length from
+    the ray's ``s = 0``, the eye for pinhole views; ``inf`` where nothing is seen).
+
+    ``s_max`` (H, W), when given, stops each ray at that distance (NaN: no limit), so that
+    the segment ``[0, s_max]`` can be composited in front of what lies behind it
+    (:mod:`core.perspective_split`).  ``density`` must be float32 (``_check_density``).
+    """
+    d = density
     h, w = view.height, view.width
     nch = 1 if tf.is_grey else 3
     acc_rgb_img = np.zeros((h * w, nch), np.float32)
     acc_a_img = np.zeros(h * w, np.float32)
+    dnum_img = np.zeros(h * w, np.float32) if depth else None
+    dw_img = np.zeros(h * w, np.float32) if depth else None
     sampler = _Trilinear(d, _max_chunk(view))
     step32 = np.float32(step)
+    ee = float(early_exit)
     thresh = np.float32(1.0 - ee)
     for rows in _chunks(view):
-        batch = _Batch(view, rows, d.shape, step)
-        acc_rgb = np.zeros((batch.ids.shape[0], nch), np.float32)
-        acc_a = np.zeros(batch.ids.shape[0], np.float32)
+        batch = _Batch(view, rows, d.shape, step, s_max)
+        R = batch.ids.shape[0]
+        acc_rgb = np.zeros((R, nch), np.float32)
+        acc_a = np.zeros(R, np.float32)
+        dnum = np.zeros(R, np.float32) if depth else None
+        dw = np.zeros(R, np.float32) if depth else None
         for j, (m, dv) in enumerate(batch.samples(sampler, step)):
-            rgb, a = aggregate_avg(tf, dv, step32, compact=True)
+            rgb, a = aggregate_avg(tf, dv, batch.lengths(m, j, step32), compact=True)
+            if depth:  # the light this sample adds, at its distance
+                wgt = (np.float32(1) - acc_a[:m]) * a
+                dw[:m] += wgt
+                dnum[:m] += wgt * (batch.s0[:m] + np.float32(j * step))
             composite_front_to_back(acc_rgb[:m], acc_a[:m], rgb, a)
             if ee > 0.0 and (j + 1) % _COMPACT_EVERY == 0:
                 done = acc_a[:m] > thresh
@@ -452,12 +544,25 @@ def raycast(
                     fin = np.flatnonzero(done)
                     acc_rgb_img[batch.ids[fin]] = acc_rgb[fin]
                     acc_a_img[batch.ids[fin]] = acc_a[fin]
+                    if depth:
+                        dnum_img[batch.ids[fin]] = dnum[fin]
+                        dw_img[batch.ids[fin]] = dw[fin]
                     keep = np.concatenate([np.flatnonzero(~done), np.arange(m, acc_a.shape[0])])
                     batch.retire(keep)
                     acc_rgb, acc_a = acc_rgb[keep], acc_a[keep]
+                    if depth:
+                        dnum, dw = dnum[keep], dw[keep]
         acc_rgb_img[batch.ids] = acc_rgb
         acc_a_img[batch.ids] = acc_a
-    return finish_rgba(tf, acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w))
+        if depth:
+            dnum_img[batch.ids] = dnum
+            dw_img[batch.ids] = dw
+    dep = None
+    if depth:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dep = np.where(dw_img > 1e-6, dnum_img / np.maximum(dw_img, 1e-30), np.inf)
+        dep = dep.astype(np.float32).reshape(h, w)
+    return acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w), dep
 
 
 #: Fine pixels ray cast per band of output rows by :func:`supersampled`.

@@ -40,7 +40,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import blocks, codec, composite, fourier_projection, perspective_shear_warp, shear_warp
+from . import (
+    blocks,
+    codec,
+    composite,
+    fourier_projection,
+    perspective_shear_warp,
+    perspective_split,
+    shear_warp,
+)
 from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
@@ -146,6 +154,17 @@ def layer_slabs(quality: str, n: int) -> int:
 # (four eyes at 1, 2 and 16 volume diagonals): X-ray of the near-axis eye 1.75-2.2 ->
 # 0.02-0.04 at 2.
 LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
+
+# Half-width (voxels) of the near box a pinhole eye inside the volume is ray cast in
+# (core.perspective_split): NEAR_RADIUS_BLOCKS subcubes, at least NEAR_RADIUS_MIN voxels.
+NEAR_RADIUS_BLOCKS = 2
+NEAR_RADIUS_MIN = 8
+
+
+def near_radius(n: int) -> float:
+    """Near-box half-width in voxels for subcubes of size ``n``."""
+    return float(max(NEAR_RADIUS_MIN, NEAR_RADIUS_BLOCKS * int(n)))
+
 
 # window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
 # with peak memory 184-191 MiB instead of ~500, and lets early termination act sooner
@@ -336,16 +355,18 @@ def render(
                 lod_ratio=LAYER_LOD_RATIO[quality],
                 **common,
             )  # fmt: skip
-        else:
+        elif perspective_shear_warp.layer_axis(view, cv.shape) is not None:
             out = perspective_shear_warp.render_perspective(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 max_spacing=max_spacing,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
-            if out is None and compositing == "layers":
-                raise CvrSettingsError(
-                    "layer compositing needs the eye outside the volume along some axis"
-                )
+        else:  # the eye inside the volume: a near box ray cast, the rest in layers
+            out = perspective_split.render_split(
+                cv, view, tf, radius=near_radius(cv.settings.block), spacing_factor=factor,
+                min_spacing=min_spacing, max_spacing=max_spacing,
+                oversample=LAYER_OVERSAMPLE[quality], **common,
+            )  # fmt: skip
     if out is not None:
         rgb, alpha, depth = out
         if tf.kind == "xray":

@@ -26,7 +26,7 @@ Measured on that brain at 1920x1080 in Blender (`sample_scenes/measure_blender.p
 balanced, runs of session 4 with the cubic warp): orthographic 0.95 s at 38.4 dB at full
 size against 1.59 s at 37.5 dB resampled; pinhole 1.61 s at 39.4 dB against 1.55 s at
 36.2 dB before pinhole cameras got the floor.  ``HIGH``, ray casting and a pinhole eye
-inside the volume (per-subcube compositing at the pixels' resolution) are still resampled.
+inside the volume (its near box ray cast at the pixels' resolution) are still resampled.
 
 Several volumes are composited front to back per pixel, ordered by their depth at
 that pixel, with the premultiplied *over* operator.  This treats each volume as a
@@ -108,8 +108,9 @@ class VolumeJob:
         """Whether the core renders this job's magnified view well at full size: Fast and
         Balanced Fourier renders on the layer paths (orthographic, or a pinhole eye outside
         the volume along some axis), which keep the base plane at the voxels themselves.
-        A pinhole eye inside the volume falls back to per-subcube compositing at the full
-        pixel resolution, which is resampled as before."""
+        A pinhole eye inside the volume is split (core.perspective_split): its near box is
+        ray cast at the full pixel resolution, so it is rendered coarser and resampled as
+        before."""
         if self.method != "FOURIER" or self.quality not in FULL_SIZE_QUALITIES:
             return False
         if not self.mapping.is_perspective:

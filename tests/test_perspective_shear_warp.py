@@ -119,15 +119,17 @@ def test_min_spacing_is_met_on_the_far_face():
     np.testing.assert_allclose(fr.h, sigma_far, rtol=1e-12)
 
 
-def test_eye_inside_the_volume_falls_back_to_subcubes(blobs):
+def test_eye_inside_the_volume_is_split_not_refused(blobs):
+    """No layer axis: the default (and ``layers``) split the view
+    (core.perspective_split); per-subcube compositing is still there on request."""
     cv, _ = blobs
     inside = look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 16, 16, 12.0)
     tf = TransferFunction("exponential", 1.0)
-    res = render.render(cv, inside, tf)
-    assert res.stats["compositing"] == "subcubes"
-    assert np.isfinite(res.rgba).all()
-    with pytest.raises(CvrSettingsError, match="eye outside"):
-        render.render(cv, inside, tf, compositing="layers")
+    for kw in ({}, {"compositing": "layers"}):
+        res = render.render(cv, inside, tf, **kw)
+        assert res.stats["compositing"] == "split"
+        assert np.isfinite(res.rgba).all()
+    assert render.render(cv, inside, tf, compositing="subcubes").stats["compositing"] == "subcubes"
 
 
 def test_wide_field_of_view_has_no_nan():
@@ -214,5 +216,8 @@ def test_eye_inside_that_per_subcube_compositing_cannot_place_is_refused_clearly
     cv, _ = blobs
     e = np.array(eye)
     pv = look_at(e, e + np.array([1.0, 0.3, 0.2]), 64, 48, 40.0)
+    tf = TransferFunction("exponential", 1.0)
     with pytest.raises(CvrSettingsError, match=words):
-        render.render(cv, pv, TransferFunction("exponential", 1.0))
+        render.render(cv, pv, tf, compositing="subcubes")
+    res = render.render(cv, pv, tf)  # the default splits the view instead
+    assert res.stats["compositing"] == "split" and np.isfinite(res.rgba).all()

@@ -417,9 +417,11 @@ def test_perspective_eye_inside_sees_only_what_is_in_front():
     pv = look_at(eye, [4.5, 4.5, 30.0], 3, 3, 100.0)
     img = line_integrals(vol, pv, step=0.25)
     # Riemann sum from the eye (s = 0, 0.25, ...): 97 samples of 1 up to the last voxel
-    # (s = 24), then the trilinear ramp to zero one voxel later (0.75, 0.5, 0.25); nothing
-    # behind the eye counts
-    np.testing.assert_allclose(img[1, 1], 0.25 * (97 + 1.5), rtol=1e-6)
+    # (s = 24), the first standing for [0, 1/8] only (the ray starts at the eye), then the
+    # trilinear ramp to zero one voxel later (0.75, 0.5, 0.25); nothing behind the eye
+    # counts: 24.5, the exact integral
+    np.testing.assert_allclose(img[1, 1], 0.25 * (96.5 + 1.5), rtol=1e-6)
+    assert abs(line_integrals(vol, pv)[1, 1] - 24.5) < 1e-5  # whole steps: the same
 
 
 def test_narrow_perspective_approaches_orthographic():

@@ -1,0 +1,200 @@
+"""Pinhole views with the eye inside the volume: a near box ray cast, the rest in layers.
+
+Perspective shear-warp (:mod:`core.perspective_shear_warp`) needs every ray to cross the
+planes ``i_a = const`` of its layer axis in one order, which no axis gives when the eye is
+inside the volume along all three; and a voxel plane close to the eye is magnified without
+bound, so one base plane cannot serve the planes near the eye and far from it.  This module
+splits the view instead:
+
+1. **Near box.**  ``N`` is the box of voxels within ``radius`` of the eye along each axis
+   (faces on half-integer planes, clipped to the volume's support).  Only the subcubes that
+   meet it are decoded (:func:`core.codec.decode_box`), and it is ray cast from the eye to
+   where each ray leaves it (:func:`core.raycast.march` with ``s_max``): the ground truth's
+   own sampler, where one voxel covers many pixels.
+2. **Exit faces.**  Every ray leaves ``N`` through one face, ``(axis a, side)``.  From there
+   it moves only further along that side of ``a``, so the rest of it lies in the half-space
+   beyond the face's plane, and the eye lies outside that half-space: perspective
+   shear-warp with layers along ``a``, restricted to those planes (``z_range``) and to the
+   pixels that leave through the face (``pixel_mask``), renders it.  A face on the volume's
+   support has nothing beyond it.
+3. **Depth zones.**  Each half-space is cut into zones whose far plane is at most
+   :data:`ZONE_RATIO` times as far from the eye as their near one, each zone on its own base
+   plane: the voxel planes of a zone are scaled by at most that ratio, so its windows stay
+   small (the base spacing is at least :data:`ZONE_MIN_SPACING` voxels of the zone's far
+   plane, whatever the quality).
+4. **Composite** front to back per pixel (Eqs. 29-30 on the pieces' premultiplied colour
+   and opacity): the near box, then the zones in order; X-ray sums them.  Pixels already
+   opaque (above ``1 - eps``) are not served by the zones behind.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from . import codec, raycast
+from .perspective import PerspectiveView
+from .perspective_shear_warp import render_perspective
+from .transfer import TransferFunction
+
+__all__ = ["ZONE_RATIO", "ZONE_MIN_SPACING", "near_box", "render_split"]
+
+#: The far plane of a depth zone is at most this many times as far from the eye as its near
+#: plane.
+ZONE_RATIO = 2.0
+
+#: Smallest base spacing of a zone, in voxels of its far plane (so a plane at its near end is
+#: sampled at most ``ZONE_RATIO / ZONE_MIN_SPACING`` base pixels per voxel).
+ZONE_MIN_SPACING = 0.5
+
+
+def near_box(
+    eye: np.ndarray, shape: tuple[int, int, int], radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Faces ``(lo, hi)`` (3,) of the near box around ``eye`` (index space): the half-integer
+    planes at least ``radius`` voxels from the eye, or the volume's support ``-1`` / ``N``
+    where those would lie outside the voxels (nothing beyond them)."""
+    e = np.asarray(eye, np.float64)
+    n = np.asarray(shape, np.float64)
+    lo = np.floor(e - radius) + 0.5
+    hi = np.ceil(e + radius) - 0.5
+    lo = np.where(lo <= -0.5, -1.0, lo)
+    hi = np.where(hi >= n - 0.5, n, hi)
+    return lo, hi
+
+
+def _zones(e_a: float, face: float, end: float, ratio: float) -> list[tuple[float, float]]:
+    """Half-integer plane ranges ``(near, far)`` from ``face`` to ``end`` along one axis,
+    each far plane at most ``ratio`` times as far from the eye ``e_a`` as its near plane."""
+    sign = 1.0 if end > face else -1.0
+    out, z = [], face
+    while (end - z) * sign > 0:
+        d = abs(z - e_a)
+        z_far = e_a + sign * d * ratio
+        z_far = np.floor(z_far) + 0.5 if sign > 0 else np.ceil(z_far) - 0.5
+        if (z_far - z) * sign < 1:
+            z_far = z + sign  # at least one voxel plane
+        if (z_far - end) * sign > 0:
+            z_far = end
+        out.append((float(z), float(z_far)))
+        z = z_far
+    return out
+
+
+def render_split(
+    cv: codec.CompressedVolume,
+    view: PerspectiveView,
+    tf: TransferFunction,
+    *,
+    radius: float,
+    margin: int,
+    slabs: int,
+    spacing_factor: float = 1.0,
+    min_spacing: float = 0.0,
+    max_spacing: float = np.inf,
+    oversample: int = 1,
+    skip_empty: bool = True,
+    skip_offscreen: bool = True,
+    early_termination: bool = True,
+    eps: float = 1e-3,
+    batch_pixels: int = 1 << 20,
+    progress: Callable[[float, str], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    stats: dict,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render a pinhole view of any eye position by the split of the module docstring.
+
+    Returns ``(rgb (H, W, C), alpha (H, W), depth (H, W))`` like
+    :func:`core.perspective_shear_warp.render_perspective` (premultiplied colour, ``k``
+    applied for X-ray; depth the distance from the eye, ``inf`` where nothing is seen).
+    ``radius`` is the near box's half-width in voxels; the other settings are those of the
+    layer renders of the zones.
+    """
+    xray = tf.kind == "xray"
+    H, W = view.height, view.width
+    C = 1 if tf.is_grey else 3
+    e = np.asarray(view.eye, np.float64)
+    shape = tuple(int(s) for s in cv.shape)
+    lo, hi = near_box(e, shape, radius)
+    t0 = time.perf_counter()
+    # 1. the near box: decode its voxels (and one more on each side, for the interpolant)
+    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64)
+    v_hi = np.ceil(np.minimum(hi, np.asarray(shape) - 0.5)).astype(np.int64) + 1
+    d = view.ray_directions()  # (H, W, 3), not normalised
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_face = np.where(d > 0, (hi - e) / d, np.where(d < 0, (lo - e) / d, np.inf))
+    exit_axis = np.argmin(t_face, axis=-1)
+    t_exit = np.take_along_axis(t_face, exit_axis[..., None], axis=-1)[..., 0]
+    s_max = (np.maximum(t_exit, 0.0) * np.linalg.norm(d, axis=-1)).astype(np.float32)
+    rgb = np.zeros((H, W, C), np.float32)
+    alpha = np.zeros((H, W), np.float32)
+    dnum = np.zeros((H, W), np.float32)
+    dw = np.zeros((H, W), np.float32)
+    near_voxels = 0
+    if np.all(v_hi > v_lo):
+        dens = codec.decode_box(cv, v_lo, v_hi)
+        near_voxels = int(dens.size)
+        o = np.maximum(v_lo, 0)
+        sub = PerspectiveView(e - o, view.pixel_to_ray, W, H)
+        if xray:
+            rgb[..., 0] = raycast.line_integrals(dens, sub, s_max=s_max) * np.float32(tf.k)
+        else:
+            n_rgb, n_a, n_d = raycast.march(dens, sub, tf, 1.0, eps, s_max=s_max, depth=True)
+            rgb += n_rgb
+            alpha += n_a
+            seen = np.isfinite(n_d)
+            dnum[seen] = (n_a * n_d)[seen]
+            dw[seen] = n_a[seen]
+    stats["t_near"] = stats.get("t_near", 0.0) + time.perf_counter() - t0
+    stats["near_voxels"] = near_voxels
+    # 2-3. the zones beyond each exit face
+    faces = []
+    for a in range(3):
+        for side, face, end in ((1, hi[a], shape[a] - 0.5), (-1, lo[a], -0.5)):
+            if (end - face) * side <= 0:
+                continue  # the face is on the volume's support: nothing beyond it
+            mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
+            if mask.any():
+                faces.append((a, mask, _zones(e[a], face, end, ZONE_RATIO)))
+    total = max(1, sum(len(z) for _, _, z in faces))
+    done = 0
+    zone_spacing = max(min_spacing, ZONE_MIN_SPACING)
+    zones_run = 0
+    for a, mask, zones in faces:
+        for z_range in zones:
+            served = mask if xray or not early_termination else mask & (alpha < 1.0 - eps)
+            done += 1
+            if not served.any():
+                continue
+            sub_stats = {k: 0 for k in ("projected", "terminated", "offscreen")}
+            sub_stats.update(t_decode=0.0, t_project=0.0, t_composite=0.0)
+            out = render_perspective(
+                cv, view, tf, margin=margin, slabs=slabs, spacing_factor=spacing_factor,
+                min_spacing=zone_spacing, max_spacing=max(max_spacing, zone_spacing),
+                oversample=oversample, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
+                early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
+                cancel=cancel, stats=sub_stats, axis=a, z_range=z_range, pixel_mask=served,
+            )  # fmt: skip
+            zones_run += 1
+            for k in ("projected", "terminated", "offscreen", "t_decode", "t_project"):
+                stats[k] = stats.get(k, 0) + sub_stats.get(k, 0)
+            stats["t_composite"] = stats.get("t_composite", 0.0) + sub_stats["t_composite"]
+            z_rgb, z_a, z_d = out
+            if xray:
+                rgb += z_rgb
+            else:
+                tr = np.float32(1) - alpha
+                rgb += tr[..., None] * z_rgb
+                wgt = tr * z_a
+                seen = np.isfinite(z_d) & (wgt > 0)
+                dnum[seen] += wgt[seen] * z_d[seen]
+                dw[seen] += wgt[seen]
+                alpha += wgt
+            if progress is not None:
+                progress(done / total, "rendering zones")
+    stats.update(compositing="split", near_radius=float(radius), zones=zones_run)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.inf).astype(np.float32)
+    return rgb, alpha, depth

@@ -1,0 +1,205 @@
+"""Pinhole eyes inside the volume (core.perspective_split) and the pieces it is built from:
+region decoding, ray casting up to a per-pixel distance, layer renders of a range of planes
+for some pixels, against ray casting, closed forms and the unsplit renderer."""
+
+import numpy as np
+import pytest
+
+from benchmarks.common import blob_phantom, look_at
+from core import codec, perspective_shear_warp, perspective_split, raycast, render
+from core.transfer import TransferFunction
+from core.volume import as_volume
+from tests.test_render import XRAY, density, encode, mse255
+
+SHAPE = (40, 36, 44)
+EXP = TransferFunction("exponential", 1.0)
+
+
+@pytest.fixture(scope="module")
+def blobs():
+    a = blob_phantom(SHAPE, seed=3)
+    cv = encode(a, 4)
+    return cv, density(cv)
+
+
+# ------------------------------------------------------------------ decode_box
+
+
+@pytest.mark.parametrize(
+    "lo, hi",
+    [
+        ((0, 0, 0), SHAPE),
+        ((3, 5, 2), (19, 29, 11)),
+        ((-4, 0, 30), (5, 90, 44)),
+        ((9, 9, 9), (10, 10, 10)),
+    ],
+)
+def test_decode_box_is_the_decoded_region(blobs, lo, hi):
+    cv, dens = blobs
+    box = codec.decode_box(cv, np.array(lo), np.array(hi))
+    lo_c = np.clip(lo, 0, SHAPE)
+    hi_c = np.clip(hi, lo_c, SHAPE)
+    ref = dens[lo_c[0] : hi_c[0], lo_c[1] : hi_c[1], lo_c[2] : hi_c[2]]
+    assert box.shape == ref.shape and box.dtype == np.float32
+    np.testing.assert_allclose(box, ref, atol=2e-6)
+
+
+def test_decode_box_of_empty_subcubes_and_outside_is_zero():
+    a = np.zeros((16, 16, 16), np.float32)
+    a[12:, 12:, 12:] = 5.0
+    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, overlap=0, psnr=60.0))
+    assert cv.empty.sum() > 0
+    assert not codec.decode_box(cv, np.zeros(3, int), np.full(3, 8)).any()
+    assert codec.decode_box(cv, np.full(3, 20), np.full(3, 30)).size == 0
+    far = codec.decode_box(cv, np.full(3, 12), np.full(3, 16))
+    np.testing.assert_allclose(far, 1.0, atol=1e-2)  # 60 dB of the range
+
+
+# ------------------------------------------------------------------ ray casting to s_max
+
+
+def _uniform(side=32, value=0.5):
+    return np.full((side,) * 3, value, np.float32)
+
+
+@pytest.mark.parametrize("length", [3.0, 7.25, 10.5, 12.9])
+def test_march_to_s_max_is_the_exponential_slab_closed_form(length):
+    """Uniform density D from the eye at the centre: opacity 1 - exp(-k D L) for a stop at L
+    voxels, whatever its fraction (the last sample takes the remainder)."""
+    d = _uniform()
+    e = np.array([15.5, 15.5, 15.5])
+    pv = look_at(e, e + [0.2, 0.1, 1.0], 9, 7, 6.0)
+    s_max = np.full((7, 9), length, np.float32)
+    rgb, a, dep = raycast.march(d, pv, EXP, 1.0, 0.0, s_max=s_max, depth=True)
+    # the first sample sits at the eye and stands for [0, 1/2], the last for up to L
+    want = 1 - np.exp(-0.5 * length)
+    np.testing.assert_allclose(a, want, rtol=2e-5)
+    np.testing.assert_allclose(rgb[..., 0], 0.5 * want, rtol=2e-5)
+    assert np.all((dep > 0) & (dep < length))
+
+
+def test_march_without_limits_is_raycast(blobs):
+    _, dens = blobs
+    pv = look_at([20.0, 18.0, 21.0], [30.0, 25.0, 40.0], 24, 20, 15.0)
+    tf = TransferFunction("exponential", 3.0)
+    rgb, a, dep = raycast.march(dens, pv, tf, 1.0, 1e-4, s_max=np.full((20, 24), np.nan))
+    ref = raycast.raycast(dens, pv, tf)
+    np.testing.assert_allclose(rgb[..., 0], ref[..., 0], atol=1e-6)
+    np.testing.assert_allclose(a, ref[..., 3], atol=1e-6)
+    assert dep is None
+
+
+def test_line_integrals_to_s_max(blobs):
+    d = _uniform(value=0.25)
+    pv = look_at([15.5, 15.5, 15.5], [15.5, 15.5, 40.0], 5, 5, 4.0)
+    s_max = np.linspace(2.0, 9.7, 25, dtype=np.float32).reshape(5, 5)
+    got = raycast.line_integrals(d, pv, s_max=s_max)
+    np.testing.assert_allclose(got, 0.25 * s_max, rtol=2e-5)
+    _, dens = blobs
+    pv = look_at([20.0, 18.0, 21.0], [30.0, 25.0, 40.0], 16, 12, 10.0)
+    full = raycast.line_integrals(dens, pv)
+    np.testing.assert_allclose(raycast.line_integrals(dens, pv, s_max=np.full((12, 16), 1e9)), full)
+
+
+# ------------------------------------------------------------------ pieces of a layer render
+
+
+def test_zones_cover_the_half_space_within_the_ratio():
+    for e_a, face, end in ((10.3, 18.5, 199.5), (150.0, 120.5, -0.5), (0.0, 8.5, 9.5)):
+        zones = perspective_split._zones(e_a, face, end, 2.0)
+        assert zones[0][0] == face and zones[-1][1] == end
+        for (_, a1), (b0, _) in zip(zones[:-1], zones[1:], strict=True):
+            assert a1 == b0  # contiguous
+        for z0, z1 in zones:
+            assert (z0 - 0.5) % 1 == 0 and (z1 - 0.5) % 1 == 0
+            assert abs(z1 - z0) >= 1
+            assert abs(z1 - e_a) <= 2.0 * abs(z0 - e_a) + 1.0
+
+
+def test_near_box_faces():
+    lo, hi = perspective_split.near_box(np.array([3.2, 20.0, 30.7]), (40, 36, 44), 8.0)
+    np.testing.assert_array_equal(lo, [-1.0, 12.5, 22.5])
+    np.testing.assert_array_equal(hi, [11.5, 27.5, 38.5])
+    lo, hi = perspective_split.near_box(np.array([35.0, 18.0, 40.0]), (40, 36, 44), 8.0)
+    assert hi[0] == 40 and hi[2] == 44  # on the support: nothing beyond
+
+
+def test_plane_ranges_of_a_layer_render_add_up(blobs):
+    """X-ray sums are linear: the renders of two complementary plane ranges, and of two
+    complementary pixel masks, add up to the whole render."""
+    cv, _ = blobs
+    pv = look_at([19.5, 17.5, -30.0], [19.5, 17.5, 22.0], 32, 28, 40.0)
+    kw = dict(margin=4, slabs=1, stats=None)
+    whole, _, _ = perspective_shear_warp.render_perspective(cv, pv, XRAY, **kw)
+    parts = [
+        perspective_shear_warp.render_perspective(cv, pv, XRAY, axis=2, z_range=r, **kw)[0]
+        for r in ((-0.5, 17.5), (17.5, 43.5))
+    ]
+    assert parts[0].sum() > 0.2 * whole.sum() and parts[1].sum() > 0.2 * whole.sum()
+    # each range on its own base plane: the same sums, sampled differently (measured: whole
+    # 1.86 from the line integrals, the two parts 2.12)
+    assert abs((parts[0] + parts[1]).sum() / whole.sum() - 1) < 2e-3
+    ref = raycast.line_integrals(density(cv), pv)[..., None]
+    assert mse255(parts[0] + parts[1], ref) < 1.3 * mse255(whole, ref) + 0.1
+    mask = np.zeros((28, 32), bool)
+    mask[:, :13] = True
+    halves = [
+        perspective_shear_warp.render_perspective(
+            cv, pv, XRAY, axis=2, z_range=(-0.5, 43.5), pixel_mask=m, **kw
+        )[0]
+        for m in (mask, ~mask)
+    ]
+    assert not halves[0][~mask].any() and not halves[1][mask].any()
+    np.testing.assert_allclose(halves[0] + halves[1], whole, atol=2e-3 * whole.max())
+
+
+# ------------------------------------------------------------------ whole renders
+
+INSIDE_EYES = [
+    ([20.0, 18.0, 6.0], [20.0, 18.0, 40.0]),  # near a face, looking across
+    ([21.3, 16.7, 23.2], [5.0, 30.0, 10.0]),  # the middle, oblique
+    ([3.5, 3.5, 3.5], [30.0, 20.0, 25.0]),  # a tile centre near a corner
+    ([20.0, 18.0, 22.0], [20.0, 18.0, 60.0]),  # exactly along an axis
+]
+
+
+@pytest.mark.parametrize("eye, target", INSIDE_EYES)
+def test_eye_inside_matches_ray_casting(blobs, eye, target):
+    cv, dens = blobs
+    pv = look_at(np.array(eye), np.array(target), 48, 40, 30.0)
+    assert perspective_shear_warp.layer_axis(pv, SHAPE) is None
+    ref = raycast.raycast(dens, pv, EXP)
+    res = render.render(cv, pv, EXP)
+    assert res.stats["compositing"] == "split"
+    assert np.isfinite(res.rgba).all()
+    # measured 0.02-3.2 on these small, wide-angle views (the near box is the ray caster's
+    # own; the zones are layer renders); the 128x256x256 CT at 512^2 gives 0.03-1.9
+    assert mse255(res.rgba[..., 0], ref[..., 0]) < 5.0
+    np.testing.assert_allclose(res.rgba[..., 3].mean(), ref[..., 3].mean(), rtol=0.03)
+    seen = res.rgba[..., 3] > 0.05
+    assert np.isfinite(res.depth[seen]).all() and (res.depth[seen] > 0).all()
+    x = render.render(cv, pv, XRAY).rgba[..., 0]
+    xref = raycast.line_integrals(dens, pv)
+    assert mse255(x, xref) < 3.0  # measured 0.15-1.8
+    assert abs(x.sum() / xref.sum() - 1) < 0.02
+
+
+def test_eye_inside_qualities_and_opaque_settings(blobs):
+    """Every quality, an opaque k and a colour table, without NaN; opaque renders need
+    little more than the near box."""
+    cv, dens = blobs
+    pv = look_at(np.array([21.3, 16.7, 23.2]), np.array([5.0, 30.0, 10.0]), 40, 32, 25.0)
+    for q in ("fast", "balanced", "high"):
+        res = render.render(cv, pv, EXP, quality=q)
+        assert np.isfinite(res.rgba).all() and res.stats["compositing"] == "split"
+    opaque = TransferFunction("exponential", 200.0)
+    res = render.render(cv, pv, opaque)
+    ref = raycast.raycast(dens, pv, opaque)
+    assert mse255(res.rgba[..., 0], ref[..., 0]) < 2.0
+    assert res.stats["zones"] <= res.stats["near_voxels"]  # zones were skipped or few
+    colour = np.stack([np.linspace(0, 1, 8), np.linspace(1, 0, 8), np.full(8, 0.5)], axis=1)
+    table = TransferFunction("table", 1.0, opacity_table=np.linspace(0, 0.5, 8), color_table=colour)
+    out = render.render(cv, pv, table)
+    ref = raycast.raycast(dens, pv, table)
+    assert np.isfinite(out.rgba).all()
+    assert mse255(out.rgba[..., :3], ref[..., :3]) < 2.0
