@@ -47,7 +47,13 @@ from .perspective import PerspectiveView
 from .shear_warp import CAPPED_BASE_PIXELS, MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
 from .transfer import TransferFunction
 
-__all__ = ["PerspectiveFrame", "layer_axis", "perspective_frame", "render_perspective"]
+__all__ = [
+    "PerspectiveFrame",
+    "depth_ratio",
+    "layer_axis",
+    "perspective_frame",
+    "render_perspective",
+]
 
 
 def layer_axis(view: PerspectiveView, shape: tuple[int, int, int]) -> int | None:
@@ -62,6 +68,19 @@ def layer_axis(view: PerspectiveView, shape: tuple[int, int, int]) -> int | None
         if abs(d[ax]) > score:
             best, score = ax, abs(d[ax])
     return best
+
+
+def depth_ratio(view: PerspectiveView, shape: tuple[int, int, int]) -> float:
+    """How many times farther from the eye the volume's far voxel face is than its near
+    one, along :func:`layer_axis` (``inf`` without a layer axis).  One base plane serves
+    both: its planes near the eye are this many times magnified against the far ones, and
+    so are their projection windows."""
+    a = layer_axis(view, shape)
+    if a is None:
+        return float("inf")
+    e_a = float(view.eye[a])
+    near, far = (-0.5, shape[a] - 0.5) if e_a < 0 else (shape[a] - 0.5, -0.5)
+    return (far - e_a) / (near - e_a)
 
 
 @dataclass
@@ -452,6 +471,10 @@ def render_perspective(
         z_lo, z_hi = sorted(z_range)
         keep = (own[:, a] + n - 1 > z_lo) & (own[:, a] < z_hi)
         ids, own = ids[keep], own[keep]
+    if len(ids) == 0:  # nothing stored (in these planes): an empty image
+        z = np.zeros((H, W), np.float32)
+        stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
+        return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
     proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
     Hb, Wb = frame.shape
     st = proj.starts
@@ -461,6 +484,9 @@ def render_perspective(
         stats["offscreen"] = int(np.count_nonzero(~on))
         keep = np.flatnonzero(on)
         ids, own = ids[keep], own[keep]
+        if len(ids) == 0:  # every subcube off the plane: an empty image
+            z = np.zeros((H, W), np.float32)
+            return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
         proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward

@@ -145,7 +145,7 @@ def render_split(
             rgb += n_rgb
             alpha += n_a
             seen = np.isfinite(n_d)
-            dnum[seen] = (n_a * n_d)[seen]
+            dnum[seen] = n_a[seen] * n_d[seen]
             dw[seen] = n_a[seen]
     stats["t_near"] = stats.get("t_near", 0.0) + time.perf_counter() - t0
     stats["near_voxels"] = near_voxels
@@ -156,8 +156,9 @@ def render_split(
             if (end - face) * side <= 0:
                 continue  # the face is on the volume's support: nothing beyond it
             mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
-            if mask.any():
-                faces.append((a, mask, _zones(e[a], face, end, ZONE_RATIO)))
+            start = max(face, -0.5) if side > 0 else min(face, shape[a] - 0.5)  # in the volume
+            if mask.any() and (end - start) * side > 0:
+                faces.append((a, mask, _zones(e[a], start, end, ZONE_RATIO)))
     total = max(1, sum(len(z) for _, _, z in faces))
     done = 0
     zone_spacing = max(min_spacing, ZONE_MIN_SPACING)

@@ -9,8 +9,10 @@ ray's actual path length through the subcube, and composite front to back
 
 Orthographic views are composited by layers on a base plane and warped to the image
 (:mod:`core.shear_warp`, the default), pinhole cameras likewise on a perspective base plane
-(:mod:`core.perspective_shear_warp`); quality ``paper`` (and an eye inside the volume)
-composites per subcube and per pixel, as below.
+(:mod:`core.perspective_shear_warp`), or, for an eye inside or next to the volume, split
+into a near box ray cast from the few subcubes decoded around the eye and depth zones of
+layers beyond it (:mod:`core.perspective_split`); quality ``paper`` composites per subcube
+and per pixel, as below.
 
 Work the image does not need is skipped, each switch measurable on its own:
 
@@ -304,10 +306,13 @@ def render(
     compositing : {"auto", "layers", "subcubes"}
         ``layers``: macro-voxels are the rays' segments through layers of subcubes,
         composited on a base plane and warped (:mod:`core.shear_warp`, orthographic;
-        :mod:`core.perspective_shear_warp`, pinhole cameras with the eye outside the volume
-        along some axis).  ``subcubes``: the paper's per-subcube macro-voxels composited
-        per pixel (Eqs. 29-30 over each ray's subcubes).  ``auto``: ``layers`` except for
-        quality ``paper``, which follows the paper, and for an eye inside the volume.
+        :mod:`core.perspective_shear_warp`, pinhole cameras whose volume's far face is at
+        most ``perspective_split.ZONE_RATIO`` times as far as its near face; an eye inside
+        or next to the volume: :mod:`core.perspective_split`, a near box ray cast from the
+        decoded subcubes around the eye and depth zones of layers beyond it).
+        ``subcubes``: the paper's per-subcube macro-voxels composited per pixel (Eqs. 29-30
+        over each ray's subcubes).  ``auto``: ``layers`` except for quality ``paper``,
+        which follows the paper.
 
     Returns
     -------
@@ -355,13 +360,13 @@ def render(
                 lod_ratio=LAYER_LOD_RATIO[quality],
                 **common,
             )  # fmt: skip
-        elif perspective_shear_warp.layer_axis(view, cv.shape) is not None:
+        elif perspective_shear_warp.depth_ratio(view, cv.shape) <= perspective_split.ZONE_RATIO:
             out = perspective_shear_warp.render_perspective(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 max_spacing=max_spacing,
                 oversample=LAYER_OVERSAMPLE[quality], **common,
             )  # fmt: skip
-        else:  # the eye inside the volume: a near box ray cast, the rest in layers
+        else:  # the eye inside or next to the volume: a near box ray cast, zones of layers
             out = perspective_split.render_split(
                 cv, view, tf, radius=near_radius(cv.settings.block), spacing_factor=factor,
                 min_spacing=min_spacing, max_spacing=max_spacing,

@@ -39,7 +39,10 @@ def test_xray_matches_perspective_line_integrals(blobs, eye, distance):
     cv, dens = blobs
     pv = _camera(eye, distance)
     res = render.render(cv, pv, XRAY, quality="high")
-    assert res.stats["compositing"] == "layers"
+    # eyes one diagonal away see the far face at up to 2.2 times the near face's distance:
+    # those are split into depth zones (core.perspective_split)
+    want = "layers" if perspective_shear_warp.depth_ratio(pv, SHAPE) <= 2 else "split"
+    assert res.stats["compositing"] == want
     ref = raycast.line_integrals(dens, pv, step=0.25)
     # every voxel plane lands where the camera sees it: no parallel-ray approximation, so
     # an eye one volume diagonal away is as good as a far one (measured 0.005-0.11)
@@ -139,7 +142,7 @@ def test_wide_field_of_view_has_no_nan():
     pv = look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
     for tf in (XRAY, TransferFunction("exponential", 2.0), TransferFunction("linear", 0.5)):
         res = render.render(cv, pv, tf)
-        assert res.stats["compositing"] == "layers"
+        assert res.stats["compositing"] == "split"  # the eye 3 voxels from the volume
         assert np.isfinite(res.rgba).all()
         assert np.all((res.rgba[..., 3] >= 0) & (res.rgba[..., 3] <= 1))
         d = res.depth[np.isfinite(res.depth)]

@@ -203,3 +203,29 @@ def test_eye_inside_qualities_and_opaque_settings(blobs):
     ref = raycast.raycast(dens, pv, table)
     assert np.isfinite(out.rgba).all()
     assert mse255(out.rgba[..., :3], ref[..., :3]) < 2.0
+
+
+@pytest.mark.parametrize("gap", [1.5, 6.0])
+def test_eye_next_to_the_volume_is_split_and_matches_ray_casting(blobs, gap):
+    """An eye just outside a face: one base plane would magnify the near planes 30-100
+    times against the far ones (depth_ratio), so the view is split; it is at least as close
+    to ray casting as the classic layer path (measured 1.06 / 0.60 against 49 / 0.65 at gaps
+    of 1.5 / 6 voxels)."""
+    cv, dens = blobs
+    eye = np.array([19.5, 17.5, -gap])
+    pv = look_at(eye, [19.5, 17.5, 30.0], 40, 40, 20.0)
+    assert perspective_shear_warp.depth_ratio(pv, SHAPE) > perspective_split.ZONE_RATIO
+    res = render.render(cv, pv, EXP)
+    assert res.stats["compositing"] == "split"
+    ref = raycast.raycast(dens, pv, EXP)
+    classic = perspective_shear_warp.render_perspective(cv, pv, EXP, margin=3, slabs=3)
+    err = mse255(res.rgba[..., 0], ref[..., 0])
+    assert err < 2.0
+    assert err < 1.2 * mse255(classic[0][..., 0], ref[..., 0]) + 0.1
+
+
+def test_depth_ratio():
+    pv = look_at([19.5, 17.5, -44.5], [19.5, 17.5, 30.0], 8, 8, 10.0)
+    assert perspective_shear_warp.depth_ratio(pv, SHAPE) == pytest.approx(88.0 / 44.0)
+    inside = look_at([19.5, 17.5, 20.0], [19.5, 17.5, 30.0], 8, 8, 10.0)
+    assert perspective_shear_warp.depth_ratio(inside, SHAPE) == np.inf
