@@ -102,7 +102,7 @@ QUALITIES = {
 # 0.0133, a one-off script).  ``high`` keeps the pixel's spacing.
 LAYER_QUALITIES = {
     "fast": (2, 1, 1.0, 1.0),
-    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, see LAYER_SLAB_VOXELS
+    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, see LAYER_SLAB_VOXELS (4 at n = 8)
     # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
     # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
     # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
@@ -111,16 +111,21 @@ LAYER_QUALITIES = {
     "high": (4, None, 1.0, 0.0),
 }
 
-# Balanced keeps its depth slabs at most 8/3 voxels thick (3 at n <= 8, 6 at n = 16, 12
-# at n = 32): the macro-voxel colour of a thick slab is what departs from voxel compositing
-# on hard edges.  Table 4 on the CT head (93x64x64, one voxel per pixel, exponential /
-# linear), 3 slabs -> these: n = 16 37.7 / 41.4, 13.2 / 14.1 and 24.3 / 26.1 -> 11.4 / 13.7,
+# Balanced keeps its depth slabs at most 2 voxels thick (3 at n <= 4, 4 at n = 8, 8 at
+# n = 16, 16 at n = 32; sessions 5-6: 8/3 voxels, 3 at n = 8): the macro-voxel colour of a
+# thick slab is what departs from voxel compositing on hard edges.  Session 5, 8/3 voxels:
+# Table 4 on the CT head (93x64x64, one voxel per pixel, exponential / linear), 3 slabs ->
+# 6 and 12: n = 16 37.7 / 41.4, 13.2 / 14.1 and 24.3 / 26.1 -> 11.4 / 13.7,
 # 3.6 / 4.0 and 5.6 / 6.1 on <0.5 0 1>, <0.48 0.1 0.95> and (0.3,0.5,0.81) (the paper: 16.8-
 # 19.4); n = 32 134.6 / 142.4, 57.2 / 59.6, 54.5 / 55.6 -> 11.3 / 13.5, 3.5 / 3.9, 5.8 / 6.1
 # (the paper: 25.8-28.3), for 0-5 % more time there; on the 256x256x128 CT at 512^2 n = 16
 # takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
 # 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
-LAYER_SLAB_VOXELS = {"fast": None, "balanced": 8 / 3, "high": None}  # None: no bound
+# Session 7, 2 voxels: in session 6's one-off scripts (n = 8, medians of 5 interleaved)
+# MNI T1 (exponential, k = 1 / 0.25) went 75.0 -> 33.8 / 10.8 -> 3.8 for 1.06-1.08x the
+# time and the smooth 256x256x128 CT cost 1.10x; the session-7 benchmark tables
+# (results/render, results/scaling) are rerun with it.
+LAYER_SLAB_VOXELS = {"fast": None, "balanced": 2.0, "high": None}  # None: no bound
 
 # Opacity renders keep the base plane at most this many voxels apart, however coarse the
 # output pixels, and the warp averages it down to them.
@@ -135,7 +140,7 @@ def layer_slabs(quality: str, n: int) -> int:
     """Depth slabs per layer of subcubes for a layer-compositing ``quality`` and subcube size
     ``n``: ``LAYER_QUALITIES``' count (None: one per voxel layer), raised until no slab is
     thicker than ``LAYER_SLAB_VOXELS`` (``fast`` one, ``balanced`` at least three and none
-    thicker than 8/3 voxels, ``high`` one per voxel layer)."""
+    thicker than 2 voxels, ``high`` one per voxel layer)."""
     slabs = LAYER_QUALITIES[quality][1]
     if slabs is None:
         return int(n)
