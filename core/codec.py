@@ -986,7 +986,7 @@ def prefix_coefficients(
 
 def decode_box(cv: CompressedVolume, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Normalised density ``(value - value_min) / value_range`` of the voxels ``[lo, hi)``
-    (index box, clipped to the volume), float32 of shape ``hi - lo``: only the subcubes
+    (index box, clipped to the volume), float32 of the clipped box's shape: only the subcubes
     that meet the box are decoded, so a renderer can read a small region (the near field
     of a pinhole eye inside the volume, :mod:`core.perspective_split`) without the volume.
     The same voxels as ``decode`` (then normalised) gives there."""

@@ -6,7 +6,8 @@ factorization, carried into the frequency domain):
 1. **Base plane.**  ``a`` is the layers' axis (:func:`layer_axis`: the one most parallel
    to the view among those along which the eye lies outside the volume's support
    ``[-1, N_a]``, so every ray crosses the planes ``i_a = const`` in one order; an eye
-   inside the volume has none, and :func:`core.render.render` composites per subcube) and
+   inside the volume has none, and :func:`core.render.render` splits the view instead,
+   :mod:`core.perspective_split`, as it does for an eye next to the volume) and
    ``z0`` the volume's near voxel face along ``a``.  Every point ``p`` projects through
    the eye ``e`` onto the plane ``i_a = z0``; a plane ``i_a = z`` of voxels lands there *scaled* by
    ``sigma(z) = (z0 - e_a) / (z - e_a)`` about the eye's foot.  So the projection of a
@@ -180,12 +181,9 @@ def perspective_frame(
         gx = np.linspace(0.5, view.width - 0.5, 17)
         gy = np.linspace(0.5, view.height - 0.5, 17)
         X, Y = (g.ravel() for g in np.meshgrid(gx, gy))
-    else:  # every served pixel (their hits bound the plane below), some for the spacing
-        mr, mc = np.nonzero(pixel_mask)
-        if mr.size == 0:
-            return None
-        every = max(1, mr.size // 1024)
-        X, Y = mc[::every] + 0.5, mr[::every] + 0.5
+    else:  # the served pixels (all bound the plane, below), 1024 of those that see the
+        mr, mc = np.nonzero(pixel_mask)  # volume set the spacing
+        X, Y = mc + 0.5, mr + 0.5
     with np.errstate(divide="ignore", invalid="ignore"):
         centre = (np.asarray(shape, np.float64) - 1) / 2.0
         pts = view.project(np.vstack([centre, corners.reshape(3, -1).T]))
@@ -203,9 +201,14 @@ def perspective_frame(
         return pt, ok
 
     p0, ok0 = hit(X, Y)
+    inside = ok0 & np.all((p0 >= v_lo) & (p0 <= v_hi), axis=-1)
+    if pixel_mask is not None and np.count_nonzero(inside) > 1024:
+        keep = np.flatnonzero(inside)
+        X, Y, p0, ok0 = (x[keep[:: keep.size // 1024]] for x in (X, Y, p0, ok0))
+        inside = np.ones(X.shape, bool)
     px, okx = hit(X + eps, Y)
     py, oky = hit(X, Y + eps)
-    inside = ok0 & okx & oky & np.all((p0 >= v_lo) & (p0 <= v_hi), axis=-1)
+    inside &= okx & oky
     if not inside.any():
         return None  # no output pixel's ray meets the volume
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
@@ -219,12 +222,14 @@ def perspective_frame(
     cy = np.array([0.0, 0.0, view.height, view.height])
     pc, okc = hit(cx, cy)
     lo0, hi0 = v_lo.copy(), v_hi.copy()
-    if pixel_mask is not None:  # the served pixels' rays, which all meet the plane
-        pm, okm = hit(mc + 0.5, mr + 0.5)
+    if pixel_mask is not None:  # the served pixels' footprints: their corners' rays
+        pm = [hit(mc + dx, mr + dy) for dx in (0.0, 1.0) for dy in (0.0, 1.0)]
+        okm = np.all([ok for _, ok in pm], axis=0)
         if not okm.any():
             return None
-        lo0 = np.maximum(lo0, pm[okm].min(axis=0))
-        hi0 = np.minimum(hi0, pm[okm].max(axis=0))
+        pts_m = np.concatenate([p[okm] for p, _ in pm])
+        lo0 = np.maximum(lo0, pts_m.min(axis=0))
+        hi0 = np.minimum(hi0, pts_m.max(axis=0))
     elif okc.all():
         lo0 = np.maximum(lo0, pc.min(axis=0))
         hi0 = np.minimum(hi0, pc.max(axis=0))
@@ -277,6 +282,7 @@ class _Projector:
         margin: int,
         oversample: int = 1,
         z_range: tuple[float, float] | None = None,
+        first_plane_half: bool = False,
     ):
         self.fr = frame
         self.o = int(oversample)
@@ -294,8 +300,11 @@ class _Projector:
         if z_range is not None:
             z_lo, z_hi = sorted(z_range)
             inside = (z > z_lo) & (z < z_hi)
-            if not inside.all():
-                self.plane_w = inside.astype(np.float32)
+            w = inside.astype(np.float32)
+            if first_plane_half:  # the plane next to the near face: half of it is in front
+                w[z == z_range[0] + 0.5 * frame.forward] *= np.float32(0.5)
+            if not np.all(w == 1):
+                self.plane_w = w
             z = np.clip(z, np.ceil(z_lo), np.floor(z_hi))
         self.sigma = (frame.z0 - e[a]) / (z - e[a])
         bc = np.stack([own[:, frame.cols_axis], own[:, frame.rows_axis]], axis=-1)  # (B, 2)
@@ -388,15 +397,22 @@ class _Projector:
         return img, self.starts[idx]
 
 
-def _base_rays(fr: PerspectiveFrame, shape, z_range: tuple[float, float] | None = None):
+def _base_rays(
+    fr: PerspectiveFrame,
+    shape,
+    z_range: tuple[float, float] | None = None,
+    first_plane_half: bool = False,
+):
     """Per base pixel: support interval across ``a`` (``t >= 0``; with ``z_range``, also
-    within those planes along ``a``), ``|dir|`` and the factor ``|dir| / |dir_a|`` (float32
-    (Hb, Wb)); rays ``e + t dir``, ``dir = B - e``."""
+    within those planes along ``a``, from the first plane itself with ``first_plane_half``),
+    ``|dir|`` and the factor ``|dir| / |dir_a|`` (float32 (Hb, Wb)); rays ``e + t dir``,
+    ``dir = B - e``."""
     dirs = fr.pixel_points() - fr.eye
     lo_t = np.zeros(fr.shape)
     hi_t = np.full(fr.shape, np.inf)
     if z_range is not None:  # p_a = e_a + t (z0 - e_a): the same t on the whole plane
-        t_a = [(z - fr.eye[fr.axis]) / (fr.z0 - fr.eye[fr.axis]) for z in z_range]
+        z_near = z_range[0] + (0.5 * fr.forward if first_plane_half else 0.0)
+        t_a = [(z - fr.eye[fr.axis]) / (fr.z0 - fr.eye[fr.axis]) for z in (z_near, z_range[1])]
         lo_t[:] = max(0.0, min(t_a))
         hi_t[:] = max(t_a)
     for ax in (fr.rows_axis, fr.cols_axis):
@@ -436,14 +452,18 @@ def render_perspective(
     axis: int | None = None,
     z_range: tuple[float, float] | None = None,
     pixel_mask: np.ndarray | None = None,
+    first_plane_half: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Render a pinhole view by perspective shear-warp (module docstring).
 
     Returns ``(rgb, alpha, depth)`` like :func:`core.shear_warp.render_layers` (``depth``:
     the distance from the eye, ``inf`` where nothing is seen), or ``None`` when the eye is
-    inside the volume along every axis.  ``axis``, ``z_range`` and ``pixel_mask`` render
-    only the planes ``z_range`` along ``axis`` for the masked pixels (the others are left
-    empty; see :func:`perspective_frame` and :mod:`core.perspective_split`).
+    inside the volume along every axis.  ``axis``, ``z_range`` (half-integer plane
+    coordinates ``(near, far)`` along ``axis``, index space) and ``pixel_mask`` (bool (H, W))
+    render only those planes for the masked pixels (the others are left empty; see
+    :func:`perspective_frame` and :mod:`core.perspective_split`); ``first_plane_half``
+    counts the plane next to the near end at half weight and starts the rays there (its
+    other half belongs to what lies in front, :mod:`core.perspective_split`).
     """
     n = cv.settings.block
     if stats is None:
@@ -475,7 +495,7 @@ def render_perspective(
         z = np.zeros((H, W), np.float32)
         stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
         return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
-    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
+    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
     Hb, Wb = frame.shape
     st = proj.starts
     S_r, S_c = proj.size
@@ -487,10 +507,10 @@ def render_perspective(
         if len(ids) == 0:  # every subcube off the plane: an empty image
             z = np.zeros((H, W), np.float32)
             return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
-        proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range)
+        proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward
-    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape, z_range)
+    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape, z_range, first_plane_half)
     stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
     setup = layers.LayerSetup(

@@ -7,10 +7,14 @@ bound, so one base plane cannot serve the planes near the eye and far from it.  
 splits the view instead:
 
 1. **Near box.**  ``N`` is the box of voxels within ``radius`` of the eye along each axis
-   (faces on half-integer planes, clipped to the volume's support).  Only the subcubes that
-   meet it are decoded (:func:`core.codec.decode_box`), and it is ray cast from the eye to
-   where each ray leaves it (:func:`core.raycast.march` with ``s_max``): the ground truth's
-   own sampler, where one voxel covers many pixels.
+   (faces on half-integer planes; a face with fewer than :data:`ABSORB_PLANES` voxel planes
+   beyond it moves out to the volume's support).  Only the subcubes that meet it are decoded
+   (:func:`core.codec.decode_box`), and it is ray cast from the eye to where each ray leaves
+   it (:func:`core.raycast.march` with ``s_max``): the ground truth's own sampler, where one
+   voxel covers many pixels.  Rays that go on into a zone are cast half a voxel further, to
+   the first voxel plane beyond the face, and the zone counts that plane at half weight:
+   the trapezoid rule of the trilinear interpolant between the two, so the seam adds
+   nothing and loses nothing.
 2. **Exit faces.**  Every ray leaves ``N`` through one face, ``(axis a, side)``.  From there
    it moves only further along that side of ``a``, so the rest of it lies in the half-space
    beyond the face's plane, and the eye lies outside that half-space: perspective
@@ -18,10 +22,11 @@ splits the view instead:
    pixels that leave through the face (``pixel_mask``), renders it.  A face on the volume's
    support has nothing beyond it.
 3. **Depth zones.**  Each half-space is cut into zones whose far plane is at most
-   :data:`ZONE_RATIO` times as far from the eye as their near one, each zone on its own base
-   plane: the voxel planes of a zone are scaled by at most that ratio, so its windows stay
-   small (the base spacing is at least :data:`ZONE_MIN_SPACING` voxels of the zone's far
-   plane, whatever the quality).
+   :data:`ZONE_RATIO` times as far from the eye as their near one (ends on subcube
+   boundaries where that keeps a plane, so no layer of subcubes is projected twice), each
+   zone on its own base plane: the voxel planes of a zone are scaled by at most that ratio,
+   so its windows stay small (the base spacing is at least :data:`ZONE_MIN_SPACING` voxels of
+   the zone's far plane, whatever the quality).
 4. **Composite** front to back per pixel (Eqs. 29-30 on the pieces' premultiplied colour
    and opacity): the near box, then the zones in order; X-ray sums them.  Pixels already
    opaque (above ``1 - eps``) are not served by the zones behind.
@@ -35,11 +40,16 @@ from collections.abc import Callable
 import numpy as np
 
 from . import codec, raycast
+from .errors import CvrSettingsError
 from .perspective import PerspectiveView
 from .perspective_shear_warp import render_perspective
 from .transfer import TransferFunction
 
-__all__ = ["ZONE_RATIO", "ZONE_MIN_SPACING", "near_box", "render_split"]
+__all__ = ["ABSORB_PLANES", "ZONE_RATIO", "ZONE_MIN_SPACING", "near_box", "render_split"]
+
+#: A near-box face with fewer voxel planes than this beyond it moves out to the volume's
+#: support (those planes are ray cast with the box instead of a zone render of their own).
+ABSORB_PLANES = 4
 
 #: The far plane of a depth zone is at most this many times as far from the eye as its near
 #: plane.
@@ -53,33 +63,44 @@ ZONE_MIN_SPACING = 0.5
 def near_box(
     eye: np.ndarray, shape: tuple[int, int, int], radius: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Faces ``(lo, hi)`` (3,) of the near box around ``eye`` (index space): the half-integer
-    planes at least ``radius`` voxels from the eye, or the volume's support ``-1`` / ``N``
-    where those would lie outside the voxels (nothing beyond them)."""
+    """Faces ``(lo, hi)`` (3,) of the near box around ``eye`` (index space): the nearest
+    half-integer planes at least ``radius`` voxels from the eye, except that a face with
+    fewer than :data:`ABSORB_PLANES` voxel planes beyond it moves out to the volume's
+    support ``-1`` / ``N`` (nothing beyond it).  For an eye outside the volume the box may
+    lie partly or wholly outside the voxels."""
     e = np.asarray(eye, np.float64)
     n = np.asarray(shape, np.float64)
-    lo = np.floor(e - radius) + 0.5
-    hi = np.ceil(e + radius) - 0.5
-    lo = np.where(lo <= -0.5, -1.0, lo)
-    hi = np.where(hi >= n - 0.5, n, hi)
+    lo = np.floor(e - radius - 0.5) + 0.5
+    hi = np.ceil(e + radius + 0.5) - 0.5
+    lo = np.where(lo + 0.5 < ABSORB_PLANES, np.minimum(lo, -1.0), lo)  # planes 0 .. lo - 1/2
+    hi = np.where(n - 0.5 - hi < ABSORB_PLANES, np.maximum(hi, n), hi)
     return lo, hi
 
 
-def _zones(e_a: float, face: float, end: float, ratio: float) -> list[tuple[float, float]]:
+def _zones(
+    e_a: float, face: float, end: float, ratio: float, n: int = 1
+) -> list[tuple[float, float]]:
     """Half-integer plane ranges ``(near, far)`` from ``face`` to ``end`` along one axis,
-    each far plane at most ``ratio`` times as far from the eye ``e_a`` as its near plane."""
+    each far plane at most ``ratio`` times as far from the eye ``e_a`` as its near plane
+    (rounded towards the eye, at least one voxel plane per zone) and moved back to a
+    subcube boundary (``k n - 1/2``) where that keeps a plane; a last zone thinner than
+    ``n`` planes joins the one before."""
     sign = 1.0 if end > face else -1.0
     out, z = [], face
     while (end - z) * sign > 0:
-        d = abs(z - e_a)
-        z_far = e_a + sign * d * ratio
-        z_far = np.floor(z_far) + 0.5 if sign > 0 else np.ceil(z_far) - 0.5
+        z_far = e_a + sign * abs(z - e_a) * ratio
+        z_far = np.floor(z_far - 0.5) + 0.5 if sign > 0 else np.ceil(z_far + 0.5) - 0.5
+        snap = (np.floor if sign > 0 else np.ceil)((z_far + 0.5) / n) * n - 0.5
+        if (snap - z) * sign >= 1:
+            z_far = snap
         if (z_far - z) * sign < 1:
             z_far = z + sign  # at least one voxel plane
         if (z_far - end) * sign > 0:
             z_far = end
         out.append((float(z), float(z_far)))
         z = z_far
+    if len(out) > 1 and abs(out[-1][1] - out[-1][0]) < n:
+        out[-2:] = [(out[-2][0], out[-1][1])]
     return out
 
 
@@ -112,32 +133,56 @@ def render_split(
     ``radius`` is the near box's half-width in voxels; the other settings are those of the
     layer renders of the zones.
     """
+    if not radius >= 1.0:
+        raise CvrSettingsError(f"the near box's radius must be at least 1 voxel, got {radius}")
     xray = tf.kind == "xray"
     H, W = view.height, view.width
     C = 1 if tf.is_grey else 3
     e = np.asarray(view.eye, np.float64)
     shape = tuple(int(s) for s in cv.shape)
+    last = np.asarray(shape, np.float64) - 0.5  # the last voxel plane's far side
     lo, hi = near_box(e, shape, radius)
     t0 = time.perf_counter()
-    # 1. the near box: decode its voxels (and one more on each side, for the interpolant)
-    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64)
-    v_hi = np.ceil(np.minimum(hi, np.asarray(shape) - 0.5)).astype(np.int64) + 1
     d = view.ray_directions()  # (H, W, 3), not normalised
     with np.errstate(divide="ignore", invalid="ignore"):
         t_face = np.where(d > 0, (hi - e) / d, np.where(d < 0, (lo - e) / d, np.inf))
     exit_axis = np.argmin(t_face, axis=-1)
     t_exit = np.take_along_axis(t_face, exit_axis[..., None], axis=-1)[..., 0]
-    s_max = (np.maximum(t_exit, 0.0) * np.linalg.norm(d, axis=-1)).astype(np.float32)
+    # 2. the faces with voxel planes beyond them, the pixels that leave through each, and
+    # where their near segment stops: at the first plane beyond the face (item 1)
+    t_stop = np.maximum(t_exit, 0.0)
+    faces = []
+    for a in range(3):
+        for side, face, end in ((1, hi[a], last[a]), (-1, lo[a], -0.5)):
+            start = max(face, -0.5) if side > 0 else min(face, last[a])  # in the volume
+            if (end - start) * side <= 0:
+                continue  # nothing beyond this face
+            mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
+            if not mask.any():
+                continue
+            seam = start == face  # the face lies among the voxels: the half-weight plane
+            if seam:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t_plane = (face + 0.5 * side - e[a]) / d[..., a]
+                t_stop = np.where(mask, t_plane, t_stop)
+            zones = _zones(e[a], start, end, ZONE_RATIO, cv.settings.block)
+            faces.append((a, mask, zones, seam))
+    # 1. the near box: decode its voxels (two more on each side for the interpolant and the
+    # half-voxel past a face) and ray cast every pixel to its stop
+    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - 1
+    v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + 2
+    v_lo, v_hi = np.maximum(v_lo, 0), np.minimum(v_hi, shape)
     rgb = np.zeros((H, W, C), np.float32)
     alpha = np.zeros((H, W), np.float32)
     dnum = np.zeros((H, W), np.float32)
     dw = np.zeros((H, W), np.float32)
     near_voxels = 0
-    if np.all(v_hi > v_lo):
+    meets = np.all(hi > -0.5) and np.all(lo < last)  # the box overlaps the voxels
+    if meets and np.all(v_hi > v_lo):
         dens = codec.decode_box(cv, v_lo, v_hi)
         near_voxels = int(dens.size)
-        o = np.maximum(v_lo, 0)
-        sub = PerspectiveView(e - o, view.pixel_to_ray, W, H)
+        sub = PerspectiveView(e - v_lo, view.pixel_to_ray, W, H)
+        s_max = (t_stop * np.linalg.norm(d, axis=-1)).astype(np.float32)
         if xray:
             rgb[..., 0] = raycast.line_integrals(dens, sub, s_max=s_max) * np.float32(tf.k)
         else:
@@ -149,22 +194,13 @@ def render_split(
             dw[seen] = n_a[seen]
     stats["t_near"] = stats.get("t_near", 0.0) + time.perf_counter() - t0
     stats["near_voxels"] = near_voxels
-    # 2-3. the zones beyond each exit face
-    faces = []
-    for a in range(3):
-        for side, face, end in ((1, hi[a], shape[a] - 0.5), (-1, lo[a], -0.5)):
-            if (end - face) * side <= 0:
-                continue  # the face is on the volume's support: nothing beyond it
-            mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
-            start = max(face, -0.5) if side > 0 else min(face, shape[a] - 0.5)  # in the volume
-            if mask.any() and (end - start) * side > 0:
-                faces.append((a, mask, _zones(e[a], start, end, ZONE_RATIO)))
-    total = max(1, sum(len(z) for _, _, z in faces))
+    # 3. the zones beyond each face
+    total = max(1, sum(len(z) for _, _, z, _ in faces))
     done = 0
     zone_spacing = max(min_spacing, ZONE_MIN_SPACING)
     zones_run = 0
-    for a, mask, zones in faces:
-        for z_range in zones:
+    for a, mask, zones, seam in faces:
+        for zi, z_range in enumerate(zones):
             served = mask if xray or not early_termination else mask & (alpha < 1.0 - eps)
             done += 1
             if not served.any():
@@ -177,6 +213,7 @@ def render_split(
                 oversample=oversample, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
                 early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
                 cancel=cancel, stats=sub_stats, axis=a, z_range=z_range, pixel_mask=served,
+                first_plane_half=seam and zi == 0,
             )  # fmt: skip
             zones_run += 1
             for k in ("projected", "terminated", "offscreen", "t_decode", "t_project"):

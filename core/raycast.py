@@ -18,7 +18,10 @@ outside contribute nothing, so rays are only processed inside their interval.
 For axis-aligned views of :func:`~core.camera.orthographic_view` with ``step = 1``
 every sample is a voxel centre.  Perspective views (:class:`core.perspective.PerspectiveView`)
 cast each pixel's ray from the eye along its own direction, ``s`` the distance from the
-eye (only ``s >= 0`` is seen).
+eye (only ``s >= 0`` is seen).  Each sample stands for the step centred on it, except
+where a ray's interval starts at an eye inside the volume (the first sample, at the eye,
+stands for ``[0, step / 2]``, so the sum starts where the ray does) and where it is cut
+short by a caller's ``s_max`` (the last sample stands for the rest, up to ``s_max``).
 
 Performance
 -----------
@@ -276,7 +279,10 @@ class _Batch:
     ``ids`` flat pixel index, ``o`` (3, R) float32 padded position of each ray's
     first sample (computed in float64, so far-away ``t = 0`` planes cost no
     precision), ``nst`` number of samples, ``neg_tmax`` minus the largest sample
-    count of the ray's tile (ascending).  Sample ``j`` of a ray is at ``o + j step u``.
+    count of the ray's tile (ascending), ``s0`` the distance of its first sample and
+    ``first_len`` / ``last_len`` (None when every sample is one step) the lengths its
+    first and last samples stand for (module docstring).  Sample ``j`` of a ray is at
+    ``o + j step u``.
 
     Rays are grouped in ``TILE x TILE`` pixel tiles (spatially coherent gathers),
     tiles sorted by their longest ray; at depth step ``j`` the tiles still marching
@@ -391,7 +397,8 @@ def line_integrals(
 ) -> np.ndarray:
     """X-ray image: the line integral of the density along every pixel's ray (Eq. 17).
 
-    Riemann sum ``step * sum_k D(p(s_k))`` of the trilinear interpolant (zero outside
+    Riemann sum ``sum_k len_k D(p(s_k))``, ``len_k = step`` but at the ends described in
+    the module docstring, of the trilinear interpolant (zero outside
     the volume) at ``s_k in step * Z`` (index-space length; see the module docstring).
 
     Parameters
@@ -402,7 +409,8 @@ def line_integrals(
     step : float
         Sample spacing in voxels of index-space length, ``>= 0.001``.
     s_max : ndarray, shape (H, W), optional
-        Each ray's integral stops at this distance (NaN: no limit), as in :func:`march`.
+        Each ray's integral stops at this distance (index-space length from the ray's
+        ``s = 0``, the eye for pinhole views; NaN: no limit), as in :func:`march`.
 
     Returns
     -------
@@ -445,7 +453,8 @@ def raycast(
 ) -> np.ndarray:
     """Ground-truth front-to-back ray casting (Eqs. 19-20) of the normalised density.
 
-    Every sample ``D`` is one segment of length ``step``: opacity
+    Every sample ``D`` is one segment of length ``step`` (at an eye inside the volume, the
+    first one half a step: the module docstring): opacity
     ``O_v = 1 - (1 - O(D))**step`` (``= O(D)`` for ``step = 1``) and premultiplied colour
     ``C(D) O_v`` from :func:`core.composite.aggregate_avg`, accumulated with
     :func:`core.composite.composite_front_to_back`.  For ``"xray"`` the image is

@@ -78,7 +78,7 @@ def test_march_to_s_max_is_the_exponential_slab_closed_form(length):
     assert np.all((dep > 0) & (dep < length))
 
 
-def test_march_without_limits_is_raycast(blobs):
+def test_march_with_a_nan_s_max_is_unlimited(blobs):
     _, dens = blobs
     pv = look_at([20.0, 18.0, 21.0], [30.0, 25.0, 40.0], 24, 20, 15.0)
     tf = TransferFunction("exponential", 3.0)
@@ -104,24 +104,31 @@ def test_line_integrals_to_s_max(blobs):
 # ------------------------------------------------------------------ pieces of a layer render
 
 
-def test_zones_cover_the_half_space_within_the_ratio():
-    for e_a, face, end in ((10.3, 18.5, 199.5), (150.0, 120.5, -0.5), (0.0, 8.5, 9.5)):
-        zones = perspective_split._zones(e_a, face, end, 2.0)
+@pytest.mark.parametrize("n", [1, 4, 8])
+def test_zones_cover_the_half_space_within_the_ratio(n):
+    cases = ((10.3, 18.5, 199.5), (150.0, 120.5, -0.5), (0.0, 8.5, 9.5), (10.0, 18.5, 63.5))
+    for e_a, face, end in cases:
+        zones = perspective_split._zones(e_a, face, end, 2.0, n)
         assert zones[0][0] == face and zones[-1][1] == end
         for (_, a1), (b0, _) in zip(zones[:-1], zones[1:], strict=True):
             assert a1 == b0  # contiguous
-        for z0, z1 in zones:
+            assert (a1 + 0.5) % n == 0  # inner ends on subcube boundaries
+        for i, (z0, z1) in enumerate(zones):
             assert (z0 - 0.5) % 1 == 0 and (z1 - 0.5) % 1 == 0
             assert abs(z1 - z0) >= 1
-            assert abs(z1 - e_a) <= 2.0 * abs(z0 - e_a) + 1.0
+            if i < len(zones) - 2 or len(zones) == 1:  # the last may have taken a thin tail
+                assert abs(z1 - e_a) <= 2.0 * abs(z0 - e_a)
 
 
 def test_near_box_faces():
     lo, hi = perspective_split.near_box(np.array([3.2, 20.0, 30.7]), (40, 36, 44), 8.0)
-    np.testing.assert_array_equal(lo, [-1.0, 12.5, 22.5])
-    np.testing.assert_array_equal(hi, [11.5, 27.5, 38.5])
-    lo, hi = perspective_split.near_box(np.array([35.0, 18.0, 40.0]), (40, 36, 44), 8.0)
-    assert hi[0] == 40 and hi[2] == 44  # on the support: nothing beyond
+    np.testing.assert_array_equal(lo, [-5.5, 11.5, 22.5])  # at least 8 from the eye
+    np.testing.assert_array_equal(hi, [11.5, 28.5, 39.5])
+    lo, hi = perspective_split.near_box(np.array([35.0, 18.0, 30.5]), (40, 36, 44), 8.0)
+    assert hi[0] >= 40  # past the last voxel plane: nothing beyond
+    assert hi[2] == 38.5  # planes 39..43 beyond it: kept
+    lo, hi = perspective_split.near_box(np.array([20.0, 3.5, 20.0]), (40, 36, 44), 1.0)
+    assert lo[1] == -1.0  # 1.5: planes 0 and 1 only beyond it, absorbed
 
 
 def test_plane_ranges_of_a_layer_render_add_up(blobs):
@@ -159,14 +166,14 @@ INSIDE_EYES = [
     ([20.0, 18.0, 6.0], [20.0, 18.0, 40.0]),  # near a face, looking across
     ([21.3, 16.7, 23.2], [5.0, 30.0, 10.0]),  # the middle, oblique
     ([3.5, 3.5, 3.5], [30.0, 20.0, 25.0]),  # a tile centre near a corner
-    ([20.0, 18.0, 22.0], [20.0, 18.0, 60.0]),  # exactly along an axis
+    ([20.0, 18.0, 22.0], [20.0, 18.0, 60.0]),  # exactly along an axis (odd image size)
 ]
 
 
 @pytest.mark.parametrize("eye, target", INSIDE_EYES)
 def test_eye_inside_matches_ray_casting(blobs, eye, target):
     cv, dens = blobs
-    pv = look_at(np.array(eye), np.array(target), 48, 40, 30.0)
+    pv = look_at(np.array(eye), np.array(target), 49, 41, 30.0)
     assert perspective_shear_warp.layer_axis(pv, SHAPE) is None
     ref = raycast.raycast(dens, pv, EXP)
     res = render.render(cv, pv, EXP)
@@ -196,13 +203,49 @@ def test_eye_inside_qualities_and_opaque_settings(blobs):
     res = render.render(cv, pv, opaque)
     ref = raycast.raycast(dens, pv, opaque)
     assert mse255(res.rgba[..., 0], ref[..., 0]) < 2.0
-    assert res.stats["zones"] <= res.stats["near_voxels"]  # zones were skipped or few
+    # opaque near the eye: the zones behind serve fewer pixels and project fewer subcubes
+    faint = render.render(cv, pv, TransferFunction("exponential", 0.02)).stats["projected"]
+    assert res.stats["projected"] < 0.5 * faint
     colour = np.stack([np.linspace(0, 1, 8), np.linspace(1, 0, 8), np.full(8, 0.5)], axis=1)
     table = TransferFunction("table", 1.0, opacity_table=np.linspace(0, 0.5, 8), color_table=colour)
     out = render.render(cv, pv, table)
     ref = raycast.raycast(dens, pv, table)
     assert np.isfinite(out.rgba).all()
     assert mse255(out.rgba[..., :3], ref[..., :3]) < 2.0
+
+
+@pytest.mark.parametrize("gap", [9.5, 20.0, 40.0])
+def test_eye_outside_with_the_near_box_off_the_volume(blobs, gap):
+    """The near box lies (partly or wholly) outside the voxels: nothing to ray cast there,
+    the zones do everything (X-ray and opacity)."""
+    cv, dens = blobs
+    pv = look_at(np.array([19.5, 17.5, -gap]), [19.5, 17.5, 30.0], 33, 33, 25.0)
+    for tf, ref in ((XRAY, raycast.line_integrals(dens, pv)), (EXP, None)):
+        res = render.render(cv, pv, tf)
+        assert np.isfinite(res.rgba).all()
+        if ref is not None:  # measured 1.5 / 3.1 / 2.5, the classic path 0.4 / 2.6 / 2.5
+            assert mse255(res.rgba[..., 0], ref) < 4.0
+            assert abs(res.rgba[..., 0].sum() / ref.sum() - 1) < 0.01
+
+
+def test_the_seam_between_the_near_box_and_a_zone_is_exact():
+    """A step in density right behind the near box's face: the near box is ray cast to the
+    first plane beyond the face, which the zone counts at half weight, so the X-ray sums
+    are the trilinear interpolant's line integrals (a fine-step ray cast) there too.
+    Counting that plane whole and stopping at the face instead loses 1/8 voxel per ray."""
+    a = np.zeros((40, 36, 44), np.float32)
+    a[:, :, 19:] = 1.0  # eye at z = 10, radius 8: the near face at 18.5
+    a[:, :, :4] = 0.5
+    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=70.0))
+    dens = density(cv)
+    pv = look_at(np.array([19.5, 17.5, 10.0]), [19.5, 17.5, 40.0], 21, 21, 60.0)
+    assert perspective_split.near_box(pv.eye, a.shape, 8.0)[1][2] == 18.5
+    got = render.render(cv, pv, XRAY).rgba[..., 0]
+    ref = raycast.line_integrals(dens, pv, step=0.02)
+    # near the axis the layers are exact too (measured 0.9997-0.9999 of the reference; the
+    # old seam gave 25.125 / 25): off it, the magnified layers' step edge is off by < 0.7 %
+    np.testing.assert_allclose(got[9:12, 9:12], ref[9:12, 9:12], rtol=1e-3)
+    np.testing.assert_allclose(got, ref, rtol=1e-2)
 
 
 @pytest.mark.parametrize("gap", [1.5, 6.0])
