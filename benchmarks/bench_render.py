@@ -800,6 +800,14 @@ def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
     return rows
 
 
+def levers_slabs(res: dict) -> int:
+    """Depth slabs of the levers' default in a results file (older files: 3)."""
+    for r in res.get("speed", {}).get("levers", []):
+        if r["case"] == "default" and "slabs" in r:
+            return int(r["slabs"])
+    return 3
+
+
 def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     """Layer compositing settings on the large volume: depth slabs, window margin and base
     spacing around the default (n = 8, ``balanced``), with each stage's time and the X-ray
@@ -812,16 +820,17 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
-    margin, slabs, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
+    margin, _, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
+    slabs = render_mod.layer_slabs("balanced", 8)  # what render() passes at n = 8
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
-    for sl in (1, 4, 8):
+    for sl in sorted({1, 3, 4, 8} - {slabs}):
         cases[f"slabs={sl}"] = {"slabs": sl}
     for mg in (2, 6):
         cases[f"margin={mg}"] = {"margin": mg}
     for f in (0.75, 0.5):
         cases[f"spacing={f}"] = {"spacing_factor": f, "min_spacing": 0.0}
     if quick:
-        cases = {k: cases[k] for k in ("default", "slabs=4")}
+        cases = {k: cases[k] for k in ("default", "slabs=1")}
     xray = TransferFunction("xray")
     rows = []
     for view_name in ["(0.3,0.5,0.81)"] if quick else ["(0.3,0.5,0.81)", "<0.48 0.1 0.95>"]:
@@ -848,6 +857,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
                 {
                     "view": view_name,
                     "case": c,
+                    "slabs": kw.get("slabs", slabs),
                     "t": tm[c][0],
                     "t_raycast": tm["ray cast"][0],
                     "speedup_vs_default": tm["default"][0] / tm[c][0],
@@ -1613,6 +1623,7 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                     for r in ins["rows"]
                 ],
             ),  # fmt: skip
+            "",
             f"Raw float32 volume: {ins['raw_bytes'] / 2**20:.0f} MiB.",
             "",
         ]
@@ -1700,7 +1711,7 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
         L += [
             "**Layer compositing levers** (same large volume, n = 8, `balanced` = margin "
             f"{render_mod.LAYER_QUALITIES['balanced'][0]} px, "
-            f"{render_mod.LAYER_QUALITIES['balanced'][1]} slabs, base spacing "
+            f"{levers_slabs(res)} slabs, base spacing "
             f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
             f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "
             "one warm-up, then "

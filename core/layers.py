@@ -60,7 +60,10 @@ class LayerSetup:
     length ``step_len`` of one unit of ``t`` (scalars, or (H, W) arrays for pinhole
     cameras); ``sum_scale`` (H, W), if given, turns the projected sums into line integrals.
     ``lattice`` is the pitch (pixels) of a layer's windows when they sit on one lattice
-    (0: anywhere).
+    (0: anywhere).  ``t_range`` (scalars ``(t_lo, t_hi)``), if given, is the part of every
+    ray along ``a`` that belongs to this render (a range of planes,
+    :mod:`core.perspective_split`): slabs are cut to it, and the fringe guard
+    (``composite.LENS_FLOOR``) of a slab cut shorter than a voxel is its cut length.
     """
 
     ids: np.ndarray
@@ -78,6 +81,7 @@ class LayerSetup:
     axis: int
     lattice: int = 0
     sum_scale: np.ndarray | None = None
+    t_range: tuple[float, float] | None = None
 
 
 def composite_layers(
@@ -320,13 +324,19 @@ def _composite_layer(
         ta = (np.float32(a_first + s_lo - 0.5) - o_a) * inv_da
         tb = (np.float32(min(a_first + s_hi, N_a) - 0.5) - o_a) * inv_da
         t1, t2 = np.minimum(ta, tb), np.maximum(ta, tb)
+        floor = LENS_FLOOR
+        if setup.t_range is not None:  # the slab's part in this render's planes
+            t1 = np.maximum(t1, np.float32(setup.t_range[0]))
+            t2 = np.minimum(t2, np.float32(setup.t_range[1]))
+            # a genuinely short slab (half a plane at a seam) is no fringe sliver
+            floor = np.minimum(np.float32(LENS_FLOOR), np.maximum(t2 - t1, 0) * step_len)
         t_in = np.maximum(lt, t1)
         t_out = np.minimum(ht, t2)
         dt = np.maximum(t_out - t_in, np.float32(0))
         lens = dt * step_len
         sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
         rgb, al = composite.aggregate(
-            tf, sj, lens, compact=True, min_len=LENS_FLOOR, mass_min_len=LENS_FLOOR
+            tf, sj, lens, compact=True, min_len=floor, mass_min_len=floor
         )
         T = np.float32(1) - A
         w = T * al

@@ -397,24 +397,23 @@ class _Projector:
         return img, self.starts[idx]
 
 
-def _base_rays(
-    fr: PerspectiveFrame,
-    shape,
-    z_range: tuple[float, float] | None = None,
-    first_plane_half: bool = False,
-):
-    """Per base pixel: support interval across ``a`` (``t >= 0``; with ``z_range``, also
-    within those planes along ``a``, from the first plane itself with ``first_plane_half``),
-    ``|dir|`` and the factor ``|dir| / |dir_a|`` (float32 (Hb, Wb)); rays ``e + t dir``,
-    ``dir = B - e``."""
+def _t_range(
+    fr: PerspectiveFrame, z_range: tuple[float, float], first_plane_half: bool
+) -> tuple[float, float]:
+    """The rays' parameter range ``(t_lo, t_hi)`` within the planes ``z_range`` (from the
+    first plane itself with ``first_plane_half``): ``p_a = e_a + t (z0 - e_a)``, the same
+    ``t`` for every ray of the frame."""
+    z_near = z_range[0] + (0.5 * fr.forward if first_plane_half else 0.0)
+    t_a = [(z - fr.eye[fr.axis]) / (fr.z0 - fr.eye[fr.axis]) for z in (z_near, z_range[1])]
+    return max(0.0, min(t_a)), max(t_a)
+
+
+def _base_rays(fr: PerspectiveFrame, shape):
+    """Per base pixel: support interval across ``a`` (``t >= 0``), ``|dir|`` and the factor
+    ``|dir| / |dir_a|`` (float32 (Hb, Wb)); rays ``e + t dir``, ``dir = B - e``."""
     dirs = fr.pixel_points() - fr.eye
     lo_t = np.zeros(fr.shape)
     hi_t = np.full(fr.shape, np.inf)
-    if z_range is not None:  # p_a = e_a + t (z0 - e_a): the same t on the whole plane
-        z_near = z_range[0] + (0.5 * fr.forward if first_plane_half else 0.0)
-        t_a = [(z - fr.eye[fr.axis]) / (fr.z0 - fr.eye[fr.axis]) for z in (z_near, z_range[1])]
-        lo_t[:] = max(0.0, min(t_a))
-        hi_t[:] = max(t_a)
     for ax in (fr.rows_axis, fr.cols_axis):
         o, da = fr.eye[ax], dirs[..., ax]
         flat = da == 0
@@ -510,14 +509,15 @@ def render_perspective(
         proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward
-    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape, z_range, first_plane_half)
+    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)
+    t_range = None if z_range is None else _t_range(frame, z_range, first_plane_half)
     stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
     setup = layers.LayerSetup(
         ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=proj.windows(),
         project=proj, lo_t=None if xray else lo_t, hi_t=None if xray else hi_t,
         o_a=float(frame.eye[a]), inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len,
-        axis=a, lattice=0, sum_scale=factor,
+        axis=a, lattice=0, sum_scale=factor, t_range=t_range,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,

@@ -61,19 +61,29 @@ ZONE_MIN_SPACING = 0.5
 
 
 def near_box(
-    eye: np.ndarray, shape: tuple[int, int, int], radius: float
+    eye: np.ndarray, shape: tuple[int, int, int], radius: float, n: int = 1, slabs: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """Faces ``(lo, hi)`` (3,) of the near box around ``eye`` (index space): the nearest
-    half-integer planes at least ``radius`` voxels from the eye, except that a face with
-    fewer than :data:`ABSORB_PLANES` voxel planes beyond it moves out to the volume's
+    depth-slab boundaries at least ``radius`` voxels from the eye (planes ``k n + e - 1/2``
+    for the slab edges ``e`` of ``slabs`` slabs per subcube of size ``n``, as
+    :mod:`core.perspective_shear_warp` cuts them, so no slab is cut by a face: a sliver of
+    slab would be averaged over a whole voxel, ``composite.LENS_FLOOR``), except that a face
+    with fewer than :data:`ABSORB_PLANES` voxel planes beyond it moves out to the volume's
     support ``-1`` / ``N`` (nothing beyond it).  For an eye outside the volume the box may
     lie partly or wholly outside the voxels."""
     e = np.asarray(eye, np.float64)
-    n = np.asarray(shape, np.float64)
-    lo = np.floor(e - radius - 0.5) + 0.5
-    hi = np.ceil(e + radius + 0.5) - 0.5
+    N = np.asarray(shape, np.float64)
+    edges = np.unique(np.linspace(0, n, slabs + 1).round())  # includes 0 and n
+    up = e + radius + 0.5  # the first plane beyond hi is at least this
+    down = e - radius + 0.5  # the first plane before lo is at most this - 1
+    cand_hi = (np.floor(up / n)[:, None] + np.array([0, 1])[None, :]).repeat(len(edges), 1)
+    cand_hi = cand_hi * n + np.tile(edges, 2)[None, :]
+    hi = np.where(cand_hi >= up[:, None], cand_hi, np.inf).min(axis=1) - 0.5
+    cand_lo = (np.floor(down / n)[:, None] + np.array([-1, 0])[None, :]).repeat(len(edges), 1)
+    cand_lo = cand_lo * n + np.tile(edges, 2)[None, :]
+    lo = np.where(cand_lo <= down[:, None], cand_lo, -np.inf).max(axis=1) - 0.5
     lo = np.where(lo + 0.5 < ABSORB_PLANES, np.minimum(lo, -1.0), lo)  # planes 0 .. lo - 1/2
-    hi = np.where(n - 0.5 - hi < ABSORB_PLANES, np.maximum(hi, n), hi)
+    hi = np.where(N - 0.5 - hi < ABSORB_PLANES, np.maximum(hi, N), hi)
     return lo, hi
 
 
@@ -141,7 +151,7 @@ def render_split(
     e = np.asarray(view.eye, np.float64)
     shape = tuple(int(s) for s in cv.shape)
     last = np.asarray(shape, np.float64) - 0.5  # the last voxel plane's far side
-    lo, hi = near_box(e, shape, radius)
+    lo, hi = near_box(e, shape, radius, cv.settings.block, 1 if xray else int(slabs))
     t0 = time.perf_counter()
     d = view.ray_directions()  # (H, W, 3), not normalised
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -15,6 +15,7 @@ import pytest
 
 from benchmarks import bench_codec
 from benchmarks.common import geomean, md_table, median_time
+from core import render
 
 
 def test_bench_codec_quick(tmp_path):
@@ -113,7 +114,9 @@ def test_bench_render_quick(tmp_path):
         assert heading in report, heading
     levers = data["speed"]["levers"]
     assert levers[0]["case"] == "default" and levers[0]["xray_mse_refmax"] is not None
-    assert {r["case"] for r in levers} >= {"default", "slabs=4"}
+    assert {r["case"] for r in levers} >= {"default", "slabs=1"}
+    assert levers[0]["slabs"] == render.layer_slabs("balanced", 8)  # the default's own
+    assert "Pinhole eye inside the volume" in report
 
 
 @pytest.mark.blender

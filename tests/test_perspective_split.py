@@ -272,3 +272,34 @@ def test_depth_ratio():
     assert perspective_shear_warp.depth_ratio(pv, SHAPE) == pytest.approx(88.0 / 44.0)
     inside = look_at([19.5, 17.5, 20.0], [19.5, 17.5, 30.0], 8, 8, 10.0)
     assert perspective_shear_warp.depth_ratio(inside, SHAPE) == np.inf
+
+
+@pytest.mark.parametrize("n, slabs", [(1, 1), (4, 3), (8, 4), (8, 1)])
+def test_near_box_faces_fall_on_slab_boundaries(n, slabs):
+    """A face inside a depth slab would leave a sliver of it (half a voxel) to the zone,
+    averaged over a whole voxel (LENS_FLOOR): dark bands (measured MSE 13 against 0.6 on
+    the 256^2 CT when the face fell mid-slab)."""
+    edges = set(np.linspace(0, n, slabs + 1).round().astype(int) % n)
+    for e in np.linspace(20.0, 23.0, 13):
+        eye = np.array([60.0, 61.3, e])
+        lo, hi = perspective_split.near_box(eye, (200, 200, 200), 9.0, n, slabs)
+        assert np.all(hi - eye >= 9.0) and np.all(eye - lo >= 9.0)
+        for f in (*lo, *hi):
+            assert int(round(f + 0.5)) % n in edges
+        assert np.all(hi - eye < 9.0 + n + 1) and np.all(eye - lo < 9.0 + n + 1)
+
+
+def test_opacity_inside_does_not_depend_on_where_the_face_falls(blobs):
+    """A faint opacity (the zones matter): the half-weight plane at the seam is a slab of
+    half a voxel, composited as such (not averaged over LENS_FLOOR's whole voxel).
+    Measured 0.23-0.85 for these eyes; with the floor applied there, 3.4-9.2."""
+    cv, dens = blobs
+    faint = TransferFunction("exponential", 0.1)
+    errs = []
+    for z in (19.0, 19.5, 20.0, 20.5, 21.0, 22.5):
+        pv = look_at(np.array([20.0, 18.0, z]), [20.0, 18.0, 60.0], 33, 33, 30.0)
+        ref = raycast.raycast(dens, pv, faint)
+        res = render.render(cv, pv, faint)
+        assert res.stats["compositing"] == "split"
+        errs.append(mse255(res.rgba[..., 0], ref[..., 0]))
+    assert max(errs) < 1.5, errs
