@@ -1627,6 +1627,24 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             f"Raw float32 volume: {ins['raw_bytes'] / 2**20:.0f} MiB.",
             "",
         ]
+        if ins.get("next_to"):
+            L += [
+                "Eyes in front of the volume's first face along axis 2 (`gap` voxels), the "
+                "same focal length, exponential k = 1: the split (the default once the far "
+                "face is more than `perspective_split.ZONE_RATIO` = 2 times as far as the "
+                "near one) against one base plane through the whole volume (`balanced` "
+                "settings, `render_perspective`), interleaved runs, median.",
+                "",
+                md_table(
+                    ["gap", "far / near", "case", "render s", "decode+RC s", "MSE refmax"],
+                    [
+                        [f"{r['gap']:.0f}", _f(r["depth_ratio"], 1), r["case"],
+                         _f(r["t_render"], 3), _f(r["t_raycast"], 3), _f(r["mse_refmax"], 3)]
+                        for r in ins["next_to"]
+                    ],
+                ),  # fmt: skip
+                "",
+            ]
     pe = res.get("peers")
     if pe:
         L += [
@@ -1925,15 +1943,23 @@ INSIDE_EYES = [
     ((70.0, 120.0, 128.0), (30.0, 200.0, 60.0)),  # the middle, oblique
 ]
 
+#: Eyes in front of the volume's first face (axis 2), looking along +axis 2: voxels
+#: between the eye and the face.  Their far face is 2.1-86 times as far as the near one.
+NEXT_TO_GAPS = (3.0, 15.0, 60.0, 240.0)
+
 
 def inside(quick: bool) -> dict:
     """Pinhole eyes inside the volume (core.perspective_split: near box ray cast, layers
     beyond), against decode + ray casting and the ray caster on the raw volume, the runs
-    interleaved; exponential k = 1 and X-ray (k = 0.02)."""
+    interleaved; exponential k = 1 and X-ray (k = 0.02).  Then eyes next to the volume
+    (``NEXT_TO_GAPS`` voxels in front of it): the split (the default there) against one
+    base plane through the whole volume (``perspective_shear_warp.render_perspective``)."""
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
     dens = density(cv)
     scale = np.asarray(shape, float) / np.asarray((128, 256, 256), float)
+    out = {"shape": list(shape), "raw_bytes": int(np.prod(shape)) * 4}
+    out["next_to"] = _next_to(cv, shape, side, reps, quick)
     rows = []
     for tfk, k in (("exponential", 1.0), ("xray", 0.02)):
         tf = TransferFunction(tfk, k)
@@ -1970,7 +1996,48 @@ def inside(quick: bool) -> dict:
                     f"{row['t_render']:.2f} s (decode + ray cast {row['t_raycast']:.2f} s) "
                     f"MSE {row['mse_refmax']:.3f}"
                 )
-    return {"shape": list(shape), "rows": rows, "raw_bytes": int(np.prod(shape)) * 4}
+    out["rows"] = rows
+    return out
+
+
+def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
+    from core import perspective_shear_warp as psw
+
+    tf = TransferFunction("exponential", 1.0)
+    rows = []
+    c = (np.asarray(shape, float) - 1) / 2
+    for gap in NEXT_TO_GAPS[:2] if quick else NEXT_TO_GAPS:
+        g = max(2.0, gap * shape[2] / 256)  # outside the support [-1, N]
+        pv = look_at(np.array([c[0], c[1], -g]), np.array([c[0], c[1], c[2]]), side, side,
+                     400.0 * side / 512)  # fmt: skip
+        m = render_mod.LAYER_QUALITIES["balanced"]
+        one_plane = dict(margin=m[0], slabs=render_mod.layer_slabs("balanced", 8),
+                         spacing_factor=m[2], min_spacing=m[3], max_spacing=1.0)  # fmt: skip
+        fns = {
+            "raycast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),
+            "split (default)": lambda pv=pv: render_mod.render(cv, pv, tf),
+            "one base plane": lambda pv=pv, kw=one_plane: psw.render_perspective(cv, pv, tf, **kw),
+        }
+        tm = interleaved(fns, reps, warmup=0 if quick else 1)
+        ref = render_mod.render_raycast(cv, pv, tf).rgba[..., 0]
+        imgs = {
+            "split (default)": render_mod.render(cv, pv, tf).rgba[..., 0],
+            "one base plane": psw.render_perspective(cv, pv, tf, **one_plane)[0][..., 0],
+        }
+        for case, img in imgs.items():
+            rows.append(
+                {
+                    "gap": g,
+                    "depth_ratio": psw.depth_ratio(pv, shape),
+                    "case": case,
+                    "t_render": tm[case][0],
+                    "t_raycast": tm["raycast"][0],
+                    "mse_refmax": mse_refmax(img, ref),
+                }
+            )
+            err = rows[-1]["mse_refmax"]
+            log(f"next to, gap {g:.0f}: {case} {tm[case][0]:.2f} s MSE {err:.3f}")
+    return rows
 
 
 PARTS = {
