@@ -72,7 +72,7 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
-from core import blocks, codec, fourier_projection, raycast
+from core import blocks, codec, fourier_projection, perspective_split, raycast
 from core import render as render_mod
 from core.camera import orthographic_view
 from core.transfer import TransferFunction
@@ -1630,15 +1630,17 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
         if ins.get("next_to"):
             L += [
                 "Eyes in front of the volume's first face along axis 2 (`gap` voxels), the "
-                "same focal length, exponential k = 1: the split (the default once the far "
-                "face is more than `perspective_split.ZONE_RATIO` = 2 times as far as the "
-                "near one) against one base plane through the whole volume (`balanced` "
-                "settings, `render_perspective`), interleaved runs, median.",
+                "same focal length, exponential k = 1: the split (`render_split`; the "
+                "default once the far face is more than `perspective_split."
+                "SPLIT_DEPTH_RATIO` times as far as the near one) against one base plane "
+                "through the whole volume (`render_perspective`), both at the `balanced` "
+                "settings; interleaved runs, median.",
                 "",
                 md_table(
                     ["gap", "far / near", "case", "render s", "decode+RC s", "MSE refmax"],
                     [
-                        [f"{r['gap']:.0f}", _f(r["depth_ratio"], 1), r["case"],
+                        [f"{r['gap']:.0f}", _f(r["depth_ratio"], 1),
+                         r["case"] + (" (default)" if r.get("default") else ""),
                          _f(r["t_render"], 3), _f(r["t_raycast"], 3), _f(r["mse_refmax"], 3)]
                         for r in ins["next_to"]
                     ],
@@ -2013,23 +2015,27 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
         m = render_mod.LAYER_QUALITIES["balanced"]
         one_plane = dict(margin=m[0], slabs=render_mod.layer_slabs("balanced", 8),
                          spacing_factor=m[2], min_spacing=m[3], max_spacing=1.0)  # fmt: skip
+        split = dict(one_plane, radius=render_mod.near_radius(8), stats={})
+        split["max_spacing"] = render_mod.LAYER_MAX_SPACING["balanced"]
         fns = {
             "raycast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),
-            "split (default)": lambda pv=pv: render_mod.render(cv, pv, tf),
+            "split": lambda pv=pv, kw=split: perspective_split.render_split(cv, pv, tf, **kw),
             "one base plane": lambda pv=pv, kw=one_plane: psw.render_perspective(cv, pv, tf, **kw),
         }
         tm = interleaved(fns, reps, warmup=0 if quick else 1)
         ref = render_mod.render_raycast(cv, pv, tf).rgba[..., 0]
         imgs = {
-            "split (default)": render_mod.render(cv, pv, tf).rgba[..., 0],
+            "split": perspective_split.render_split(cv, pv, tf, **split)[0][..., 0],
             "one base plane": psw.render_perspective(cv, pv, tf, **one_plane)[0][..., 0],
         }
+        default = render_mod.render(cv, pv, tf).stats["compositing"]
         for case, img in imgs.items():
             rows.append(
                 {
                     "gap": g,
                     "depth_ratio": psw.depth_ratio(pv, shape),
                     "case": case,
+                    "default": (case == "split") == (default == "split"),
                     "t_render": tm[case][0],
                     "t_raycast": tm["raycast"][0],
                     "mse_refmax": mse_refmax(img, ref),

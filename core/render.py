@@ -55,6 +55,7 @@ from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
 from .errors import CvrCancelled, CvrSettingsError
 from .perspective import PerspectiveView
+from .perspective_split import SPLIT_DEPTH_RATIO
 from .placement import Placement
 from .transfer import TransferFunction
 
@@ -312,7 +313,7 @@ def render(
         ``layers``: macro-voxels are the rays' segments through layers of subcubes,
         composited on a base plane and warped (:mod:`core.shear_warp`, orthographic;
         :mod:`core.perspective_shear_warp`, pinhole cameras whose volume's far face is at
-        most ``perspective_split.ZONE_RATIO`` times as far as its near face; an eye inside
+        most ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its near face; an eye inside
         or next to the volume: :mod:`core.perspective_split`, a near box ray cast from the
         decoded subcubes around the eye and depth zones of layers beyond it).
         ``subcubes``: the paper's per-subcube macro-voxels composited per pixel (Eqs. 29-30
@@ -365,7 +366,7 @@ def render(
                 lod_ratio=LAYER_LOD_RATIO[quality],
                 **common,
             )  # fmt: skip
-        elif perspective_shear_warp.depth_ratio(view, cv.shape) <= perspective_split.ZONE_RATIO:
+        elif perspective_shear_warp.depth_ratio(view, cv.shape) <= SPLIT_DEPTH_RATIO:
             out = perspective_shear_warp.render_perspective(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 max_spacing=max_spacing,

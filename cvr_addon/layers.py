@@ -107,7 +107,7 @@ class VolumeJob:
     def core_handles_magnification(self) -> bool:
         """Whether the core renders this job's magnified view well at full size: Fast and
         Balanced Fourier renders on the layer paths (orthographic, or a pinhole camera whose
-        volume's far face is at most ``perspective_split.ZONE_RATIO`` times as far as its
+        volume's far face is at most ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its
         near face), which keep the base plane at the voxels themselves.  A pinhole eye
         inside or next to the volume is split (core.perspective_split): its near box is ray
         cast at the full pixel resolution, so it is rendered coarser and resampled as
@@ -118,7 +118,7 @@ class VolumeJob:
             return True
         psw = core_module("perspective_shear_warp")
         ratio = psw.depth_ratio(self.mapping.core_view(), self.compressed.shape)
-        return ratio <= core_module("perspective_split").ZONE_RATIO
+        return ratio <= core_module("perspective_split").SPLIT_DEPTH_RATIO
 
     def render_mapping(self) -> ViewMapping:
         """The view actually rendered: the camera's, or a coarser one (module docstring)."""

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom, framing_camera, look_at
-from core import codec, perspective_shear_warp, raycast, render
+from core import codec, perspective_shear_warp, perspective_split, raycast, render
 from core.errors import CvrSettingsError
 from core.transfer import TransferFunction
 from core.volume import as_volume
@@ -39,9 +39,10 @@ def test_xray_matches_perspective_line_integrals(blobs, eye, distance):
     cv, dens = blobs
     pv = _camera(eye, distance)
     res = render.render(cv, pv, XRAY, quality="high")
-    # eyes one diagonal away see the far face at up to 2.2 times the near face's distance:
-    # those are split into depth zones (core.perspective_split)
-    want = "layers" if perspective_shear_warp.depth_ratio(pv, SHAPE) <= 2 else "split"
+    # eyes one diagonal away see the far face at up to 2.2 times the near face's distance;
+    # beyond SPLIT_DEPTH_RATIO views are split into depth zones (core.perspective_split)
+    ratio = perspective_shear_warp.depth_ratio(pv, SHAPE)
+    want = "layers" if ratio <= perspective_split.SPLIT_DEPTH_RATIO else "split"
     assert res.stats["compositing"] == want
     ref = raycast.line_integrals(dens, pv, step=0.25)
     # every voxel plane lands where the camera sees it: no parallel-ray approximation, so

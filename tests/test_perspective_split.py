@@ -257,7 +257,7 @@ def test_eye_next_to_the_volume_is_split_and_matches_ray_casting(blobs, gap):
     cv, dens = blobs
     eye = np.array([19.5, 17.5, -gap])
     pv = look_at(eye, [19.5, 17.5, 30.0], 40, 40, 20.0)
-    assert perspective_shear_warp.depth_ratio(pv, SHAPE) > perspective_split.ZONE_RATIO
+    assert perspective_shear_warp.depth_ratio(pv, SHAPE) > perspective_split.SPLIT_DEPTH_RATIO
     res = render.render(cv, pv, EXP)
     assert res.stats["compositing"] == "split"
     ref = raycast.raycast(dens, pv, EXP)
