@@ -1610,7 +1610,13 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             "length at 512^2 (a 65-degree view). `core.perspective_split`: the near box "
             "(two subcubes around the eye) decoded and ray cast, the rest in depth zones "
             "of layers. Interleaved runs, median; MSE by the reference maximum against "
-            "decode + ray casting. Peak traced memory while rendering.",
+            "decode + ray casting. Peak traced memory while rendering."
+            + (
+                f" Run {res['inside_run']['date']} (commit {res['inside_run']['git']}, "
+                "`--part inside`), merged into this report's results."
+                if res.get("inside_run")
+                else ""
+            ),
             "",
             md_table(
                 ["tf", "eye", "quality", "render s", "near s", "zones", "decode+RC s",

@@ -57,9 +57,9 @@ __all__ = [
 #: :func:`core.render.render` splits a pinhole view whose volume's far face is more than this
 #: many times as far from the eye as its near face (``perspective_shear_warp.depth_ratio``;
 #: an eye inside the volume: always).  CT 128x256x256 at 512^2, eyes 3 / 15 / 60 / 240 voxels
-#: in front of it (far / near 86 / 18.6 / 5.2 / 2.06; `bench_render --part inside`): the
-#: split 0.97 / 0.97 / 1.49 / 1.05 s at MSE 0.52 / 0.42 / 0.25 / 0.020, one base plane
-#: 17.1 / 5.19 / 2.72 / 0.81 s at 17.0 / 0.52 / 0.14 / 0.019.
+#: in front of it (far / near 103 / 18.7 / 5.3 / 2.1; `bench_render --part inside`): the split
+#: 1.07 / 0.85 / 1.16 / 1.20 s at MSE 0.52 / 0.42 / 0.25 / 0.020, one base plane 17.6 / 4.61 /
+#: 2.31 / 0.95 s at 17.0 / 0.52 / 0.14 / 0.019.
 SPLIT_DEPTH_RATIO = 3.0
 
 #: A near-box face with fewer voxel planes than this beyond it moves out to the volume's
