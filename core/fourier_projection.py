@@ -215,7 +215,8 @@ def plan_projection(
             f"one subcube's projection window would be {S_r}x{S_c} pixels ({points} slice "
             f"points, limit {MAX_SLICE_POINTS}): the pixels are far smaller than a voxel, or "
             "a pinhole eye is inside or next to the volume; move the camera back, render a "
-            "smaller image, or use the raycast method"
+            "smaller image, use a layer quality (fast, balanced or high, which split such "
+            "views) or the raycast method"
         )
     # frequency spacing 1/S cycles per pixel; the tent kernel covers twice the band so that
     # the image is computed at half-pixel spacing and decimated (the paper's 2x slice)

@@ -68,7 +68,8 @@ class Placement:
                 raise CvrSettingsError(
                     f"the pinhole eye is at the centre {np.round(centre, 2).tolist()} of a tile "
                     "of subcubes, where per-subcube compositing has no projection direction; "
-                    "move the camera out of the volume (or a little) or use the raycast method"
+                    "move the camera out of the volume (or a little), use a layer quality "
+                    "(fast, balanced or high) or the raycast method"
                 )
             J = self._jacobian(centre)
             dn = d / np.linalg.norm(d)
