@@ -181,9 +181,9 @@ def perspective_frame(
         gx = np.linspace(0.5, view.width - 0.5, 17)
         gy = np.linspace(0.5, view.height - 0.5, 17)
         X, Y = (g.ravel() for g in np.meshgrid(gx, gy))
-    else:  # the served pixels (all bound the plane, below), 1024 of those that see the
-        mr, mc = np.nonzero(pixel_mask)  # volume set the spacing
-        X, Y = mc + 0.5, mr + 0.5
+    else:  # the served pixels (all bound the plane, below); 1024 of those that see the
+        mr, mc = np.nonzero(pixel_mask)  # volume (and the volume's own pixels, added
+        X, Y = mc + 0.5, mr + 0.5  # next) set the spacing and whether the plane is needed
     with np.errstate(divide="ignore", invalid="ignore"):
         centre = (np.asarray(shape, np.float64) - 1) / 2.0
         pts = view.project(np.vstack([centre, corners.reshape(3, -1).T]))

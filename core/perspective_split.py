@@ -6,15 +6,16 @@ inside the volume along all three; and a voxel plane close to the eye is magnifi
 bound, so one base plane cannot serve the planes near the eye and far from it.  This module
 splits the view instead:
 
-1. **Near box.**  ``N`` is the box of voxels within ``radius`` of the eye along each axis
-   (faces on half-integer planes; a face with fewer than :data:`ABSORB_PLANES` voxel planes
-   beyond it moves out to the volume's support).  Only the subcubes that meet it are decoded
-   (:func:`core.codec.decode_box`), and it is ray cast from the eye to where each ray leaves
-   it (:func:`core.raycast.march` with ``s_max``): the ground truth's own sampler, where one
-   voxel covers many pixels.  Rays that go on into a zone are cast half a voxel further, to
-   the first voxel plane beyond the face, and the zone counts that plane at half weight:
-   the trapezoid rule of the trilinear interpolant between the two, so the seam adds
-   nothing and loses nothing.
+1. **Near box.**  ``N`` is a box around the eye whose faces are the nearest depth-slab
+   boundaries at least ``radius`` voxels away (:func:`near_box`; a face with fewer than
+   :data:`ABSORB_PLANES` voxel planes beyond it moves out to the volume's support).  Only
+   the subcubes that meet it are decoded (:func:`core.codec.decode_box`), and it is ray
+   cast from the eye to where each ray leaves it (:func:`core.raycast.march` with
+   ``s_max``): the ground truth's own sampler, where one voxel covers many pixels.  Rays
+   that go on into a zone are cast half a voxel further, to the first voxel plane beyond
+   the face, and the zone counts that plane at half weight: the trapezoid rule of the
+   trilinear interpolant between the two, so the seam adds nothing and loses nothing (when
+   the box lies outside the voxels nothing is ray cast, and the plane counts whole).
 2. **Exit faces.**  Every ray leaves ``N`` through one face, ``(axis a, side)``.  From there
    it moves only further along that side of ``a``, so the rest of it lies in the half-space
    beyond the face's plane, and the eye lies outside that half-space: perspective
@@ -176,6 +177,7 @@ def render_split(
     # 2. the faces with voxel planes beyond them, the pixels that leave through each, and
     # where their near segment stops: at the first plane beyond the face (item 1)
     t_stop = np.maximum(t_exit, 0.0)
+    meets = bool(np.all(hi > -0.5) and np.all(lo < last))  # the box overlaps the voxels
     faces = []
     for a in range(3):
         for side, face, end in ((1, hi[a], last[a]), (-1, lo[a], -0.5)):
@@ -185,7 +187,8 @@ def render_split(
             mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
             if not mask.any():
                 continue
-            seam = start == face  # the face lies among the voxels: the half-weight plane
+            # the face lies among the voxels and the box is ray cast: the half-weight plane
+            seam = meets and start == face
             if seam:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     t_plane = (face + 0.5 * side - e[a]) / d[..., a]
@@ -194,15 +197,17 @@ def render_split(
             faces.append((a, mask, zones, seam))
     # 1. the near box: decode its voxels (two more on each side for the interpolant and the
     # half-voxel past a face) and ray cast every pixel to its stop
-    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - 1
-    v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + 2
+    # past a face the rays run on half a voxel, and sideways by up to half a voxel times
+    # (box half-width / radius); one more voxel for the interpolant
+    pad = 1 + int(np.ceil(0.5 * (radius + cv.settings.block + 1) / radius))
+    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - pad
+    v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + pad + 1
     v_lo, v_hi = np.maximum(v_lo, 0), np.minimum(v_hi, shape)
     rgb = np.zeros((H, W, C), np.float32)
     alpha = np.zeros((H, W), np.float32)
     dnum = np.zeros((H, W), np.float32)
     dw = np.zeros((H, W), np.float32)
     near_voxels = 0
-    meets = np.all(hi > -0.5) and np.all(lo < last)  # the box overlaps the voxels
     if meets and np.all(v_hi > v_lo):
         dens = codec.decode_box(cv, v_lo, v_hi)
         near_voxels = int(dens.size)

@@ -399,8 +399,8 @@ def test_magnified_views_resample_only_high_and_ray_casting(small_cv):
 
 
 def test_a_pinhole_eye_inside_the_volume_is_still_resampled(small_cv):
-    """Inside the volume the core falls back to per-subcube compositing at the pixels'
-    resolution (no base plane, no floor): the add-on keeps resampling that magnified view."""
+    """Inside the volume the core splits the view (core.perspective_split), its near box ray
+    cast at the pixels' resolution: the add-on keeps resampling that magnified view."""
     from core import transfer
 
     centre = index_to_world(np.array([[12.0, 14.0, 16.0]]))[0]

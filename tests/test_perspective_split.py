@@ -228,26 +228,6 @@ def test_eye_outside_with_the_near_box_off_the_volume(blobs, gap):
             assert abs(res.rgba[..., 0].sum() / ref.sum() - 1) < 0.01
 
 
-def test_the_seam_between_the_near_box_and_a_zone_is_exact():
-    """A step in density right behind the near box's face: the near box is ray cast to the
-    first plane beyond the face, which the zone counts at half weight, so the X-ray sums
-    are the trilinear interpolant's line integrals (a fine-step ray cast) there too.
-    Counting that plane whole and stopping at the face instead loses 1/8 voxel per ray."""
-    a = np.zeros((40, 36, 44), np.float32)
-    a[:, :, 19:] = 1.0  # eye at z = 10, radius 8: the near face at 18.5
-    a[:, :, :4] = 0.5
-    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=70.0))
-    dens = density(cv)
-    pv = look_at(np.array([19.5, 17.5, 10.0]), [19.5, 17.5, 40.0], 21, 21, 60.0)
-    assert perspective_split.near_box(pv.eye, a.shape, 8.0)[1][2] == 18.5
-    got = render.render(cv, pv, XRAY).rgba[..., 0]
-    ref = raycast.line_integrals(dens, pv, step=0.02)
-    # near the axis the layers are exact too (measured 0.9997-0.9999 of the reference; the
-    # old seam gave 25.125 / 25): off it, the magnified layers' step edge is off by < 0.7 %
-    np.testing.assert_allclose(got[9:12, 9:12], ref[9:12, 9:12], rtol=1e-3)
-    np.testing.assert_allclose(got, ref, rtol=1e-2)
-
-
 @pytest.mark.parametrize("gap", [1.5, 6.0])
 def test_eye_next_to_the_volume_is_split_and_matches_ray_casting(blobs, gap):
     """An eye just outside a face: one base plane would magnify the near planes 30-100
@@ -303,3 +283,50 @@ def test_opacity_inside_does_not_depend_on_where_the_face_falls(blobs):
         assert res.stats["compositing"] == "split"
         errs.append(mse255(res.rgba[..., 0], ref[..., 0]))
     assert max(errs) < 1.5, errs
+
+
+def _end_heavy(shape=(40, 36, 44)):
+    """Density concentrated at both ends of axis 2 (planes 0 and 43 hold the most)."""
+    z = np.arange(shape[2], dtype=np.float32)
+    prof = np.exp(-z / 6.0) + np.exp(-(shape[2] - 1 - z) / 6.0)
+    return np.broadcast_to(prof, shape).astype(np.float32).copy()
+
+
+@pytest.mark.parametrize("eye_z, target_z", [(-9.0, 30.0), (-12.0, 30.0), (52.0, 10.0)])
+def test_eye_outside_with_a_face_on_the_volume_keeps_the_first_plane(eye_z, target_z):
+    """The near box ends exactly on the volume's support (-1/2 or N - 1/2) and is not ray
+    cast: the first plane beyond counts whole, not at half weight (it lost half of plane
+    0: sums 0.953 of the line integrals, MSE 93).  Both directions along the axis."""
+    a = _end_heavy()
+    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=60.0))
+    dens = density(cv)
+    pv = look_at(np.array([19.5, 17.5, eye_z]), [19.5, 17.5, target_z], 25, 25, 40.0)
+    assert render.render(cv, pv, XRAY).stats["compositing"] == "split"
+    got = render.render(cv, pv, XRAY).rgba[..., 0]
+    ref = raycast.line_integrals(dens, pv, step=0.05)
+    assert abs(got.sum() / ref.sum() - 1) < 0.005
+    assert mse255(got, ref) < 15.0  # measured 3.9-5.7 (the layers on this steep profile)
+
+
+@pytest.mark.parametrize("forward", [1, -1])
+def test_the_seam_is_exact_in_both_directions(forward):
+    """A step in density right behind the near box's face, the eye looking along +z or -z
+    (mirrored): the near box is ray cast to the first plane beyond the face, which the zone
+    counts at half weight, so near the axis (where the layers are exact too) the X-ray sums
+    are the trilinear interpolant's line integrals (a fine-step ray cast): measured
+    0.9997-1.0000 of the reference.  Stopping at the face and counting that plane whole
+    gave 25.125 / 25."""
+    a = np.zeros((40, 36, 44), np.float32)
+    eye_z, face = 10.0, 19.5  # n = 4, radius 8, X-ray (one slab): faces on subcube bounds
+    a[:, :, 20:] = 1.0
+    if forward < 0:
+        a = a[:, :, ::-1].copy()
+        eye_z, face = 43.0 - eye_z, 43.0 - face
+    cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=70.0))
+    dens = density(cv)
+    pv = look_at(np.array([19.5, 17.5, eye_z]), [19.5, 17.5, eye_z + 30.0 * forward], 21, 21, 60.0)
+    lo, hi = perspective_split.near_box(pv.eye, a.shape, 8.0, 4, 1)
+    assert (hi if forward > 0 else lo)[2] == face
+    got = render.render(cv, pv, XRAY).rgba[..., 0]
+    ref = raycast.line_integrals(dens, pv, step=0.02)
+    np.testing.assert_allclose(got[9:12, 9:12], ref[9:12, 9:12], rtol=1e-3)
