@@ -416,6 +416,27 @@ def test_a_pinhole_eye_inside_the_volume_is_still_resampled(small_cv):
     assert layers.VolumeJob("v", small_cv, outside, job.tf).core_handles_magnification()
 
 
+def test_a_pinhole_eye_right_next_to_the_volume_is_resampled_like_one_inside(small_cv):
+    """An eye just outside a face: the volume's far face is many times as far as its near
+    face, so the core splits the view (perspective_split.SPLIT_DEPTH_RATIO) and the add-on
+    resamples it, as for an eye inside; the same camera backed off takes the layer path."""
+    from core import perspective_shear_warp, perspective_split, transfer
+
+    tf = transfer.TransferFunction("exponential", 1.0)
+    corners = frame("PERSP", 0.4, 0.3, (0.0, 0.0), 1.0)
+    target = index_to_world(np.array([[12.0, 14.0, 16.0]]))[0]
+    ratios = []
+    for gap, full_size in ((1.5, False), (400.0, True)):
+        eye = index_to_world(np.array([[-gap, 14.0, 16.0]]))[0]
+        cam = look_at(tuple(eye), tuple(target))
+        m = camera_map.build_mapping(cam, corners, "PERSP", 480, 360, OBJ, SHAPE, SPACING)
+        ratio = perspective_shear_warp.depth_ratio(m.core_view(), small_cv.shape)
+        ratios.append(ratio)
+        job = layers.VolumeJob("v", small_cv, m, tf)
+        assert job.core_handles_magnification() is full_size, (gap, ratio)
+    assert ratios[0] > perspective_split.SPLIT_DEPTH_RATIO >= ratios[1]
+
+
 def test_render_all_cancel_and_empty(small_cv):
     from core import transfer
     from core.errors import CvrCancelled, CvrInputError
