@@ -32,6 +32,7 @@ __all__ = [
     "aggregate",
     "aggregate_avg",
     "composite_front_to_back",
+    "mean_depth",
     "xray_alpha",
     "finish_rgba",
     "window_min",
@@ -202,6 +203,14 @@ def composite_front_to_back(
     trans *= a
     acc_a += trans
     return acc_rgb, acc_a
+
+
+def mean_depth(dnum: np.ndarray, dw: np.ndarray, empty: float = np.inf) -> np.ndarray:
+    """The renderers' depth image: the light-weighted mean depth ``dnum / dw`` (the sums of
+    ``w t`` and ``w`` over a ray's segments, ``w`` the light each adds: transmittance times
+    opacity, Eqs. 29-30), ``empty`` where a pixel took less than ``1e-6`` of light."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), empty)
 
 
 def xray_alpha(sum_d: np.ndarray, k: float = 1.0) -> np.ndarray:

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, layers, lod
+from . import blocks, codec, composite, layers, lod
 from .errors import CvrSettingsError
 from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half, plane_idft
 from .perspective import PerspectiveView
@@ -429,6 +429,12 @@ def _base_rays(fr: PerspectiveFrame, shape):
     return lo_t.astype(f32), hi_t.astype(f32), step.astype(f32), factor.astype(f32)
 
 
+def _empty_image(H: int, W: int, C: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rgb, alpha, depth)`` of a view that sees nothing."""
+    z = np.zeros((H, W), np.float32)
+    return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
+
+
 def render_perspective(
     cv: codec.CompressedVolume,
     view: PerspectiveView,
@@ -480,9 +486,8 @@ def render_perspective(
     )  # fmt: skip
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
     if frame is None:
-        z = np.zeros((H, W), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None)
-        return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
+        return _empty_image(H, W, C)
     t0 = time.perf_counter()
     ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
     own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
@@ -490,10 +495,9 @@ def render_perspective(
         z_lo, z_hi = sorted(z_range)
         keep = (own[:, a] + n - 1 > z_lo) & (own[:, a] < z_hi)
         ids, own = ids[keep], own[keep]
-    if len(ids) == 0:  # nothing stored (in these planes): an empty image
-        z = np.zeros((H, W), np.float32)
+    if len(ids) == 0:  # nothing stored (in these planes)
         stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
-        return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
+        return _empty_image(H, W, C)
     proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
     Hb, Wb = frame.shape
     st = proj.starts
@@ -503,9 +507,9 @@ def render_perspective(
         stats["offscreen"] = int(np.count_nonzero(~on))
         keep = np.flatnonzero(on)
         ids, own = ids[keep], own[keep]
-        if len(ids) == 0:  # every subcube off the plane: an empty image
-            z = np.zeros((H, W), np.float32)
-            return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
+        if len(ids) == 0:  # every subcube off the plane
+            stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
+            return _empty_image(H, W, C)
         proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward
@@ -533,9 +537,7 @@ def render_perspective(
         ok = s > 0 if pixel_mask is None else (s > 0) & pixel_mask  # others: not sampled
         u = np.where(ok, (pc - frame.lo[0]) / frame.h, np.nan)
         v = np.where(ok, (pr - frame.lo[1]) / frame.h, np.nan)
-        base_depth = (
-            None if xray else np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30) * step_len, np.nan)
-        )
+        base_depth = None if xray else composite.mean_depth(dnum, dw, np.nan) * step_len
     rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped)
     if pixel_mask is not None:
         rgb[~pixel_mask] = 0.0

@@ -40,7 +40,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import codec, raycast
+from . import codec, composite, raycast
 from .errors import CvrSettingsError
 from .perspective import PerspectiveView
 from .perspective_shear_warp import render_perspective
@@ -72,8 +72,13 @@ ABSORB_PLANES = 4
 ZONE_RATIO = 2.0
 
 #: Smallest base spacing of a zone, in voxels of its far plane (so a plane at its near end is
-#: sampled at most ``ZONE_RATIO / ZONE_MIN_SPACING`` base pixels per voxel).
+#: sampled at about ``ZONE_RATIO / ZONE_MIN_SPACING`` base pixels per voxel at most; a last
+#: zone that took a thin tail a little more).
 ZONE_MIN_SPACING = 0.5
+
+
+#: Counts and timings of the zones' layer renders, summed into the caller's stats.
+_SUMMED_STATS = ("projected", "terminated", "offscreen", "t_decode", "t_project", "t_composite")
 
 
 def near_box(
@@ -195,17 +200,16 @@ def render_split(
                 t_stop = np.where(mask, t_plane, t_stop)
             zones = _zones(e[a], start, end, ZONE_RATIO, cv.settings.block)
             faces.append((a, mask, zones, seam))
-    # 1. the near box: decode its voxels (two more on each side for the interpolant and the
-    # half-voxel past a face) and ray cast every pixel to its stop
-    # past a face the rays run on half a voxel, and sideways by up to half a voxel times
-    # (box half-width / radius); one more voxel for the interpolant
+    # 1. the near box: decode its voxels and ray cast every pixel to its stop.  Past a face
+    # the rays run on half a voxel, and sideways by up to half a voxel times (box
+    # half-width / radius); one more voxel for the interpolant
     pad = 1 + int(np.ceil(0.5 * (radius + cv.settings.block + 1) / radius))
     v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - pad
     v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + pad + 1
     v_lo, v_hi = np.maximum(v_lo, 0), np.minimum(v_hi, shape)
     rgb = np.zeros((H, W, C), np.float32)
     alpha = np.zeros((H, W), np.float32)
-    dnum = np.zeros((H, W), np.float32)
+    dnum = np.zeros((H, W), np.float32)  # light-weighted depth sums (composite.mean_depth)
     dw = np.zeros((H, W), np.float32)
     near_voxels = 0
     if meets and np.all(v_hi > v_lo):
@@ -216,12 +220,10 @@ def render_split(
         if xray:
             rgb[..., 0] = raycast.line_integrals(dens, sub, s_max=s_max) * np.float32(tf.k)
         else:
-            n_rgb, n_a, n_d = raycast.march(dens, sub, tf, 1.0, eps, s_max=s_max, depth=True)
-            rgb += n_rgb
-            alpha += n_a
+            rgb, alpha, n_d = raycast.march(dens, sub, tf, 1.0, eps, s_max=s_max, depth=True)
             seen = np.isfinite(n_d)
-            dnum[seen] = n_a[seen] * n_d[seen]
-            dw[seen] = n_a[seen]
+            dnum[seen] = alpha[seen] * n_d[seen]
+            dw[seen] = alpha[seen]
     stats["t_near"] = stats.get("t_near", 0.0) + time.perf_counter() - t0
     stats["near_voxels"] = near_voxels
     # 3. the zones beyond each face
@@ -235,9 +237,8 @@ def render_split(
             done += 1
             if not served.any():
                 continue
-            sub_stats = {k: 0 for k in ("projected", "terminated", "offscreen")}
-            sub_stats.update(t_decode=0.0, t_project=0.0, t_composite=0.0)
-            out = render_perspective(
+            sub_stats = dict.fromkeys(_SUMMED_STATS, 0)
+            z_rgb, z_a, z_d = render_perspective(
                 cv, view, tf, margin=margin, slabs=slabs, spacing_factor=spacing_factor,
                 min_spacing=zone_spacing, max_spacing=max(max_spacing, zone_spacing),
                 oversample=oversample, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
@@ -246,23 +247,17 @@ def render_split(
                 first_plane_half=seam and zi == 0,
             )  # fmt: skip
             zones_run += 1
-            for k in ("projected", "terminated", "offscreen", "t_decode", "t_project"):
-                stats[k] = stats.get(k, 0) + sub_stats.get(k, 0)
-            stats["t_composite"] = stats.get("t_composite", 0.0) + sub_stats["t_composite"]
-            z_rgb, z_a, z_d = out
+            for k in _SUMMED_STATS:
+                stats[k] = stats.get(k, 0) + sub_stats[k]
             if xray:
                 rgb += z_rgb
             else:
-                tr = np.float32(1) - alpha
-                rgb += tr[..., None] * z_rgb
-                wgt = tr * z_a
+                wgt = (np.float32(1) - alpha) * z_a  # the light the zone adds, for its depth
                 seen = np.isfinite(z_d) & (wgt > 0)
                 dnum[seen] += wgt[seen] * z_d[seen]
                 dw[seen] += wgt[seen]
-                alpha += wgt
+                composite.composite_front_to_back(rgb, alpha, z_rgb, z_a)  # Eqs. 29-30
             if progress is not None:
                 progress(done / total, "rendering zones")
     stats.update(compositing="split", near_radius=float(radius), zones=zones_run)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.inf).astype(np.float32)
-    return rgb, alpha, depth
+    return rgb, alpha, composite.mean_depth(dnum, dw).astype(np.float32)

@@ -43,7 +43,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import View
-from .composite import aggregate_avg, composite_front_to_back, finish_rgba
+from .composite import aggregate_avg, composite_front_to_back, finish_rgba, mean_depth
 from .errors import CvrInputError, CvrSettingsError
 from .perspective import PerspectiveView
 from .transfer import TransferFunction
@@ -568,9 +568,7 @@ def march(
             dw_img[batch.ids] = dw
     dep = None
     if depth:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            dep = np.where(dw_img > 1e-6, dnum_img / np.maximum(dw_img, 1e-30), np.inf)
-        dep = dep.astype(np.float32).reshape(h, w)
+        dep = mean_depth(dnum_img, dw_img).astype(np.float32).reshape(h, w)
     return acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w), dep
 
 

@@ -122,10 +122,11 @@ LAYER_QUALITIES = {
 # (the paper: 25.8-28.3), for 0-5 % more time there; on the 256x256x128 CT at 512^2 n = 16
 # takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
 # 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
-# Session 7, 2 voxels: in session 6's one-off scripts (n = 8, medians of 5 interleaved)
-# MNI T1 (exponential, k = 1 / 0.25) went 75.0 -> 33.8 / 10.8 -> 3.8 for 1.06-1.08x the
-# time and the smooth 256x256x128 CT cost 1.10x; the session-7 benchmark tables
-# (results/render, results/scaling) are rerun with it.
+# Session 7, 2 voxels (`python -m benchmarks.bench_render`, `bench_scaling --part zoom`,
+# one run each): Table 4 n = 8 1.65-4.61, at or below the paper at every n; MNI T1 zoomed
+# out to 2 / 4.5 / 9 voxels per pixel 49 / 41 / 34 -> 22.4 / 19.4 / 17.9 against the 4x4
+# supersampled ray caster; the smooth 256x256x128 CT at 512^2 0.35 / 0.32 s at MSE 1.28 /
+# 1.02, where the levers' 3 slabs gave 0.35 / 0.28 s at 1.21 / 0.93 in the same run.
 LAYER_SLAB_VOXELS = {"fast": None, "balanced": 2.0, "high": None}  # None: no bound
 
 # Opacity renders keep the base plane at most this many voxels apart, however coarse the
@@ -165,6 +166,9 @@ LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
 # Half-width (voxels) of the near box a pinhole eye inside the volume is ray cast in
 # (core.perspective_split): NEAR_RADIUS_BLOCKS subcubes, at least NEAR_RADIUS_MIN voxels.
+# The two eyes of `bench_render --part inside` (n = 8, balanced; a one-off script setting
+# NEAR_RADIUS_BLOCKS, medians of 3): 1 / 2 / 3 subcubes 1.09 / 0.69 / 0.64 s at MSE 1.06 /
+# 0.56 / 0.08 and 1.06 / 0.83 / 0.98 s at 0.036 / 0.013 / 0.009.
 NEAR_RADIUS_BLOCKS = 2
 NEAR_RADIUS_MIN = 8
 
@@ -494,9 +498,7 @@ def render(
     if tf.kind == "xray":
         depth = np.full((H, W), np.inf, np.float32)
     else:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-300), np.inf).reshape(H, W)
-        depth = depth.astype(np.float32)
+        depth = composite.mean_depth(dnum, dw).reshape(H, W).astype(np.float32)
     stats["seconds"] = time.perf_counter() - t_start
     return RenderResult(rgba=rgba, depth=depth, stats=stats)
 

@@ -57,7 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import blocks, codec, fourier_projection, layers, lod
+from . import blocks, codec, composite, fourier_projection, layers, lod
 from .camera import View, is_axis_aligned
 from .errors import CvrSettingsError
 from .transfer import TransferFunction
@@ -393,8 +393,7 @@ def _warp(
     tau = A[2, 0] * x[None, :] + A[2, 1] * y[:, None] + A[2, 2]
     base_depth = None
     if not xray:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            base_depth = np.where(dw > 1e-6, dnum / np.maximum(dw, 1e-30), np.nan)
+        base_depth = composite.mean_depth(dnum, dw, np.nan)
     rgb, alpha, depth = resample_base(
         acc_rgb, acc_a, base_depth, u, v, xray, cubic, minify=frame.capped
     )

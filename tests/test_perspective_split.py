@@ -301,8 +301,9 @@ def test_eye_outside_with_a_face_on_the_volume_keeps_the_first_plane(eye_z, targ
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=60.0))
     dens = density(cv)
     pv = look_at(np.array([19.5, 17.5, eye_z]), [19.5, 17.5, target_z], 25, 25, 40.0)
-    assert render.render(cv, pv, XRAY).stats["compositing"] == "split"
-    got = render.render(cv, pv, XRAY).rgba[..., 0]
+    res = render.render(cv, pv, XRAY)
+    assert res.stats["compositing"] == "split"
+    got = res.rgba[..., 0]
     ref = raycast.line_integrals(dens, pv, step=0.05)
     assert abs(got.sum() / ref.sum() - 1) < 0.005
     assert mse255(got, ref) < 15.0  # measured 3.9-5.7 (the layers on this steep profile)
