@@ -929,9 +929,7 @@ def spectra_from_rows(
     ``scale``) of rows from :func:`entropy_rows`."""
     if len(rows) == 0:
         return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
-    return rows_to_spectra(
-        np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale
-    )
+    return rows_to_spectra(np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale)
 
 
 def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:

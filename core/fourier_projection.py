@@ -50,6 +50,14 @@ Which kernel weights the slice (``kernel``):
     slice spans +-1.5 cycles per pixel) and decimated to the pixel centres, which is the
     paper's oversized-slice-then-decimate step; the frequencies beyond are truncated.
     Measured on the CT head: oblique X-ray MSE 0.014-0.023 against 0.76-1.59 with ``band``.
+``bilinear`` (layer compositing on the base plane, :mod:`core.shear_warp`)
+    Each voxel plane along the slab axis ``a`` resampled bilinearly where a ray crosses it,
+    the sampling of classic shear-warp: ``DTFT(k) * sinc^2(k_b) * sinc^2(k_c)`` over the two
+    in-plane axes only (``tent`` without the factor along ``a``, which smears every plane by
+    up to a pixel along the shear).  The weights are separable in the base plane's columns
+    and rows, so they fold into the slice's two Dirichlet factors, and the row factor into
+    the inverse DFT (:func:`_project_separable`).  It matches voxel ray casting as well as
+    ``tent`` or better (``core.shear_warp`` names the measurements).
 """
 
 from __future__ import annotations
@@ -72,7 +80,7 @@ __all__ = [
 ]
 
 SCHEMES = ("exact", "trilinear")
-KERNELS = ("band", "tent")
+KERNELS = ("band", "tent", "bilinear")
 OPERATOR_BYTES = 256 << 20  # cache the view operator when it is at most this large
 #: Slice points of one view plan's window (its operator holds m^2 or m^3 complex values per
 #: point); larger windows are refused before anything is allocated.  The benchmark views
@@ -178,8 +186,9 @@ def plan_projection(
         sub-sums of the subcube's own voxels, so X-ray sums are unchanged, while opacity
         compositing sees macro-voxels ``slabs`` times thinner along the ray without
         changing the stored subcube size.
-    kernel : {"band", "tent"}
-        Slice weights (module docstring).
+    kernel : {"band", "tent", "bilinear"}
+        Slice weights (module docstring); ``bilinear`` is defined by the slab axis (the
+        index axis most parallel to the view).
     oversample : int, optional
         Compute the image on a grid this many times finer and decimate (default 3 for
         ``tent``, whose per-subcube images must not ring past their footprint, 1 for
@@ -206,7 +215,7 @@ def plan_projection(
     S_r, S_c = size
     if kernel not in KERNELS:
         raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    over = (3 if kernel == "tent" else 1) if oversample is None else int(oversample)
+    over = (3 if kernel in ("tent", "bilinear") else 1) if oversample is None else int(oversample)
     if not 1 <= over <= 8:
         raise CvrSettingsError(f"oversample must be in 1..8, got {oversample!r}")
     points = over * S_r * (over * S_c // 2 + 1)
@@ -232,6 +241,10 @@ def plan_projection(
         # spectrum DTFT(k) * prod_a sinc^2(k_a): its projection has compact support (the
         # subcube plus one voxel), so per-subcube images do not ring past their footprint.
         band = np.prod(np.sinc(k) ** 2, axis=-1).astype(np.float32)
+    slab_axis = int(np.argmax(np.abs(view.view_dir)))
+    if kernel == "bilinear":  # the two in-plane axes of the slab axis' voxel planes
+        plane = [x for x in range(3) if x != slab_axis]
+        band = np.prod(np.sinc(k[..., plane]) ** 2, axis=-1).astype(np.float32)
     scale = float(np.linalg.norm(L[:, 2]) / abs(np.linalg.det(L)))
     if not (isinstance(slabs, int | np.integer) and 1 <= slabs <= n):
         raise CvrSettingsError(f"slabs must be an integer in 1..n ({n}), got {slabs!r}")
@@ -250,7 +263,7 @@ def plan_projection(
         linv=linv,
         k_points=k,
         slabs=int(slabs),
-        slab_axis=int(np.argmax(np.abs(view.view_dir))),
+        slab_axis=slab_axis,
         band=band,
         oversample=over,
     )
@@ -395,7 +408,10 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     voxels ``x``: ``D(k_a, u) = sum_x e^{2 pi i u x / m} e^{-2 pi i alpha (x - ov)}
     e^{-2 pi i beta (x - ov)}``.  So the slice is an inverse DFT along ``a`` (each voxel
     plane's 2-D spectrum), a column and a row Dirichlet factor per plane (the plane's shift
-    by the shear, a phase), and a sum over the planes of each depth slab.
+    by the shear, a phase), and a sum over the planes of each depth slab.  Slice weights
+    that are a product of a column and a row factor (the ``bilinear`` kernel, the voxel
+    band of an axis-aligned view) are folded into the two Dirichlet factors (``band`` is
+    then None); others (``tent``) stay a (w_c, w_r) array applied to the summed slabs.
     """
     a, r, c = axes
     m, ov, n = plan.m, plan.overlap, plan.n
@@ -404,22 +420,27 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     Ea = plane_idft(m, ov, n)  # (u_a, x)
     alpha = k[0, :, a]
     beta = k[:, 0, a] - k[0, 0, a]
-    Dc = _dirichlet(k[0, :, c], m, ov, ov, n) * plan.scale  # (w_c, u_c)
-    Dr = _dirichlet(k[:, 0, r], m, ov, ov, n)  # (w_r, u_r)
+    wc, wr = np.ones(k.shape[1]), np.ones(k.shape[0])
+    band = None
+    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
+        b = np.asarray(plan.band, np.float64)
+        if b[0, 0] > 0 and np.allclose(b, np.outer(b[:, 0], b[0, :]) / b[0, 0], atol=1e-6):
+            wc, wr = b[0, :] / b[0, 0], b[:, 0]  # separable: (w_c) x (w_r)
+        else:
+            band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
+    Dc = _dirichlet(k[0, :, c], m, ov, ov, n) * (plan.scale * wc)[:, None]  # (w_c, u_c)
+    Dr = _dirichlet(k[:, 0, r], m, ov, ov, n) * wr[:, None]  # (w_r, u_r)
     shift_c = np.exp(-2j * np.pi * np.outer(xs - ov, alpha))  # (x, w_c)
     shift_r = np.exp(-2j * np.pi * np.outer(xs - ov, beta))  # (x, w_r)
     Dcx = (Dc.T[None] * shift_c[:, None, :]).astype(np.complex64)  # (x, u_c, w_c)
     Drx = (Dr.T[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, u_r, w_r)
-    band = None
-    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
-        band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
     # From voxel values (blocks without overlap) the Dirichlet factor is a plain phase:
     # sum_u e^{-2 pi i u y / m} / m * D(kappa, u) = e^{-2 pi i kappa (y - ov)} at voxel y, so
     # the column factor meets the real planes directly (re, im interleaved: one real product).
-    Ec = np.exp(-2j * np.pi * np.outer(xs - ov, k[0, :, c])) * plan.scale  # (y_c, w_c)
+    Ec = np.exp(-2j * np.pi * np.outer(xs - ov, k[0, :, c])) * (plan.scale * wc)  # (y_c, w_c)
     Ecx = (Ec[None] * shift_c[:, None, :]).astype(np.complex64)  # (x, y_c, w_c)
     Ecx_ri = np.ascontiguousarray(Ecx.view(np.float32).reshape(n, n, -1))  # (x, y_c, 2 w_c)
-    Er = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, 0, r]))  # (y_r, w_r)
+    Er = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, 0, r])) * wr  # (y_r, w_r)
     Erx = (Er[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, y_r, w_r)
     return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band, "Ecx_ri": Ecx_ri, "Erx": Erx}
 
@@ -442,26 +463,53 @@ def dft_from_dht(h: np.ndarray, order: tuple[int, int, int]) -> np.ndarray:
     return np.ascontiguousarray(F.reshape(B, m, m, m).transpose(axes))
 
 
-def inverse_dft_half(g: np.ndarray, S_r: int, S_c: int, p_c: float = 0.0, p_r: float = 0.0):
-    """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs,
-    S_c//2+1, S_r) -- column frequency first -- sampled at ``j + p`` (a ramp shared by the
-    batch).  Equals ``irfft2`` of the ramped spectrum as two matrix products."""
-    B, ns, Sc2, _ = g.shape
-    w_r = np.fft.fftfreq(S_r)
-    w_c = np.fft.rfftfreq(S_c)
-    x = np.arange(S_c)
-    weight = np.where(np.arange(Sc2) == 0, 1.0, 2.0) / S_c  # Hermitian half, 1/S_c
-    Er = np.exp(2j * np.pi * np.outer(w_r, np.arange(S_r) + p_r)) / S_r  # (w_r, y)
-    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w_c, x + p_c))  # (w_c, x)
-    if S_c % 2 == 0:  # the Nyquist bin: counted once, its imaginary part dropped after the ramp
-        C[-1] = np.exp(1j * np.pi * p_c) * np.cos(np.pi * x) / S_c
-    Cint = np.empty((2 * Sc2, S_c), np.float32)
+def _row_matrix(S: int, o: int = 1, p: float = 0.0) -> np.ndarray:
+    """Inverse DFT along rows with decimation, complex64 (o S, S): frequencies
+    ``fftfreq(o S)`` to the samples ``o j + o p`` of the ``o`` times finer grid, scaled by
+    ``o / (o S)`` (one ``o`` of the decimation's ``o^2``)."""
+    w = np.fft.fftfreq(o * S)
+    y = o * (np.arange(S) + p)
+    return (np.exp(2j * np.pi * np.outer(w, y)) / S).astype(np.complex64)
+
+
+def _column_matrix(S: int, o: int = 1, p: float = 0.0) -> np.ndarray:
+    """Inverse real DFT along columns from the Hermitian half ``rfftfreq(o S)``, with
+    decimation: float32 (2 (o S // 2 + 1), S), re and im rows interleaved (a complex
+    array viewed as float32 meets it in one real product), scaled by ``o / (o S)``."""
+    Sf = o * S
+    w = np.fft.rfftfreq(Sf)
+    x = o * np.arange(S)
+    weight = np.where(np.arange(len(w)) == 0, 1.0, 2.0) / S  # Hermitian half, o / Sf
+    C = weight[:, None] * np.exp(2j * np.pi * np.outer(w, x + o * p))
+    if Sf % 2 == 0:  # the Nyquist bin: counted once, its imaginary part dropped after the ramp
+        C[-1] = np.exp(1j * np.pi * o * p) * np.cos(np.pi * x) / S
+    Cint = np.empty((2 * len(w), S), np.float32)
     Cint[0::2] = C.real
     Cint[1::2] = -C.imag
-    Y = (g.reshape(-1, S_r) @ Er.astype(np.complex64)).reshape(B, ns, Sc2, S_r)
-    Y = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))  # (b, j, y, w_c)
-    img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ Cint
-    return img.reshape(B, ns, S_r, S_c)
+    return Cint
+
+
+def _columns_to_image(Y: np.ndarray, Cint: np.ndarray) -> np.ndarray:
+    """Real images (B, slabs, S_r, S_c) from ``Y`` (B, slabs, w_c, S_r): rows already in
+    space, columns a Hermitian half spectrum, by :func:`_column_matrix` ``Cint``."""
+    B, ns, Sc2, S_r = Y.shape
+    Yt = np.ascontiguousarray(Y.transpose(0, 1, 3, 2))  # (b, j, y, w_c)
+    img = Yt.view(np.float32).reshape(-1, 2 * Sc2) @ Cint
+    return img.reshape(B, ns, S_r, Cint.shape[1])
+
+
+def inverse_dft_half(
+    g: np.ndarray, S_r: int, S_c: int, p_c: float = 0.0, p_r: float = 0.0, decimate: int = 1
+):
+    """Real images (B, slabs, S_r, S_c) float32 from half spectra ``g`` (B, slabs,
+    S_c//2+1, S_r) -- column frequency first -- sampled at ``j + p`` (a ramp shared by the
+    batch).  Equals ``irfft2`` of the ramped spectrum as two matrix products.  With
+    ``decimate = o``, ``g`` spans the ``o`` times finer grid (o S_c // 2 + 1, o S_r) and
+    only every ``o``-th sample is computed, times ``o^2`` (the sums are kept)."""
+    B, ns, Sc2, Pr = g.shape
+    o = int(decimate)
+    Y = (g.reshape(-1, Pr) @ _row_matrix(S_r, o, p_r)).reshape(B, ns, Sc2, S_r)
+    return _columns_to_image(Y, _column_matrix(S_c, o, p_c))
 
 
 def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:
@@ -478,23 +526,19 @@ def _neg_index(m: int) -> np.ndarray:
     return np.ravel_multi_index(np.meshgrid(neg, neg, neg, indexing="ij"), (m, m, m)).ravel()
 
 
-def _slice_separable(
+def _plane_columns(
     plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], voxels: bool = False
-):
-    """Slice values of every depth slab, complex64 (B, slabs, S_c//2+1, S_r) -- note the
-    transposed (column frequency, row frequency) layout -- by :func:`_separable_ops`.
-
-    Same values as :func:`_slice_exact` (measured 2e-7 relative), in a few small matrix
-    products whose cost does not grow with the number of slabs.  With ``voxels`` the
-    blocks ``h`` are voxel values (B, n, n, n) of blocks without overlap, which meet the
-    slice's phases directly (no transform).
-    """
+) -> tuple[np.ndarray, np.ndarray]:
+    """The first half of the separable slice (:func:`_separable_ops`): every own voxel
+    plane's spectrum times its column Dirichlet factor, complex64 (B, S_c//2+1, n, u_r)
+    (column frequency, plane, row frequency -- or row voxel with ``voxels``), and the row
+    factors (n, u_r, S_r) that finish it."""
     if plan._separable is None:
         plan._separable = _separable_ops(plan, axes)
     ops = plan._separable
     a, r, c = axes
     B, m, n = h.shape[0], plan.m, plan.n
-    S_r, Sc2 = plan.k_points.shape[:2]  # the slice's grid (oversampled: o times the window)
+    Sc2 = plan.k_points.shape[1]  # the slice's grid (oversampled: o times the window)
     if voxels:  # voxel values: real planes, plain phases (_separable_ops)
         if plan.overlap or h.shape[1] != n:
             raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
@@ -511,13 +555,32 @@ def _slice_separable(
         R2 = np.matmul(R1, ops["Dcx"])  # (x, (b, u_r), w_c)
         Kr = ops["Drx"]
     R2 = np.ascontiguousarray(R2.reshape(n, B, m, Sc2).transpose(1, 3, 0, 2))  # (b, w_c, x, u_r)
+    return R2, Kr
+
+
+def _slice_separable(
+    plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], voxels: bool = False
+):
+    """Slice values of every depth slab, complex64 (B, slabs, S_c//2+1, S_r) -- note the
+    transposed (column frequency, row frequency) layout -- by :func:`_separable_ops`.
+
+    Same values as :func:`_slice_exact` (measured 2e-7 relative), in a few small matrix
+    products whose cost does not grow with the number of slabs.  With ``voxels`` the
+    blocks ``h`` are voxel values (B, n, n, n) of blocks without overlap, which meet the
+    slice's phases directly (no transform).  Separable slice weights are already in the
+    two factors; others are applied here.
+    """
+    R2, Kr = _plane_columns(plan, h, axes, voxels)
+    B, Sc2 = R2.shape[:2]
+    S_r = plan.k_points.shape[0]
     ranges = plan.slab_ranges()
     out = np.empty((B, len(ranges), Sc2, S_r), np.complex64)
     for j, (lo, hi) in enumerate(ranges):
         K = Kr[lo:hi].reshape(-1, S_r)
         out[:, j] = (R2[:, :, lo:hi, :].reshape(B * Sc2, -1) @ K).reshape(B, Sc2, S_r)
-    if ops["band"] is not None:
-        out *= ops["band"]
+    band = plan._separable["band"]
+    if band is not None:
+        out *= band
     return out
 
 
@@ -570,25 +633,52 @@ def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.nda
     S_r) in the layout of :func:`_slice_separable`, with the sub-pixel ramp of offsets
     ``phi`` (B, 2: column, row): :func:`inverse_dft_half`.  A ramp shared by the whole batch
     (the base plane puts every subcube of a layer at the same phase) is folded into its
-    matrices; otherwise each spectrum is ramped first.  With oversampling ``o`` the image is
-    computed on the ``o`` times finer grid and decimated (``o^2`` keeps the sums).
+    matrices; otherwise each spectrum is ramped first.  With oversampling ``o`` the spectra
+    span the ``o`` times finer grid and only the pixel centres are computed (``o^2`` keeps
+    the sums).
     """
     S_r, S_c = plan.size
     o = plan.oversample
-    uniform = g.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
-    if uniform:
-        img = inverse_dft_half(g, o * S_r, o * S_c, o * phi[0, 0], o * phi[0, 1])
-    else:
-        w_c = np.fft.rfftfreq(o * S_c) * o
-        w_r = np.fft.fftfreq(o * S_r) * o
-        ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], w_c)).astype(np.complex64)
-        ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], w_r)).astype(np.complex64)
-        g = g * ramp_c[:, None, :, None]
-        g *= ramp_r[:, None, None, :]
-        img = inverse_dft_half(g, o * S_r, o * S_c)
-    if o > 1:
-        img = np.ascontiguousarray(img[:, :, ::o, ::o]) * np.float32(o * o)
-    return img
+    if g.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9:
+        return inverse_dft_half(g, S_r, S_c, phi[0, 0], phi[0, 1], decimate=o)
+    w_c = np.fft.rfftfreq(o * S_c) * o
+    w_r = np.fft.fftfreq(o * S_r) * o
+    ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0], w_c)).astype(np.complex64)
+    ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1], w_r)).astype(np.complex64)
+    g = g * ramp_c[:, None, :, None]
+    g *= ramp_r[:, None, None, :]
+    return inverse_dft_half(g, S_r, S_c, decimate=o)
+
+
+def _project_separable(
+    plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], voxels: bool,
+    phi: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """Projection images (B, slabs, S_r, S_c) float32 on the separable path.
+
+    When the slice weights are separable (:func:`_separable_ops`) and the batch shares one
+    sub-pixel phase (a layer on the base plane), the row Dirichlet factor of each plane and
+    the inverse DFT along rows are one matrix ``(x, u_r) -> y_r``, built once per batch, so
+    the row spectrum is never formed: the slab sums land in row space directly and only the
+    column transform is left.  Otherwise :func:`_slice_separable` then :func:`_inverse_dft`.
+    """
+    if plan._separable is None:
+        plan._separable = _separable_ops(plan, axes)
+    uniform = h.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
+    if plan._separable["band"] is not None or not uniform:
+        return _inverse_dft(plan, _slice_separable(plan, h, axes, voxels), phi)
+    S_r, S_c = plan.size
+    o = plan.oversample
+    R2, Kr = _plane_columns(plan, h, axes, voxels)  # (b, w_c, x, u_r), (x, u_r, w_r)
+    B, Sc2, n, mr = R2.shape
+    K = (Kr.reshape(-1, Kr.shape[2]) @ _row_matrix(S_r, o, phi[0, 1])).reshape(n, mr, S_r)
+    ranges = plan.slab_ranges()
+    Y = np.empty((B, len(ranges), Sc2, S_r), np.complex64)
+    for j, (lo, hi) in enumerate(ranges):
+        Y[:, j] = (R2[:, :, lo:hi, :].reshape(B * Sc2, -1) @ K[lo:hi].reshape(-1, S_r)).reshape(
+            B, Sc2, S_r
+        )
+    return _columns_to_image(Y, _column_matrix(S_c, o, phi[0, 0]))
 
 
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:
@@ -650,8 +740,7 @@ def project_blocks(
     phi = starts + 0.5 - q  # (B, 2) columns, rows
     axes = separable_axes(plan) if not with_coverage else None
     if axes is not None:
-        img = _inverse_dft(plan, _slice_separable(plan, spectra, axes, voxels), phi)
-        return img, starts
+        return _project_separable(plan, spectra, axes, voxels, phi), starts
     if voxels:
         raise CvrSettingsError("voxel blocks need a separable view (the base plane)")
     if plan.scheme == "exact" and plan.m >= PLANES_MIN_M:

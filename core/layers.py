@@ -335,9 +335,7 @@ def _composite_layer(
         dt = np.maximum(t_out - t_in, np.float32(0))
         lens = dt * step_len
         sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
-        rgb, al = composite.aggregate(
-            tf, sj, lens, compact=True, min_len=floor, mass_min_len=floor
-        )
+        rgb, al = composite.aggregate(tf, sj, lens, compact=True, min_len=floor, mass_min_len=floor)
         T = np.float32(1) - A
         w = T * al
         out_rgb += np.moveaxis(rgb, -1, 0) * T[None]

@@ -164,6 +164,28 @@ def layer_slabs(quality: str, n: int) -> int:
 # 0.02-0.04 at 2.
 LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 
+# Slice kernel of orthographic layer renders on oblique views (core.fourier_projection;
+# axis-aligned views take the voxel band).  ``bilinear`` (each voxel plane resampled
+# bilinearly where the rays cross it, classic shear-warp's sampling) is separable, which
+# lets the projection skip the row spectrum.  MSE against ray casting, ``tent`` ->
+# ``bilinear`` (one-off scripts; margins as before): the 256x256x128 CT at 512^2 1.28 / 1.02
+# -> 0.96 / 1.01, the CT head (n = 8, exponential) 1.65 / 2.44 -> 1.65 / 2.09 and n = 4
+# 1.80 / 1.66 -> 1.81 / 1.41, X-ray 0.58 / 0.128 -> 0.58 / 0.124; dense 32^3 blobs with 4
+# slabs 1.24 / 3.79 -> 1.28 / 3.69, but with one slab per voxel 1.18 / 2.12 -> 1.44 / 3.85,
+# so ``high`` (one slab per voxel) keeps the tent, as does X-ray (Table 3 measures the
+# tent's exact line integrals of the trilinear interpolant).
+LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
+
+# Window margin (base pixels) of orthographic opacity renders with the bilinear kernel, at
+# most (the quality's own margin is the other bound): its projection reaches one voxel past
+# the subcube, so one pixel more holds the ringing (core.shear_warp.WINDOW_REACH).  Windows
+# 19x21 -> 17x19 on the 256x256x128 CT at 512^2, 0.85x the time, MSE 0.96 / 1.01 -> 0.81 /
+# 0.67; Table 4 on the CT head (n = 4..32, exponential and linear) within 0.98-1.09x, the
+# most n = 4 on <0.48 0.1 0.95>, 1.80 -> 1.96 (one-off scripts).  X-ray keeps the
+# quality's margin (its CT head MSE rose 0.58 -> 0.65 with it), as do pinhole cameras (the
+# tent kernel).
+BILINEAR_MARGIN = 2
+
 # Half-width (voxels) of the near box a pinhole eye inside the volume is ray cast in
 # (core.perspective_split): NEAR_RADIUS_BLOCKS subcubes, at least NEAR_RADIUS_MIN voxels.
 # The two eyes of `bench_render --part inside` (n = 8, balanced; a one-off script setting
@@ -364,9 +386,12 @@ def render(
             min_spacing = 0.0  # the floor's 11-15 % are not worth X-ray's exact sums
             max_spacing = np.inf  # sums are linear: averaging them is exact
         if isinstance(view, View):
+            if tf.kind != "xray" and LAYER_KERNEL[quality] == "bilinear":
+                common["margin"] = min(margin, BILINEAR_MARGIN)
             out = shear_warp.render_layers(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality],
+                oblique_kernel="tent" if tf.kind == "xray" else LAYER_KERNEL[quality],
                 lod_ratio=LAYER_LOD_RATIO[quality],
                 **common,
             )  # fmt: skip

@@ -246,6 +246,24 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
     return lo_t.astype(np.float32), hi_t.astype(np.float32)
 
 
+#: How far (voxels) past a subcube's projected voxel centres its window reaches, before
+#: the one pixel more that holds the band-limited image's ringing: the ``bilinear``
+#: kernel's projection has compact support one voxel past them, the ``tent``'s up to two
+#: (the plane's bilinear spread and its smear along the shear); 1.5 voxels were enough
+#: there.  Opacity with ``bilinear`` takes the tight window (19x21 -> 17x19 base pixels on
+#: the 256x256x128 CT at 512^2): MSE against ray casting 0.96 / 1.01 -> 0.81 / 0.67 there,
+#: the CT head (n = 8, one voxel per pixel, exponential) 1.65 / 2.09 -> 1.70 / 2.02, dense
+#: blobs (4 slabs) 1.28 / 3.69 -> 1.27 / 3.70, at 0.85x the time (a one-off script, medians
+#: of 7 interleaved).  X-ray keeps 1.5 voxels: its MSE on the CT head rose 0.58 -> 0.65 with
+#: the tight window.
+WINDOW_REACH = {"bilinear": 1.0, "tent": 1.5, "band": 1.5, "xray": 1.5}
+
+
+def _reach(kernel: str, xray: bool) -> float:
+    """Window reach (voxels) of :data:`WINDOW_REACH` for a kernel and transfer function."""
+    return WINDOW_REACH.get("xray" if xray else kernel, 1.5)
+
+
 def render_layers(
     cv: codec.CompressedVolume,
     view: View,
@@ -257,6 +275,7 @@ def render_layers(
     min_spacing: float = 0.0,
     max_spacing: float = np.inf,
     kernel: str = "auto",
+    oblique_kernel: str = "tent",
     oversample: int = 1,
     skip_empty: bool = True,
     skip_offscreen: bool = True,
@@ -270,6 +289,9 @@ def render_layers(
     stats: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render an orthographic view by layer compositing on the base plane (module docstring).
+
+    ``kernel`` weights the slices (:mod:`core.fourier_projection`); ``"auto"``: the voxel
+    band on axis-aligned views, ``oblique_kernel`` on the others.
 
     ``lod_ratio > 0`` renders coarse super-blocks (:mod:`core.lod`) of the largest level
     ``s <= max_level`` with ``s * lod_ratio`` at most the base spacing (voxels); 0: never.
@@ -316,10 +338,8 @@ def render_layers(
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
     ov = source.overlap
     if kernel == "auto":
-        kernel = "band" if is_axis_aligned(view) else "tent"
-    # The margin holds the tent's spread (one voxel past the subcube) and the ringing of the
-    # band-limited image: at least 1.5 voxels, whatever the base spacing.
-    margin = max(2, margin, int(np.ceil(1.5 / frame.spacing)) + 1)
+        kernel = "band" if is_axis_aligned(view) else oblique_kernel
+    margin = max(2, margin, int(np.ceil(_reach(kernel, xray) / frame.spacing)) + 1)
     plan = fourier_projection.plan_projection(
         frame.view, n, ov, "exact", margin, slabs, kernel, oversample=oversample
     )
@@ -327,7 +347,7 @@ def render_layers(
     S_r, S_c = plan.size
     stats.update(
         window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing * level, q=frame.q, plans=1,
-        scheme="exact",
+        scheme="exact", kernel=kernel, margin=margin,
     )  # fmt: skip
     a = frame.axis
     ids = np.arange(source.empty.size) if not skip_empty else source.block_ids

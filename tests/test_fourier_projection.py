@@ -45,7 +45,7 @@ def _case(view_dir, n, overlap, slabs, kernel, shape=(20, 18, 22), oversample=1)
 
 @pytest.mark.parametrize("view_dir", OBLIQUE + [(0, 1, 0), (0, 0, -1)])
 @pytest.mark.parametrize("n, overlap, slabs", [(4, 0, 1), (4, 1, 2), (8, 0, 3), (8, 1, 8)])
-@pytest.mark.parametrize("kernel", ["tent", "band"])
+@pytest.mark.parametrize("kernel", ["tent", "band", "bilinear"])
 def test_separable_slice_equals_dense_operator(view_dir, n, overlap, slabs, kernel):
     plan, spec, own, fr = _case(view_dir, n, overlap, slabs, kernel)
     axes = fourier_projection.separable_axes(plan)
@@ -79,9 +79,11 @@ def test_shared_and_per_subcube_phases_agree():
 
 @pytest.mark.parametrize("view_dir", OBLIQUE[:3])
 @pytest.mark.parametrize("oversample", [2, 3])
-def test_oversampled_separable_slice_equals_dense_operator(view_dir, oversample):
-    """The slice at o times the band, the image on the o times finer grid, decimated."""
-    plan, spec, own, fr = _case(view_dir, 4, 1, 2, "tent", oversample=oversample)
+@pytest.mark.parametrize("kernel", ["tent", "bilinear"])
+def test_oversampled_separable_slice_equals_dense_operator(view_dir, oversample, kernel):
+    """The slice at o times the band, the image on the o times finer grid, decimated (the
+    bilinear kernel: only the pixel centres' rows and columns are computed)."""
+    plan, spec, own, fr = _case(view_dir, 4, 1, 2, kernel, oversample=oversample)
     assert fourier_projection.separable_axes(plan) is not None
     for origins in (own, own[:1].repeat(4, axis=0)):  # per-subcube and shared phases
         img, starts = fourier_projection.project_blocks(plan, spec[: len(origins)], origins - 1)
@@ -89,6 +91,64 @@ def test_oversampled_separable_slice_equals_dense_operator(view_dir, oversample)
         q = ((origins - T0) @ plan.linv.T)[:, :2]
         ref = _dense_images(plan, spec[: len(origins)], starts + 0.5 - q)
         np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
+
+
+def test_bilinear_weights_fold_into_the_two_factors():
+    """The bilinear kernel is sinc^2 over the two in-plane axes of the slab axis, a product
+    of a column and a row factor: the separable slice folds it (no (w_c, w_r) weights
+    left); the tent's factor along the slab axis is not separable and stays."""
+    for kernel in ("bilinear", "tent"):
+        plan, *_ = _case((0.3, 0.5, 0.8), 4, 0, 2, kernel)
+        a, r, c = fourier_projection.separable_axes(plan)
+        k = plan.k_points
+        sinc2 = np.sinc(k[..., r]) ** 2 * np.sinc(k[..., c]) ** 2
+        if kernel == "tent":
+            sinc2 = sinc2 * np.sinc(k[..., a]) ** 2
+        np.testing.assert_allclose(plan.band, sinc2, rtol=1e-6)
+        ops = fourier_projection._separable_ops(plan, (a, r, c))
+        assert (ops["band"] is None) == (kernel == "bilinear")
+
+
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4)])
+def test_bilinear_kernel_resamples_each_voxel_plane_bilinearly(view_dir):
+    """Closed form: one hot voxel projects under the bilinear kernel to the bilinear tent
+    (1 - |dc|)(1 - |dr|) around where the ray through it crosses the base plane, of total
+    1 / |d_a| per unit base area.  The image is band-limited (4x oversampled here), so it
+    matches to a few per cent of the peak; the tent kernel, which also smears the voxel
+    along the shear, does not (measured 1.5-3.4 % against 10-39 %)."""
+    shape, n = (12, 12, 12), 4
+    view = orthographic_view(shape, view_dir)
+    fr = shear_warp.base_frame(view, shape, n)
+    blk = np.zeros((1, n, n, n))
+    blk[0, 1, 2, 3] = 1.0
+    origin = np.array([[4.0, 4.0, 4.0]])
+    errs = {}
+    for kernel in ("bilinear", "tent"):
+        plan = fourier_projection.plan_projection(fr.view, n, 0, "exact", 3, 1, kernel, 4)
+        img, st = fourier_projection.project_blocks(plan, hartley.dht3(blk), origin)
+        M = plan.view.pixel_to_index
+        q = ((origin[0] + [1, 2, 3] - M[:3, 3]) @ plan.linv.T)[:2]
+        S_r, S_c = plan.size
+        h = fr.spacing
+        dc = (st[0, 0] + np.arange(S_c) + 0.5 - q[0]) * h
+        dr = (st[0, 1] + np.arange(S_r) + 0.5 - q[1]) * h
+        tent = np.outer(np.maximum(0, 1 - np.abs(dr)), np.maximum(0, 1 - np.abs(dc)))
+        d = M[:3, 2] / np.linalg.norm(M[:3, 2])
+        a = img[0, 0].astype(np.float64)
+        np.testing.assert_allclose(a.sum() * h * h * np.abs(d).max(), 1.0, rtol=1e-4)
+        errs[kernel] = np.abs(a / a.sum() - tent / tent.sum()).max() / (tent / tent.sum()).max()
+    assert errs["bilinear"] < 0.05 < errs["tent"]
+
+
+@pytest.mark.parametrize("kernel", ["bilinear", "tent"])
+def test_voxel_blocks_project_like_their_spectra(kernel):
+    """Blocks without overlap given as voxel values (coarse levels) meet the slice's phases
+    directly: the same images as their DHT spectra."""
+    plan, spec, own, _ = _case((0.3, 0.5, 0.8), 4, 0, 2, kernel)
+    vox = hartley.idht3(spec)
+    a, _ = fourier_projection.project_blocks(plan, spec, own)
+    b, _ = fourier_projection.project_blocks(plan, vox, own, voxels=True)
+    np.testing.assert_allclose(b, a, atol=2e-5 * np.abs(a).max())
 
 
 def test_general_views_are_not_separable():

@@ -89,6 +89,28 @@ def test_layer_slabs_per_quality_and_subcube_size():
     assert [render.layer_slabs("high", n) for n in (4, 16)] == [4, 16]
 
 
+def test_kernel_and_window_margin_per_quality_and_transfer_function():
+    """Oblique opacity renders at ``fast`` and ``balanced`` take the bilinear kernel with its
+    tight window (2 base pixels past the voxels at one voxel per pixel); X-ray and ``high``
+    keep the tent and its 1.5-voxel reach; axis-aligned views take the voxel band."""
+    a = phantom((24, 24, 24))
+    cv = encode(a, 8)
+    exp = TransferFunction("exponential", 1.0)
+    oblique = orthographic_view(a.shape, (0.3, 0.5, 0.8))
+    seen = {}
+    for name, view, tf, q in (
+        ("balanced", oblique, exp, "balanced"), ("fast", oblique, exp, "fast"),
+        ("xray", oblique, XRAY, "balanced"), ("high", oblique, exp, "high"),
+        ("axis", orthographic_view(a.shape, (0, 0, 1)), exp, "balanced"),
+    ):  # fmt: skip
+        st = render.render(cv, view, tf, quality=q).stats
+        seen[name] = (st["kernel"], st["margin"])
+    assert seen == {
+        "balanced": ("bilinear", 2), "fast": ("bilinear", 2), "xray": ("tent", 3),
+        "high": ("tent", 4), "axis": ("band", 3),
+    }  # fmt: skip
+
+
 def test_render_passes_the_balanced_slabs_on(monkeypatch):
     seen = []
     real = shear_warp.render_layers
