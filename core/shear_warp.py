@@ -525,7 +525,7 @@ def minify_samples(u: np.ndarray, v: np.ndarray) -> tuple[int, int]:
 
 
 def _padded_sources(acc_rgb, acc_a, base_depth, xray):
-    """The base images as :func:`_resample_block` reads them: ``(src, bd)``."""
+    """The base images as :func:`_resample_block` reads them: ``(src, bd, live)``."""
     Hb, Wb = acc_rgb.shape[1:]
     C = acc_rgb.shape[0]
     planes = [acc_rgb[i] for i in range(C)]
@@ -538,19 +538,28 @@ def _padded_sources(acc_rgb, acc_a, base_depth, xray):
     src = np.zeros((Hp, Wp, npl), np.float32)
     for k, pl in enumerate(planes):
         src[2:-2, 2:-2, k] = pl
+    # Output pixels whose 4x4 taps (offsets -1..2 from the floor) all read zeros are zero:
+    # `live` marks the floors with a nonzero tap (most of a framed volume's corners are not).
+    nz = np.any(src != 0, axis=2)
+    live = nz.copy()
+    for d in (-1, 1, 2):
+        live[:, max(0, -d) : Wp - max(0, d)] |= nz[:, max(0, d) : Wp - max(0, -d)]
+    nz = live.copy()
+    for d in (-1, 1, 2):
+        live[max(0, -d) : Hp - max(0, d)] |= nz[max(0, d) : Hp - max(0, -d)]
     src = src.reshape(-1, npl)
     bd = None
     if not xray:
         bd = np.full((Hp, Wp), np.nan, np.float32)
         bd[2:-2, 2:-2] = base_depth
         bd = bd.ravel()
-    return src, bd
+    return src, bd, live.ravel()
 
 
 def _resample_points(sources, base_shape, u, v, xray, cubic):
     """Point samples of :func:`resample_base` at ``(u, v)`` from :func:`_padded_sources`
     of images of ``base_shape`` (C, Hb, Wb)."""
-    src, bd = sources
+    src, bd, live = sources
     C, Hb, Wb = base_shape
     H, W = u.shape
     if cubic is None:
@@ -561,13 +570,14 @@ def _resample_points(sources, base_shape, u, v, xray, cubic):
     step = max(1, WARP_BLOCK_PIXELS // max(W, 1))
     for r0 in range(0, H, step):
         r1 = min(H, r0 + step)
-        _resample_block(src, bd, (Hb, Wb), u[r0:r1], v[r0:r1], C, cubic,
+        _resample_block(src, bd, live, (Hb, Wb), u[r0:r1], v[r0:r1], C, cubic,
                         rgb[r0:r1], alpha[r0:r1], depth[r0:r1])  # fmt: skip
     return rgb, alpha, depth
 
 
-def _resample_block(src, bd, base_shape, u, v, C, cubic, rgb_out, alpha_out, depth_out):
-    """One block of rows of :func:`resample_base`, written into the ``*_out`` views."""
+def _resample_block(src, bd, live, base_shape, u, v, C, cubic, rgb_out, alpha_out, depth_out):
+    """One block of rows of :func:`resample_base`, written into the ``*_out`` views (left
+    as they are, zero colour and opacity and infinite depth, where every tap reads zero)."""
     Hb, Wb = base_shape
     Wp = Wb + 4
     npl = src.shape[1]
@@ -576,15 +586,17 @@ def _resample_block(src, bd, base_shape, u, v, C, cubic, rgb_out, alpha_out, dep
     with np.errstate(invalid="ignore"):
         inside = (fx > -1) & (fx < Wb) & (fy > -1) & (fy < Hb)
     sel = np.flatnonzero(inside)
-    if sel.size == 0:
-        return
     fx = fx[sel]
     fy = fy[sel]
     x0 = np.floor(fx)
     y0 = np.floor(fy)
+    idx0 = (y0.astype(np.int64) + 2) * Wp + (x0.astype(np.int64) + 2)
+    keep = live[idx0]
+    sel, fx, fy, x0, y0, idx0 = sel[keep], fx[keep], fy[keep], x0[keep], y0[keep], idx0[keep]
+    if sel.size == 0:
+        return
     wx = (fx - x0).astype(np.float32)
     wy = (fy - y0).astype(np.float32)
-    idx0 = (y0.astype(np.int64) + 2) * Wp + (x0.astype(np.int64) + 2)
     if cubic:
         taps, kx, ky = (-1, 0, 1, 2), _keys_weights(wx), _keys_weights(wy)
     else:
