@@ -130,6 +130,7 @@ class ProjectionPlan:
     _indicator: np.ndarray | None = field(default=None, repr=False)
     _separable: dict | None = field(default=None, repr=False)
     _planes: dict | None = field(default=None, repr=False)
+    _ranges: tuple | None = field(default=None, repr=False)
 
     @property
     def n_points(self) -> int:
@@ -138,11 +139,14 @@ class ProjectionPlan:
     def slab_ranges(self) -> list[tuple[int, int]]:
         """Own-voxel index ranges ``[a, b)`` (relative to the own origin) of the depth slabs
         along ``slab_axis``, in front-to-back order for this view."""
-        edges = np.linspace(0, self.n, self.slabs + 1).round().astype(int)
-        rng = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
-        if self.view.view_dir[self.slab_axis] < 0:
-            rng.reverse()
-        return rng
+        key = (self.n, self.slabs, bool(self.view.view_dir[self.slab_axis] < 0))
+        if self._ranges is None or self._ranges[0] != key:
+            edges = np.linspace(0, self.n, self.slabs + 1).round().astype(int)
+            rng = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+            if key[2]:
+                rng.reverse()
+            self._ranges = (key, rng)
+        return list(self._ranges[1])
 
 
 def _window(view: View, n: int, margin: int) -> tuple[tuple[int, int], np.ndarray]:
@@ -520,6 +524,12 @@ def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:
     return np.exp(2j * np.pi * np.outer(np.arange(m), x) / m).astype(np.complex64)
 
 
+def _neg_index2(m: int) -> np.ndarray:
+    """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^2 plane."""
+    neg = (-np.arange(m)) % m
+    return (neg[:, None] * m + neg[None, :]).ravel()
+
+
 def _neg_index(m: int) -> np.ndarray:
     """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^3 block."""
     neg = (-np.arange(m)) % m
@@ -657,28 +667,93 @@ def _project_separable(
     """Projection images (B, slabs, S_r, S_c) float32 on the separable path.
 
     When the slice weights are separable (:func:`_separable_ops`) and the batch shares one
-    sub-pixel phase (a layer on the base plane), the row Dirichlet factor of each plane and
-    the inverse DFT along rows are one matrix ``(x, u_r) -> y_r``, built once per batch, so
-    the row spectrum is never formed: the slab sums land in row space directly and only the
-    column transform is left.  Otherwise :func:`_slice_separable` then :func:`_inverse_dft`.
+    sub-pixel phase (a layer on the base plane), :func:`_project_fused`; otherwise
+    :func:`_slice_separable` then :func:`_inverse_dft`.
     """
     if plan._separable is None:
         plan._separable = _separable_ops(plan, axes)
     uniform = h.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
     if plan._separable["band"] is not None or not uniform:
         return _inverse_dft(plan, _slice_separable(plan, h, axes, voxels), phi)
+    return _project_fused(plan, h, axes, voxels, phi[0])
+
+
+def _plane_spectra_rows(h: np.ndarray, axes: tuple[int, int, int], EaT: np.ndarray):
+    """Each own voxel plane's 2-D DFT from stored DHT spectra ``h`` (B, m, m, m), complex64
+    in the layout (x, u_r, b, u_c) that :func:`_project_fused` multiplies without copies.
+
+    The inverse DFT along ``a`` of the DFT ``F = ((H + H^-) - i (H - H^-)) / 2`` (Eq. 1;
+    ``H^-(u) = H(-u)``) needs no complex arithmetic: for real ``H`` and ``E = e^{2 pi i u
+    x / m}``, ``H^- E`` along ``a`` is ``conj(P)`` at ``(-u_r, -u_c)``, ``P = H E``, so with
+    ``s = Re P + Im P`` and ``t = Im P - Re P`` the plane spectra are ``(s + s^-) / 2 + i
+    (t - t^-) / 2``: one real product ``[Re E; Im E]^T H`` (``EaT``, halved) and the even
+    and odd parts of ``s`` and ``t`` over ``(u_r, u_c)``.
+    """
+    a, r, c = axes
+    B, m = h.shape[0], h.shape[1]
+    n = EaT.shape[0] // 2
+    hT = np.ascontiguousarray(np.asarray(h, np.float32).transpose(1 + a, 1 + r, 1 + c, 0))
+    P = (EaT @ hT.reshape(m, -1)).reshape(n, 2, m, m, B)  # (x, re/im, u_r, u_c, b), halved
+    st = np.empty((2, n, m, m, B), np.float32)
+    np.add(P[:, 0], P[:, 1], out=st[0])
+    np.subtract(P[:, 1], P[:, 0], out=st[1])
+    R1 = np.empty((n, m, B, m), np.complex64)
+    out = (R1.real.transpose(0, 1, 3, 2), R1.imag.transpose(0, 1, 3, 2))  # (x, u_r, u_c, b)
+    # u -> -u (mod m) keeps 0 and reverses 1..m-1: four blocks of views, no gather
+    for k, op in ((0, np.add), (1, np.subtract)):
+        x, o = st[k], out[k]
+        for ur, vr in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
+            for uc, vc in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
+                op(x[:, ur, uc], x[:, vr, vc], out=o[:, ur, uc])
+    return R1
+
+
+def _project_fused(
+    plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], voxels: bool,
+    phi: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """:func:`_project_separable` for separable weights and one sub-pixel phase ``phi``
+    (column, row) shared by the batch.
+
+    The row Dirichlet factor of each plane and the inverse DFT along rows are one matrix
+    ``(x, u_r) -> y_r``, built once per batch, so the row spectrum is never formed; the
+    layouts are chosen so that every step is one matrix product on contiguous data:
+    planes (x, u_r, b, u_c) -> times the column factor (x, u_r, b, w_c) -> per slab, the
+    rows (y_r, b, w_c) -> the column inverse DFT (y_r, b, y_c).  Returns a (B, slabs, S_r,
+    S_c) view of that last layout.
+    """
+    ops = plan._separable
+    a, r, c = axes
+    B, n = h.shape[0], plan.n
     S_r, S_c = plan.size
     o = plan.oversample
-    R2, Kr = _plane_columns(plan, h, axes, voxels)  # (b, w_c, x, u_r), (x, u_r, w_r)
-    B, Sc2, n, mr = R2.shape
-    K = (Kr.reshape(-1, Kr.shape[2]) @ _row_matrix(S_r, o, phi[0, 1])).reshape(n, mr, S_r)
+    Sc2 = plan.k_points.shape[1]
+    if voxels:  # voxel values: real planes, plain phases (_separable_ops)
+        if plan.overlap or h.shape[1] != n:
+            raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
+        planes = np.asarray(h, np.float32).transpose(1 + a, 1 + r, 0, 1 + c)  # (x, y_r, b, y_c)
+        planes = np.ascontiguousarray(planes).reshape(n, n * B, n)
+        R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (y_r, b), w_c)
+        Kr, mr = ops["Erx"], n
+    else:
+        if "EaT" not in ops:  # (x, re/im) rows, halved (_plane_spectra_rows)
+            Ea = ops["Ea"]
+            ops["EaT"] = np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, Ea.shape[0]) / 2
+            ops["EaT"] = ops["EaT"].astype(np.float32)
+        mr = plan.m
+        R1 = _plane_spectra_rows(h, axes, ops["EaT"])  # (x, u_r, b, u_c)
+        R2 = np.matmul(R1.reshape(n, mr * B, mr), ops["Dcx"])  # (x, (u_r, b), w_c)
+        Kr = ops["Drx"]
+    K = (Kr.reshape(-1, Kr.shape[2]) @ _row_matrix(S_r, o, phi[1])).reshape(n, mr, S_r)
+    R2 = R2.reshape(n, mr, B * Sc2)
+    Cint = _column_matrix(S_c, o, phi[0])
     ranges = plan.slab_ranges()
-    Y = np.empty((B, len(ranges), Sc2, S_r), np.complex64)
+    img = np.empty((len(ranges), S_r, B, S_c), np.float32)
     for j, (lo, hi) in enumerate(ranges):
-        Y[:, j] = (R2[:, :, lo:hi, :].reshape(B * Sc2, -1) @ K[lo:hi].reshape(-1, S_r)).reshape(
-            B, Sc2, S_r
-        )
-    return _columns_to_image(Y, _column_matrix(S_c, o, phi[0, 0]))
+        KT = np.ascontiguousarray(K[lo:hi].reshape(-1, S_r).T)  # (y_r, (x, u_r))
+        Y = KT @ R2[lo:hi].reshape(-1, B * Sc2)  # (y_r, (b, w_c))
+        img[j] = (Y.view(np.float32).reshape(S_r * B, 2 * Sc2) @ Cint).reshape(S_r, B, S_c)
+    return img.transpose(2, 0, 1, 3)
 
 
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:
