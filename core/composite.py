@@ -142,16 +142,25 @@ def aggregate(
         return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
     s, n = np.broadcast_arrays(s, n)
     den = np.maximum(n, np.float32(min_len))
-    d_avg = np.zeros(s.shape, np.float32)
-    np.divide(s, den, out=d_avg, where=den > 0)
+    if np.ndim(min_len) == 0 and min_len > 0:  # den > 0 everywhere
+        d_avg = np.asarray(np.divide(s, den, dtype=np.float32))
+    else:
+        d_avg = np.zeros(s.shape, np.float32)
+        np.divide(s, den, out=d_avg, where=den > 0)
     np.clip(d_avg, np.float32(0), np.float32(1), out=d_avg)
     if tf.kind != "exponential":
         return aggregate_avg(tf, d_avg, n, compact=compact)
-    cap = np.maximum(n, np.float32(mass_min_len))
-    alpha = (-np.expm1(-np.float32(tf.k) * np.clip(s, np.float32(0), cap))).astype(np.float32)
+    # alpha = -expm1(-k clip(s, 0, cap)), in place
+    alpha = np.asarray(
+        np.clip(s, np.float32(0), np.maximum(n, np.float32(mass_min_len)), dtype=np.float32)
+    )
+    np.multiply(alpha, -np.float32(tf.k), out=alpha)
+    np.expm1(alpha, out=alpha)
+    np.negative(alpha, out=alpha)
+    if tf.is_grey:  # C(D) = D, already in [0, 1]
+        rgb = np.multiply(d_avg, alpha)[..., None]
+        return (rgb if compact else np.repeat(rgb, 3, axis=-1)), alpha
     c = tf.color_compact(d_avg)
-    if not compact and c.shape[-1] == 1:
-        c = np.broadcast_to(c, c.shape[:-1] + (3,))
     return c * alpha[..., None], alpha
 
 

@@ -332,17 +332,22 @@ def _composite_layer(
             floor = np.minimum(np.float32(LENS_FLOOR), np.maximum(t2 - t1, 0) * step_len)
         t_in = np.maximum(lt, t1)
         t_out = np.minimum(ht, t2)
-        dt = np.maximum(t_out - t_in, np.float32(0))
-        lens = dt * step_len
+        dt = np.subtract(t_out, t_in)
+        np.maximum(dt, np.float32(0), out=dt)
         sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
-        rgb, al = composite.aggregate(tf, sj, lens, compact=True, min_len=floor, mass_min_len=floor)
+        rgb, w = composite.aggregate(
+            tf, sj, dt * step_len, compact=True, min_len=floor, mass_min_len=floor
+        )
         T = np.float32(1) - A
-        w = T * al
+        w *= T  # the light the slab adds (Eqs. 29-30)
         out_rgb += np.moveaxis(rgb, -1, 0) * T[None]
         with np.errstate(invalid="ignore"):
-            # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the layer's middle
-            mid = np.where(dt > 0, np.float32(0.5) * (t_in + t_out), np.float32(0.5) * (t1 + t2))
-        out_dnum += w * mid
+            mid = np.add(t_in, t_out)
+            mid *= np.float32(0.5)
+        # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the slab's middle
+        np.copyto(mid, np.float32(0.5) * (t1 + t2), where=dt <= 0)
+        mid *= w
+        out_dnum += mid
         out_dw += w
         A += w
     if idx is not None:
