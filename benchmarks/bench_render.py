@@ -808,6 +808,14 @@ def levers_slabs(res: dict) -> int:
     return 3
 
 
+def levers_window(res: dict) -> str:
+    """Slice kernel and window margin of the levers' default (older files: tent, 3 px)."""
+    for r in res.get("speed", {}).get("levers", []):
+        if r["case"] == "default" and "kernel" in r:
+            return f"{r['kernel']} kernel, window margin {r['margin']} px"
+    return "tent kernel, window margin 3 px"
+
+
 def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     """Layer compositing settings on the large volume: depth slabs, window margin and base
     spacing around the default (n = 8, ``balanced``), with each stage's time and the X-ray
@@ -820,12 +828,19 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
-    margin, _, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
+    _, _, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
     slabs = render_mod.layer_slabs("balanced", 8)  # what render() passes at n = 8
+    kernel, margin = render_mod.ortho_layer_window("balanced", False)
+    x_kernel, x_margin = render_mod.ortho_layer_window("balanced", True)
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
+    # the slice kernel before session 8: the tent with the quality's own margin
+    cases["tent kernel"] = {
+        "oblique_kernel": "tent",
+        "margin": render_mod.LAYER_QUALITIES["balanced"][0],
+    }
     for sl in sorted({1, 3, 4, 8} - {slabs}):
         cases[f"slabs={sl}"] = {"slabs": sl}
-    for mg in (2, 6):
+    for mg in sorted({1, 3, 6} - {margin}):
         cases[f"margin={mg}"] = {"margin": mg}
     for f in (0.75, 0.5):
         cases[f"spacing={f}"] = {"spacing_factor": f, "min_spacing": 0.0}
@@ -842,7 +857,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
         def call(kw, v=v, t=tf):
             st = collections.defaultdict(float)
             args = {"margin": margin, "slabs": slabs, "spacing_factor": factor}
-            args = args | {"min_spacing": min_sp} | kw
+            args = args | {"min_spacing": min_sp, "oblique_kernel": kernel} | kw
             rgb, _, _ = shear_warp.render_layers(cv, v, t, stats=st, **args)
             return rgb[..., 0], st
 
@@ -850,7 +865,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
         fns.update({c: (lambda kw=kw: call(kw)) for c, kw in cases.items()})
         tm = interleaved(fns, reps, warmup=0 if quick else 1)
         x_ref = raycast.line_integrals(density(cv), v)
-        x_img, _ = call({}, t=xray)
+        x_img, _ = call({"oblique_kernel": x_kernel, "margin": x_margin}, t=xray)
         for c, kw in cases.items():
             img, st = call(kw)
             rows.append(
@@ -869,6 +884,8 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
                     "t_composite": st["t_composite"],
                     "window": st["window"],
                     "base": st["base"],
+                    "kernel": st["kernel"],
+                    "margin": st["margin"],
                     "terminated": st["terminated"],
                     "times": tm[c][1],
                 }
@@ -1619,13 +1636,33 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
             ),
             "",
             md_table(
-                ["tf", "eye", "quality", "render s", "near s", "zones", "decode+RC s",
-                 "RC only s", "speed-up", "MSE refmax", "peak MiB"],
                 [
-                    [r["tf"], "(" + ", ".join(f"{x:.0f}" for x in r["eye"]) + ")",
-                     r["quality"], _f(r["t_render"], 3), _f(r["t_near"], 3), r["zones"],
-                     _f(r["t_raycast"], 3), _f(r["t_raycast_raw"], 3), _f(r["speedup"]),
-                     _f(r["mse_refmax"], 3), _f(r["peak_render_bytes"] / 2**20, 0)]
+                    "tf",
+                    "eye",
+                    "quality",
+                    "render s",
+                    "near s",
+                    "zones",
+                    "decode+RC s",
+                    "RC only s",
+                    "speed-up",
+                    "MSE refmax",
+                    "peak MiB",
+                ],
+                [
+                    [
+                        r["tf"],
+                        "(" + ", ".join(f"{x:.0f}" for x in r["eye"]) + ")",
+                        r["quality"],
+                        _f(r["t_render"], 3),
+                        _f(r["t_near"], 3),
+                        r["zones"],
+                        _f(r["t_raycast"], 3),
+                        _f(r["t_raycast_raw"], 3),
+                        _f(r["speedup"]),
+                        _f(r["mse_refmax"], 3),
+                        _f(r["peak_render_bytes"] / 2**20, 0),
+                    ]
                     for r in ins["rows"]
                 ],
             ),  # fmt: skip
@@ -1645,9 +1682,14 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
                 md_table(
                     ["gap", "far / near", "case", "render s", "decode+RC s", "MSE refmax"],
                     [
-                        [f"{r['gap']:.0f}", _f(r["depth_ratio"], 1),
-                         r["case"] + (" (default)" if r.get("default") else ""),
-                         _f(r["t_render"], 3), _f(r["t_raycast"], 3), _f(r["mse_refmax"], 3)]
+                        [
+                            f"{r['gap']:.0f}",
+                            _f(r["depth_ratio"], 1),
+                            r["case"] + (" (default)" if r.get("default") else ""),
+                            _f(r["t_render"], 3),
+                            _f(r["t_raycast"], 3),
+                            _f(r["mse_refmax"], 3),
+                        ]
                         for r in ins["next_to"]
                     ],
                 ),  # fmt: skip
@@ -1735,8 +1777,8 @@ def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str
     lv = (sp or {}).get("levers") or []
     if lv:
         L += [
-            "**Layer compositing levers** (same large volume, n = 8, `balanced` = margin "
-            f"{render_mod.LAYER_QUALITIES['balanced'][0]} px, "
+            "**Layer compositing levers** (same large volume, n = 8, `balanced` = "
+            f"{levers_window(res)}, "
             f"{levers_slabs(res)} slabs, base spacing "
             f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
             f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "

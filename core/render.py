@@ -186,6 +186,18 @@ LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
 # tent kernel).
 BILINEAR_MARGIN = 2
 
+
+def ortho_layer_window(quality: str, xray: bool) -> tuple[str, int]:
+    """``(oblique kernel, window margin)`` of an orthographic layer render at ``quality``
+    (:data:`LAYER_KERNEL`, :data:`BILINEAR_MARGIN`); X-ray keeps the tent and the quality's
+    margin."""
+    margin = LAYER_QUALITIES[quality][0]
+    kernel = "tent" if xray else LAYER_KERNEL[quality]
+    if kernel == "bilinear":
+        margin = min(margin, BILINEAR_MARGIN)
+    return kernel, margin
+
+
 # Half-width (voxels) of the near box a pinhole eye inside the volume is ray cast in
 # (core.perspective_split): NEAR_RADIUS_BLOCKS subcubes, at least NEAR_RADIUS_MIN voxels.
 # The two eyes of `bench_render --part inside` (n = 8, balanced; a one-off script setting
@@ -386,13 +398,11 @@ def render(
             min_spacing = 0.0  # the floor's 11-15 % are not worth X-ray's exact sums
             max_spacing = np.inf  # sums are linear: averaging them is exact
         if isinstance(view, View):
-            if tf.kind != "xray" and LAYER_KERNEL[quality] == "bilinear":
-                common["margin"] = min(margin, BILINEAR_MARGIN)
+            kernel, common["margin"] = ortho_layer_window(quality, tf.kind == "xray")
             out = shear_warp.render_layers(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
                 max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality],
-                oblique_kernel="tent" if tf.kind == "xray" else LAYER_KERNEL[quality],
-                lod_ratio=LAYER_LOD_RATIO[quality],
+                oblique_kernel=kernel, lod_ratio=LAYER_LOD_RATIO[quality],
                 **common,
             )  # fmt: skip
         elif perspective_shear_warp.depth_ratio(view, cv.shape) <= SPLIT_DEPTH_RATIO:
