@@ -840,7 +840,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     }
     for sl in sorted({1, 3, 4, 8} - {slabs}):
         cases[f"slabs={sl}"] = {"slabs": sl}
-    for mg in sorted({1, 3, 6} - {margin}):
+    for mg in sorted({3, 6} - {margin}):  # below 2 the reach floor (1 voxel + 1 px) acts
         cases[f"margin={mg}"] = {"margin": mg}
     for f in (0.75, 0.5):
         cases[f"spacing={f}"] = {"spacing_factor": f, "min_spacing": 0.0}

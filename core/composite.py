@@ -142,11 +142,8 @@ def aggregate(
         return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
     s, n = np.broadcast_arrays(s, n)
     den = np.maximum(n, np.float32(min_len))
-    if np.ndim(min_len) == 0 and min_len > 0:  # den > 0 everywhere
-        d_avg = np.asarray(np.divide(s, den, dtype=np.float32))
-    else:
-        d_avg = np.zeros(s.shape, np.float32)
-        np.divide(s, den, out=d_avg, where=den > 0)
+    d_avg = np.zeros(s.shape, np.float32)
+    np.divide(s, den, out=d_avg, where=den > 0)
     np.clip(d_avg, np.float32(0), np.float32(1), out=d_avg)
     if tf.kind != "exponential":
         return aggregate_avg(tf, d_avg, n, compact=compact)

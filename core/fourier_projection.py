@@ -56,8 +56,9 @@ Which kernel weights the slice (``kernel``):
     in-plane axes only (``tent`` without the factor along ``a``, which smears every plane by
     up to a pixel along the shear).  The weights are separable in the base plane's columns
     and rows, so they fold into the slice's two Dirichlet factors, and the row factor into
-    the inverse DFT (:func:`_project_separable`).  It matches voxel ray casting as well as
-    ``tent`` or better (``core.shear_warp`` names the measurements).
+    the inverse DFT (:func:`_project_separable`).  Against voxel ray casting it does as well
+    as ``tent`` or better on CT data with slabs of two voxels or more, worse with one slab
+    per voxel on dense blobs (:data:`core.render.LAYER_KERNEL` names the measurements).
 """
 
 from __future__ import annotations
@@ -195,9 +196,10 @@ def plan_projection(
         index axis most parallel to the view).
     oversample : int, optional
         Compute the image on a grid this many times finer and decimate (default 3 for
-        ``tent``, whose per-subcube images must not ring past their footprint, 1 for
-        ``band``).  Layer compositing (:mod:`core.shear_warp`) sums the images of a whole
-        layer before use, so there ``tent`` at 1 (truncated at the grid's Nyquist) suffices.
+        ``tent`` and ``bilinear``, whose per-subcube images must not ring past their
+        footprint, 1 for ``band``).  Layer compositing (:mod:`core.shear_warp`) sums the
+        images of a whole layer before use, so there 1 (truncated at the grid's Nyquist)
+        suffices.
     """
     if scheme not in SCHEMES:
         raise CvrSettingsError(f"projection scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -428,7 +430,9 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     band = None
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
         b = np.asarray(plan.band, np.float64)
-        if b[0, 0] > 0 and np.allclose(b, np.outer(b[:, 0], b[0, :]) / b[0, 0], atol=1e-6):
+        if b[0, 0] > 0 and np.allclose(
+            b, np.outer(b[:, 0], b[0, :]) / b[0, 0], rtol=0, atol=1e-7
+        ):
             wc, wr = b[0, :] / b[0, 0], b[:, 0]  # separable: (w_c) x (w_r)
         else:
             band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
@@ -793,7 +797,8 @@ def project_blocks(
     -------
     images : ndarray, float32, shape (B, slabs, S_r, S_c)
         Line integrals (density x voxels) through each subcube's own voxels (each depth
-        slab's, front to back), sampled at the centres of the pixels of its window.
+        slab's, front to back), sampled at the centres of the pixels of its window.  Not
+        necessarily C-contiguous (the fused separable path returns a view).
     starts : ndarray, int64, shape (B, 2)
         Image (column, row) of each window's first pixel.
     coverage : ndarray, float32, shape (B, slabs, S_r, S_c), only with ``with_coverage``

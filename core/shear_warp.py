@@ -337,6 +337,10 @@ def render_layers(
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
     ov = source.overlap
+    if oblique_kernel not in fourier_projection.KERNELS:
+        raise CvrSettingsError(
+            f"oblique_kernel must be one of {fourier_projection.KERNELS}, got {oblique_kernel!r}"
+        )
     if kernel == "auto":
         kernel = "band" if is_axis_aligned(view) else oblique_kernel
     margin = max(2, margin, int(np.ceil(_reach(kernel, xray) / frame.spacing)) + 1)

@@ -140,15 +140,51 @@ def test_bilinear_kernel_resamples_each_voxel_plane_bilinearly(view_dir):
     assert errs["bilinear"] < 0.05 < errs["tent"]
 
 
+def _one_layer(own, fr):
+    """The subcubes of the first layer on the base plane: one batch of a real render, which
+    shares one sub-pixel phase."""
+    return own[:, fr.axis] == own[0, fr.axis]
+
+
+@pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (-0.2, 0.9, -0.4), (0.9, -0.3, 0.2)])
+@pytest.mark.parametrize(
+    "n, overlap, slabs, oversample", [(4, 0, 1, 1), (4, 1, 2, 2), (8, 0, 8, 1), (8, 1, 3, 3)]
+)
+def test_fused_layer_projection_equals_the_dense_operator(
+    view_dir, n, overlap, slabs, oversample, monkeypatch
+):
+    """One layer's batch with the separable bilinear weights takes the fused path (rows
+    straight to pixels, only the pixel centres of an oversampled grid): the dense result."""
+    plan, spec, own, fr = _case(view_dir, n, overlap, slabs, "bilinear", oversample=oversample)
+    sel = _one_layer(own, fr)
+    calls = []
+    real = fourier_projection._project_fused
+    monkeypatch.setattr(
+        fourier_projection, "_project_fused", lambda *a: calls.append(1) or real(*a)
+    )
+    img, starts = fourier_projection.project_blocks(plan, spec[sel], own[sel] - overlap)
+    assert calls, "the fused path was not taken"
+    T0 = plan.view.pixel_to_index[:3, 3]
+    q = ((own[sel] - T0) @ plan.linv.T)[:, :2]
+    ref = _dense_images(plan, spec[sel], starts + 0.5 - q)
+    np.testing.assert_allclose(img, ref, atol=2e-5 * np.abs(ref).max())
+
+
 @pytest.mark.parametrize("kernel", ["bilinear", "tent"])
-def test_voxel_blocks_project_like_their_spectra(kernel):
+@pytest.mark.parametrize("layer", [False, True])
+def test_voxel_blocks_project_like_their_spectra(kernel, layer):
     """Blocks without overlap given as voxel values (coarse levels) meet the slice's phases
-    directly: the same images as their DHT spectra."""
-    plan, spec, own, _ = _case((0.3, 0.5, 0.8), 4, 0, 2, kernel)
-    vox = hartley.idht3(spec)
-    a, _ = fourier_projection.project_blocks(plan, spec, own)
-    b, _ = fourier_projection.project_blocks(plan, vox, own, voxels=True)
+    directly: the same images as their DHT spectra, on the fused path (one layer, bilinear)
+    and on the others."""
+    plan, spec, own, fr = _case((0.3, 0.5, 0.8), 4, 0, 2, kernel)
+    sel = _one_layer(own, fr) if layer else slice(None)
+    vox = hartley.idht3(spec[sel])
+    a, starts = fourier_projection.project_blocks(plan, spec[sel], own[sel])
+    b, _ = fourier_projection.project_blocks(plan, vox, own[sel], voxels=True)
     np.testing.assert_allclose(b, a, atol=2e-5 * np.abs(a).max())
+    q = ((own[sel] - plan.view.pixel_to_index[:3, 3]) @ plan.linv.T)[:, :2]
+    ref = _dense_images(plan, spec[sel], starts + 0.5 - q)
+    np.testing.assert_allclose(b, ref, atol=2e-5 * np.abs(ref).max())
 
 
 def test_general_views_are_not_separable():
