@@ -430,9 +430,7 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     band = None
     if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
         b = np.asarray(plan.band, np.float64)
-        if b[0, 0] > 0 and np.allclose(
-            b, np.outer(b[:, 0], b[0, :]) / b[0, 0], rtol=0, atol=1e-7
-        ):
+        if b[0, 0] > 0 and np.allclose(b, np.outer(b[:, 0], b[0, :]) / b[0, 0], rtol=0, atol=1e-7):
             wc, wr = b[0, :] / b[0, 0], b[:, 0]  # separable: (w_c) x (w_r)
         else:
             band = np.ascontiguousarray(plan.band.T).astype(np.float32)  # (w_c, w_r)
