@@ -180,7 +180,7 @@ LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
 # most (the quality's own margin is the other bound): its projection reaches one voxel past
 # the subcube, so one pixel more holds the ringing (core.shear_warp.WINDOW_REACH).  Windows
 # 19x21 -> 17x19 on the 256x256x128 CT at 512^2, 0.85x the time, MSE 0.96 / 1.01 -> 0.81 /
-# 0.67; Table 4 on the CT head (n = 4..32, exponential and linear) within 0.98-1.09x, the
+# 0.67; Table 4 on the CT head (n = 4..32, exponential and linear) within 0.96-1.09x, the
 # most n = 4 on <0.48 0.1 0.95>, 1.80 -> 1.96 (one-off scripts).  X-ray keeps the
 # quality's margin (its CT head MSE rose 0.58 -> 0.65 with it), as do pinhole cameras (the
 # tent kernel).
