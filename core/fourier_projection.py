@@ -448,7 +448,12 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     Ecx_ri = np.ascontiguousarray(Ecx.view(np.float32).reshape(n, n, -1))  # (x, y_c, 2 w_c)
     Er = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, 0, r])) * wr  # (y_r, w_r)
     Erx = (Er[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, y_r, w_r)
-    return {"Ea": Ea, "Dcx": Dcx, "Drx": Drx, "band": band, "Ecx_ri": Ecx_ri, "Erx": Erx}
+    # Ea's real and imaginary parts as rows (x, re/im), halved: _plane_spectra_rows
+    EaT = (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, m) / 2).astype(np.float32)
+    return {
+        "Ea": Ea, "EaT": EaT, "Dcx": Dcx, "Drx": Drx, "band": band, "Ecx_ri": Ecx_ri,
+        "Erx": Erx,
+    }  # fmt: skip
 
 
 def dft_from_dht(h: np.ndarray, order: tuple[int, int, int]) -> np.ndarray:
@@ -526,16 +531,27 @@ def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:
     return np.exp(2j * np.pi * np.outer(np.arange(m), x) / m).astype(np.complex64)
 
 
-def _neg_index2(m: int) -> np.ndarray:
-    """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^2 plane."""
-    neg = (-np.arange(m)) % m
-    return (neg[:, None] * m + neg[None, :]).ravel()
-
-
 def _neg_index(m: int) -> np.ndarray:
     """Flat index of ``-u`` (mod m) for every flat ``u`` of an m^3 block."""
     neg = (-np.arange(m)) % m
     return np.ravel_multi_index(np.meshgrid(neg, neg, neg, indexing="ij"), (m, m, m)).ravel()
+
+
+def _voxel_planes(plan: ProjectionPlan, h: np.ndarray, order: tuple[int, ...]) -> np.ndarray:
+    """Voxel blocks ``h`` (B, n, n, n) of blocks without overlap (coarse levels), float32,
+    transposed to ``order`` (the own voxel plane axis first) and flattened to (n, -1, n)
+    for the column factor's product."""
+    n = plan.n
+    if plan.overlap or h.shape[1] != n:
+        raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
+    planes = np.ascontiguousarray(np.asarray(h, np.float32).transpose(order))
+    return planes.reshape(n, -1, n)
+
+
+def _shared_phase(phi: np.ndarray) -> bool:
+    """Whether a non-empty batch's sub-pixel offsets ``phi`` (B, 2) are one (a layer on the
+    base plane), so their ramp folds into the inverse DFT's matrices."""
+    return phi.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
 
 
 def _plane_columns(
@@ -552,10 +568,7 @@ def _plane_columns(
     B, m, n = h.shape[0], plan.m, plan.n
     Sc2 = plan.k_points.shape[1]  # the slice's grid (oversampled: o times the window)
     if voxels:  # voxel values: real planes, plain phases (_separable_ops)
-        if plan.overlap or h.shape[1] != n:
-            raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
-        planes = np.asarray(h, np.float32).transpose(1 + a, 0, 1 + r, 1 + c)  # (x, b, y_r, y_c)
-        planes = np.ascontiguousarray(planes).reshape(n, B * n, n)
+        planes = _voxel_planes(plan, h, (1 + a, 0, 1 + r, 1 + c))  # (x, b, y_r, y_c)
         R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (b, y_r), w_c)
         Kr, m = ops["Erx"], n
     else:
@@ -651,7 +664,7 @@ def _inverse_dft(plan: ProjectionPlan, g: np.ndarray, phi: np.ndarray) -> np.nda
     """
     S_r, S_c = plan.size
     o = plan.oversample
-    if g.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9:
+    if _shared_phase(phi):
         return inverse_dft_half(g, S_r, S_c, phi[0, 0], phi[0, 1], decimate=o)
     w_c = np.fft.rfftfreq(o * S_c) * o
     w_r = np.fft.fftfreq(o * S_r) * o
@@ -674,8 +687,7 @@ def _project_separable(
     """
     if plan._separable is None:
         plan._separable = _separable_ops(plan, axes)
-    uniform = h.shape[0] > 0 and np.ptp(phi, axis=0).max() <= 1e-9
-    if plan._separable["band"] is not None or not uniform:
+    if plan._separable["band"] is not None or not _shared_phase(phi):
         return _inverse_dft(plan, _slice_separable(plan, h, axes, voxels), phi)
     return _project_fused(plan, h, axes, voxels, phi[0])
 
@@ -731,17 +743,10 @@ def _project_fused(
     o = plan.oversample
     Sc2 = plan.k_points.shape[1]
     if voxels:  # voxel values: real planes, plain phases (_separable_ops)
-        if plan.overlap or h.shape[1] != n:
-            raise CvrSettingsError("voxel blocks are projected without overlap, (B, n, n, n)")
-        planes = np.asarray(h, np.float32).transpose(1 + a, 1 + r, 0, 1 + c)  # (x, y_r, b, y_c)
-        planes = np.ascontiguousarray(planes).reshape(n, n * B, n)
+        planes = _voxel_planes(plan, h, (1 + a, 1 + r, 0, 1 + c))  # (x, y_r, b, y_c)
         R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (y_r, b), w_c)
         Kr, mr = ops["Erx"], n
     else:
-        if "EaT" not in ops:  # (x, re/im) rows, halved (_plane_spectra_rows)
-            Ea = ops["Ea"]
-            ops["EaT"] = np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, Ea.shape[0]) / 2
-            ops["EaT"] = ops["EaT"].astype(np.float32)
         mr = plan.m
         R1 = _plane_spectra_rows(h, axes, ops["EaT"])  # (x, u_r, b, u_c)
         R2 = np.matmul(R1.reshape(n, mr * B, mr), ops["Dcx"])  # (x, (u_r, b), w_c)
