@@ -218,8 +218,8 @@ def _overlap_add(
 
     When the windows sit on a lattice of pitch ``q`` pixels, one subcube per lattice cell
     (a layer on the base plane), they are cut into q x q tiles and each tile offset is one
-    vectorized add without collisions; otherwise (``q = 0``, pinhole cameras) a
-    ``bincount`` sums them.
+    vectorized add without collisions; otherwise (``q = 0``, pinhole cameras) an unbuffered
+    ``np.add.at`` sums them.
     """
     r0, r1, c0, c1 = box
     B, ns, S_r, S_c = img.shape
@@ -235,11 +235,32 @@ def _overlap_add(
     bh, bw = r1 - r0, c1 - c0
     rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
     cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
-    ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
-    flat = rows[:, :, None] * bw + cols[:, None, :]
-    f = flat[ok]
+    # ufunc.at's fast path wants flat indices and values contiguous in one order: the
+    # memory order of the images, (slab, S_r, B, S_c) from the pinhole projector, else
+    # (B, S_r, S_c) per slab (1.9 against 4.2 ms for bincount on 512 windows of 23x25,
+    # 3 slabs, a one-off micro-benchmark)
+    mem = img.transpose(1, 2, 0, 3)
+    if mem.flags.c_contiguous:
+        ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
+        ok = ok_r.T[:, :, None] & ok_c[None, :, :]
+        flat = rows.T[:, :, None] * bw + cols[None, :, :]  # (S_r, B, S_c)
+        values = mem.__getitem__
+    else:
+        ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
+        flat = rows[:, :, None] * bw + cols[:, None, :]  # (B, S_r, S_c)
+        values = lambda j: np.ascontiguousarray(img[:, j])  # noqa: E731
+    inside = bool(ok.all())
+    if not inside:  # parts of windows outside the box go to one spare element
+        flat = np.where(ok, flat, bh * bw)
+    flat = flat.ravel()
     for j in range(ns):
-        out[j] += np.bincount(f, weights=img[:, j][ok], minlength=bh * bw).reshape(bh, bw)
+        target = out[j]
+        if inside and target.flags.c_contiguous:
+            np.add.at(target.reshape(-1), flat, values(j).ravel())
+        else:
+            tmp = np.zeros(bh * bw + 1, np.float32)
+            np.add.at(tmp, flat, values(j).ravel())
+            target += tmp[:-1].reshape(bh, bw)
 
 
 def _lattice_add(img, o, g, q, box, out) -> None:

@@ -43,7 +43,13 @@ import numpy as np
 
 from . import blocks, codec, composite, layers, lod
 from .errors import CvrSettingsError
-from .fourier_projection import _dirichlet, dft_from_dht, inverse_dft_half, plane_idft
+from .fourier_projection import (
+    _column_matrix,
+    _dirichlet,
+    _plane_spectra_rows,
+    _row_matrix,
+    plane_idft,
+)
 from .perspective import PerspectiveView
 from .shear_warp import CAPPED_BASE_PIXELS, MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
 from .transfer import TransferFunction
@@ -270,6 +276,36 @@ class _Windows:
         return self.ranges
 
 
+KERNELS = ("tent", "bilinear")
+
+# How far past the voxel centres a plane's projection reaches, in voxels (the window
+# margin's floor): the tent's sinc^2 along ``a`` spreads it by half a voxel more than the
+# bilinear resampling of each plane (core.shear_warp.WINDOW_REACH).
+WINDOW_REACH = {"tent": 1.5, "bilinear": 1.0}
+
+
+def _phases(phi: np.ndarray, S: int, o: int, half: bool) -> np.ndarray:
+    """``exp(-2 pi i phi w)`` for the frequencies ``w`` (cycles per pixel) of a window of
+    ``S`` pixels sampled ``o`` times finer: ``rfftfreq(o S) o`` with ``half``, else
+    ``fftfreq(o S) o``; complex64 ``phi.shape + (len(w),)``.
+
+    Powers of ``exp(-2 pi i phi / S)`` by a running product in complex128 (one exponential
+    per offset instead of one per frequency), negative frequencies their conjugates."""
+    N = o * S
+    K = N // 2 + 1
+    z = np.exp(-2j * np.pi * np.asarray(phi, np.float64) / S)
+    pw = np.empty(z.shape + (K,), np.complex128)
+    pw[..., 0] = 1.0
+    if K > 1:
+        pw[..., 1:] = z[..., None]
+        np.cumprod(pw[..., 1:], axis=-1, out=pw[..., 1:])
+    pw = pw.astype(np.complex64)
+    if half:
+        return pw
+    # fftfreq order: 0 .. (N - 1) // 2, then -(N // 2) .. -1
+    return np.concatenate([pw[..., : (N + 1) // 2], np.conj(pw[..., N // 2 : 0 : -1])], axis=-1)
+
+
 class _Projector:
     """Projections of one view's subcubes onto the base plane (module docstring, item 1)."""
 
@@ -283,9 +319,13 @@ class _Projector:
         oversample: int = 1,
         z_range: tuple[float, float] | None = None,
         first_plane_half: bool = False,
+        kernel: str = "tent",
     ):
+        if kernel not in KERNELS:
+            raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
         self.fr = frame
         self.o = int(oversample)
+        self.kernel = kernel
         n, ov = cv.settings.block, cv.settings.overlap
         self.n, self.ov, self.m = n, ov, cv.m
         self.own = own
@@ -314,15 +354,21 @@ class _Projector:
         ext = (n - 1) * self.sigma / frame.h  # footprint of a plane, pixels
         lo = self.origin.min(axis=1)
         hi = (self.origin + ext[..., None]).max(axis=1)
-        self.margin = max(2, margin, int(np.ceil(1.5 * self.sigma.max() / frame.h)) + 1)
+        reach = WINDOW_REACH[kernel]
+        self.margin = max(2, margin, int(np.ceil(reach * self.sigma.max() / frame.h)) + 1)
         self.starts = np.floor(lo - self.margin).astype(np.int64)  # (B, 2: col, row)
         span = np.ceil(hi - self.starts + self.margin).astype(int).max(axis=0) + 1
         S_c, S_r = (int(s) | 1 for s in span)
         self.size = (S_r, S_c)
-        self.Ea = plane_idft(self.m, ov, n)
+        Ea = plane_idft(self.m, ov, n)  # (u_a, x); as (x, re/im) rows, halved
+        self.EaT = (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, self.m) / 2).astype(
+            np.float32
+        )
         o = self.o  # the slice spans o times the band; the image is decimated by o
         self.w_c = np.fft.rfftfreq(o * S_c) * o
         self.w_r = np.fft.fftfreq(o * S_r) * o
+        self.row_T = np.ascontiguousarray(_row_matrix(S_r, o).T)  # (y_r, w_r)
+        self.col_int = _column_matrix(S_c, o)  # (2 w_c, y_c)
         self._ops: dict = {}
         # central ray of each subcube, for the tent's sinc^2 along a
         centre = own + (n - 1) / 2.0
@@ -332,69 +378,71 @@ class _Projector:
         return _Windows(self.size, self.ranges)
 
     def _layer_ops(self, sig: np.ndarray):
-        """Per-plane Dirichlet matrices of one layer (planes with scales ``sig`` (n,))."""
+        """Per-plane Dirichlet matrices of one layer (planes with scales ``sig`` (n,)):
+        columns (x, u_c, w_c) and rows transposed (x, w_r, u_r), complex64, each with the
+        plane's in-plane ``sinc^2`` (both kernels resample a plane bilinearly)."""
         key = tuple(np.round(sig, 12))
         if key not in self._ops:
             m, ov, n, h = self.m, self.ov, self.n, self.fr.h
-            Dc, Dr = [], []
-            for s in sig:
-                kc = self.w_c * s / h
-                kr = self.w_r * s / h
+            s = np.asarray(sig, np.float64)[:, None]
+            out = []
+            for w in (self.w_c, self.w_r):
+                k = w[None, :] * s / h  # (x, w)
                 # the sums are mass per base pixel; a base pixel is h / s voxels wide on
                 # this plane, so (s / h)^2 turns them into the plane's density
-                dc = _dirichlet(kc, m, ov, ov, n) * (np.sinc(kc) ** 2 * (s / h))[:, None]
-                dr = _dirichlet(kr, m, ov, ov, n) * (np.sinc(kr) ** 2 * (s / h))[:, None]
-                Dc.append(dc.T)
-                Dr.append(dr.T)
-            self._ops[key] = (
-                np.stack(Dc).astype(np.complex64),  # (x, u_c, w_c)
-                np.stack(Dr).astype(np.complex64),  # (x, u_r, w_r)
-            )
+                wgt = np.sinc(k) ** 2 * (s / h)
+                D = _dirichlet(k.ravel(), m, ov, ov, n).reshape(n, len(w), m) * wgt[..., None]
+                out.append(D.astype(np.complex64))
+            self._ops[key] = (np.ascontiguousarray(out[0].transpose(0, 2, 1)), out[1])
         return self._ops[key]
 
     def __call__(self, idx: np.ndarray, spec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Projection images (B, slabs, S_r, S_c) float32 of one layer's subcubes ``idx``
+        (stored DHT spectra ``spec`` (B, m, m, m)) and their windows' starts (B, 2).
+
+        Layouts chosen so that each step is one matrix product on contiguous data: plane
+        spectra (x, u_r, b, u_c) (:func:`core.fourier_projection._plane_spectra_rows`) ->
+        column factor (x, u_r, b, w_c) and phase -> row factor (x, w_r, b, w_c) and phase
+        -> slab sums (slab, w_r, b, w_c) -> row inverse DFT (slab, y_r, b, w_c) -> column
+        inverse DFT (slab, y_r, b, y_c); a transposed view of that is returned."""
         fr = self.fr
         a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
         B, m, n, o = spec.shape[0], self.m, self.n, self.o
         S_r, S_c = self.size
-        Sc2 = len(self.w_c)
-        Sr_o = len(self.w_r)
-        Dcx, Drx = self._layer_ops(self.sigma[idx[0]])  # one layer: the same planes
-        F = dft_from_dht(spec, (b, c, a))
-        R1 = (F.reshape(-1, m) @ self.Ea).reshape(B, m, m, n)  # (b, u_r, u_c, x)
-        R1 = np.ascontiguousarray(R1.transpose(3, 0, 1, 2)).reshape(n, B * m, m)
-        R2 = np.matmul(R1, Dcx).reshape(n, B, m, Sc2)  # (x, b, u_r, w_c)
+        Sc2, Sr_o = len(self.w_c), len(self.w_r)
+        Dcx, DrxT = self._layer_ops(self.sigma[idx[0]])  # one layer: the same planes
+        R1 = _plane_spectra_rows(spec, (a, b, c), self.EaT)  # (x, u_r, b, u_c)
+        R2 = np.matmul(R1.reshape(n, m * B, m), Dcx).reshape(n, m, B, Sc2)
         # per subcube and plane: where voxel y = 0 lands relative to the window's first
         # sample centre (start + 1/2), a phase in each direction
         phi = self.origin[idx] - (self.starts[idx, None, :] + 0.5)  # (B, n, 2)
-        ph_c = np.exp(-2j * np.pi * phi[..., 0, None] * self.w_c).astype(np.complex64)
-        ph_r = np.exp(-2j * np.pi * phi[..., 1, None] * self.w_r).astype(np.complex64)
-        R2 *= ph_c.transpose(1, 0, 2)[:, :, None, :]
-        R2 = np.ascontiguousarray(R2.transpose(0, 1, 3, 2))  # (x, b, w_c, u_r)
+        ph_c = _phases(phi[..., 0].T, S_c, o, half=True)  # (x, b, w_c)
+        R2 *= ph_c[:, None]
         # rows: one product per plane with the layer's shared row matrix (BLAS over all the
-        # layer's subcubes), then each subcube's row phase and the sum over a slab's planes
-        T = np.matmul(R2.reshape(n, B * Sc2, m), Drx).reshape(n, B, Sc2, Sr_o)
-        T *= ph_r.transpose(1, 0, 2)[:, :, None, :]  # (x, b, 1, w_r)
+        # layer's subcubes), then each subcube's row phase and plane weight
+        T = np.matmul(DrxT, R2.reshape(n, m, B * Sc2)).reshape(n, Sr_o, B, Sc2)
+        ph_r = _phases(phi[..., 1].T, S_r, o, half=False).transpose(0, 2, 1)  # (x, w_r, b)
         if self.plane_w is not None:
-            T *= self.plane_w[idx].T[:, :, None, None]
-        G = np.empty((B, len(self.ranges), Sc2, Sr_o), np.complex64)
+            ph_r = ph_r * self.plane_w[idx].T[:, None, :]
+        T *= ph_r[..., None]
+        G = np.empty((len(self.ranges), Sr_o, B, Sc2), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
-            G[:, j] = T[lo:hi].sum(axis=0)
-        # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray
-        d = self.dirs[idx]
-        s_mid = self.sigma[idx, n // 2]
-        ka = (
-            -(
-                self.w_c[None, :, None] * d[:, c, None, None]
-                + self.w_r[None, None, :] * d[:, b, None, None]
+            np.sum(T[lo:hi], axis=0, out=G[j])
+        if self.kernel == "tent":
+            # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central
+            # ray, (w_r, b, w_c)
+            d = self.dirs[idx]
+            g = self.sigma[idx, n // 2] / (fr.h * d[:, a])  # (b,)
+            f32 = np.float32
+            ka = -(
+                self.w_r.astype(f32)[:, None, None] * (d[:, b] * g).astype(f32)[None, :, None]
+                + self.w_c.astype(f32)[None, None, :] * (d[:, c] * g).astype(f32)[None, :, None]
             )
-            * (s_mid / (fr.h * d[:, a]))[:, None, None]
-        )
-        G *= (np.sinc(ka) ** 2).astype(np.float32)[:, None]
-        img = inverse_dft_half(G, o * S_r, o * S_c)
-        if o > 1:
-            img = np.ascontiguousarray(img[:, :, ::o, ::o]) * np.float32(o * o)
-        return img, self.starts[idx]
+            G *= np.sinc(ka) ** 2
+        Y = np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))  # (j, y_r, ..)
+        img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ self.col_int
+        img = img.reshape(len(self.ranges), S_r, B, S_c)
+        return img.transpose(2, 0, 1, 3), self.starts[idx]
 
 
 def _t_range(
@@ -458,6 +506,7 @@ def render_perspective(
     z_range: tuple[float, float] | None = None,
     pixel_mask: np.ndarray | None = None,
     first_plane_half: bool = False,
+    kernel: str = "tent",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Render a pinhole view by perspective shear-warp (module docstring).
 
@@ -468,8 +517,13 @@ def render_perspective(
     render only those planes for the masked pixels (the others are left empty; see
     :func:`perspective_frame` and :mod:`core.perspective_split`); ``first_plane_half``
     counts the plane next to the near end at half weight and starts the rays there (its
-    other half belongs to what lies in front, :mod:`core.perspective_split`).
+    other half belongs to what lies in front, :mod:`core.perspective_split`).  ``kernel``
+    (:data:`KERNELS`): ``tent`` integrates the trilinear interpolant along each subcube's
+    central ray, ``bilinear`` samples each voxel plane's bilinear interpolant where the rays
+    cross it (classic shear-warp's sampling, module docstring item 2); X-ray keeps the tent.
     """
+    if kernel not in KERNELS:
+        raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     n = cv.settings.block
     if stats is None:
         stats = defaultdict(float)
@@ -484,7 +538,8 @@ def render_perspective(
         view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
         max_spacing=max_spacing, axis=axis, z_range=z_range, pixel_mask=pixel_mask,
     )  # fmt: skip
-    stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a)
+    kernel = "tent" if xray else kernel
+    stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a, kernel=kernel)
     if frame is None:
         stats.update(window=[0, 0], base=[0, 0], spacing=None)
         return _empty_image(H, W, C)
@@ -498,7 +553,7 @@ def render_perspective(
     if len(ids) == 0:  # nothing stored (in these planes)
         stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
         return _empty_image(H, W, C)
-    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
+    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half, kernel)
     Hb, Wb = frame.shape
     st = proj.starts
     S_r, S_c = proj.size
@@ -510,7 +565,9 @@ def render_perspective(
         if len(ids) == 0:  # every subcube off the plane
             stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
             return _empty_image(H, W, C)
-        proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half)
+        proj = _Projector(
+            frame, cv, own, slabs, margin, oversample, z_range, first_plane_half, kernel
+        )
         st = proj.starts
     rank = (own[:, a] // n).astype(np.int64) * frame.forward
     lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)

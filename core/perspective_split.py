@@ -155,6 +155,7 @@ def render_split(
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict,
+    kernel: str = "tent",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render a pinhole view of any eye position by the split of the module docstring.
 
@@ -244,7 +245,7 @@ def render_split(
                 oversample=oversample, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
                 early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
                 cancel=cancel, stats=sub_stats, axis=a, z_range=z_range, pixel_mask=served,
-                first_plane_half=seam and zi == 0,
+                first_plane_half=seam and zi == 0, kernel=kernel,
             )  # fmt: skip
             zones_run += 1
             for k in _SUMMED_STATS:

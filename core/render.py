@@ -187,6 +187,29 @@ LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
 BILINEAR_MARGIN = 2
 
 
+def pinhole_layer_window(quality: str, xray: bool, split: bool = False) -> tuple[str, int]:
+    """``(kernel, window margin)`` of a pinhole layer render at ``quality``
+    (:mod:`core.perspective_shear_warp`): :data:`LAYER_KERNEL` and :data:`BILINEAR_MARGIN`
+    as for orthographic views, except that X-ray and the depth zones of a split view
+    (``split``, :mod:`core.perspective_split`) keep the tent and the quality's margin.
+
+    Measured against perspective ray casting, ``tent`` -> ``bilinear`` (one-off scripts,
+    session 9): the 256x256x128 CT at 512^2, two framing cameras (``bench_render``'s
+    pinhole rows), MSE 0.75 / 0.51 -> 0.58 / 0.39 at 0.84x / 0.97x the time (windows 25x27
+    -> 23x25 on the first); dense 40x36x44 blobs (n = 4, balanced's 3 slabs and spacing
+    bounds), eyes on the z axis 6 / 20 / 60 voxels in front, 90 degrees wide, 0.564 /
+    0.465 / 1.955 -> 0.562 / 0.436 / 1.908, 60 voxels away 53 degrees wide 0.95 -> 0.85,
+    an oblique eye 1.22 -> 1.28.  The zones of a split view lost: the same blobs, the eye
+    6 / 20 voxels in front, 0.81 / 1.09 -> 1.08 / 1.13 (the view's rays reach 45 degrees
+    off the zone axis).
+    """
+    margin = LAYER_QUALITIES[quality][0]
+    kernel = "tent" if xray or split else LAYER_KERNEL[quality]
+    if kernel == "bilinear":
+        margin = min(margin, BILINEAR_MARGIN)
+    return kernel, margin
+
+
 def ortho_layer_window(quality: str, xray: bool) -> tuple[str, int]:
     """``(oblique kernel, window margin)`` of an orthographic layer render at ``quality``
     (:data:`LAYER_KERNEL`, :data:`BILINEAR_MARGIN`); X-ray keeps the tent and the quality's
@@ -406,16 +429,18 @@ def render(
                 **common,
             )  # fmt: skip
         elif perspective_shear_warp.depth_ratio(view, cv.shape) <= SPLIT_DEPTH_RATIO:
+            kernel, common["margin"] = pinhole_layer_window(quality, tf.kind == "xray")
             out = perspective_shear_warp.render_perspective(
                 cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
-                max_spacing=max_spacing,
-                oversample=LAYER_OVERSAMPLE[quality], **common,
+                max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality], kernel=kernel,
+                **common,
             )  # fmt: skip
         else:  # the eye inside or next to the volume: a near box ray cast, zones of layers
+            kernel, common["margin"] = pinhole_layer_window(quality, tf.kind == "xray", True)
             out = perspective_split.render_split(
                 cv, view, tf, radius=near_radius(cv.settings.block), spacing_factor=factor,
                 min_spacing=min_spacing, max_spacing=max_spacing,
-                oversample=LAYER_OVERSAMPLE[quality], **common,
+                oversample=LAYER_OVERSAMPLE[quality], kernel=kernel, **common,
             )  # fmt: skip
     if out is not None:
         rgb, alpha, depth = out
