@@ -148,9 +148,9 @@ def aggregate(
     if tf.kind != "exponential":
         return aggregate_avg(tf, d_avg, n, compact=compact)
     # alpha = -expm1(-k clip(s, 0, cap)), in place
-    alpha = np.asarray(
-        np.clip(s, np.float32(0), np.maximum(n, np.float32(mass_min_len)), dtype=np.float32)
-    )
+    # the mass cap max(n, mass_min_len) is den when both floors are one (layer compositing)
+    cap = den if mass_min_len is min_len else np.maximum(n, np.float32(mass_min_len))
+    alpha = np.asarray(np.clip(s, np.float32(0), cap, dtype=np.float32))
     np.multiply(alpha, -np.float32(tf.k), out=alpha)
     np.expm1(alpha, out=alpha)
     np.negative(alpha, out=alpha)

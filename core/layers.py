@@ -210,20 +210,28 @@ def composite_layers(
     return acc_rgb, acc_a, dnum, dw
 
 
+#: ``np.add.at`` has a fast path for flat indices since NumPy 1.25 (before, it was many
+#: times slower than ``bincount``).
+FAST_ADD_AT = np.lib.NumpyVersion(np.__version__) >= "1.25.0"
+
+
 def _overlap_add(
     img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], q: int, out: np.ndarray
 ) -> None:
     """Add windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into ``out``
     (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the frame, in place.
 
-    When the windows sit on a lattice of pitch ``q`` pixels, one subcube per lattice cell
-    (a layer on the base plane), they are cut into q x q tiles and each tile offset is one
-    vectorized add without collisions; otherwise (``q = 0``, pinhole cameras) an unbuffered
-    ``np.add.at`` sums them.
+    One unbuffered ``np.add.at`` per slab over the windows in their memory order
+    (:func:`_add_at`).  On NumPy before 1.25 (:data:`FAST_ADD_AT`), windows on a lattice of
+    pitch ``q`` pixels, one subcube per lattice cell (a layer on the base plane), are cut
+    into q x q tiles, each tile offset one vectorized add without collisions
+    (:func:`_lattice_add`); others (``q = 0``, pinhole cameras) a ``bincount``.
     """
-    r0, r1, c0, c1 = box
-    B, ns, S_r, S_c = img.shape
+    B = img.shape[0]
     if B == 0:
+        return
+    if FAST_ADD_AT:
+        _add_at(img, starts, box, out)
         return
     o = starts.min(axis=0)  # (col, row)
     rel = starts - o
@@ -232,35 +240,62 @@ def _overlap_add(
         if len(np.unique(g[:, 1] * (g[:, 0].max() + 1) + g[:, 0])) == B:
             _lattice_add(img, o, g, q, box, out)
             return
+    _bincount_add(img, starts, box, out)
+
+
+def _window_indices(img, starts, box):
+    """Flat box index of every window pixel, int64, in the images' memory order --
+    (slab, S_r, B, S_c) for the fused projectors' transposed views, else (B, S_r, S_c) --
+    the spare index ``bh * bw`` for pixels outside the box; whether every pixel is inside;
+    and the values of slab ``j`` in the same order."""
+    r0, r1, c0, c1 = box
+    B, ns, S_r, S_c = img.shape
     bh, bw = r1 - r0, c1 - c0
     rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
     cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
-    # ufunc.at's fast path wants flat indices and values contiguous in one order: the
-    # memory order of the images, (slab, S_r, B, S_c) from the pinhole projector, else
-    # (B, S_r, S_c) per slab (1.9 against 4.2 ms for bincount on 512 windows of 23x25,
-    # 3 slabs, a one-off micro-benchmark)
+    ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
     mem = img.transpose(1, 2, 0, 3)
     if mem.flags.c_contiguous:
-        ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
         ok = ok_r.T[:, :, None] & ok_c[None, :, :]
         flat = rows.T[:, :, None] * bw + cols[None, :, :]  # (S_r, B, S_c)
         values = mem.__getitem__
     else:
-        ok = ((rows >= 0) & (rows < bh))[:, :, None] & ((cols >= 0) & (cols < bw))[:, None, :]
+        ok = ok_r[:, :, None] & ok_c[:, None, :]
         flat = rows[:, :, None] * bw + cols[:, None, :]  # (B, S_r, S_c)
         values = lambda j: np.ascontiguousarray(img[:, j])  # noqa: E731
     inside = bool(ok.all())
-    if not inside:  # parts of windows outside the box go to one spare element
+    if not inside:
         flat = np.where(ok, flat, bh * bw)
-    flat = flat.ravel()
-    for j in range(ns):
+    return flat.ravel(), inside, values
+
+
+def _add_at(img, starts, box, out) -> None:
+    """:func:`_overlap_add` by ``np.add.at`` with flat indices and values contiguous in one
+    order (its fast path).  512 pinhole windows of 23x25, 3 slabs: 1.9 against 4.2 ms for
+    ``bincount``; 270 base-plane windows of 17x19 on a lattice, 4 slabs: 1.4 against 2.3 ms
+    for :func:`_lattice_add` (one-off micro-benchmarks, medians of 9 and 15)."""
+    r0, r1, c0, c1 = box
+    bh, bw = r1 - r0, c1 - c0
+    flat, inside, values = _window_indices(img, starts, box)
+    for j in range(img.shape[1]):
         target = out[j]
         if inside and target.flags.c_contiguous:
             np.add.at(target.reshape(-1), flat, values(j).ravel())
-        else:
+        else:  # parts of windows outside the box go to one spare element
             tmp = np.zeros(bh * bw + 1, np.float32)
             np.add.at(tmp, flat, values(j).ravel())
             target += tmp[:-1].reshape(bh, bw)
+
+
+def _bincount_add(img, starts, box, out) -> None:
+    """:func:`_overlap_add` by one ``bincount`` per slab (any starts)."""
+    r0, r1, c0, c1 = box
+    bh, bw = r1 - r0, c1 - c0
+    flat, inside, values = _window_indices(img, starts, box)
+    for j in range(img.shape[1]):
+        out[j] += np.bincount(flat, weights=values(j).ravel(), minlength=bh * bw + 1)[:-1].reshape(
+            bh, bw
+        )
 
 
 def _lattice_add(img, o, g, q, box, out) -> None:
@@ -355,13 +390,13 @@ def _composite_layer(
         t_out = np.minimum(ht, t2)
         dt = np.subtract(t_out, t_in)
         np.maximum(dt, np.float32(0), out=dt)
+        np.multiply(dt, step_len, out=dt)  # index-space path length (the sign is kept)
         sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
-        rgb, w = composite.aggregate(
-            tf, sj, dt * step_len, compact=True, min_len=floor, mass_min_len=floor
-        )
+        rgb, w = composite.aggregate(tf, sj, dt, compact=True, min_len=floor, mass_min_len=floor)
         T = np.float32(1) - A
         w *= T  # the light the slab adds (Eqs. 29-30)
-        out_rgb += np.moveaxis(rgb, -1, 0) * T[None]
+        rgb *= T[..., None]  # aggregate's own arrays
+        out_rgb += np.moveaxis(rgb, -1, 0)
         with np.errstate(invalid="ignore"):
             mid = np.add(t_in, t_out)
             mid *= np.float32(0.5)
