@@ -398,18 +398,30 @@ class _Projector:
 
     def __call__(self, idx: np.ndarray, spec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Projection images (B, slabs, S_r, S_c) float32 of one layer's subcubes ``idx``
-        (stored DHT spectra ``spec`` (B, m, m, m)) and their windows' starts (B, 2).
+        (stored DHT spectra ``spec`` (B, m, m, m)) and their windows' starts (B, 2), in the
+        order of ``idx`` (or, for the bilinear kernel, that order sorted by the subcubes'
+        row coordinate, which :func:`render_perspective` already gives).
 
         Layouts chosen so that each step is one matrix product on contiguous data: plane
         spectra (x, u_r, b, u_c) (:func:`core.fourier_projection._plane_spectra_rows`) ->
-        column factor (x, u_r, b, w_c) and phase -> row factor (x, w_r, b, w_c) and phase
-        -> slab sums (slab, w_r, b, w_c) -> row inverse DFT (slab, y_r, b, w_c) -> column
-        inverse DFT (slab, y_r, b, y_c); a transposed view of that is returned."""
+        column factor (x, u_r, b, w_c) and phase -> the rows -> (slab, y_r, b, w_c) ->
+        column inverse DFT (slab, y_r, b, y_c); a transposed view of that is returned.
+        The rows: with the tent, the row factor (x, w_r, b, w_c), each subcube's phase,
+        the slab sums, the tent's weights and the row inverse DFT; with the bilinear kernel
+        (no per-subcube weights after the sum) :meth:`_rows_by_group`.
+        """
         fr = self.fr
         a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
+        bilinear = self.kernel == "bilinear"
+        if bilinear:
+            key = self.own[idx, b]
+            if np.any(np.diff(key) < 0):  # rows grouped: sort them (one copy)
+                perm = np.argsort(key, kind="stable")
+                idx, spec, key = idx[perm], spec[perm], key[perm]
+            cuts = np.r_[0, np.flatnonzero(np.diff(key)) + 1, len(idx)]
         B, m, n, o = spec.shape[0], self.m, self.n, self.o
         S_r, S_c = self.size
-        Sc2, Sr_o = len(self.w_c), len(self.w_r)
+        Sc2 = len(self.w_c)
         Dcx, DrxT = self._layer_ops(self.sigma[idx[0]])  # one layer: the same planes
         R1 = _plane_spectra_rows(spec, (a, b, c), self.EaT)  # (x, u_r, b, u_c)
         R2 = np.matmul(R1.reshape(n, m * B, m), Dcx).reshape(n, m, B, Sc2)
@@ -418,31 +430,69 @@ class _Projector:
         phi = self.origin[idx] - (self.starts[idx, None, :] + 0.5)  # (B, n, 2)
         ph_c = _phases(phi[..., 0].T, S_c, o, half=True)  # (x, b, w_c)
         R2 *= ph_c[:, None]
-        # rows: one product per plane with the layer's shared row matrix (BLAS over all the
-        # layer's subcubes), then each subcube's row phase and plane weight
-        T = np.matmul(DrxT, R2.reshape(n, m, B * Sc2)).reshape(n, Sr_o, B, Sc2)
-        ph_r = _phases(phi[..., 1].T, S_r, o, half=False).transpose(0, 2, 1)  # (x, w_r, b)
-        if self.plane_w is not None:
-            ph_r = ph_r * self.plane_w[idx].T[:, None, :]
-        T *= ph_r[..., None]
-        G = np.empty((len(self.ranges), Sr_o, B, Sc2), np.complex64)
-        for j, (lo, hi) in enumerate(self.ranges):
-            np.sum(T[lo:hi], axis=0, out=G[j])
-        if self.kernel == "tent":
-            # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central
-            # ray, (w_r, b, w_c)
-            d = self.dirs[idx]
-            g = self.sigma[idx, n // 2] / (fr.h * d[:, a])  # (b,)
-            f32 = np.float32
-            ka = -(
-                self.w_r.astype(f32)[:, None, None] * (d[:, b] * g).astype(f32)[None, :, None]
-                + self.w_c.astype(f32)[None, None, :] * (d[:, c] * g).astype(f32)[None, :, None]
-            )
-            G *= np.sinc(ka) ** 2
-        Y = np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))  # (j, y_r, ..)
+        if bilinear:
+            Y = self._rows_by_group(idx, R2, DrxT, phi, cuts)
+        else:
+            Y = self._rows_tent(idx, R2, DrxT, phi)
         img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ self.col_int
         img = img.reshape(len(self.ranges), S_r, B, S_c)
         return img.transpose(2, 0, 1, 3), self.starts[idx]
+
+    def _rows_tent(self, idx, R2, DrxT, phi) -> np.ndarray:
+        """Rows of :meth:`__call__` for the tent: (slab, y_r, b * w_c) complex64."""
+        fr = self.fr
+        a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
+        n, m, B, Sc2 = R2.shape
+        S_r = self.size[0]
+        Sr_o = len(self.w_r)
+        # one product per plane with the layer's shared row matrix (BLAS over all the
+        # layer's subcubes), then each subcube's row phase and plane weight
+        T = np.matmul(DrxT, R2.reshape(n, m, B * Sc2)).reshape(n, Sr_o, B, Sc2)
+        ph_r = _phases(phi[..., 1].T, S_r, self.o, half=False).transpose(0, 2, 1)
+        if self.plane_w is not None:
+            ph_r = ph_r * self.plane_w[idx].T[:, None, :]
+        T *= ph_r[..., None]  # (x, w_r, b, 1)
+        G = np.empty((len(self.ranges), Sr_o, B, Sc2), np.complex64)
+        for j, (lo, hi) in enumerate(self.ranges):
+            np.sum(T[lo:hi], axis=0, out=G[j])
+        # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray,
+        # (w_r, b, w_c)
+        d = self.dirs[idx]
+        g = self.sigma[idx, n // 2] / (fr.h * d[:, a])  # (b,)
+        f32 = np.float32
+        ka = -(
+            self.w_r.astype(f32)[:, None, None] * (d[:, b] * g).astype(f32)[None, :, None]
+            + self.w_c.astype(f32)[None, None, :] * (d[:, c] * g).astype(f32)[None, :, None]
+        )
+        G *= np.sinc(ka) ** 2
+        return np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))
+
+    def _rows_by_group(self, idx, R2, DrxT, phi, cuts) -> np.ndarray:
+        """Rows of :meth:`__call__` for the bilinear kernel: (slab, y_r, b * w_c) complex64.
+
+        A subcube's row phase depends only on its row coordinate and the plane (the base
+        position of its voxel row 0 and its window's first row), so the subcubes of one
+        row of the layer (``cuts``: the runs of ``idx``) share it: per slab and row, the
+        planes' row factors, their phases and plane weights and the row inverse DFT are one
+        matrix ((x, u_r) -> y_r), met by the row's columns of the column-transformed
+        planes -- the row spectrum is never formed (as in
+        :func:`core.fourier_projection._project_fused`)."""
+        n, m, B, Sc2 = R2.shape
+        S_r = self.size[0]
+        Sr_o = len(self.w_r)
+        first = cuts[:-1]
+        ph = _phases(phi[first, :, 1], S_r, self.o, half=False)  # (G, x, w_r)
+        M = DrxT[None] * ph[..., None]  # (G, x, w_r, u_r)
+        if self.plane_w is not None:
+            M *= self.plane_w[idx[first]][:, :, None, None]
+        Y = np.empty((len(self.ranges), S_r, B * Sc2), np.complex64)
+        for j, (lo, hi) in enumerate(self.ranges):
+            Mj = M[:, lo:hi].transpose(0, 2, 1, 3).reshape(len(first), Sr_o, (hi - lo) * m)
+            K = np.matmul(self.row_T, Mj)  # (G, y_r, (x, u_r))
+            R = R2[lo:hi].reshape((hi - lo) * m, B * Sc2)
+            for g, (b0, b1) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
+                Y[j, :, b0 * Sc2 : b1 * Sc2] = K[g] @ R[:, b0 * Sc2 : b1 * Sc2]
+        return Y
 
 
 def _t_range(
@@ -546,6 +596,9 @@ def render_perspective(
     t0 = time.perf_counter()
     ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
     own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
+    # by layer, then row, then column: each layer's rows are runs (_Projector._rows_by_group)
+    by_row = np.lexsort((own[:, frame.cols_axis], own[:, frame.rows_axis], own[:, a]))
+    ids, own = ids[by_row], own[by_row]
     if z_range is not None:  # subcubes with an own plane inside the range
         z_lo, z_hi = sorted(z_range)
         keep = (own[:, a] + n - 1 > z_lo) & (own[:, a] < z_hi)
