@@ -284,12 +284,10 @@ def _dirichlet(kappa: np.ndarray, m: int, x_ref: int, start: int, count: int) ->
     """
     x = np.arange(start, start + count, dtype=np.float64)
     u = np.arange(m, dtype=np.float64) / m
-    ph = (
-        2j
-        * np.pi
-        * (u[None, :, None] * x[None, None, :] - kappa[:, None, None] * (x - x_ref)[None, None, :])
-    )
-    return np.exp(ph).sum(axis=2)
+    # the exponential factors over x: a (P, count) by (count, m) product (P count + m count
+    # exponentials instead of P m count)
+    shift = np.exp(-2j * np.pi * np.asarray(kappa, np.float64).reshape(-1)[:, None] * (x - x_ref))
+    return shift @ np.exp(2j * np.pi * np.outer(x, u))
 
 
 def _operator_chunk(plan: ProjectionPlan, pts: slice, slab: tuple[int, int]) -> np.ndarray:
