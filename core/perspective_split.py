@@ -43,7 +43,7 @@ import numpy as np
 from . import codec, composite, raycast
 from .errors import CvrSettingsError
 from .perspective import PerspectiveView
-from .perspective_shear_warp import render_perspective
+from .perspective_shear_warp import KERNELS, render_perspective
 from .transfer import TransferFunction
 
 __all__ = [
@@ -165,6 +165,8 @@ def render_split(
     ``radius`` is the near box's half-width in voxels; the other settings are those of the
     layer renders of the zones.
     """
+    if kernel not in KERNELS:
+        raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     if not radius >= 1.0:
         raise CvrSettingsError(f"the near box's radius must be at least 1 voxel, got {radius}")
     xray = tf.kind == "xray"
@@ -260,5 +262,8 @@ def render_split(
                 composite.composite_front_to_back(rgb, alpha, z_rgb, z_a)  # Eqs. 29-30
             if progress is not None:
                 progress(done / total, "rendering zones")
-    stats.update(compositing="split", near_radius=float(radius), zones=zones_run)
+    stats.update(
+        compositing="split", near_radius=float(radius), zones=zones_run,
+        kernel="tent" if xray else kernel,
+    )  # fmt: skip
     return rgb, alpha, composite.mean_depth(dnum, dw).astype(np.float32)
