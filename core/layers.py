@@ -132,8 +132,9 @@ def composite_layers(
         # (it reads the nearest edge pixel for parts of a window outside the frame).  Same
         # image; on the 256x256x128 CT at 512^2, where opacity saturates early, 0.285 / 0.294
         # -> 0.277 / 0.289 s (two alternating runs, medians of 5).
-        r0, r1 = (int(np.clip(x, 0, H - 1)) for x in (st[sel, 1].min(), st[sel, 1].max() + S_r - 1))
-        c0, c1 = (int(np.clip(x, 0, W - 1)) for x in (st[sel, 0].min(), st[sel, 0].max() + S_c - 1))
+        rows, cols = st[sel, 1], st[sel, 0]
+        r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
+        c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
         if acc_a[r0 : r1 + 1, c0 : c1 + 1].max() < 1.0 - eps:
             return sel
         return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
