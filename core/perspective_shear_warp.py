@@ -20,10 +20,15 @@ factorization, carried into the frequency domain):
    approximation is made: each voxel plane lands where the camera sees it.
 2. **Line integrals.**  The planes are one voxel apart along ``a``; the ray through base
    pixel ``B`` crosses them ``|B - e| / |B_a - e_a|`` voxels apart, the factor that turns the
-   sum over planes into the line integral (per base pixel).  The tent kernel (the
-   trilinear interpolant, what the ray caster integrates) weights each plane's spectrum by
-   ``sinc^2`` along ``b`` and ``c`` and each subcube's by ``sinc^2`` of its central ray's
-   shear along ``a``.
+   sum over planes into the line integral (per base pixel).  Two kernels
+   (:data:`KERNELS`): ``bilinear`` resamples each voxel plane bilinearly where the rays
+   cross it (``sinc^2`` along ``b`` and ``c`` on each plane's spectrum; classic shear-warp's
+   sampling), ``tent`` (the trilinear interpolant, what the ray caster integrates) also
+   weights each subcube's summed slab by ``sinc^2`` of its central ray's shear along ``a``.
+   With ``bilinear`` nothing per subcube follows the sum over a slab's planes, and the
+   subcubes of one row of a layer share their row phase (the base position of their voxel
+   rows depends on the row coordinate alone), so per slab and row one matrix takes the
+   column-transformed planes straight to image rows (:meth:`_Projector._rows_by_group`).
 3. **Composite** the layers front to back on the base plane (:mod:`core.layers`; the rays
    ``p(t) = e + t (B - e)`` cross plane ``i_a = z`` at ``t = (z - e_a) / (z0 - e_a)``) and
    **warp** once to the image: each output pixel's ray meets the base plane at one point

@@ -173,7 +173,8 @@ LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
 # 1.80 / 1.66 -> 1.81 / 1.41, X-ray 0.58 / 0.128 -> 0.58 / 0.124; dense 32^3 blobs with 4
 # slabs 1.24 / 3.79 -> 1.28 / 3.69, but with one slab per voxel 1.18 / 2.12 -> 1.44 / 3.85,
 # so ``high`` (one slab per voxel) keeps the tent, as does X-ray (Table 3 measures the
-# tent's exact line integrals of the trilinear interpolant).
+# tent's exact line integrals of the trilinear interpolant).  Pinhole cameras take the same
+# kernels, except in the zones of split views (pinhole_layer_window).
 LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
 
 # Window margin (base pixels) of orthographic opacity renders with the bilinear kernel, at
@@ -182,8 +183,8 @@ LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
 # 19x21 -> 17x19 on the 256x256x128 CT at 512^2, 0.85x the time, MSE 0.96 / 1.01 -> 0.81 /
 # 0.67; Table 4 on the CT head (n = 4..32, exponential and linear) within 0.96-1.09x, the
 # most n = 4 on <0.48 0.1 0.95>, 1.80 -> 1.96 (one-off scripts).  X-ray keeps the
-# quality's margin (its CT head MSE rose 0.58 -> 0.65 with it), as do pinhole cameras (the
-# tent kernel).
+# quality's margin (its CT head MSE rose 0.58 -> 0.65 with it); pinhole cameras:
+# pinhole_layer_window.
 BILINEAR_MARGIN = 2
 
 
@@ -193,15 +194,20 @@ def pinhole_layer_window(quality: str, xray: bool, split: bool = False) -> tuple
     as for orthographic views, except that X-ray and the depth zones of a split view
     (``split``, :mod:`core.perspective_split`) keep the tent and the quality's margin.
 
-    Measured against perspective ray casting, ``tent`` -> ``bilinear`` (one-off scripts,
-    session 9): the 256x256x128 CT at 512^2, two framing cameras (``bench_render``'s
-    pinhole rows), MSE 0.75 / 0.51 -> 0.58 / 0.39 at 0.84x / 0.97x the time (windows 25x27
-    -> 23x25 on the first); dense 40x36x44 blobs (n = 4, balanced's 3 slabs and spacing
-    bounds), eyes on the z axis 6 / 20 / 60 voxels in front, 90 degrees wide, 0.564 /
-    0.465 / 1.955 -> 0.562 / 0.436 / 1.908, 60 voxels away 53 degrees wide 0.95 -> 0.85,
-    an oblique eye 1.22 -> 1.28.  The zones of a split view lost: the same blobs, the eye
-    6 / 20 voxels in front, 0.81 / 1.09 -> 1.08 / 1.13 (the view's rays reach 45 degrees
-    off the zone axis).
+    Measured against perspective ray casting, ``tent`` -> ``bilinear``, the same code
+    (session 9, a one-off script calling :func:`render` with each kernel, medians of 5
+    interleaved runs): the 256x256x128 CT at 512^2, ``bench_render``'s two framing cameras,
+    MSE 0.748 / 0.512 -> 0.581 / 0.385 at 0.71x / 0.77x the time (the bilinear rows take
+    the grouped path, :meth:`core.perspective_shear_warp._Projector._rows_by_group`, and
+    the windows shrink from 25x27 to 23x25 on the first); dense blobs are mixed: 24x20x28
+    (n = 4, four eyes 2 diagonals away, ``tests/test_perspective_shear_warp``'s) 2.86 /
+    2.15 / 0.99 / 0.29 -> 2.94 / 2.41 / 0.72 / 0.35, 40x36x44 (eyes on the z axis, 60
+    voxels in front, 90 / 37 degrees wide, and an oblique one) 0.310 / 0.154 / 0.262 ->
+    0.303 / 0.138 / 0.276.  ``high`` keeps the tent for hard-edged data.  The zones of a
+    split view lost with it: the 40x36x44 blobs, the eye 6 / 20 voxels in front of a face,
+    0.81 / 1.09 -> 1.08 / 1.13 (rays up to 45 degrees off the zone axis), so they keep the
+    tent.  The window margin rarely binds: the projector's floor (``WINDOW_REACH``) is
+    already 3 pixels at about one voxel per pixel.
     """
     margin = LAYER_QUALITIES[quality][0]
     kernel = "tent" if xray or split else LAYER_KERNEL[quality]
