@@ -2061,9 +2061,12 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
         pv = look_at(np.array([c[0], c[1], -g]), np.array([c[0], c[1], c[2]]), side, side,
                      400.0 * side / 512)  # fmt: skip
         m = render_mod.LAYER_QUALITIES["balanced"]
-        one_plane = dict(margin=m[0], slabs=render_mod.layer_slabs("balanced", 8),
-                         spacing_factor=m[2], min_spacing=m[3], max_spacing=1.0)  # fmt: skip
-        split = dict(one_plane, radius=render_mod.near_radius(8), stats={})
+        base = dict(slabs=render_mod.layer_slabs("balanced", 8), spacing_factor=m[2],
+                    min_spacing=m[3], max_spacing=1.0)  # fmt: skip
+        k1, m1 = render_mod.pinhole_layer_window("balanced", False)  # a classic view's
+        k2, m2 = render_mod.pinhole_layer_window("balanced", False, split=True)
+        one_plane = dict(base, kernel=k1, margin=m1)
+        split = dict(base, kernel=k2, margin=m2, radius=render_mod.near_radius(8), stats={})
         split["max_spacing"] = render_mod.LAYER_MAX_SPACING["balanced"]
         fns = {
             "raycast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),

@@ -54,13 +54,13 @@ class LayerSetup:
     ``starts`` (B, 2: column, row) on the frame and ``rank``, the front-to-back layer order.
     ``windows`` gives the window size ``.size`` (rows, cols) and the depth slabs' own-voxel
     ranges ``.slab_ranges()`` (front to back); ``project(indices, spectra)`` returns the
-    projections (B', slabs, S_r, S_c) and their starts of subcubes of one layer.  Per frame
+    projections (B', slabs, S_r, S_c) and their starts of subcubes of one layer (pairs in any
+    order: the pinhole projector sorts them by row).  Per frame
     pixel: the ray's support interval ``lo_t``/``hi_t`` across the two other axes (H, W),
     the crossing of plane ``i_a = x`` at ``t = (x - o_a) * inv_da`` and the index-space
     length ``step_len`` of one unit of ``t`` (scalars, or (H, W) arrays for pinhole
     cameras); ``sum_scale`` (H, W), if given, turns the projected sums into line integrals.
-    ``lattice`` is the pitch (pixels) of a layer's windows when they sit on one lattice
-    (0: anywhere).  ``t_range`` (scalars ``(t_lo, t_hi)``), if given, is the part of every
+    ``t_range`` (scalars ``(t_lo, t_hi)``), if given, is the part of every
     ray along ``a`` that belongs to this render (a range of planes,
     :mod:`core.perspective_split`): slabs are cut to it, and the fringe guard
     (``composite.LENS_FLOOR``) of a slab cut shorter than a voxel is its cut length.
@@ -79,7 +79,6 @@ class LayerSetup:
     inv_da: float | np.ndarray
     step_len: float | np.ndarray
     axis: int
-    lattice: int = 0
     sum_scale: np.ndarray | None = None
     t_range: tuple[float, float] | None = None
 
@@ -189,7 +188,7 @@ def composite_layers(
             t1 = time.perf_counter()
             img, starts = setup.project(part, spec)
             t_proj = time.perf_counter() - t1
-            _overlap_add(img, starts, box, setup.lattice, sums)
+            _overlap_add(img, starts, box, sums)
             del spec
             stats["t_decode"] += t1 - t0
             stats["t_project"] += t_proj
@@ -211,37 +210,24 @@ def composite_layers(
     return acc_rgb, acc_a, dnum, dw
 
 
-#: ``np.add.at`` has a fast path for flat indices since NumPy 1.25 (before, it was many
-#: times slower than ``bincount``).
+#: ``np.add.at`` has a fast path for flat indices since NumPy 1.25; before, it was many times
+#: slower than ``bincount`` (the add-on runs on the NumPy Blender bundles).
 FAST_ADD_AT = np.lib.NumpyVersion(np.__version__) >= "1.25.0"
 
 
 def _overlap_add(
-    img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], q: int, out: np.ndarray
+    img: np.ndarray, starts: np.ndarray, box: tuple[int, int, int, int], out: np.ndarray
 ) -> None:
     """Add windows ``img`` (B, S, Sr, Sc) placed at ``starts`` (B, 2: col, row) into ``out``
-    (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the frame, in place.
-
-    One unbuffered ``np.add.at`` per slab over the windows in their memory order
-    (:func:`_add_at`).  On NumPy before 1.25 (:data:`FAST_ADD_AT`), windows on a lattice of
-    pitch ``q`` pixels, one subcube per lattice cell (a layer on the base plane), are cut
-    into q x q tiles, each tile offset one vectorized add without collisions
-    (:func:`_lattice_add`); others (``q = 0``, pinhole cameras) a ``bincount``.
-    """
-    B = img.shape[0]
-    if B == 0:
+    (S, r1 - r0, c1 - c0), the box ``(r0, r1, c0, c1)`` of the frame, in place: one
+    unbuffered ``np.add.at`` per slab over the windows in their memory order
+    (:func:`_add_at`), or one ``bincount`` on NumPy before 1.25 (:data:`FAST_ADD_AT`)."""
+    if img.shape[0] == 0:
         return
     if FAST_ADD_AT:
         _add_at(img, starts, box, out)
-        return
-    o = starts.min(axis=0)  # (col, row)
-    rel = starts - o
-    if q > 0 and not np.any(rel % q):
-        g = rel // q
-        if len(np.unique(g[:, 1] * (g[:, 0].max() + 1) + g[:, 0])) == B:
-            _lattice_add(img, o, g, q, box, out)
-            return
-    _bincount_add(img, starts, box, out)
+    else:
+        _bincount_add(img, starts, box, out)
 
 
 def _window_indices(img, starts, box):
@@ -274,9 +260,13 @@ def _add_at(img, starts, box, out) -> None:
     """:func:`_overlap_add` by ``np.add.at`` with flat indices and values contiguous in one
     order (its fast path).  512 pinhole windows of 23x25, 3 slabs: 1.9 against 4.2 ms for
     ``bincount``; 270 base-plane windows of 17x19 on a lattice, 4 slabs: 1.4 against 2.3 ms
-    for :func:`_lattice_add` (one-off micro-benchmarks, medians of 9 and 15)."""
+    for session 8's tile-by-tile add of windows on a lattice, which it replaces (one-off
+    micro-benchmarks, medians of 9 and 15).  Float32 only (float64 leaves the fast path:
+    18.7 against 0.45 ms)."""
     r0, r1, c0, c1 = box
     bh, bw = r1 - r0, c1 - c0
+    if img.dtype != np.float32:
+        img = img.astype(np.float32)
     flat, inside, values = _window_indices(img, starts, box)
     for j in range(img.shape[1]):
         target = out[j]
@@ -297,39 +287,6 @@ def _bincount_add(img, starts, box, out) -> None:
         out[j] += np.bincount(flat, weights=values(j).ravel(), minlength=bh * bw + 1)[:-1].reshape(
             bh, bw
         )
-
-
-def _lattice_add(img, o, g, q, box, out) -> None:
-    """Overlap-add windows on a lattice of pitch ``q`` (see :func:`_overlap_add`).
-
-    The windows are cut into q x q tiles; for each tile offset the target lattice cells are
-    distinct, so one fancy-indexed add places all windows' tiles.  The canvas is laid out
-    cell-major, (cell, slab, q, q), so each add moves whole contiguous tiles.
-    """
-    r0, r1, c0, c1 = box
-    B, ns, S_r, S_c = img.shape
-    tr, tc = -(-S_r // q), -(-S_c // q)
-    Gr, Gc = int(g[:, 1].max()) + tr, int(g[:, 0].max()) + tc
-    canvas = np.zeros((Gr * Gc, ns, q, q), np.float32)
-    cell = g[:, 1] * Gc + g[:, 0]
-    for ti in range(tr):
-        hr = min(q, S_r - ti * q)
-        for tj in range(tc):
-            wc = min(q, S_c - tj * q)
-            tile = img[:, :, ti * q : ti * q + hr, tj * q : tj * q + wc]
-            if hr == q and wc == q:
-                canvas[cell + (ti * Gc + tj)] += tile
-            else:
-                canvas[cell + (ti * Gc + tj), :, :hr, :wc] += tile
-    canvas = canvas.reshape(Gr, Gc, ns, q, q).transpose(2, 0, 3, 1, 4).reshape(ns, Gr * q, Gc * q)
-    # canvas pixel (0, 0) is frame pixel (o_row, o_col); clip to the box
-    rs, cs = int(o[1]), int(o[0])
-    a0, a1 = max(r0, rs), min(r1, rs + Gr * q)
-    b0, b1 = max(c0, cs), min(c1, cs + Gc * q)
-    if a1 > a0 and b1 > b0:
-        out[:, a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] += canvas[
-            :, a0 - rs : a1 - rs, b0 - cs : b1 - cs
-        ]
 
 
 def _composite_layer(

@@ -288,6 +288,11 @@ KERNELS = ("tent", "bilinear")
 # bilinear resampling of each plane (core.shear_warp.WINDOW_REACH).
 WINDOW_REACH = {"tent": 1.5, "bilinear": 1.0}
 
+# The bilinear rows go by layer row (_Projector._rows_by_group: one small product per row
+# and slab) when the rows hold at least this many subcubes on average, else subcube by
+# subcube (one product per plane for the whole batch).
+ROW_GROUP_MIN = 4
+
 
 def _phases(phi: np.ndarray, S: int, o: int, half: bool) -> np.ndarray:
     """``exp(-2 pi i phi w)`` for the frequencies ``w`` (cycles per pixel) of a window of
@@ -412,8 +417,10 @@ class _Projector:
         column factor (x, u_r, b, w_c) and phase -> the rows -> (slab, y_r, b, w_c) ->
         column inverse DFT (slab, y_r, b, y_c); a transposed view of that is returned.
         The rows: with the tent, the row factor (x, w_r, b, w_c), each subcube's phase,
-        the slab sums, the tent's weights and the row inverse DFT; with the bilinear kernel
-        (no per-subcube weights after the sum) :meth:`_rows_by_group`.
+        the slab sums, the tent's weights and the row inverse DFT
+        (:meth:`_rows_per_subcube`); with the bilinear kernel (no per-subcube weights after
+        the sum) :meth:`_rows_by_group`, unless the layer's rows hold fewer than
+        :data:`ROW_GROUP_MIN` subcubes on average.
         """
         fr = self.fr
         a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
@@ -435,16 +442,18 @@ class _Projector:
         phi = self.origin[idx] - (self.starts[idx, None, :] + 0.5)  # (B, n, 2)
         ph_c = _phases(phi[..., 0].T, S_c, o, half=True)  # (x, b, w_c)
         R2 *= ph_c[:, None]
-        if bilinear:
+        if bilinear and B >= ROW_GROUP_MIN * (len(cuts) - 1):
             Y = self._rows_by_group(idx, R2, DrxT, phi, cuts)
         else:
-            Y = self._rows_tent(idx, R2, DrxT, phi)
+            Y = self._rows_per_subcube(idx, R2, DrxT, phi, tent=not bilinear)
         img = Y.view(np.float32).reshape(-1, 2 * Sc2) @ self.col_int
         img = img.reshape(len(self.ranges), S_r, B, S_c)
         return img.transpose(2, 0, 1, 3), self.starts[idx]
 
-    def _rows_tent(self, idx, R2, DrxT, phi) -> np.ndarray:
-        """Rows of :meth:`__call__` for the tent: (slab, y_r, b * w_c) complex64."""
+    def _rows_per_subcube(self, idx, R2, DrxT, phi, tent: bool) -> np.ndarray:
+        """Rows of :meth:`__call__` subcube by subcube (the tent, whose weights follow the
+        slab sums; the bilinear kernel where the layer's rows hold few subcubes):
+        (slab, y_r, b * w_c) complex64."""
         fr = self.fr
         a, b, c = fr.axis, fr.rows_axis, fr.cols_axis
         n, m, B, Sc2 = R2.shape
@@ -460,6 +469,8 @@ class _Projector:
         G = np.empty((len(self.ranges), Sr_o, B, Sc2), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
             np.sum(T[lo:hi], axis=0, out=G[j])
+        if not tent:
+            return np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))
         # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray,
         # (w_r, b, w_c)
         d = self.dirs[idx]
@@ -636,7 +647,7 @@ def render_perspective(
         ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=proj.windows(),
         project=proj, lo_t=None if xray else lo_t, hi_t=None if xray else hi_t,
         o_a=float(frame.eye[a]), inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len,
-        axis=a, lattice=0, sum_scale=factor, t_range=t_range,
+        axis=a, sum_scale=factor, t_range=t_range,
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,

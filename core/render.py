@@ -206,8 +206,10 @@ def pinhole_layer_window(quality: str, xray: bool, split: bool = False) -> tuple
     0.303 / 0.138 / 0.276.  ``high`` keeps the tent for hard-edged data.  The zones of a
     split view lost with it: the 40x36x44 blobs, the eye 6 / 20 voxels in front of a face,
     0.81 / 1.09 -> 1.08 / 1.13 (rays up to 45 degrees off the zone axis), so they keep the
-    tent.  The window margin rarely binds: the projector's floor (``WINDOW_REACH``) is
-    already 3 pixels at about one voxel per pixel.
+    tent.  The margin binds only where the kernel's floor in the projector, ``ceil(reach
+    sigma / h) + 1`` base pixels (``WINDOW_REACH``), is below it: on those CT cameras both
+    margins give the same windows, and the smaller one trims the base plane by 2 pixels a
+    side.
     """
     margin = LAYER_QUALITIES[quality][0]
     kernel = "tent" if xray or split else LAYER_KERNEL[quality]

@@ -18,10 +18,9 @@ def _naive(img, starts, box):
     return full[:, off + r0 : off + r1, off + c0 : off + c1]
 
 
-@pytest.fixture(params=[True, False], ids=["add.at", "lattice/bincount"])
+@pytest.fixture(params=[True, False], ids=["add.at", "bincount"])
 def fast_add_at(request, monkeypatch):
-    """Both overlap-add implementations: ``np.add.at`` (NumPy >= 1.25) and the older
-    lattice / ``bincount`` paths."""
+    """Both overlap-add implementations: ``np.add.at`` (NumPy >= 1.25) and ``bincount``."""
     monkeypatch.setattr(layers, "FAST_ADD_AT", request.param)
     return request.param
 
@@ -30,9 +29,9 @@ def fast_add_at(request, monkeypatch):
 @pytest.mark.parametrize("box", [(0, 60, 0, 70), (7, 31, 3, 29)])
 def test_lattice_overlap_add_equals_the_plain_sum(q, S, box, fast_add_at):
     """Windows on a lattice of pitch q (some cells missing, windows wider than q, reaching
-    past the box on every side): the lattice path and the bincount path both equal the
-    per-window sum, as does ``np.add.at``, for contiguous images and for the fused
-    projectors' transposed views (memory (slab, S_r, B, S_c))."""
+    past the box on every side, a layer of the orthographic base plane) equal the
+    per-window sum, for contiguous images and for the fused projectors' transposed views
+    (memory (slab, S_r, B, S_c))."""
     rng = np.random.default_rng(q)
     cells = np.array([(i, j) for i in range(-2, 12) for j in range(-1, 14)])
     cells = cells[rng.random(len(cells)) < 0.7]
@@ -41,24 +40,38 @@ def test_lattice_overlap_add_equals_the_plain_sum(q, S, box, fast_add_at):
     r0, r1, c0, c1 = box
     ref = _naive(img, starts, box)
     view = np.ascontiguousarray(img.transpose(1, 2, 0, 3)).transpose(2, 0, 1, 3)
-    for pitch in (q, 0):  # 0: the bincount path
-        for images in (img, view):
-            out = np.zeros((2, r1 - r0, c1 - c0), np.float32)
-            layers._overlap_add(images, starts, box, pitch, out)
-            np.testing.assert_allclose(out, ref, atol=1e-4)
+    for images in (img, view, img.astype(np.float64)):
+        out = np.zeros((2, r1 - r0, c1 - c0), np.float32)
+        layers._overlap_add(images, starts, box, out)
+        np.testing.assert_allclose(out, ref, atol=1e-4)
     # a target that is a view into a larger frame (not contiguous)
     frame = np.zeros((2, r1 - r0 + 5, c1 - c0 + 7), np.float32)
-    layers._overlap_add(view, starts, box, 0, frame[:, 2 : 2 + r1 - r0, 3 : 3 + c1 - c0])
+    layers._overlap_add(view, starts, box, frame[:, 2 : 2 + r1 - r0, 3 : 3 + c1 - c0])
     np.testing.assert_allclose(frame[:, 2 : 2 + r1 - r0, 3 : 3 + c1 - c0], ref, atol=1e-4)
     assert not frame[:, :2].any() and not frame[:, :, :3].any()
 
 
-def test_overlap_add_off_the_lattice_falls_back_to_bincount(fast_add_at):
+def test_overlap_add_off_the_lattice(fast_add_at):
     """Starts that are not on one lattice (a pinhole layer, or a shifted window) still sum."""
     rng = np.random.default_rng(3)
     starts = rng.integers(-5, 40, size=(30, 2))
     img = rng.standard_normal((30, 1, 6, 5)).astype(np.float32)
     box = (0, 40, 0, 40)
     out = np.zeros((1, 40, 40), np.float32)
-    layers._overlap_add(img, starts, box, 4, out)
+    layers._overlap_add(img, starts, box, out)
     np.testing.assert_allclose(out, _naive(img, starts, box), atol=1e-4)
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_overlap_add_with_every_window_inside_the_box(fast_add_at, transposed):
+    """The common case (every window inside the layer's box, a contiguous target): one
+    in-place add per slab, with colliding windows."""
+    rng = np.random.default_rng(5)
+    starts = rng.integers(0, 30, size=(40, 2))
+    img = rng.standard_normal((40, 3, 7, 9)).astype(np.float32)
+    if transposed:
+        img = np.ascontiguousarray(img.transpose(1, 2, 0, 3)).transpose(2, 0, 1, 3)
+    box = (0, 37, 0, 39)
+    out = np.ones((3, 37, 39), np.float32)
+    layers._overlap_add(img, starts, box, out)
+    np.testing.assert_allclose(out, 1.0 + _naive(img, starts, box), atol=1e-4)

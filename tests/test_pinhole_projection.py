@@ -134,6 +134,7 @@ PROJECTION_CASES = {
     "axis2-backward": ((6.0, -4.0, 60.0), None, 12),
     "zone-forward": ((-10.0, 7.0, -60.0), (5.5, 17.5), 4),  # planes 4, 5 out, 6 half
     "zone-backward": ((6.0, -4.0, 60.0), (17.5, 5.5), 16),  # 18, 19 out, 17 half
+    "axis0-forward": ((-60.0, 6.0, -9.0), None, 8),
 }
 
 
@@ -172,8 +173,10 @@ def test_projector_equals_the_per_plane_form(blobs, case, overlap, kernel, overs
     assert np.abs(img - ref).max() <= 1e-5 * np.abs(ref).max()
 
 
-def test_projector_subset_of_a_layer_equals_the_whole(blobs):
-    """Projecting some of a layer's subcubes gives their rows of the whole layer's result."""
+@pytest.mark.parametrize("kernel", ["tent", "bilinear"])
+def test_projector_subset_of_a_layer_equals_the_whole(blobs, kernel):
+    """Projecting some of a layer's subcubes (a batch of a layer, or what early termination
+    left of it) gives their images of the whole layer's result, whatever their order."""
     cv = blobs[1]
     pv = look_at(CENTRE + np.array([-10.0, 7.0, -60.0]), CENTRE, 40, 36, 50.0)
     frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
@@ -181,12 +184,18 @@ def test_projector_subset_of_a_layer_equals_the_whole(blobs):
     own = own[own[:, frame.axis] == 12]
     spec = np.random.default_rng(3).standard_normal((len(own), cv.m, cv.m, cv.m))
     spec = spec.astype(np.float32)
-    proj = _Projector(frame, cv, own, 3, 3, 2)
-    whole, _ = proj(np.arange(len(own)), spec)
-    sub = np.array([1, 4, len(own) - 1])
-    part, st = proj(sub, spec[sub])
-    np.testing.assert_allclose(part, whole[sub], rtol=0, atol=1e-5 * np.abs(whole).max())
-    np.testing.assert_array_equal(st, proj.starts[sub])
+    proj = _Projector(frame, cv, own, 3, 3, 2, kernel=kernel)
+    order = np.lexsort((own[:, frame.cols_axis], own[:, frame.rows_axis]))  # by row
+    whole, st_whole = proj(order, spec[order])
+    np.testing.assert_array_equal(st_whole, proj.starts[order])
+    for sub in (order[[1, 4, len(own) - 1]], order[[len(own) - 1, 0, 5, 2]]):
+        part, st = proj(sub, spec[sub])
+        want = {tuple(proj.starts[k]): whole[np.flatnonzero(order == k)[0]] for k in sub}
+        assert sorted(map(tuple, st)) == sorted(want)
+        for image, start in zip(part, st, strict=True):
+            np.testing.assert_allclose(
+                image, want[tuple(start)], rtol=0, atol=1e-5 * np.abs(whole).max()
+            )
 
 
 @pytest.mark.parametrize("kernel", ["tent", "bilinear"])
@@ -318,7 +327,6 @@ def test_pinhole_layer_window_choices(quality):
         assert margin == q_margin
     for xray, split in ((True, False), (False, True), (True, True)):
         assert render.pinhole_layer_window(quality, xray, split) == ("tent", q_margin)
-    assert render.pinhole_layer_window(quality, False, False) == (kernel, margin)
 
 
 def test_render_reports_the_pinhole_kernel(blobs):
@@ -470,12 +478,11 @@ def add_at_impl(request, monkeypatch):
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
-@pytest.mark.parametrize("q", [0, 4])  # 4: the starts are off that lattice
 @pytest.mark.parametrize("box", [(0, 40, 0, 46), (5, 27, 3, 33)])
-def test_general_overlap_add_equals_the_plain_sum(add_at_impl, layout, q, box):
+def test_general_overlap_add_equals_the_plain_sum(add_at_impl, layout, box):
     """Windows partly outside the box on every side, in the projector's transposed layout,
     C-contiguous, or a strided slice; added onto what ``out`` holds."""
-    rng = np.random.default_rng(len(layout) + q)
+    rng = np.random.default_rng(len(layout))
     B, ns, S_r, S_c = 60, 3, 9, 11
     if layout == "projector":
         img = _projector_layout(rng, B, ns, S_r, S_c)
@@ -485,12 +492,10 @@ def test_general_overlap_add_equals_the_plain_sum(add_at_impl, layout, q, box):
         big = rng.standard_normal((B, ns + 1, S_r, 2 * S_c)).astype(np.float32)
         img = big[:, 1:, :, ::2]
     starts = _scattered_starts(rng, B, box, S_r, S_c)
-    if q:
-        starts[0] += (1, 0)  # not a multiple of q apart: the lattice path is not taken
     r0, r1, c0, c1 = box
     base = rng.standard_normal((ns, r1 - r0, c1 - c0)).astype(np.float32)
     out = base.copy()
-    layers._overlap_add(img, starts, box, q, out)
+    layers._overlap_add(img, starts, box, out)
     np.testing.assert_allclose(out, base + _naive_overlap(img, starts, box), atol=1e-4)
 
 
@@ -519,7 +524,7 @@ def test_general_overlap_add_into_a_sliced_out(add_at_impl, layout, inside):
     before = canvas.copy()
     out = canvas[1:, 1 : 1 + H, 1 : 1 + 2 * W : 2]  # strided columns and rows
     assert out.shape == (ns, H, W) and not out[0].flags.c_contiguous
-    layers._overlap_add(img, starts, box, 0, out)
+    layers._overlap_add(img, starts, box, out)
     ref = _naive_overlap(img, starts, box)
     np.testing.assert_allclose(out, before[1:, 1 : 1 + H, 1 : 1 + 2 * W : 2] + ref, atol=1e-4)
     mask = np.ones(canvas.shape, bool)
@@ -543,7 +548,7 @@ def test_general_overlap_add_of_projector_output(add_at_impl, blobs):
     for box in ((0, Hb, 0, Wb), (3, Hb - 4, 5, Wb - 2)):
         r0, r1, c0, c1 = box
         out = np.zeros((img.shape[1], r1 - r0, c1 - c0), np.float32)
-        layers._overlap_add(img, starts, box, 0, out)
+        layers._overlap_add(img, starts, box, out)
         np.testing.assert_allclose(out, _naive_overlap(img, starts, box), atol=1e-4)
 
 
@@ -560,3 +565,23 @@ def test_split_view_reports_and_checks_its_kernel():
             cv, pv, TransferFunction("exponential", 1.0), radius=4.0, margin=3, slabs=3,
             stats={}, kernel="cubic",
         )  # fmt: skip
+
+
+@pytest.mark.parametrize("row_group_min", [1, 10**9])
+def test_bilinear_rows_by_group_and_per_subcube_agree(blobs, monkeypatch, row_group_min):
+    """The bilinear rows taken row group by row group (dense layers) and subcube by subcube
+    (layers whose rows hold few subcubes) both equal the per-plane reference."""
+    monkeypatch.setattr(perspective_shear_warp, "ROW_GROUP_MIN", row_group_min)
+    cv = blobs[1]
+    pv = look_at(CENTRE + np.array([-10.0, 7.0, -60.0]), CENTRE, 40, 36, 50.0)
+    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
+    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
+    own = own[own[:, frame.axis] == 12]
+    spec = np.random.default_rng(6).standard_normal((len(own), cv.m, cv.m, cv.m))
+    spec = spec.astype(np.float32)
+    proj = _Projector(frame, cv, own, 3, 3, 1, kernel="bilinear")
+    idx = np.lexsort((own[:, frame.cols_axis], own[:, frame.rows_axis]))
+    img, starts = proj(idx, spec[idx])
+    np.testing.assert_array_equal(starts, proj.starts[idx])
+    ref = _reference_projection(proj, frame, spec[idx], idx, cv, "bilinear")
+    assert np.abs(img - ref).max() <= 1e-5 * np.abs(ref).max()
