@@ -290,8 +290,11 @@ WINDOW_REACH = {"tent": 1.5, "bilinear": 1.0}
 
 # The bilinear rows go by layer row (_Projector._rows_by_group: one small product per row
 # and slab) when the rows hold at least this many subcubes on average, else subcube by
-# subcube (one product per plane for the whole batch).
-ROW_GROUP_MIN = 4
+# subcube (one product per plane for the whole batch).  A 64x256x256 volume, n = 8, a
+# layer of 32 rows with k subcubes each, 4 slabs, 512^2 (one-off script, medians of 7):
+# grouped / per subcube 1.22x the time at k = 1, 0.76-0.77x at k = 2-4, 0.55-0.72x at
+# k = 6-32.
+ROW_GROUP_MIN = 2
 
 
 def _phases(phi: np.ndarray, S: int, o: int, half: bool) -> np.ndarray:
