@@ -17,10 +17,10 @@ from core.fourier_projection import _dirichlet, dft_from_dht, plane_idft
 from core.perspective_shear_warp import PerspectiveFrame, _phases, _Projector, perspective_frame
 from core.transfer import TransferFunction
 from core.volume import as_volume
+from tests.test_layers import _naive as _naive_overlap
+from tests.test_perspective_shear_warp import CENTRE, SHAPE, _camera
+from tests.test_render import density, mse255
 
-SHAPE = (24, 20, 28)
-CENTRE = (np.array(SHAPE) - 1) / 2.0
-DIAG = float(np.linalg.norm(SHAPE))
 N = 4  # block size of every encoded volume here
 EXPONENTIAL = TransferFunction("exponential", 1.0)
 XRAY = TransferFunction("xray", 1.0)
@@ -30,26 +30,23 @@ def _encode(a, overlap=0):
     return codec.encode(as_volume(a), codec.EncodeSettings(block=N, psnr=80.0, overlap=overlap))
 
 
-def _density(cv):
-    return (codec.decode(cv) - cv.value_min) / cv.value_range
-
-
-def _mse255(img, ref):
-    return float(np.mean(((img - ref) * 255.0 / ref.max()) ** 2))
-
-
-def _camera(direction, distance=2.0, w=40, h=36):
-    """Eye ``distance`` volume diagonals from the centre along ``direction``, framing it."""
-    d = np.asarray(direction, float)
-    eye = CENTRE + d / np.linalg.norm(d) * distance * DIAG
-    return look_at(eye, CENTRE, w, h, 0.9 * distance * DIAG)
-
-
 @pytest.fixture(scope="module")
 def blobs():
     """The 24x20x28 blobs, stored with overlap 0 and 1 (m = 4 and 6)."""
     a = blob_phantom(SHAPE, seed=7)
     return {ov: _encode(a, ov) for ov in (0, 1)}
+
+
+def _one_layer(cv, offset, plane, seed):
+    """A pinhole frame for the eye at ``CENTRE + offset`` (40x36, focal 50), the own
+    origins of the stored subcubes whose layer starts at ``plane`` along its axis, and
+    random stored spectra for them (float32)."""
+    pv = look_at(CENTRE + np.asarray(offset, float), CENTRE, 40, 36, 50.0)
+    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
+    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
+    own = own[own[:, frame.axis] == plane]
+    spec = np.random.default_rng(seed).standard_normal((len(own), cv.m, cv.m, cv.m))
+    return frame, own, spec.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------
@@ -178,12 +175,7 @@ def test_projector_subset_of_a_layer_equals_the_whole(blobs, kernel):
     """Projecting some of a layer's subcubes (a batch of a layer, or what early termination
     left of it) gives their images of the whole layer's result, whatever their order."""
     cv = blobs[1]
-    pv = look_at(CENTRE + np.array([-10.0, 7.0, -60.0]), CENTRE, 40, 36, 50.0)
-    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
-    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
-    own = own[own[:, frame.axis] == 12]
-    spec = np.random.default_rng(3).standard_normal((len(own), cv.m, cv.m, cv.m))
-    spec = spec.astype(np.float32)
+    frame, own, spec = _one_layer(cv, [-10.0, 7.0, -60.0], 12, 3)
     proj = _Projector(frame, cv, own, 3, 3, 2, kernel=kernel)
     order = np.lexsort((own[:, frame.cols_axis], own[:, frame.rows_axis]))  # by row
     whole, st_whole = proj(order, spec[order])
@@ -204,12 +196,7 @@ def test_projector_in_any_subcube_order(blobs, kernel):
     the subcube whose window start is returned beside it (the pairs are what the
     overlap-add needs; the order of the pairs may follow the rows)."""
     cv = blobs[1]
-    pv = look_at(CENTRE + np.array([5.0, -30.0, 8.0]), CENTRE, 40, 36, 50.0)
-    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
-    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
-    own = own[own[:, frame.axis] == 4]
-    spec = np.random.default_rng(4).standard_normal((len(own), cv.m, cv.m, cv.m))
-    spec = spec.astype(np.float32)
+    frame, own, spec = _one_layer(cv, [5.0, -30.0, 8.0], 4, 4)
     proj = _Projector(frame, cv, own, 3, 3, 2, kernel=kernel)
     idx = np.random.default_rng(0).permutation(len(own))
     assert np.any(np.diff(own[idx, frame.rows_axis]) < 0)  # not grouped by rows
@@ -402,10 +389,10 @@ def test_balanced_pinhole_close_to_ray_casting(blobs, direction):
     settings 4.866 / 1.773 / 5.555)."""
     cv = blobs[0]
     pv = _camera(direction)
-    ref = raycast.raycast(_density(cv), pv, EXPONENTIAL, step=0.25, early_exit=0.0)
+    ref = raycast.raycast(density(cv), pv, EXPONENTIAL, step=0.25, early_exit=0.0)
     res = render.render(cv, pv, EXPONENTIAL, quality="balanced")
     assert res.stats["compositing"] == "layers" and res.stats["kernel"] == "bilinear"
-    e = _mse255(res.rgba[..., 0], ref[..., 0])
+    e = mse255(res.rgba[..., 0], ref[..., 0])
     assert e < 1.3 * BALANCED_MSE[direction], e
 
 
@@ -428,18 +415,6 @@ def test_invalid_kernel_is_refused(blobs):
 
 # ---------------------------------------------------------------------------------------
 # 6. the general overlap-add of core.layers
-
-
-def _naive_overlap(img, starts, box):
-    """Each window added on a canvas holding all of them, then the box cut out."""
-    r0, r1, c0, c1 = box
-    _, ns, S_r, S_c = img.shape
-    off = int(max(0, -starts.min()))
-    size = off + int(max(starts.max(), r1, c1)) + max(S_r, S_c)
-    full = np.zeros((ns, size, size), np.float64)
-    for w, (c, r) in zip(img, starts, strict=True):
-        full[:, off + r : off + r + S_r, off + c : off + c + S_c] += w
-    return full[:, off + r0 : off + r1, off + c0 : off + c1]
 
 
 def _projector_layout(rng, B, ns, S_r, S_c):
@@ -536,13 +511,9 @@ def test_general_overlap_add_of_projector_output(add_at_impl, blobs):
     """The projector's own images (its transposed view) overlap-added onto a base plane
     box equal the per-window sum."""
     cv = blobs[1]
-    pv = look_at(CENTRE + np.array([-10.0, 7.0, -60.0]), CENTRE, 40, 36, 50.0)
-    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
-    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
-    own = own[own[:, frame.axis] == 8]
-    spec = np.random.default_rng(2).standard_normal((len(own), cv.m, cv.m, cv.m))
+    frame, own, spec = _one_layer(cv, [-10.0, 7.0, -60.0], 8, 2)
     proj = _Projector(frame, cv, own, 3, 3, 1, kernel="bilinear")
-    img, starts = proj(np.arange(len(own)), spec.astype(np.float32))
+    img, starts = proj(np.arange(len(own)), spec)
     assert img.transpose(1, 2, 0, 3).flags.c_contiguous
     Hb, Wb = frame.shape
     for box in ((0, Hb, 0, Wb), (3, Hb - 4, 5, Wb - 2)):
@@ -573,12 +544,7 @@ def test_bilinear_rows_by_group_and_per_subcube_agree(blobs, monkeypatch, row_gr
     (layers whose rows hold few subcubes) both equal the per-plane reference."""
     monkeypatch.setattr(perspective_shear_warp, "ROW_GROUP_MIN", row_group_min)
     cv = blobs[1]
-    pv = look_at(CENTRE + np.array([-10.0, 7.0, -60.0]), CENTRE, 40, 36, 50.0)
-    frame = perspective_frame(pv, cv.shape, 1.0, margin=4)
-    own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
-    own = own[own[:, frame.axis] == 12]
-    spec = np.random.default_rng(6).standard_normal((len(own), cv.m, cv.m, cv.m))
-    spec = spec.astype(np.float32)
+    frame, own, spec = _one_layer(cv, [-10.0, 7.0, -60.0], 12, 6)
     proj = _Projector(frame, cv, own, 3, 3, 1, kernel="bilinear")
     idx = np.lexsort((own[:, frame.cols_axis], own[:, frame.rows_axis]))
     img, starts = proj(idx, spec[idx])
