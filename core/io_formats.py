@@ -71,6 +71,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from . import volume as volume_mod
 from .errors import CvrDependencyError, CvrError, CvrInputError, CvrSettingsError
 from .volume import Volume, as_volume
 
@@ -551,6 +552,65 @@ def _nrrd_data_files(
     return names, subdim
 
 
+# NRRD type names (the format's specification) -> NumPy kinds and sizes
+_NRRD_TYPES = {
+    **dict.fromkeys(("signed char", "int8", "int8_t"), "i1"),
+    **dict.fromkeys(("uchar", "unsigned char", "uint8", "uint8_t"), "u1"),
+    **dict.fromkeys(
+        ("short", "short int", "signed short", "signed short int", "int16", "int16_t"), "i2"
+    ),
+    **dict.fromkeys(("ushort", "unsigned short", "unsigned short int", "uint16", "uint16_t"), "u2"),
+    **dict.fromkeys(("int", "signed int", "int32", "int32_t"), "i4"),
+    **dict.fromkeys(("uint", "unsigned int", "uint32", "uint32_t"), "u4"),
+    **dict.fromkeys(
+        (
+            "longlong",
+            "long long",
+            "long long int",
+            "signed long long",
+            "signed long long int",
+            "int64",
+            "int64_t",
+        ),
+        "i8",
+    ),  # fmt: skip
+    **dict.fromkeys(
+        ("ulonglong", "unsigned long long", "unsigned long long int", "uint64", "uint64_t"),
+        "u8",
+    ),
+    "float": "f4",
+    "double": "f8",
+}
+
+
+def _nrrd_mapped(header: dict, path: Path, offset: int, shape: tuple, where: str):
+    """The attached data of a raw-encoded NRRD file as a read-only memory map (array order),
+    or None where it must be read (other encodings, skips, small volumes: see
+    :data:`core.volume.MAP_MIN_VOXELS`), so that a volume larger than memory is encoded slab
+    by slab as from ``.npy`` and raw files."""
+    small = math.prod(shape) < volume_mod.MAP_MIN_VOXELS
+    if str(header.get("encoding", "")).lower() != "raw" or small:
+        return None
+    if int(header.get("line skip", header.get("lineskip", 0)) or 0) != 0:
+        return None
+    if int(header.get("byte skip", header.get("byteskip", 0)) or 0) != 0:
+        return None
+    kind = _NRRD_TYPES.get(str(header.get("type", "")).strip().lower())
+    if kind is None:
+        return None
+    order = {"little": "<", "big": ">"}.get(str(header.get("endian", "little")).lower(), "<")
+    dt = np.dtype((order if kind[1] != "1" else "|") + kind)
+    needed = offset + math.prod(shape) * dt.itemsize
+    have = path.stat().st_size
+    if have < needed:
+        raise CvrInputError(
+            f"{where}: header declares {needed:,} bytes (header + voxels x item size) but the "
+            f"file has only {have:,}; the file is truncated or its header is corrupt"
+        )
+    with _library_errors(path, "NRRD"):
+        return np.memmap(path, dtype=dt, mode="r", offset=offset, shape=tuple(shape))
+
+
 def _read_nrrd(path: Path) -> _Parsed:
     """NRRD (``.nrrd`` attached, ``.nhdr`` detached): pynrrd parses, this module assembles.
 
@@ -577,11 +637,14 @@ def _read_nrrd(path: Path) -> _Parsed:
         )
     spec = header.get("data file", header.get("datafile"))
     n_files = 1
+    data = None
     if spec is None:
+        data = _nrrd_mapped(header, path, data_offset, tuple(sizes_f[::-1]), where)
+    if spec is None and data is None:
         with _library_errors(path, "NRRD"), open(path, "rb") as fh:
             fh.seek(data_offset)
             data = nrrd.read_data(header, fh, str(path), index_order="C")
-    else:
+    elif spec is not None:
         names, subdim = _nrrd_data_files(str(spec), listed, sizes_f, where)
         per_file = math.prod(sizes_f[:subdim])
         n_files = len(names)

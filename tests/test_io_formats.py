@@ -897,3 +897,43 @@ def test_bigtiff_circular_ifd_chain_refused(tmp_path, tifffile):
     p.write_bytes(bytes(raw))
     with pytest.raises(CvrInputError, match="loops back"):
         read(p)
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "<i2", ">i2", "<f4", ">f4", "<f8"])
+def test_nrrd_raw_attached_is_memory_mapped(tmp_path, nrrd, monkeypatch, dtype):
+    """A raw-encoded attached NRRD at least MAP_MIN_VOXELS large is mapped, not read, like
+    .npy and raw files (the encoder then reads it slab by slab): native-endian types the
+    float32 path keeps stay mapped, others are converted; the values are the file's."""
+    from core import volume
+
+    monkeypatch.setattr(volume, "MAP_MIN_VOXELS", 10)
+    a = full_range((6, 5, 7), np.dtype(dtype).newbyteorder("=")).astype(dtype)
+    p = tmp_path / "v.nrrd"
+    nrrd.write(str(p), a, {"encoding": "raw", "spacings": [1.0, 2.0, 3.0]}, index_order="C")
+    vol = read(p)
+    np.testing.assert_array_equal(np.asarray(vol.data, np.float32), a.astype(np.float32))
+    native = np.dtype(dtype).isnative or np.dtype(dtype).itemsize == 1
+    mapped = native and np.dtype(dtype).newbyteorder("=").name in volume.MAPPED_DTYPES
+    assert isinstance(vol.data, np.memmap) == mapped
+    assert vol.spacing == (3.0, 2.0, 1.0)
+    assert vol.source_dtype == np.dtype(dtype).name
+
+
+def test_nrrd_mapping_keeps_the_other_encodings_and_checks_the_size(tmp_path, nrrd, monkeypatch):
+    """gzip data and small volumes are read as before; a raw file shorter than its header
+    says is refused with both sizes."""
+    from core import volume
+
+    a = full_range((6, 5, 7), "uint16")
+    p = tmp_path / "v.nrrd"
+    nrrd.write(str(p), a, {"encoding": "raw"}, index_order="C")
+    assert not isinstance(read(p).data, np.memmap)  # under MAP_MIN_VOXELS
+    monkeypatch.setattr(volume, "MAP_MIN_VOXELS", 10)
+    g = tmp_path / "g.nrrd"
+    nrrd.write(str(g), a, {"encoding": "gzip"}, index_order="C")
+    vol = read(g)
+    assert not isinstance(vol.data, np.memmap)
+    np.testing.assert_array_equal(vol.data, a.astype(np.float32))
+    p.write_bytes(p.read_bytes()[:-10])
+    with pytest.raises(CvrInputError, match="truncated"):
+        read(p)
