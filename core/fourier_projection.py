@@ -446,8 +446,7 @@ def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     Ecx_ri = np.ascontiguousarray(Ecx.view(np.float32).reshape(n, n, -1))  # (x, y_c, 2 w_c)
     Er = np.exp(-2j * np.pi * np.outer(xs - ov, k[:, 0, r])) * wr  # (y_r, w_r)
     Erx = (Er[None] * shift_r[:, None, :]).astype(np.complex64)  # (x, y_r, w_r)
-    # Ea's real and imaginary parts as rows (x, re/im), halved: _plane_spectra_rows
-    EaT = (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, m) / 2).astype(np.float32)
+    EaT = plane_idft_rows(m, ov, n)
     return {
         "Ea": Ea, "EaT": EaT, "Dcx": Dcx, "Drx": Drx, "band": band, "Ecx_ri": Ecx_ri,
         "Erx": Erx,
@@ -519,6 +518,13 @@ def inverse_dft_half(
     o = int(decimate)
     Y = (g.reshape(-1, Pr) @ _row_matrix(S_r, o, p_r)).reshape(B, ns, Sc2, S_r)
     return _columns_to_image(Y, _column_matrix(S_c, o, p_c))
+
+
+def plane_idft_rows(m: int, overlap: int, n: int) -> np.ndarray:
+    """:func:`plane_idft`'s real and imaginary parts as rows (x, re/im), halved, float32
+    (2 n, m): the real operator :func:`_plane_spectra_rows` multiplies."""
+    Ea = plane_idft(m, overlap, n)
+    return (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, m) / 2).astype(np.float32)
 
 
 def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:

@@ -268,14 +268,19 @@ def _add_at(img, starts, box, out) -> None:
     if img.dtype != np.float32:
         img = img.astype(np.float32)
     flat, inside, values = _window_indices(img, starts, box)
+    tmp = None
     for j in range(img.shape[1]):
         target = out[j]
         if inside and target.flags.c_contiguous:
             np.add.at(target.reshape(-1), flat, values(j).ravel())
-        else:  # parts of windows outside the box go to one spare element
+            continue
+        # parts of windows outside the box go to one spare element
+        if tmp is None:
             tmp = np.zeros(bh * bw + 1, np.float32)
-            np.add.at(tmp, flat, values(j).ravel())
-            target += tmp[:-1].reshape(bh, bw)
+        else:
+            tmp[:] = 0
+        np.add.at(tmp, flat, values(j).ravel())
+        target += tmp[:-1].reshape(bh, bw)
 
 
 def _bincount_add(img, starts, box, out) -> None:

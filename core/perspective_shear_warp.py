@@ -53,7 +53,7 @@ from .fourier_projection import (
     _dirichlet,
     _plane_spectra_rows,
     _row_matrix,
-    plane_idft,
+    plane_idft_rows,
 )
 from .perspective import PerspectiveView
 from .shear_warp import CAPPED_BASE_PIXELS, MAX_BASE_PIXELS, MAX_Q_PER_VOXEL, resample_base
@@ -283,6 +283,13 @@ class _Windows:
 
 KERNELS = ("tent", "bilinear")
 
+
+def check_kernel(kernel: str) -> None:
+    """Refuse a slice kernel outside :data:`KERNELS`, naming the allowed ones."""
+    if kernel not in KERNELS:
+        raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+
+
 # How far past the voxel centres a plane's projection reaches, in voxels (the window
 # margin's floor): the tent's sinc^2 along ``a`` spreads it by half a voxel more than the
 # bilinear resampling of each plane (core.shear_warp.WINDOW_REACH).
@@ -334,8 +341,7 @@ class _Projector:
         first_plane_half: bool = False,
         kernel: str = "tent",
     ):
-        if kernel not in KERNELS:
-            raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+        check_kernel(kernel)
         self.fr = frame
         self.o = int(oversample)
         self.kernel = kernel
@@ -373,10 +379,7 @@ class _Projector:
         span = np.ceil(hi - self.starts + self.margin).astype(int).max(axis=0) + 1
         S_c, S_r = (int(s) | 1 for s in span)
         self.size = (S_r, S_c)
-        Ea = plane_idft(self.m, ov, n)  # (u_a, x); as (x, re/im) rows, halved
-        self.EaT = (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, self.m) / 2).astype(
-            np.float32
-        )
+        self.EaT = plane_idft_rows(self.m, ov, n)  # (x re/im, u_a)
         o = self.o  # the slice spans o times the band; the image is decimated by o
         self.w_c = np.fft.rfftfreq(o * S_c) * o
         self.w_r = np.fft.fftfreq(o * S_r) * o
@@ -472,18 +475,17 @@ class _Projector:
         G = np.empty((len(self.ranges), Sr_o, B, Sc2), np.complex64)
         for j, (lo, hi) in enumerate(self.ranges):
             np.sum(T[lo:hi], axis=0, out=G[j])
-        if not tent:
-            return np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))
-        # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central ray,
-        # (w_r, b, w_c)
-        d = self.dirs[idx]
-        g = self.sigma[idx, n // 2] / (fr.h * d[:, a])  # (b,)
-        f32 = np.float32
-        ka = -(
-            self.w_r.astype(f32)[:, None, None] * (d[:, b] * g).astype(f32)[None, :, None]
-            + self.w_c.astype(f32)[None, None, :] * (d[:, c] * g).astype(f32)[None, :, None]
-        )
-        G *= np.sinc(ka) ** 2
+        if tent:
+            # the tent along a: sinc^2 of the slice's a-frequency for the subcube's central
+            # ray, (w_r, b, w_c)
+            d = self.dirs[idx]
+            g = self.sigma[idx, n // 2] / (fr.h * d[:, a])  # (b,)
+            f32 = np.float32
+            ka = -(
+                self.w_r.astype(f32)[:, None, None] * (d[:, b] * g).astype(f32)[None, :, None]
+                + self.w_c.astype(f32)[None, None, :] * (d[:, c] * g).astype(f32)[None, :, None]
+            )
+            G *= np.sinc(ka) ** 2
         return np.matmul(self.row_T, G.reshape(len(self.ranges), Sr_o, B * Sc2))
 
     def _rows_by_group(self, idx, R2, DrxT, phi, cuts) -> np.ndarray:
@@ -591,8 +593,7 @@ def render_perspective(
     central ray, ``bilinear`` samples each voxel plane's bilinear interpolant where the rays
     cross it (classic shear-warp's sampling, module docstring item 2); X-ray keeps the tent.
     """
-    if kernel not in KERNELS:
-        raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    check_kernel(kernel)
     n = cv.settings.block
     if stats is None:
         stats = defaultdict(float)

@@ -43,7 +43,7 @@ import numpy as np
 from . import codec, composite, raycast
 from .errors import CvrSettingsError
 from .perspective import PerspectiveView
-from .perspective_shear_warp import KERNELS, render_perspective
+from .perspective_shear_warp import check_kernel, render_perspective
 from .transfer import TransferFunction
 
 __all__ = [
@@ -165,8 +165,7 @@ def render_split(
     ``radius`` is the near box's half-width in voxels; the other settings are those of the
     layer renders of the zones.
     """
-    if kernel not in KERNELS:
-        raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    check_kernel(kernel)
     if not radius >= 1.0:
         raise CvrSettingsError(f"the near box's radius must be at least 1 voxel, got {radius}")
     xray = tf.kind == "xray"

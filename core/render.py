@@ -211,19 +211,21 @@ def pinhole_layer_window(quality: str, xray: bool, split: bool = False) -> tuple
     margins give the same windows, and the smaller one trims the base plane by 2 pixels a
     side.
     """
-    margin = LAYER_QUALITIES[quality][0]
-    kernel = "tent" if xray or split else LAYER_KERNEL[quality]
-    if kernel == "bilinear":
-        margin = min(margin, BILINEAR_MARGIN)
-    return kernel, margin
+    return _layer_window(quality, keep_tent=xray or split)
 
 
 def ortho_layer_window(quality: str, xray: bool) -> tuple[str, int]:
     """``(oblique kernel, window margin)`` of an orthographic layer render at ``quality``
     (:data:`LAYER_KERNEL`, :data:`BILINEAR_MARGIN`); X-ray keeps the tent and the quality's
     margin."""
+    return _layer_window(quality, keep_tent=xray)
+
+
+def _layer_window(quality: str, keep_tent: bool) -> tuple[str, int]:
+    """The quality's kernel and margin (:data:`LAYER_KERNEL`; the bilinear kernel's margin
+    at most :data:`BILINEAR_MARGIN`), or the tent with the quality's margin."""
     margin = LAYER_QUALITIES[quality][0]
-    kernel = "tent" if xray else LAYER_KERNEL[quality]
+    kernel = "tent" if keep_tent else LAYER_KERNEL[quality]
     if kernel == "bilinear":
         margin = min(margin, BILINEAR_MARGIN)
     return kernel, margin
