@@ -532,31 +532,33 @@ def _padded_sources(acc_rgb, acc_a, base_depth, xray):
     """The base images as :func:`_resample_block` reads them: ``(src, bd, live)``."""
     Hb, Wb = acc_rgb.shape[1:]
     C = acc_rgb.shape[0]
-    planes = [acc_rgb[i] for i in range(C)]
-    if not xray:
-        planes += [acc_a]
-    npl = len(planes)
-    # Pixel-interleaved copy with a zero border of 2, so every tap of every output pixel that
-    # lands on the base image reads inside the copy without bounds checks.
+    npl = C + (0 if xray else 1)
+    # One zero-bordered copy per plane (border 2), flattened: every tap of every output
+    # pixel that lands on the base image reads inside it without bounds checks, and each
+    # tap is one contiguous 1-D gather and product per plane.
     Hp, Wp = Hb + 4, Wb + 4
-    src = np.zeros((Hp, Wp, npl), np.float32)
-    for k, pl in enumerate(planes):
-        src[2:-2, 2:-2, k] = pl
+    src = np.zeros((npl, Hp, Wp), np.float32)
+    src[:C, 2:-2, 2:-2] = acc_rgb
+    if not xray:
+        src[C, 2:-2, 2:-2] = acc_a
     # Output pixels whose 4x4 taps (offsets -1..2 from the floor) all read zeros are zero:
     # `live` marks the floors with a nonzero tap (most of a framed volume's corners are not).
-    nz = np.any(src != 0, axis=2)
+    nz = np.any(src != 0, axis=0)
     live = nz.copy()
     for d in (-1, 1, 2):
         live[:, max(0, -d) : Wp - max(0, d)] |= nz[:, max(0, d) : Wp - max(0, -d)]
     nz = live.copy()
     for d in (-1, 1, 2):
         live[max(0, -d) : Hp - max(0, d)] |= nz[max(0, d) : Hp - max(0, -d)]
-    src = src.reshape(-1, npl)
+    src = src.reshape(npl, -1)
     bd = None
     if not xray:
-        bd = np.full((Hp, Wp), np.nan, np.float32)
-        bd[2:-2, 2:-2] = base_depth
-        bd = bd.ravel()
+        # depth (0 where nothing is seen) and whether it is seen (1 / 0), for products
+        seen = np.zeros((Hp, Wp), np.float32)
+        seen[2:-2, 2:-2] = ~np.isnan(base_depth)
+        val = np.zeros((Hp, Wp), np.float32)
+        val[2:-2, 2:-2] = np.where(np.isnan(base_depth), np.float32(0), base_depth)
+        bd = (val.ravel(), seen.ravel())
     return src, bd, live.ravel()
 
 
@@ -584,7 +586,7 @@ def _resample_block(src, bd, live, base_shape, u, v, C, cubic, rgb_out, alpha_ou
     as they are, zero colour and opacity and infinite depth, where every tap reads zero)."""
     Hb, Wb = base_shape
     Wp = Wb + 4
-    npl = src.shape[1]
+    npl = src.shape[0]
     fx = (u - 0.5).ravel()
     fy = (v - 0.5).ravel()
     with np.errstate(invalid="ignore"):
@@ -605,29 +607,45 @@ def _resample_block(src, bd, live, base_shape, u, v, C, cubic, rgb_out, alpha_ou
         taps, kx, ky = (-1, 0, 1, 2), _keys_weights(wx), _keys_weights(wy)
     else:
         taps, kx, ky = (0, 1), [1 - wx, wx], [1 - wy, wy]
-    acc = np.zeros((sel.size, npl), np.float32)
+    # per plane, per tap: one gather and one product (row sums, then rows times ky)
+    acc = np.empty((npl, sel.size), np.float32)
+    row = np.empty((npl, sel.size), np.float32)
+    val = np.empty(sel.size, np.float32)
     for iy, dy in enumerate(taps):
-        row = np.zeros((sel.size, npl), np.float32)
         for ix, dx in enumerate(taps):
-            row += np.take(src, idx0 + (dy * Wp + dx), axis=0) * kx[ix][:, None]
-        acc += row * ky[iy][:, None]
+            idx = idx0 + (dy * Wp + dx)
+            for p in range(npl):
+                src[p].take(idx, out=val, mode="clip")  # idx is inside: no checks
+                if ix == 0:
+                    np.multiply(val, kx[ix], out=row[p])
+                else:
+                    val *= kx[ix]
+                    row[p] += val
+        row *= ky[iy]
+        if iy == 0:
+            acc, row = row, acc
+        else:
+            acc += row
     rgb_flat = rgb_out.reshape(-1, C)
     if bd is None:  # X-ray: colour only
-        rgb_flat[sel] = acc[:, :C]
+        rgb_flat[sel] = acc[:C].T
         return
-    a = np.clip(acc[:, C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
+    a = np.clip(acc[C], 0.0, 1.0)  # interpolation may overshoot [0, 1] slightly
     # premultiplied colour: 0 <= C <= alpha
-    rgb_flat[sel] = np.clip(acc[:, :C], 0.0, a[:, None])
+    rgb_flat[sel] = np.clip(acc[:C].T, 0.0, a[:, None])
     alpha_out.reshape(-1)[sel] = a
+    bd_val, bd_ok = bd
     num = np.zeros(sel.size, np.float32)
     den = np.zeros(sel.size, np.float32)
     for dy, wgt_y in ((0, 1 - wy), (1, wy)):
         for dx, wgt_x in ((0, 1 - wx), (1, wx)):
-            val = bd.take(idx0 + (dy * Wp + dx))
-            ok = ~np.isnan(val)
-            w = np.where(ok, wgt_x * wgt_y + np.float32(1e-6), np.float32(0))
-            num += w * np.where(ok, val, np.float32(0))
+            idx = idx0 + (dy * Wp + dx)
+            w = wgt_x * wgt_y
+            w += np.float32(1e-6)
+            w *= bd_ok.take(idx, mode="clip")  # 0 where the neighbour sees nothing
             den += w
+            w *= bd_val.take(idx, mode="clip")
+            num += w
     with np.errstate(invalid="ignore", divide="ignore"):
         d = np.where((den > 0) & (a > 0), num / np.maximum(den, 1e-30), np.inf)
     depth_out.reshape(-1)[sel] = d
