@@ -140,17 +140,26 @@ def aggregate(
         if not compact:
             rgb = np.broadcast_to(rgb, rgb.shape[:-1] + (3,))
         return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
-    s, n = np.broadcast_arrays(s, n)
+    if s.shape != n.shape:
+        s, n = np.broadcast_arrays(s, n)
     den = np.maximum(n, np.float32(min_len))
-    d_avg = np.zeros(s.shape, np.float32)
-    np.divide(s, den, out=d_avg, where=den > 0)
-    np.clip(d_avg, np.float32(0), np.float32(1), out=d_avg)
+    # clips as maximum then minimum (np.clip's values, without its wrapper's cost per call)
+    if np.ndim(min_len) == 0 and min_len > 0:  # den > 0 everywhere
+        d_avg = np.empty(s.shape, np.float32)
+        np.divide(s, den, out=d_avg)
+    else:
+        d_avg = np.zeros(s.shape, np.float32)
+        np.divide(s, den, out=d_avg, where=den > 0)
+    np.maximum(d_avg, np.float32(0), out=d_avg)
+    np.minimum(d_avg, np.float32(1), out=d_avg)
     if tf.kind != "exponential":
         return aggregate_avg(tf, d_avg, n, compact=compact)
     # alpha = -expm1(-k clip(s, 0, cap)), in place
     # the mass cap max(n, mass_min_len) is den when both floors are one (layer compositing)
     cap = den if mass_min_len is min_len else np.maximum(n, np.float32(mass_min_len))
-    alpha = np.asarray(np.clip(s, np.float32(0), cap, dtype=np.float32))
+    alpha = np.empty(s.shape, np.float32)
+    np.maximum(s, np.float32(0), out=alpha)
+    np.minimum(alpha, cap, out=alpha)
     np.multiply(alpha, -np.float32(tf.k), out=alpha)
     np.expm1(alpha, out=alpha)
     np.negative(alpha, out=alpha)

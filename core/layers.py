@@ -336,6 +336,25 @@ def _composite_layer(
         out_dnum = np.zeros(idx.size, np.float32)
         out_dw = np.zeros(idx.size, np.float32)
     o_a = np.float32(setup.o_a)
+    with np.errstate(invalid="ignore"):  # the middle of infinite t ranges (no support)
+        _composite_slabs(
+            tf, sums, plan, a_first, N_a, setup, o_a, lt, ht, inv_da, step_len, A, out_rgb,
+            out_dnum, out_dw, None if idx is None else loc,
+        )  # fmt: skip
+    if idx is not None:
+        acc_a.reshape(-1)[idx] = A
+        acc_rgb.reshape(C, -1)[:, idx] += out_rgb
+        dnum.reshape(-1)[idx] += out_dnum
+        dw.reshape(-1)[idx] += out_dw
+
+
+def _composite_slabs(
+    tf, sums, plan, a_first, N_a, setup, o_a, lt, ht, inv_da, step_len, A, out_rgb, out_dnum,
+    out_dw, loc,
+) -> None:  # fmt: skip
+    """The slab loop of :func:`_composite_layer` over its pixels (all of the box, or the
+    box's flat indices ``loc``), accumulating into ``A`` and the ``out_*`` arrays."""
+    C = out_rgb.shape[0]
     for j, (s_lo, s_hi) in enumerate(plan.slab_ranges()):
         if a_first + s_lo >= N_a:
             continue  # a slab of padding only
@@ -354,23 +373,17 @@ def _composite_layer(
         dt = np.subtract(t_out, t_in)
         np.maximum(dt, np.float32(0), out=dt)
         np.multiply(dt, step_len, out=dt)  # index-space path length (the sign is kept)
-        sj = sums[j] if idx is None else sums[j].reshape(-1)[loc]
+        sj = sums[j] if loc is None else sums[j].reshape(-1)[loc]
         rgb, w = composite.aggregate(tf, sj, dt, compact=True, min_len=floor, mass_min_len=floor)
         T = np.float32(1) - A
         w *= T  # the light the slab adds (Eqs. 29-30)
         rgb *= T[..., None]  # aggregate's own arrays
-        out_rgb += np.moveaxis(rgb, -1, 0)
-        with np.errstate(invalid="ignore"):
-            mid = np.add(t_in, t_out)
-            mid *= np.float32(0.5)
+        out_rgb += rgb[..., 0] if C == 1 else np.moveaxis(rgb, -1, 0)
+        mid = np.add(t_in, t_out)
+        mid *= np.float32(0.5)
         # fringe rays (dt = 0, lit by the tent's spread and LENS_FLOOR): the slab's middle
         np.copyto(mid, np.float32(0.5) * (t1 + t2), where=dt <= 0)
         mid *= w
         out_dnum += mid
         out_dw += w
         A += w
-    if idx is not None:
-        acc_a.reshape(-1)[idx] = A
-        acc_rgb.reshape(C, -1)[:, idx] += out_rgb
-        dnum.reshape(-1)[idx] += out_dnum
-        dw.reshape(-1)[idx] += out_dw
