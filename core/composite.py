@@ -36,6 +36,7 @@ __all__ = [
     "xray_alpha",
     "finish_rgba",
     "window_min",
+    "windows_open",
 ]
 
 #: The renderers' fringe guard (``min_len`` of :func:`aggregate`): where band limiting or
@@ -186,6 +187,34 @@ def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int]) -> 
     if len(starts) == 0:
         return np.zeros(0, image.dtype)
     return image.reshape(-1).take(flat.reshape(len(starts), S_r * S_c)).min(axis=1)
+
+
+def windows_open(
+    image: np.ndarray, starts: np.ndarray, size: tuple[int, int] | np.ndarray, level: float
+) -> np.ndarray:
+    """Whether some pixel of ``image`` (H, W) under each window is below ``level``, bool
+    (B,): ``window_min(image, starts, size) < level``, by counting those pixels in a
+    summed-area table (four lookups per window instead of gathering its pixels).
+
+    ``starts`` (B, 2) are the windows' first (column, row), ``size`` is (rows, cols), one
+    for all or (B, 2) per window; parts of a window outside the image read the nearest edge
+    pixel, as in :func:`window_min` (each window is clipped to the image, at least its edge
+    row or column).
+    """
+    H, W = image.shape
+    size = np.asarray(size, np.int64)
+    S_r, S_c = (size[0], size[1]) if size.ndim == 1 else (size[:, 0], size[:, 1])
+    if len(starts) == 0:
+        return np.zeros(0, bool)
+    sat = np.zeros((H + 1, W + 1), np.int32)
+    np.cumsum(image < level, axis=0, dtype=np.int32, out=sat[1:, 1:])
+    np.cumsum(sat[1:, 1:], axis=1, out=sat[1:, 1:])
+    ra = np.clip(starts[:, 1], 0, H - 1)
+    rb = np.clip(starts[:, 1] + (S_r - 1), 0, H - 1) + 1
+    ca = np.clip(starts[:, 0], 0, W - 1)
+    cb = np.clip(starts[:, 0] + (S_c - 1), 0, W - 1) + 1
+    count = sat[rb, cb] - sat[ra, cb] - sat[rb, ca] + sat[ra, ca]
+    return count > 0
 
 
 def composite_front_to_back(

@@ -134,9 +134,12 @@ def composite_layers(
         rows, cols = st[sel, 1], st[sel, 0]
         r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
         c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
-        if acc_a[r0 : r1 + 1, c0 : c1 + 1].max() < 1.0 - eps:
+        box_a = acc_a[r0 : r1 + 1, c0 : c1 + 1]
+        if box_a.max() < 1.0 - eps:
             return sel
-        return sel[composite.window_min(acc_a, st[sel], (S_r, S_c)) < 1.0 - eps]
+        # windows in the box's pixels (each lies in the box once clipped to the frame)
+        inner = st[sel] - np.array([c0, r0])
+        return sel[composite.windows_open(box_a, inner, (S_r, S_c), 1.0 - eps)]
 
     # Entropy decoding advances all requested streams together, one token per step, so it
     # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the

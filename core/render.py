@@ -592,11 +592,7 @@ def _drop_occluded(
 ) -> np.ndarray:
     """Drop subcubes whose whole window is already opaque beyond ``1 - eps``."""
     st, sz = geo.starts(b)
-    keep = np.ones(len(b), dtype=bool)
-    for size in np.unique(sz, axis=0):
-        sel = np.flatnonzero(np.all(sz == size, axis=1))
-        size_rc = (int(size[0]), int(size[1]))
-        keep[sel] = composite.window_min(acc_a, st[sel], size_rc) < 1.0 - eps
+    keep = composite.windows_open(acc_a, st, sz, 1.0 - eps)
     stats["terminated"] += int(np.count_nonzero(~keep))
     return b[keep]
 

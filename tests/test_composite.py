@@ -11,6 +11,8 @@ from core.composite import (
     aggregate_avg,
     composite_front_to_back,
     finish_rgba,
+    window_min,
+    windows_open,
     xray_alpha,
 )
 from core.errors import CvrSettingsError
@@ -190,3 +192,48 @@ def test_finish_rgba():
         np.zeros((2, 2), np.float32),
     )
     np.testing.assert_allclose(out[..., 3], 1 - np.exp(-2.0))
+
+
+def _naive_window_min(image, starts, size):
+    """Window minima by a loop over windows, edge pixels repeated outside the image."""
+    H, W = image.shape
+    out = []
+    for (c, r), (S_r, S_c) in zip(starts, size, strict=True):
+        rows = np.clip(np.arange(r, r + S_r), 0, H - 1)
+        cols = np.clip(np.arange(c, c + S_c), 0, W - 1)
+        out.append(image[np.ix_(rows, cols)].min())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_window_min_and_windows_open_match_a_loop(seed):
+    """Early termination's window tests: the gathered minimum and the summed-area count
+    agree with a loop over each window, for windows inside, across the edge and wholly
+    outside the image, one size for all and one per window."""
+    rng = np.random.default_rng(seed)
+    H, W = (int(x) for x in rng.integers(1, 30, 2))
+    image = rng.random((H, W)).astype(np.float32)
+    image[rng.random((H, W)) < rng.uniform(0.3, 1.0)] = 1.0  # closed pixels
+    B = 80
+    starts = np.stack([rng.integers(-15, W + 15, B), rng.integers(-15, H + 15, B)], axis=1)
+    size = (int(rng.integers(1, 12)), int(rng.integers(1, 12)))
+    ref = _naive_window_min(image, starts, [size] * B)
+    np.testing.assert_array_equal(window_min(image, starts, size), ref)
+    level = np.float32(0.999)
+    np.testing.assert_array_equal(windows_open(image, starts, size, level), ref < level)
+    sizes = rng.integers(1, 12, (B, 2))
+    ref = _naive_window_min(image, starts, sizes)
+    np.testing.assert_array_equal(windows_open(image, starts, sizes, level), ref < level)
+    # both outcomes occur, so the comparison can fail
+    assert (ref < level).any() and (ref >= level).any() or H * W < 4
+
+
+def test_windows_open_edges():
+    """No windows, an all-open and an all-closed image, a one-pixel image."""
+    image = np.full((5, 7), 0.5, np.float32)
+    assert windows_open(image, np.zeros((0, 2), np.int64), (3, 3), 0.999).shape == (0,)
+    st = np.array([[0, 0], [-10, -10], [6, 4], [20, 20]])
+    assert windows_open(image, st, (2, 2), 0.999).all()
+    assert not windows_open(np.ones((5, 7), np.float32), st, (2, 2), 0.999).any()
+    one = np.zeros((1, 1), np.float32)
+    assert windows_open(one, st, (4, 1), 0.5).all()
