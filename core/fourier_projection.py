@@ -521,10 +521,12 @@ def inverse_dft_half(
 
 
 def plane_idft_rows(m: int, overlap: int, n: int) -> np.ndarray:
-    """:func:`plane_idft`'s real and imaginary parts as rows (x, re/im), halved, float32
-    (2 n, m): the real operator :func:`_plane_spectra_rows` multiplies."""
+    """The real operator :func:`_plane_spectra_rows` multiplies, float32 (2 n, m): for each
+    own plane ``x`` the rows ``(Re E + Im E) / 2`` and ``(Im E - Re E) / 2`` of
+    :func:`plane_idft`'s ``E`` (its ``s`` and ``t``)."""
     Ea = plane_idft(m, overlap, n)
-    return (np.stack([Ea.real.T, Ea.imag.T], axis=1).reshape(-1, m) / 2).astype(np.float32)
+    s, t = (Ea.real + Ea.imag).T, (Ea.imag - Ea.real).T
+    return (np.stack([s, t], axis=1).reshape(-1, m) / 2).astype(np.float32)
 
 
 def plane_idft(m: int, overlap: int, n: int) -> np.ndarray:
@@ -704,22 +706,20 @@ def _plane_spectra_rows(h: np.ndarray, axes: tuple[int, int, int], EaT: np.ndarr
     ``H^-(u) = H(-u)``) needs no complex arithmetic: for real ``H`` and ``E = e^{2 pi i u
     x / m}``, ``H^- E`` along ``a`` is ``conj(P)`` at ``(-u_r, -u_c)``, ``P = H E``, so with
     ``s = Re P + Im P`` and ``t = Im P - Re P`` the plane spectra are ``(s + s^-) / 2 + i
-    (t - t^-) / 2``: one real product ``[Re E; Im E]^T H`` (``EaT``, halved) and the even
-    and odd parts of ``s`` and ``t`` over ``(u_r, u_c)``.
+    (t - t^-) / 2``: one real product ``[S; T]^T H`` (``EaT`` of :func:`plane_idft_rows`,
+    whose rows give ``s / 2`` and ``t / 2`` directly) and the even and odd parts of ``s``
+    and ``t`` over ``(u_r, u_c)``.
     """
     a, r, c = axes
     B, m = h.shape[0], h.shape[1]
     n = EaT.shape[0] // 2
     hT = np.ascontiguousarray(np.asarray(h, np.float32).transpose(1 + a, 1 + r, 1 + c, 0))
-    P = (EaT @ hT.reshape(m, -1)).reshape(n, 2, m, m, B)  # (x, re/im, u_r, u_c, b), halved
-    st = np.empty((2, n, m, m, B), np.float32)
-    np.add(P[:, 0], P[:, 1], out=st[0])
-    np.subtract(P[:, 1], P[:, 0], out=st[1])
+    st = (EaT @ hT.reshape(m, -1)).reshape(n, 2, m, m, B)  # (x, s/t, u_r, u_c, b), halved
     R1 = np.empty((n, m, B, m), np.complex64)
     out = (R1.real.transpose(0, 1, 3, 2), R1.imag.transpose(0, 1, 3, 2))  # (x, u_r, u_c, b)
     # u -> -u (mod m) keeps 0 and reverses 1..m-1: four blocks of views, no gather
     for k, op in ((0, np.add), (1, np.subtract)):
-        x, o = st[k], out[k]
+        x, o = st[:, k], out[k]
         for ur, vr in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
             for uc, vc in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
                 op(x[:, ur, uc], x[:, vr, vc], out=o[:, ur, uc])

@@ -379,7 +379,7 @@ class _Projector:
         span = np.ceil(hi - self.starts + self.margin).astype(int).max(axis=0) + 1
         S_c, S_r = (int(s) | 1 for s in span)
         self.size = (S_r, S_c)
-        self.EaT = plane_idft_rows(self.m, ov, n)  # (x re/im, u_a)
+        self.EaT = plane_idft_rows(self.m, ov, n)  # (x s/t, u_a)
         o = self.o  # the slice spans o times the band; the image is decimated by o
         self.w_c = np.fft.rfftfreq(o * S_c) * o
         self.w_r = np.fft.fftfreq(o * S_r) * o
