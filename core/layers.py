@@ -243,18 +243,23 @@ def _window_indices(img, starts, box):
     bh, bw = r1 - r0, c1 - c0
     rows = starts[:, 1, None] - r0 + np.arange(S_r)[None, :]  # (B, S_r)
     cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
-    ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
+    # every window pixel inside the box: decided on the (small) row and column ranges
+    inside = bool(rows.min() >= 0 and rows.max() < bh and cols.min() >= 0 and cols.max() < bw)
     mem = img.transpose(1, 2, 0, 3)
-    if mem.flags.c_contiguous:
-        ok = ok_r.T[:, :, None] & ok_c[None, :, :]
-        flat = rows.T[:, :, None] * bw + cols[None, :, :]  # (S_r, B, S_c)
+    fused = mem.flags.c_contiguous
+    row_off = rows * bw
+    if fused:
+        flat = row_off.T[:, :, None] + cols[None, :, :]  # (S_r, B, S_c)
         values = mem.__getitem__
     else:
-        ok = ok_r[:, :, None] & ok_c[:, None, :]
-        flat = rows[:, :, None] * bw + cols[:, None, :]  # (B, S_r, S_c)
+        flat = row_off[:, :, None] + cols[:, None, :]  # (B, S_r, S_c)
         values = lambda j: np.ascontiguousarray(img[:, j])  # noqa: E731
-    inside = bool(ok.all())
     if not inside:
+        ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
+        if fused:
+            ok = ok_r.T[:, :, None] & ok_c[None, :, :]
+        else:
+            ok = ok_r[:, :, None] & ok_c[:, None, :]
         flat = np.where(ok, flat, bh * bw)
     return flat.ravel(), inside, values
 
