@@ -405,12 +405,27 @@ def _dequantize_rows(
     m: int,
     dtype: type = np.float64,
     scale: float = 1.0,
+    batch_last: bool = False,
 ) -> np.ndarray:
     """Inverse of :func:`_quantize_rows`: (B, m, m, m) spectra of ``dtype``, times ``scale``
-    (folded into the steps: one pass over the coefficients)."""
+    (folded into the steps: one pass over the coefficients).  With ``batch_last`` the
+    result is a view of (m, m, m, B) memory (the subcube index innermost), which the layer
+    projections transpose to their (u_a, u_r, u_c, b) order by moving whole runs of B."""
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
+    if batch_last:
+        # the same values gathered from the rows' transpose: (m^3, B); 512 rows of 8^3,
+        # float32, with the projections' transpose after it: 1.19 against 1.58 ms (one-off
+        # micro-benchmark, medians of 30)
+        flat = np.take(q_zz.T, inv, axis=0).astype(dtype)
+        dc = flat[0] * (dc_step * scale)
+        if np.all(table == 1.0):
+            flat *= (ac_steps * scale).astype(dtype)[None, :]
+        else:
+            flat *= (table.reshape(-1, 1) * (ac_steps[None, :] * scale)).astype(dtype, copy=False)
+        flat[0] = dc
+        return flat.reshape(m, m, m, B).transpose(3, 0, 1, 2)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
     # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7); gathering
     # the rows' own integers (int32 from the entropy decoder) before one conversion, 2.5x
@@ -860,12 +875,15 @@ def render_spectra(
     ids: np.ndarray,
     rows: np.ndarray | None = None,
     dtype: type = np.float64,
+    batch_last: bool = False,
 ) -> np.ndarray:
     """What the renderers project: spectra of any subcubes ``ids`` (empty ones are zero),
     cropped to the volume (:func:`crop_to_volume`) and scaled to normalised density
     (divided by the value range), (B, m, m, m) of ``dtype``.  Only the stored ones are
     decoded; ``rows``, when given, are their entropy-decoded rows (:func:`entropy_rows` of
     the stored subcubes among ``ids``, in order), decoded earlier in a larger batch.
+    ``batch_last``: when no subcube is empty, a view of (m, m, m, B) memory (the layer
+    projections' layout, :func:`_dequantize_rows`); the values are the same either way.
     """
     ids = np.asarray(ids, dtype=np.int64)
     have = ~cv.empty[ids]
@@ -874,7 +892,7 @@ def render_spectra(
     if have.all() and len(ids):  # no empty subcube among them: no zero-filled copy
         if rows is None:
             rows = entropy_rows(cv, ids)
-        return crop_to_volume(cv, ids, spectra_from_rows(cv, rows, dtype, scale))
+        return crop_to_volume(cv, ids, spectra_from_rows(cv, rows, dtype, scale, batch_last))
     spec = np.zeros((len(ids), cv.m, cv.m, cv.m), dtype=dtype)
     if np.any(have):
         if rows is None:
@@ -923,13 +941,20 @@ def entropy_rows(
 
 
 def spectra_from_rows(
-    cv: CompressedVolume, rows: np.ndarray, dtype: type = np.float64, scale: float = 1.0
+    cv: CompressedVolume,
+    rows: np.ndarray,
+    dtype: type = np.float64,
+    scale: float = 1.0,
+    batch_last: bool = False,
 ) -> np.ndarray:
     """Dequantized DHT spectra (Eq. 12 coefficients, (B, m, m, m) of ``dtype``, times
-    ``scale``) of rows from :func:`entropy_rows`."""
+    ``scale``; ``batch_last``: a view of (m, m, m, B) memory) of rows from
+    :func:`entropy_rows`."""
     if len(rows) == 0:
         return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
-    return rows_to_spectra(np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale)
+    return rows_to_spectra(
+        np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale, batch_last
+    )
 
 
 def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
@@ -948,14 +973,17 @@ def rows_to_spectra(
     settings: EncodeSettings,
     dtype: type = np.float64,
     scale: float = 1.0,
+    batch_last: bool = False,
 ) -> np.ndarray:
     """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
-    (times ``scale``)."""
+    (times ``scale``; ``batch_last``: a view of (m, m, m, B) memory, :func:`_dequantize_rows`)."""
     m = settings.block + 2 * settings.overlap
     steps = _row_steps(step_base, rows)
     order = zigzag.coefficient_order(m, settings.zigzag)
     table = quantize.frequency_table(m, settings.freq_weight)
-    return _dequantize_rows(rows[:, 1:], steps, table, dc_step, order, m, dtype, scale)
+    return _dequantize_rows(
+        rows[:, 1:], steps, table, dc_step, order, m, dtype, scale, batch_last=batch_last
+    )
 
 
 def _row_steps(step_base: int, rows: np.ndarray) -> np.ndarray:

@@ -404,6 +404,18 @@ def separable_axes(plan: ProjectionPlan) -> tuple[int, int, int] | None:
     return None
 
 
+def fused_layers(plan: ProjectionPlan) -> bool:
+    """Whether :func:`project_blocks` projects a base-plane layer (one shared sub-pixel
+    phase) on the fused path (:func:`_project_fused`), which reads the spectra in (u_a,
+    u_r, u_c, b) order: the layer loop then asks for spectra in (m, m, m, B) memory."""
+    axes = separable_axes(plan)
+    if axes is None:
+        return False
+    if plan._separable is None:
+        plan._separable = _separable_ops(plan, axes)
+    return plan._separable["band"] is None
+
+
 def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
     """View constants of the separable slice (cached on the plan).
 

@@ -64,6 +64,8 @@ class LayerSetup:
     ray along ``a`` that belongs to this render (a range of planes,
     :mod:`core.perspective_split`): slabs are cut to it, and the fringe guard
     (``composite.LENS_FLOOR``) of a slab cut shorter than a voxel is its cut length.
+    ``batch_last``: ``project`` takes spectra in (m, m, m, B) memory best
+    (:meth:`core.lod.BlockSource.spectra`).
     """
 
     ids: np.ndarray
@@ -81,6 +83,7 @@ class LayerSetup:
     axis: int
     sum_scale: np.ndarray | None = None
     t_range: tuple[float, float] | None = None
+    batch_last: bool = False
 
 
 def composite_layers(
@@ -187,7 +190,7 @@ def composite_layers(
             part = sel[s0 : s0 + per]
             t0 = time.perf_counter()
             pos = np.where(stored[part], ahead_pos[part], -1)
-            spec = source.spectra(ids[part], ahead, pos)
+            spec = source.spectra(ids[part], ahead, pos, setup.batch_last)
             t1 = time.perf_counter()
             img, starts = setup.project(part, spec)
             t_proj = time.perf_counter() - t1

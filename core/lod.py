@@ -109,19 +109,26 @@ class BlockSource:
         """Entropy-decode non-empty blocks ``ids`` in one call; the result feeds :meth:`spectra`."""
         return self._decode(np.asarray(ids, np.int64))
 
-    def spectra(self, ids: np.ndarray, decoded: object, pos: np.ndarray) -> np.ndarray:
+    def spectra(
+        self, ids: np.ndarray, decoded: object, pos: np.ndarray, batch_last: bool = False
+    ) -> np.ndarray:
         """DHT spectra (B, m, m, m) float32 of blocks ``ids`` (voxel values with
         :attr:`voxels`), normalised density times :attr:`scale`.  ``pos[i]`` is block
         ``i``'s index in the ``ids`` of the :meth:`decode` call that made ``decoded``, -1
-        for an empty block (zero spectrum)."""
-        return self._spectra(np.asarray(ids, np.int64), decoded, np.asarray(pos, np.int64))
+        for an empty block (zero spectrum).  ``batch_last`` asks for a view of (m, m, m, B)
+        memory where the source can give one (the stored subcubes; same values)."""
+        return self._spectra(
+            np.asarray(ids, np.int64), decoded, np.asarray(pos, np.int64), batch_last
+        )
 
 
 def stored_blocks(cv: codec.CompressedVolume) -> BlockSource:
     """The codec's own subcubes (level 1)."""
 
-    def spectra(ids, rows, pos):
-        return codec.render_spectra(cv, ids, rows=rows[pos[pos >= 0]], dtype=np.float32)
+    def spectra(ids, rows, pos, batch_last):
+        return codec.render_spectra(
+            cv, ids, rows=rows[pos[pos >= 0]], dtype=np.float32, batch_last=batch_last
+        )
 
     return BlockSource(
         n=cv.settings.block, overlap=cv.settings.overlap, shape=tuple(cv.shape),
@@ -274,7 +281,7 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
         outer = codec.entropy_rows(cv, fine[edge])
         return inner, outer, edge, slot, fine, off, starts
 
-    def spectra(ids, decoded, pos):
+    def spectra(ids, decoded, pos, batch_last):  # voxel blocks: always (B, n, n, n)
         inner, outer, edge, slot, fine, off, starts = decoded
         B = len(ids)
         out = np.zeros((B, n, n, n), np.float32)

@@ -651,7 +651,7 @@ def render_perspective(
         ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=proj.windows(),
         project=proj, lo_t=None if xray else lo_t, hi_t=None if xray else hi_t,
         o_a=float(frame.eye[a]), inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len,
-        axis=a, sum_scale=factor, t_range=t_range,
+        axis=a, sum_scale=factor, t_range=t_range, batch_last=True,  # _plane_spectra_rows
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,

@@ -377,7 +377,7 @@ def render_layers(
         ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=plan, project=project,
         lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a],
         step_len=float(np.linalg.norm(d)) * level,  # path lengths in fine voxels
-        axis=a,
+        axis=a, batch_last=not source.voxels and fourier_projection.fused_layers(plan),
     )  # fmt: skip
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         source, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,

@@ -211,3 +211,27 @@ def test_table2_neghip_reference_mode():
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=8, bits=10, overlap=1))
     assert cv.stats["psnr_db"] > 55
     assert cv.stats["n_empty"] > 0
+
+
+@pytest.mark.parametrize("freq_weight", [0.0, 0.5])
+@pytest.mark.parametrize("overlap", [0, 1])
+def test_batch_last_spectra_are_the_same_values(freq_weight, overlap):
+    """``batch_last`` (the layer projections' (m, m, m, B) memory) changes the layout only:
+    the same spectra, bit for bit, with the flat and a weighted frequency table, with and
+    without overlap (edge subcubes cropped), through every entry point."""
+    a = (smooth((21, 18, 13), seed=3) * 50).astype(np.float32)
+    s = codec.EncodeSettings(block=4, overlap=overlap, psnr=40.0, freq_weight=freq_weight)
+    cv = codec.encode(as_volume(a), s)
+    ids = cv.block_ids
+    rows = codec.entropy_rows(cv, ids)
+    m = cv.m
+    for fn in (
+        lambda bl: codec.spectra_from_rows(cv, rows, np.float32, 0.25, batch_last=bl),
+        lambda bl: codec.render_spectra(cv, ids, rows=rows, dtype=np.float32, batch_last=bl),
+    ):
+        ref, got = fn(False), fn(True)
+        assert got.shape == ref.shape == (len(ids), m, m, m)
+        # the subcube index is innermost in memory
+        assert got.strides[0] == got.itemsize and not got.flags.c_contiguous
+        np.testing.assert_array_equal(got, ref)
+        assert np.count_nonzero(ref) > 0
