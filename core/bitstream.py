@@ -20,7 +20,14 @@ import numpy as np
 
 from .errors import CvrInputError
 
-__all__ = ["pack_bits", "concat_bits", "payload_words", "peek_windows"]
+__all__ = [
+    "pack_bits",
+    "concat_bits",
+    "payload_words",
+    "peek_windows",
+    "payload_windows",
+    "peek_windows16",
+]
 
 _U64 = np.uint64
 
@@ -141,3 +148,49 @@ def peek_windows(words: np.ndarray, bitpos: np.ndarray) -> np.ndarray:
     k = bitpos & _U64(63)
     # (w1 >> 1) >> (63 - k) is w1 >> (64 - k) without the undefined shift by 64.
     return (words[q] << k) | ((words[q + 1] >> _U64(1)) >> (_U64(63) - k))
+
+
+#: :func:`payload_windows` keeps this many valid bits at any position (64 - 15).
+WINDOW16_BITS = 49
+
+
+def payload_windows(words: np.ndarray) -> np.ndarray:
+    """The stream's 64-bit windows at every 16-bit step, for one-gather peeks.
+
+    Parameters
+    ----------
+    words : ndarray of uint64
+        From :func:`payload_words`.
+
+    Returns
+    -------
+    ndarray, uint64, shape (4 (words.size - 1),)
+        Element ``q`` holds stream bits ``16 q .. 16 q + 63``, first bit in the MSB (four
+        times the payload's size in memory).
+    """
+    w0, w1 = words[:-1], words[1:]
+    out = np.empty((w0.size, 4), dtype=_U64)
+    out[:, 0] = w0
+    for j in range(1, 4):
+        out[:, j] = (w0 << _U64(16 * j)) | (w1 >> _U64(64 - 16 * j))
+    return out.reshape(-1)
+
+
+def peek_windows16(windows: np.ndarray, bitpos: np.ndarray) -> np.ndarray:
+    """The stream bits at each bit position, left-aligned, from :func:`payload_windows`:
+    the first :data:`WINDOW16_BITS` bits are valid (the rest are zero).  Positions past
+    the windows read the last one (zeros past the payload), so a damaged stream cannot
+    index outside them.
+
+    Parameters
+    ----------
+    windows : ndarray of uint64
+        From :func:`payload_windows`.
+    bitpos : ndarray of uint64, shape (A,)
+
+    Returns
+    -------
+    ndarray, uint64, shape (A,)
+    """
+    q = (bitpos >> _U64(4)).view(np.int64)
+    return windows.take(q, mode="clip") << (bitpos & _U64(15))

@@ -45,8 +45,8 @@ from functools import cached_property
 
 import numpy as np
 
-from . import __version__, blocks, hartley, quantize, zigzag
-from .bitstream import payload_words
+from . import __version__, blocks, entropy, hartley, quantize, zigzag
+from .bitstream import payload_windows, payload_words
 from .entropy import EncodedRows, decode_rows, encode_token_parts, join_encoded
 from .errors import CvrCancelled, CvrFormatError, CvrSettingsError
 from .huffman import HuffmanTable
@@ -240,6 +240,17 @@ class CompressedVolume:
     def payload_words(self) -> np.ndarray:
         """The payload as the decoder's 64-bit words (computed once, read-only)."""
         w = payload_words(np.asarray(self.encoded.payload, dtype=np.uint8))
+        w.setflags(write=False)
+        return w
+
+    @cached_property
+    def payload_windows(self) -> np.ndarray | None:
+        """The decoder's one-gather windows (:func:`core.bitstream.payload_windows`, four
+        times the payload's size; computed once, read-only), or ``None`` for payloads
+        larger than :data:`core.entropy.WINDOWS_MAX_BYTES` (peeked through the words)."""
+        if self.encoded.payload.size > entropy.WINDOWS_MAX_BYTES:
+            return None
+        w = payload_windows(self.payload_words)
         w.setflags(write=False)
         return w
 
@@ -937,6 +948,7 @@ def entropy_rows(
         lens,
         words=cv.payload_words,
         stop=stop,
+        windows=cv.payload_windows,
     )
 
 

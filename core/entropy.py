@@ -31,7 +31,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bitstream import concat_bits, pack_bits, payload_words, peek_windows
+from .bitstream import (
+    WINDOW16_BITS,
+    concat_bits,
+    pack_bits,
+    payload_windows,
+    payload_words,
+    peek_windows,
+    peek_windows16,
+)
 from .errors import CvrFormatError, CvrInputError
 from .huffman import HuffmanTable
 from .rle import (
@@ -201,7 +209,11 @@ def _as_bits(a: np.ndarray, name: str) -> np.ndarray:
 
 
 _INVALID = 1 << 31  # advance of an undefined code: larger than any row length
+_EOB_ADVANCE = 1 << 20  # advance of EOB: ends the row (row lengths stay below it)
 _LANES_PER_PASS = 8192  # lanes decoded together: keeps the temporaries in cache
+#: Payloads up to this size are peeked through :func:`core.bitstream.payload_windows`
+#: (four times their size in memory; one gather per peek instead of two).
+WINDOWS_MAX_BYTES = 1 << 24
 
 
 _LUT_CACHE: dict[bytes, tuple[np.ndarray, int]] = {}  # code lengths -> (lut, peek)
@@ -220,8 +232,9 @@ def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
         8-15 the size ``s`` (number of extra bits), 16-23 the column offset from
         the current position where the token writes (``r`` for a value; ZRL
         and EOB write a 0 onto a column that is zero anyway), 32-63 the
-        position advance (``r + 1``, 16 for ZRL, 0 for EOB, ``_INVALID`` for bit
-        patterns that start no code or an unused symbol).
+        position advance (``r + 1``, 16 for ZRL, ``_EOB_ADVANCE`` for EOB, past any
+        row's end, and ``_INVALID`` for bit patterns that start no code or an unused
+        symbol).
     peek : int
         Number of bits peeked (the table's longest code).
     """
@@ -245,6 +258,7 @@ def _build_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
     size = symbol_size(safe).astype(_U64)
     advance = symbol_advance(safe).astype(_U64)
     write = np.where(advance > 0, advance - _U64(1), _U64(0))
+    advance = np.where(safe == EOB, _U64(_EOB_ADVANCE), advance)
     advance = np.where(ok, advance, _U64(_INVALID))
     lut = (
         np.where(ok, length, 0).astype(_U64)
@@ -271,6 +285,7 @@ def decode_rows(
     bit_lengths: np.ndarray | None = None,
     words: np.ndarray | None = None,
     stop: int | None = None,
+    windows: np.ndarray | None = None,
 ) -> np.ndarray:
     """Decode any subset of rows, all at once in parallel lanes.
 
@@ -298,6 +313,9 @@ def decode_rows(
         rows hold zeros from ``stop`` on.  The end-of-stream check then applies only to
         rows that end before ``stop``: damage past the stop goes unnoticed (a full decode,
         or :func:`core.codec.decode`, still finds it).
+    windows : ndarray of uint64, optional
+        ``core.bitstream.payload_windows(words)``, when the caller keeps it (made here for
+        payloads up to :data:`WINDOWS_MAX_BYTES`; larger ones peek through ``words``).
 
     Returns
     -------
@@ -318,8 +336,8 @@ def decode_rows(
     if isinstance(row_length, bool) or not isinstance(row_length, int | np.integer):
         raise CvrInputError(f"row_length must be an int, got {type(row_length).__name__}")
     length = int(row_length)
-    if length < 1:
-        raise CvrInputError(f"row_length must be >= 1, got {length}")
+    if not 1 <= length < _EOB_ADVANCE:
+        raise CvrInputError(f"row_length must be in [1, {_EOB_ADVANCE}), got {length}")
     lut, peek = _decoder_lut(table)
     n = offsets.size
     total_bits = 8 * buf.size
@@ -350,9 +368,22 @@ def decode_rows(
     ):
         raise CvrInputError(f"stop must be a positive int, got {stop!r}")
     limit = length if stop is None else min(int(stop), length)
+    if windows is None and buf.size <= WINDOWS_MAX_BYTES:
+        windows = payload_windows(words)
+    elif windows is not None and (windows.dtype != _U64 or windows.size != 4 * (words.size - 1)):
+        raise CvrInputError("windows must be payload_windows(payload_words(payload))")
+    if peek + 31 > WINDOW16_BITS:  # a code and its extra bits must fit one window
+        windows = None
     out = np.zeros((n, length), dtype=np.int32)
     for first in range(0, n, _LANES_PER_PASS):
         lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
+        if _decode_lanes_fast(
+            words, windows, lut, peek, offsets, ends, total_bits, lanes, out, limit
+        ):
+            continue
+        # something is wrong with a stream: decode the pass again, checking every step,
+        # for the first damaged row and what is wrong with it
+        out[lanes] = 0
         _decode_lanes(words, lut, peek, offsets, ends, total_bits, lanes, out, limit)
     if limit < length:
         out[:, limit:] = 0  # the last token of a stopped lane may lie past the stop
@@ -370,7 +401,8 @@ def _decode_lanes(
     out: np.ndarray,
     limit: int | None = None,
 ) -> None:
-    """Decode the requested rows ``lane`` (int64 indices into ``offsets``) into ``out``.
+    """Decode the requested rows ``lane`` (int64 indices into ``offsets``) into ``out``,
+    checking every lane at every step: raises on the first damaged stream.
 
     One iteration per token: all unfinished lanes peek 64 bits, look up their
     token, write its value and advance; finished lanes are dropped, and so are lanes
@@ -397,6 +429,7 @@ def _decode_lanes(
         value = (extra - (extra <= (mask >> _U64(1))) * mask).view(np.int64)
         newbit = bitpos + code_len + size
         adv = (entry >> _U64(32)).view(np.int64)
+        adv = np.where(adv == _EOB_ADVANCE, 0, adv)  # EOB: the row ends here
         newpos = pos + adv
         bad = (newpos > length) | (newbit > end)
         if bad.any():
@@ -428,3 +461,80 @@ def _decode_lanes(
             keep = ~done
             lane, base, newbit, newpos = lane[keep], base[keep], newbit[keep], newpos[keep]
         bitpos, pos = newbit, newpos
+
+
+def _decode_lanes_fast(
+    words: np.ndarray,
+    windows: np.ndarray | None,
+    lut: np.ndarray,
+    peek: int,
+    offsets: np.ndarray,
+    ends: np.ndarray | None,
+    total_bits: int,
+    lane: np.ndarray,
+    out: np.ndarray,
+    limit: int,
+) -> bool:
+    """:func:`_decode_lanes` with the checks made once, on where each lane finished;
+    ``False`` when a stream is damaged (the rows of ``lane`` then hold garbage; the caller
+    decodes them again with :func:`_decode_lanes`, which names the row and the damage).
+
+    A lane finishes when its position reaches ``limit``, which EOB (its advance is past any
+    row), an invalid code (further still) and an overrun all do; every token of a damaged
+    stream still advances, so it finishes within ``row_length`` steps as well.  Each lane's
+    final position and bit position are kept, and after the loop a lane is sound when its
+    last token was no invalid code, it did not run past the row, its stream did not run
+    past its end (or the payload), and, when the bit lengths are known, a complete row
+    (EOB or full) ends exactly at its stream's end: the checks :func:`_decode_lanes` makes
+    at every step, on the final positions (both only grow).  Only damage writes outside a
+    lane's row (still inside ``out``, or an ``IndexError``, also reported as damage).
+    """
+    length = out.shape[1]
+    flat_out = out.reshape(-1)
+    first = int(lane[0]) if lane.size else 0
+    fin_pos = np.zeros(lane.size, np.int64)  # per lane of the pass: final position
+    fin_bit = np.zeros(lane.size, _U64)  # and final bit position
+    slot = lane - first
+    base = lane * length  # flat index of each lane's row start
+    bitpos = offsets[lane]
+    pos = np.zeros(lane.size, dtype=np.int64)
+    to_peek = _U64(64 - peek)
+    byte = _U64(0xFF)
+    try:
+        while slot.size:
+            if windows is not None:
+                win = peek_windows16(windows, bitpos)
+            else:
+                win = peek_windows(words, np.minimum(bitpos, _U64(total_bits)))
+            entry = lut[(win >> to_peek).view(np.int64)]
+            code_len = entry & byte
+            size = (entry >> _U64(8)) & byte
+            extra = ((win << code_len) >> _U64(1)) >> (_U64(63) - size)
+            mask = (_U64(1) << size) - _U64(1)
+            value = (extra - (extra <= (mask >> _U64(1))) * mask).view(np.int64)
+            newbit = bitpos + code_len + size
+            newpos = pos + (entry >> _U64(32)).view(np.int64)
+            flat_out[base + pos + ((entry >> _U64(16)) & byte).view(np.int64)] = value
+            done = newpos >= limit
+            if done.any():
+                s_d = slot[done]
+                fin_pos[s_d] = newpos[done]
+                fin_bit[s_d] = newbit[done]
+                keep = ~done
+                slot, base, newbit, newpos = slot[keep], base[keep], newbit[keep], newpos[keep]
+            bitpos, pos = newbit, newpos
+    except IndexError:  # a damaged lane wrote past ``out``
+        return False
+    invalid = fin_pos >= _INVALID
+    eob = (fin_pos >= _EOB_ADVANCE) & ~invalid
+    if invalid.any() or ((fin_pos > length) & ~eob).any():
+        return False
+    end = _U64(total_bits) if ends is None else ends[lane]
+    if (fin_bit > end).any():
+        return False
+    if ends is not None:
+        # a complete row ends with its stream; a stopped one (limit) need not
+        full = eob if limit < length else slice(None)
+        if (fin_bit[full] != end[full]).any():
+            return False
+    return True

@@ -9,7 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import core.entropy as entropy
-from core.bitstream import pack_bits, payload_words, peek_windows
+from core.bitstream import (
+    WINDOW16_BITS,
+    pack_bits,
+    payload_windows,
+    payload_words,
+    peek_windows,
+    peek_windows16,
+)
 from core.entropy import EncodedRows, bit_offsets_from_lengths, decode_rows, encode_rows
 from core.errors import CvrFormatError, CvrInputError
 from core.huffman import HuffmanTable
@@ -123,14 +130,24 @@ def test_decode_from_a_byte_slice_of_the_payload():
     np.testing.assert_array_equal(row[0], rows[17])
 
 
-def test_lane_iterations_equal_longest_row(monkeypatch):
+@pytest.mark.parametrize("windows", [True, False])
+def test_lane_iterations_equal_longest_row(monkeypatch, windows):
+    """One step per token of the longest row, finished lanes dropped, whichever way the
+    decoder peeks (one-gather windows, or the payload's words for large payloads)."""
     calls = []
 
     def counting(words, bitpos):
         calls.append(bitpos.size)
         return peek_windows(words, bitpos)
 
+    def counting16(win, bitpos):
+        calls.append(bitpos.size)
+        return peek_windows16(win, bitpos)
+
     monkeypatch.setattr(entropy, "peek_windows", counting)
+    monkeypatch.setattr(entropy, "peek_windows16", counting16)
+    if not windows:
+        monkeypatch.setattr(entropy, "WINDOWS_MAX_BYTES", 0)
     rng = np.random.default_rng(5)
     rows = np.zeros((200, 128), dtype=np.int32)
     rows[:, :3] = rng.integers(1, 50, (200, 3))
@@ -291,8 +308,68 @@ def test_pack_bits_and_peek():
     padded = np.concatenate([bits, np.zeros(64, np.uint8)])
     for s, w in zip(starts[:50], win[:50], strict=True):
         assert format(int(w), "064b") == "".join(map(str, padded[s : s + 64]))
+    # one-gather windows: the first WINDOW16_BITS bits at every position, any offset mod 16
+    windows = payload_windows(words)
+    assert windows.size == 4 * (words.size - 1)
+    pos = np.r_[starts, np.arange(64), total - 1, total].astype(np.uint64)
+    keep = ~np.uint64((1 << (64 - WINDOW16_BITS)) - 1)
+    np.testing.assert_array_equal(
+        peek_windows16(windows, pos) & keep, peek_windows(words, pos) & keep
+    )
+    # past the windows: the last one (zeros), not an IndexError
+    assert not peek_windows16(windows, np.array([64 * words.size + 999], np.uint64)).any()
     with pytest.raises(CvrInputError):
         pack_bits(vals[:3], np.array([1, 2, 65]))
+
+
+def _strict_only(monkeypatch):
+    """Decode with the checked-at-every-step loop alone (the fast loop always defers)."""
+    monkeypatch.setattr(entropy, "_decode_lanes_fast", lambda *a, **k: False)
+
+
+@pytest.mark.parametrize("windows", [True, False])
+@pytest.mark.parametrize("stop", [None, 7])
+def test_fast_loop_agrees_with_checking_every_step(sample, monkeypatch, windows, stop):
+    """The decoder checks streams where lanes finish and, on damage, decodes the pass again
+    checking every step: on intact and on damaged payloads (flipped bits, random bytes,
+    cut short), with and without bit lengths and a stop, the outcome -- the rows, or the
+    error and its message -- is the one of checking every step."""
+    rows, enc = sample
+    if not windows:
+        monkeypatch.setattr(entropy, "WINDOWS_MAX_BYTES", 0)
+    rng = np.random.default_rng(1)
+    kinds = {"same": 0, "error": 0}
+    for trial in range(120):
+        payload = enc.payload.copy()
+        if trial % 3 == 1:
+            payload = rng.integers(0, 256, payload.size, dtype=np.uint8)
+        elif trial % 3 == 2:
+            flips = rng.integers(0, payload.size * 8, rng.integers(1, 6))
+            np.bitwise_xor.at(payload, flips // 8, (128 >> (flips % 8)).astype(np.uint8))
+        if trial % 10 == 9:
+            payload = payload[: payload.size - int(rng.integers(1, 8))]
+        lens = enc.bit_lengths if trial % 4 < 2 else None
+        offs = enc.bit_offsets
+        if lens is None and trial % 10 == 9:
+            offs = offs[offs < 8 * payload.size]
+        outcome = []
+        for strict in (False, True):
+            with monkeypatch.context() as mp:
+                if strict:
+                    _strict_only(mp)
+                try:
+                    outcome.append(decode_rows(payload, offs, enc.table, 80, lens, stop=stop))
+                except CvrFormatError as err:
+                    outcome.append(str(err))
+        fast, ref = outcome
+        if isinstance(ref, str):
+            assert fast == ref
+            kinds["error"] += 1
+        else:
+            np.testing.assert_array_equal(fast, ref)
+            kinds["same"] += 1
+    # both outcomes are exercised (a stop leaves damage past it unread)
+    assert kinds["error"] > (30 if stop is None else 10) and kinds["same"] > 20
 
 
 def test_benchmark_quick_smoke(capsys):
