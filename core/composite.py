@@ -37,6 +37,7 @@ __all__ = [
     "finish_rgba",
     "window_min",
     "windows_open",
+    "open_count_table",
 ]
 
 #: The renderers' fringe guard (``min_len`` of :func:`aggregate`): where band limiting or
@@ -134,7 +135,12 @@ def aggregate(
     saturates to ``O_sub = 1`` -- none produce NaN or Inf.
     """
     s = np.asarray(sum_d, dtype=np.float32)
-    n = np.maximum(np.asarray(path_len, dtype=np.float32), np.float32(0))
+    n = np.asarray(path_len, dtype=np.float32)
+    # the length clipped at 0; the exponential aggregate with both floors one positive
+    # value (layer compositing) reads it only through max(n, min_len), which clips anyway
+    if not (tf.kind == "exponential" and mass_min_len is min_len and np.ndim(min_len) == 0
+            and min_len > 0):  # fmt: skip
+        n = np.maximum(n, np.float32(0))
     if tf.kind == "xray":
         s, n = np.broadcast_arrays(s, n)
         rgb = (np.float32(tf.k) * s)[..., None]
@@ -189,8 +195,22 @@ def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int]) -> 
     return image.reshape(-1).take(flat.reshape(len(starts), S_r * S_c)).min(axis=1)
 
 
+def open_count_table(image: np.ndarray, level: float) -> np.ndarray:
+    """Summed-area table of ``image < level``, int32 (H + 1, W + 1): entry ``[r, c]``
+    counts those pixels in rows ``< r`` and columns ``< c`` (:func:`windows_open`)."""
+    H, W = image.shape
+    sat = np.zeros((H + 1, W + 1), np.int32)
+    np.cumsum(image < level, axis=0, dtype=np.int32, out=sat[1:, 1:])
+    np.cumsum(sat[1:, 1:], axis=1, out=sat[1:, 1:])
+    return sat
+
+
 def windows_open(
-    image: np.ndarray, starts: np.ndarray, size: tuple[int, int] | np.ndarray, level: float
+    image: np.ndarray | None,
+    starts: np.ndarray,
+    size: tuple[int, int] | np.ndarray,
+    level: float,
+    table: np.ndarray | None = None,
 ) -> np.ndarray:
     """Whether some pixel of ``image`` (H, W) under each window is below ``level``, bool
     (B,): ``window_min(image, starts, size) < level``, by counting those pixels in a
@@ -199,21 +219,21 @@ def windows_open(
     ``starts`` (B, 2) are the windows' first (column, row), ``size`` is (rows, cols), one
     for all or (B, 2) per window; parts of a window outside the image read the nearest edge
     pixel, as in :func:`window_min` (each window is clipped to the image, at least its edge
-    row or column).
+    row or column).  ``table``: :func:`open_count_table` of ``image`` and ``level``, when
+    the caller keeps it for several calls (``image`` is then not read).
     """
-    H, W = image.shape
+    if table is None:
+        table = open_count_table(image, level)
+    H, W = table.shape[0] - 1, table.shape[1] - 1
     size = np.asarray(size, np.int64)
     S_r, S_c = (size[0], size[1]) if size.ndim == 1 else (size[:, 0], size[:, 1])
     if len(starts) == 0:
         return np.zeros(0, bool)
-    sat = np.zeros((H + 1, W + 1), np.int32)
-    np.cumsum(image < level, axis=0, dtype=np.int32, out=sat[1:, 1:])
-    np.cumsum(sat[1:, 1:], axis=1, out=sat[1:, 1:])
     ra = np.clip(starts[:, 1], 0, H - 1)
     rb = np.clip(starts[:, 1] + (S_r - 1), 0, H - 1) + 1
     ca = np.clip(starts[:, 0], 0, W - 1)
     cb = np.clip(starts[:, 0] + (S_c - 1), 0, W - 1) + 1
-    count = sat[rb, cb] - sat[ra, cb] - sat[rb, ca] + sat[ra, ca]
+    count = table[rb, cb] - table[ra, cb] - table[rb, ca] + table[ra, ca]
     return count > 0
 
 

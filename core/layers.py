@@ -126,6 +126,8 @@ def composite_layers(
     N_a = source.shape[setup.axis]
     stored = ~source.empty[ids]
 
+    table = [None, -1]  # the frame's open-pixel count table and the layer it was made at
+
     def still_open(sel: np.ndarray) -> np.ndarray:
         if len(sel) == 0:
             return sel
@@ -137,12 +139,13 @@ def composite_layers(
         rows, cols = st[sel, 1], st[sel, 0]
         r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
         c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
-        box_a = acc_a[r0 : r1 + 1, c0 : c1 + 1]
-        if box_a.max() < 1.0 - eps:
+        if acc_a[r0 : r1 + 1, c0 : c1 + 1].max() < 1.0 - eps:
             return sel
-        # windows in the box's pixels (each lies in the box once clipped to the frame)
-        inner = st[sel] - np.array([c0, r0])
-        return sel[composite.windows_open(box_a, inner, (S_r, S_c), 1.0 - eps)]
+        # one summed-area table of the frame per layer serves this layer's subcubes and
+        # the ones decoded ahead (opacity changes only when a layer is composited)
+        if table[1] != li:
+            table[:] = composite.open_count_table(acc_a, 1.0 - eps), li
+        return sel[composite.windows_open(None, st[sel], (S_r, S_c), 1.0 - eps, table[0])]
 
     # Entropy decoding advances all requested streams together, one token per step, so it
     # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the

@@ -11,6 +11,7 @@ from core.composite import (
     aggregate_avg,
     composite_front_to_back,
     finish_rgba,
+    open_count_table,
     window_min,
     windows_open,
     xray_alpha,
@@ -224,6 +225,10 @@ def test_window_min_and_windows_open_match_a_loop(seed):
     sizes = rng.integers(1, 12, (B, 2))
     ref = _naive_window_min(image, starts, sizes)
     np.testing.assert_array_equal(windows_open(image, starts, sizes, level), ref < level)
+    # a table kept by the caller gives the same answers without the image
+    table = open_count_table(image, level)
+    assert table[-1, -1] == np.count_nonzero(image < level)
+    np.testing.assert_array_equal(windows_open(None, starts, sizes, level, table), ref < level)
     # both outcomes occur, so the comparison can fail
     assert (ref < level).any() and (ref >= level).any() or H * W < 4
 
