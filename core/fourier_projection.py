@@ -745,28 +745,26 @@ def _project_fused(
     """:func:`_project_separable` for separable weights and one sub-pixel phase ``phi``
     (column, row) shared by the batch.
 
-    The row Dirichlet factor of each plane and the inverse DFT along rows are one matrix
-    ``(x, u_r) -> y_r``, built once per batch, so the row spectrum is never formed; the
+    DHT spectra go through :func:`_project_fused_real`.  Voxel blocks (coarse levels,
+    ``voxels``): the row factor of each plane and the inverse DFT along rows are one matrix
+    ``(x, y_r) -> y_r'``, built once per batch, so the row spectrum is never formed; the
     layouts are chosen so that every step is one matrix product on contiguous data:
-    planes (x, u_r, b, u_c) -> times the column factor (x, u_r, b, w_c) -> per slab, the
-    rows (y_r, b, w_c) -> the column inverse DFT (y_r, b, y_c).  Returns a (B, slabs, S_r,
-    S_c) view of that last layout.
+    planes (x, y_r, b, y_c) -> times the column factor (x, y_r, b, w_c) -> per slab, the
+    rows (y_r', b, w_c) -> the column inverse DFT (y_r', b, y_c').  Returns a (B, slabs,
+    S_r, S_c) view of that last layout.
     """
+    if not voxels:
+        return _project_fused_real(plan, h, axes, phi)
     ops = plan._separable
     a, r, c = axes
     B, n = h.shape[0], plan.n
     S_r, S_c = plan.size
     o = plan.oversample
     Sc2 = plan.k_points.shape[1]
-    if voxels:  # voxel values: real planes, plain phases (_separable_ops)
-        planes = _voxel_planes(plan, h, (1 + a, 1 + r, 0, 1 + c))  # (x, y_r, b, y_c)
-        R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (y_r, b), w_c)
-        Kr, mr = ops["Erx"], n
-    else:
-        mr = plan.m
-        R1 = _plane_spectra_rows(h, axes, ops["EaT"])  # (x, u_r, b, u_c)
-        R2 = np.matmul(R1.reshape(n, mr * B, mr), ops["Dcx"])  # (x, (u_r, b), w_c)
-        Kr = ops["Drx"]
+    # voxel values: real planes, plain phases (_separable_ops)
+    planes = _voxel_planes(plan, h, (1 + a, 1 + r, 0, 1 + c))  # (x, y_r, b, y_c)
+    R2 = np.matmul(planes, ops["Ecx_ri"]).view(np.complex64)  # (x, (y_r, b), w_c)
+    Kr, mr = ops["Erx"], n
     K = (Kr.reshape(-1, Kr.shape[2]) @ _row_matrix(S_r, o, phi[1])).reshape(n, mr, S_r)
     R2 = R2.reshape(n, mr, B * Sc2)
     Cint = _column_matrix(S_c, o, phi[0])
@@ -777,6 +775,81 @@ def _project_fused(
         Y = KT @ R2[lo:hi].reshape(-1, B * Sc2)  # (y_r, (b, w_c))
         img[j] = (Y.view(np.float32).reshape(S_r * B, 2 * Sc2) @ Cint).reshape(S_r, B, S_c)
     return img.transpose(2, 0, 1, 3)
+
+
+#: u -> -u (mod m) keeps 0 and reverses 1..m-1: the two blocks of one axis, as views
+_NEG_BLOCKS = ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1)))
+
+
+def _fused_real_ops(plan: ProjectionPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constants of :func:`_project_fused_real` (cached on the plan's separable ops): the
+    ``s`` and ``t`` rows of :func:`plane_idft_rows` (x, u_a) and the column factor as one
+    real operator (x, 1, (re/im out, w_c), (re/im in, u_c)) acting on split parts."""
+    ops = plan._separable
+    if "real" not in ops:
+        n, m = plan.n, plan.m
+        Sc2 = plan.k_points.shape[1]
+        EaT, Dcx = ops["EaT"], ops["Dcx"]  # (x s/t, u_a), (x, u_c, w_c)
+        Dr, Di = Dcx.real.transpose(0, 2, 1), Dcx.imag.transpose(0, 2, 1)  # (x, w_c, u_c)
+        op = np.empty((n, 2, Sc2, 2, m), np.float32)  # complex product, real parts
+        op[:, 0, :, 0], op[:, 0, :, 1] = Dr, -Di
+        op[:, 1, :, 0], op[:, 1, :, 1] = Di, Dr
+        ops["real"] = (
+            np.ascontiguousarray(EaT[0::2]), np.ascontiguousarray(EaT[1::2]),
+            op.reshape(n, 1, 2 * Sc2, 2 * m),
+        )  # fmt: skip
+    return ops["real"]
+
+
+def _project_fused_real(
+    plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], phi: np.ndarray
+) -> np.ndarray:
+    """The fused projection of DHT spectra ``h`` (B, m, m, m; fastest from (m, m, m, B)
+    memory, :func:`core.codec.render_spectra`'s ``batch_last``) in real arithmetic with
+    the subcubes innermost, so that every step is one matrix product whose columns run over
+    the batch; returns a (B, slabs, S_r, S_c) view of (slab, S_r, S_c, B) memory.
+
+    The plane spectra (:func:`_plane_spectra_rows`) are ``Re = S (H + H^-)`` and ``Im = T
+    (H - H^-)`` with ``^-`` the reversal ``(u_r, u_c) -> (-u_r, -u_c)``, made on the input
+    (which the layout puts in whole runs of B) instead of the planes; then the column factor
+    (x, u_r, re/im, u_c) -> (x, u_r, re/im, w_c) as one real product of the split parts,
+    per slab the rows (the row factor and the row inverse DFT of :func:`_project_fused`,
+    as a real operator of the re/im parts) -> (y_r, re/im, w_c), and the column inverse
+    DFT -> (y_r, y_c).  The same values as the complex form (4e-7 relative on the
+    256x256x128 CT) for 0.79x its time (417 subcubes of 8^3, 4 slabs, windows 17x19:
+    2.62 against 3.33 ms, a one-off micro-benchmark, medians of 60 interleaved).
+    """
+    S, T, op = _fused_real_ops(plan)
+    a, r, c = axes
+    B, m, n = h.shape[0], plan.m, plan.n
+    S_r, S_c = plan.size
+    o = plan.oversample
+    Sc2 = plan.k_points.shape[1]
+    hm = np.asarray(h, np.float32).transpose(1 + r, 1 + a, 1 + c, 0)  # (u_r, u_a, u_c, b)
+    sym = np.empty((2, m, m, m, B), np.float32)  # H + H^-, H - H^-: (u_r, u_a, u_c, b)
+    for k, fn in ((0, np.add), (1, np.subtract)):
+        for ur, vr in _NEG_BLOCKS:
+            for uc, vc in _NEG_BLOCKS:
+                fn(hm[ur, :, uc], hm[vr, :, vc], out=sym[k][ur, :, uc])
+    R1 = np.empty((n, m, 2, m * B), np.float32)  # (x, u_r, re/im, (u_c, b))
+    np.matmul(S, sym[0].reshape(m, m, m * B), out=R1[:, :, 0].transpose(1, 0, 2))
+    np.matmul(T, sym[1].reshape(m, m, m * B), out=R1[:, :, 1].transpose(1, 0, 2))
+    R2 = np.matmul(op, R1.reshape(n, m, 2 * m, B))  # (x, u_r, (re/im, w_c), b)
+    ops = plan._separable
+    Drx = ops["Drx"]  # (x, u_r, w_r)
+    K = (Drx.reshape(-1, Drx.shape[2]) @ _row_matrix(S_r, o, phi[1])).reshape(n, m, S_r)
+    Kt = K.transpose(2, 0, 1)  # (y_r, x, u_r)
+    KB = np.empty((S_r, 2, n, m, 2), np.float32)  # (y_r, re/im out, x, u_r, re/im in)
+    KB[:, 0, :, :, 0], KB[:, 0, :, :, 1] = Kt.real, -Kt.imag
+    KB[:, 1, :, :, 0], KB[:, 1, :, :, 1] = Kt.imag, Kt.real
+    Cint = _column_matrix(S_c, o, phi[0])  # rows (w_c, re/im)
+    CT = np.ascontiguousarray(np.concatenate([Cint[0::2], Cint[1::2]]).T)  # (y_c, (re/im, w_c))
+    ranges = plan.slab_ranges()
+    Y = np.empty((len(ranges), S_r, 2 * Sc2, B), np.float32)
+    for j, (lo, hi) in enumerate(ranges):
+        Kj = np.ascontiguousarray(KB[:, :, lo:hi]).reshape(2 * S_r, -1)
+        np.matmul(Kj, R2[lo:hi].reshape(-1, Sc2 * B), out=Y[j].reshape(2 * S_r, Sc2 * B))
+    return np.matmul(CT, Y).transpose(3, 0, 1, 2)  # (slab, y_r, y_c, b) memory
 
 
 def window_starts(plan: ProjectionPlan, own_origin_px: np.ndarray) -> np.ndarray:

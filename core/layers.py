@@ -241,7 +241,8 @@ def _overlap_add(
 
 def _window_indices(img, starts, box):
     """Flat box index of every window pixel, int64, in the images' memory order --
-    (slab, S_r, B, S_c) for the fused projectors' transposed views, else (B, S_r, S_c) --
+    (slab, S_r, B, S_c) or (slab, S_r, S_c, B) for the fused projectors' transposed views,
+    else (B, S_r, S_c) --
     the spare index ``bh * bw`` for pixels outside the box; whether every pixel is inside;
     and the values of slab ``j`` in the same order."""
     r0, r1, c0, c1 = box
@@ -251,21 +252,22 @@ def _window_indices(img, starts, box):
     cols = starts[:, 0, None] - c0 + np.arange(S_c)[None, :]  # (B, S_c)
     # every window pixel inside the box: decided on the (small) row and column ranges
     inside = bool(rows.min() >= 0 and rows.max() < bh and cols.min() >= 0 and cols.max() < bw)
-    mem = img.transpose(1, 2, 0, 3)
-    fused = mem.flags.c_contiguous
     row_off = rows * bw
-    if fused:
-        flat = row_off.T[:, :, None] + cols[None, :, :]  # (S_r, B, S_c)
+    mem = img.transpose(1, 2, 0, 3)
+    last = img.transpose(1, 2, 3, 0)
+    if mem.flags.c_contiguous:  # (slab, S_r, B, S_c)
+        layout = lambda r, c: r.T[:, :, None] + c[None, :, :]  # noqa: E731
         values = mem.__getitem__
-    else:
-        flat = row_off[:, :, None] + cols[:, None, :]  # (B, S_r, S_c)
+    elif last.flags.c_contiguous:  # (slab, S_r, S_c, B): batch-last projections
+        layout = lambda r, c: r.T[:, None, :] + c.T[None, :, :]  # noqa: E731
+        values = last.__getitem__
+    else:  # (B, S_r, S_c) per slab
+        layout = lambda r, c: r[:, :, None] + c[:, None, :]  # noqa: E731
         values = lambda j: np.ascontiguousarray(img[:, j])  # noqa: E731
+    flat = layout(row_off, cols)
     if not inside:
         ok_r, ok_c = (rows >= 0) & (rows < bh), (cols >= 0) & (cols < bw)
-        if fused:
-            ok = ok_r.T[:, :, None] & ok_c[None, :, :]
-        else:
-            ok = ok_r[:, :, None] & ok_c[:, None, :]
+        ok = layout(ok_r.astype(np.int8), ok_c.astype(np.int8)) == 2
         flat = np.where(ok, flat, bh * bw)
     return flat.ravel(), inside, values
 
