@@ -128,7 +128,7 @@ def composite_layers(
 
     table = [None, -1]  # the frame's open-pixel count table and the layer it was made at
 
-    def still_open(sel: np.ndarray) -> np.ndarray:
+    def still_open(sel: np.ndarray, whole_frame: bool) -> np.ndarray:
         if len(sel) == 0:
             return sel
         # Nothing under these windows is opaque yet (the front layers): every window is open,
@@ -139,10 +139,15 @@ def composite_layers(
         rows, cols = st[sel, 1], st[sel, 0]
         r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
         c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
-        if acc_a[r0 : r1 + 1, c0 : c1 + 1].max() < 1.0 - eps:
+        box_a = acc_a[r0 : r1 + 1, c0 : c1 + 1]
+        if box_a.max() < 1.0 - eps:
             return sel
-        # one summed-area table of the frame per layer serves this layer's subcubes and
-        # the ones decoded ahead (opacity changes only when a layer is composited)
+        if not whole_frame:  # one layer: a table of its box (each window lies in it once
+            # clipped to the frame)
+            inner = st[sel] - np.array([c0, r0])
+            return sel[composite.windows_open(box_a, inner, (S_r, S_c), 1.0 - eps)]
+        # where subcubes are decoded ahead: one table of the whole frame serves the layer
+        # and the layers ahead (opacity changes only when a layer is composited)
         if table[1] != li:
             table[:] = composite.open_count_table(acc_a, 1.0 - eps), li
         return sel[composite.windows_open(None, st[sel], (S_r, S_c), 1.0 - eps, table[0])]
@@ -158,7 +163,7 @@ def composite_layers(
             raise CvrCancelled("render cancelled")
         sel = order[bounds[li] : bounds[li + 1]]
         if terminate and li > 0:
-            kept = still_open(sel)
+            kept = still_open(sel, li >= ahead_end)
             stats["terminated"] += len(sel) - len(kept)
             sel = kept
         if len(sel) == 0:
@@ -169,7 +174,7 @@ def composite_layers(
             while g < len(ranks) and (g == li or count + bounds[g + 1] - bounds[g] <= per_group):
                 cand = sel if g == li else order[bounds[g] : bounds[g + 1]]
                 if terminate and g > li:
-                    cand = still_open(cand)
+                    cand = still_open(cand, True)
                 cand = cand[stored[cand]]
                 group.append(cand)
                 count += len(cand)
