@@ -390,6 +390,23 @@ def decode_rows(
     return out
 
 
+def _tokens(
+    win: np.ndarray, lut: np.ndarray, to_peek: np.uint64
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One token per lane from its peeked bits ``win`` (uint64, left-aligned): the table
+    entry (:func:`_decoder_lut`), the value (int64) and the bits it used (code + extra)."""
+    byte = _U64(0xFF)
+    entry = lut[(win >> to_peek).view(np.int64)]
+    code_len = entry & byte
+    size = (entry >> _U64(8)) & byte
+    # (x >> 1) >> (63 - s) is x >> (64 - s), defined (and 0) for s == 0 too.
+    extra = ((win << code_len) >> _U64(1)) >> (_U64(63) - size)
+    # One's complement (core.rle.bits_to_value): extra <= mask // 2 is negative.
+    mask = (_U64(1) << size) - _U64(1)
+    value = (extra - (extra <= (mask >> _U64(1))) * mask).view(np.int64)
+    return entry, value, code_len + size
+
+
 def _decode_lanes(
     words: np.ndarray,
     lut: np.ndarray,
@@ -419,15 +436,8 @@ def _decode_lanes(
     byte = _U64(0xFF)
     while lane.size:
         win = peek_windows(words, bitpos)
-        entry = lut[(win >> to_peek).view(np.int64)]
-        code_len = entry & byte
-        size = (entry >> _U64(8)) & byte
-        # (x >> 1) >> (63 - s) is x >> (64 - s), defined (and 0) for s == 0 too.
-        extra = ((win << code_len) >> _U64(1)) >> (_U64(63) - size)
-        # One's complement (core.rle.bits_to_value): extra <= mask // 2 is negative.
-        mask = (_U64(1) << size) - _U64(1)
-        value = (extra - (extra <= (mask >> _U64(1))) * mask).view(np.int64)
-        newbit = bitpos + code_len + size
+        entry, value, used = _tokens(win, lut, to_peek)
+        newbit = bitpos + used
         adv = (entry >> _U64(32)).view(np.int64)
         adv = np.where(adv == _EOB_ADVANCE, 0, adv)  # EOB: the row ends here
         newpos = pos + adv
@@ -506,14 +516,10 @@ def _decode_lanes_fast(
                 win = peek_windows16(windows, bitpos)
             else:
                 win = peek_windows(words, np.minimum(bitpos, _U64(total_bits)))
-            entry = lut[(win >> to_peek).view(np.int64)]
-            code_len = entry & byte
-            size = (entry >> _U64(8)) & byte
-            extra = ((win << code_len) >> _U64(1)) >> (_U64(63) - size)
-            mask = (_U64(1) << size) - _U64(1)
+            entry, value, used = _tokens(win, lut, to_peek)
             # int32 before the scatter: 4.8 against 7.0 us per 2000 writes into int32 rows
-            value = (extra - (extra <= (mask >> _U64(1))) * mask).view(np.int64).astype(np.int32)
-            newbit = bitpos + code_len + size
+            value = value.astype(np.int32)
+            newbit = bitpos + used
             newpos = pos + (entry >> _U64(32)).view(np.int64)
             flat_out[base + pos + ((entry >> _U64(16)) & byte).view(np.int64)] = value
             done = newpos >= limit
