@@ -421,7 +421,7 @@ def _dequantize_rows(
     """Inverse of :func:`_quantize_rows`: (B, m, m, m) spectra of ``dtype``, times ``scale``
     (folded into the steps: one pass over the coefficients).  With ``batch_last`` the
     result is a view of (m, m, m, B) memory (the subcube index innermost), which the layer
-    projections transpose to their (u_a, u_r, u_c, b) order by moving whole runs of B."""
+    projections transpose to their own axis order by moving whole runs of B."""
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
@@ -434,7 +434,7 @@ def _dequantize_rows(
         if np.all(table == 1.0):
             flat *= (ac_steps * scale).astype(dtype)[None, :]
         else:
-            flat *= (table.reshape(-1, 1) * (ac_steps[None, :] * scale)).astype(dtype, copy=False)
+            flat *= (ac_steps[None, :] * (table.reshape(-1, 1) * scale)).astype(dtype, copy=False)
         flat[0] = dc
         return flat.reshape(m, m, m, B).transpose(3, 0, 1, 2)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter

@@ -151,7 +151,8 @@ def aggregate(
         s, n = np.broadcast_arrays(s, n)
     den = np.maximum(n, np.float32(min_len))
     # clips as maximum then minimum (np.clip's values, without its wrapper's cost per call)
-    if np.ndim(min_len) == 0 and min_len > 0:  # den > 0 everywhere
+    if tf.kind == "exponential" and np.ndim(min_len) == 0 and min_len > 0:
+        # den > 0 wherever it is a number (a NaN length gives NaN here either way)
         d_avg = np.empty(s.shape, np.float32)
         np.divide(s, den, out=d_avg)
     else:
@@ -220,7 +221,8 @@ def windows_open(
     for all or (B, 2) per window; parts of a window outside the image read the nearest edge
     pixel, as in :func:`window_min` (each window is clipped to the image, at least its edge
     row or column).  ``table``: :func:`open_count_table` of ``image`` and ``level``, when
-    the caller keeps it for several calls (``image`` is then not read).
+    the caller keeps it for several calls (``image`` is then not read).  A NaN pixel counts
+    as not open (``window_min`` would make the whole window's minimum NaN, i.e. closed).
     """
     if table is None:
         table = open_count_table(image, level)

@@ -12,10 +12,14 @@ only table look-up and bit compaction/expansion".  This module joins
   streams are concatenated without byte alignment, and their bit lengths are
   kept so any row can be found and decoded on its own.
 * :func:`decode_rows`: decodes any subset of rows in parallel *lanes*.  Each
-  Python iteration advances every unfinished lane by one token: peek 64 bits
-  at its position, one gather from a ``2**max_length``-entry table that packs
-  code length, size, run and write offset, extract the extra bits, scatter
-  the value, advance.  Finished lanes are dropped at once.  Lanes go in
+  Python iteration advances every unfinished lane by one token: peek the bits
+  at its position (one gather from 64-bit windows at every 16-bit step,
+  :func:`core.bitstream.payload_windows`, or two from the payload's words),
+  one gather from a ``2**max_length``-entry table that packs code length,
+  size, run and write offset, extract the extra bits, scatter the value,
+  advance.  Finished lanes are dropped at once; the streams are checked once,
+  on where each lane finished, and a pass with any damage is decoded again
+  checking every step, to name the row and the damage.  Lanes go in
   passes of ``_LANES_PER_PASS`` (8192) requested rows, so the iteration count
   is the largest token count of one row per pass (measured at B=32768, L=512:
   8192-lane passes decode 15-25 % faster than one pass, the temporaries stay
@@ -209,7 +213,10 @@ def _as_bits(a: np.ndarray, name: str) -> np.ndarray:
 
 
 _INVALID = 1 << 31  # advance of an undefined code: larger than any row length
-_EOB_ADVANCE = 1 << 20  # advance of EOB: ends the row (row lengths stay below it)
+#: Row lengths stay below this; a token advances at most 16 past its position.
+_MAX_ROW_LENGTH = 1 << 20
+# advance of EOB: ends the row, and lands beyond any overrun (< _MAX_ROW_LENGTH + 16)
+_EOB_ADVANCE = 1 << 24
 _LANES_PER_PASS = 8192  # lanes decoded together: keeps the temporaries in cache
 #: Payloads up to this size are peeked through :func:`core.bitstream.payload_windows`
 #: (four times their size in memory; one gather per peek instead of two).
@@ -306,7 +313,8 @@ def decode_rows(
         otherwise it must only stay inside the payload.
     words : ndarray of uint64, optional
         ``core.bitstream.payload_words(payload)``, when the caller keeps it between
-        calls (it costs a pass over the whole payload).
+        calls (it costs a pass over the whole payload; so do ``windows``, which are
+        then not made here unless given).
     stop : int, optional
         Decode each row only up to this many values: a lane stops at the first token that
         reaches position ``stop`` (the rest of its stream is not read), and the returned
@@ -314,8 +322,9 @@ def decode_rows(
         rows that end before ``stop``: damage past the stop goes unnoticed (a full decode,
         or :func:`core.codec.decode`, still finds it).
     windows : ndarray of uint64, optional
-        ``core.bitstream.payload_windows(words)``, when the caller keeps it (made here for
-        payloads up to :data:`WINDOWS_MAX_BYTES`; larger ones peek through ``words``).
+        ``core.bitstream.payload_windows(words)``, when the caller keeps it (made here,
+        when ``words`` is not given, for payloads up to :data:`WINDOWS_MAX_BYTES`;
+        otherwise the lanes peek through ``words``).
 
     Returns
     -------
@@ -336,8 +345,8 @@ def decode_rows(
     if isinstance(row_length, bool) or not isinstance(row_length, int | np.integer):
         raise CvrInputError(f"row_length must be an int, got {type(row_length).__name__}")
     length = int(row_length)
-    if not 1 <= length < _EOB_ADVANCE:
-        raise CvrInputError(f"row_length must be in [1, {_EOB_ADVANCE}), got {length}")
+    if not 1 <= length < _MAX_ROW_LENGTH:
+        raise CvrInputError(f"row_length must be in [1, {_MAX_ROW_LENGTH}), got {length}")
     lut, peek = _decoder_lut(table)
     n = offsets.size
     total_bits = 8 * buf.size
@@ -359,7 +368,8 @@ def decode_rows(
     if outside.size:
         raise _corrupt("offset lies past the payload end", int(outside[0]), offsets, total_bits)
 
-    if words is None:
+    own_words = words is None
+    if own_words:
         words = payload_words(buf)
     elif words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
         raise CvrInputError("words must be payload_words(payload)")
@@ -368,8 +378,8 @@ def decode_rows(
     ):
         raise CvrInputError(f"stop must be a positive int, got {stop!r}")
     limit = length if stop is None else min(int(stop), length)
-    if windows is None and buf.size <= WINDOWS_MAX_BYTES:
-        windows = payload_windows(words)
+    if windows is None and own_words and buf.size <= WINDOWS_MAX_BYTES:
+        windows = payload_windows(words)  # (a caller that keeps the words peeks through them)
     elif windows is not None and (windows.dtype != _U64 or windows.size != 4 * (words.size - 1)):
         raise CvrInputError("windows must be payload_windows(payload_words(payload))")
     if peek + 31 > WINDOW16_BITS:  # a code and its extra bits must fit one window

@@ -406,8 +406,8 @@ def separable_axes(plan: ProjectionPlan) -> tuple[int, int, int] | None:
 
 def fused_layers(plan: ProjectionPlan) -> bool:
     """Whether :func:`project_blocks` projects a base-plane layer (one shared sub-pixel
-    phase) on the fused path (:func:`_project_fused`), which reads the spectra in (u_a,
-    u_r, u_c, b) order: the layer loop then asks for spectra in (m, m, m, B) memory."""
+    phase) on the fused path (:func:`_project_fused_real`), which reads the spectra with
+    the subcube index innermost: the layer loop then asks for (m, m, m, B) memory."""
     axes = separable_axes(plan)
     if axes is None:
         return False
@@ -712,7 +712,8 @@ def _project_separable(
 
 def _plane_spectra_rows(h: np.ndarray, axes: tuple[int, int, int], EaT: np.ndarray):
     """Each own voxel plane's 2-D DFT from stored DHT spectra ``h`` (B, m, m, m), complex64
-    in the layout (x, u_r, b, u_c) that :func:`_project_fused` multiplies without copies.
+    in the layout (x, u_r, b, u_c) that the pinhole projector
+    (:class:`core.perspective_shear_warp._Projector`) multiplies without copies.
 
     The inverse DFT along ``a`` of the DFT ``F = ((H + H^-) - i (H - H^-)) / 2`` (Eq. 1;
     ``H^-(u) = H(-u)``) needs no complex arithmetic: for real ``H`` and ``E = e^{2 pi i u

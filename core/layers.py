@@ -357,7 +357,9 @@ def _composite_layer(
         out_dnum = np.zeros(idx.size, np.float32)
         out_dw = np.zeros(idx.size, np.float32)
     o_a = np.float32(setup.o_a)
-    with np.errstate(invalid="ignore"):  # the middle of infinite t ranges (no support)
+    # the middle of infinite t ranges (no support) is NaN and replaced; one errstate for
+    # the slab loop (it also silences invalid-value warnings of the aggregates)
+    with np.errstate(invalid="ignore"):
         _composite_slabs(
             tf, sums, plan, a_first, N_a, setup, o_a, lt, ht, inv_da, step_len, A, out_rgb,
             out_dnum, out_dw, None if idx is None else loc,

@@ -227,7 +227,10 @@ def test_batch_last_spectra_are_the_same_values(freq_weight, overlap):
     m = cv.m
     for fn in (
         lambda bl: codec.spectra_from_rows(cv, rows, np.float32, 0.25, batch_last=bl),
+        # float64 and a scale that does not multiply exactly: the same products, in order
+        lambda bl: codec.spectra_from_rows(cv, rows, np.float64, 1 / 7.1, batch_last=bl),
         lambda bl: codec.render_spectra(cv, ids, rows=rows, dtype=np.float32, batch_last=bl),
+        lambda bl: codec.render_spectra(cv, ids, rows=rows, dtype=np.float64, batch_last=bl),
     ):
         ref, got = fn(False), fn(True)
         assert got.shape == ref.shape == (len(ids), m, m, m)

@@ -242,3 +242,16 @@ def test_windows_open_edges():
     assert not windows_open(np.ones((5, 7), np.float32), st, (2, 2), 0.999).any()
     one = np.zeros((1, 1), np.float32)
     assert windows_open(one, st, (4, 1), 0.5).all()
+
+
+@pytest.mark.parametrize("kind", ["linear", "table"])
+def test_nan_path_length_with_a_floor_is_a_transparent_segment(kind):
+    """A NaN length (no path) with the renderers' positive floor gives no light and no
+    opacity for the averaging transfer functions, not NaN."""
+    tf = TFS[kind]
+    rgb, a = aggregate(
+        tf, np.array([0.5, 0.5], np.float32), np.array([np.nan, 2.0], np.float32),
+        compact=True, min_len=0.25, mass_min_len=0.25,
+    )  # fmt: skip
+    assert np.isfinite(rgb).all() and np.isfinite(a).all()
+    assert rgb[0].max() == 0 and a[0] == 0 and a[1] > 0

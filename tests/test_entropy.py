@@ -381,3 +381,22 @@ def test_benchmark_quick_smoke(capsys):
     assert bench.main(["--quick", "--rows", "16", "--length", "24"]) == 0
     out = capsys.readouterr().out
     assert "bits/nz" in out and "dec MB/s" in out and out.count("\n") == 4
+
+
+def test_overrun_at_the_longest_rows_is_no_end_of_block():
+    """The deferred checks tell a finished lane's last token by its final position:
+    overruns stay below ``_MAX_ROW_LENGTH + 16``, EOB lands at ``_EOB_ADVANCE`` or later,
+    invalid codes at ``_INVALID`` or later.  At the longest row length a stream that runs
+    past its row (a ZRL from just before the end) is still reported, not taken for an EOB
+    that silently overwrites the next row."""
+    assert entropy._EOB_ADVANCE > entropy._MAX_ROW_LENGTH + 16
+    assert entropy._INVALID > entropy._EOB_ADVANCE + entropy._MAX_ROW_LENGTH
+    L = entropy._MAX_ROW_LENGTH - 1
+    rows = np.zeros((2, L + 16), np.int32)
+    rows[0, L + 5] = 7  # row 0 runs past L
+    rows[1, 0], rows[1, 100] = 3, 4
+    enc = encode_rows(rows)
+    with pytest.raises(CvrFormatError, match=f"requested row 0 .*row_length={L}"):
+        decode_rows(enc.payload, enc.bit_offsets, enc.table, L)
+    with pytest.raises(CvrInputError, match="row_length"):
+        decode_rows(enc.payload, enc.bit_offsets, enc.table, L + 1)
