@@ -425,30 +425,26 @@ def _dequantize_rows(
     B = q_zz.shape[0]
     inv = np.empty_like(order)
     inv[order] = np.arange(order.size)
-    if batch_last:
-        # the same values gathered from the rows' transpose: (m^3, B); 512 rows of 8^3,
-        # float32, with the projections' transpose after it: 1.19 against 1.58 ms (one-off
-        # micro-benchmark, medians of 30)
-        flat = np.take(q_zz.T, inv, axis=0).astype(dtype)
-        dc = flat[0] * (dc_step * scale)
-        if np.all(table == 1.0):
-            flat *= (ac_steps * scale).astype(dtype)[None, :]
-        else:
-            flat *= (ac_steps[None, :] * (table.reshape(-1, 1) * scale)).astype(dtype, copy=False)
-        flat[0] = dc
-        return flat.reshape(m, m, m, B).transpose(3, 0, 1, 2)
     # a row-wise gather (contiguous rows) measured 2.6x faster than the column scatter
     # flat[:, order] (60 against 158 ms for 9000 subcubes of 8^3, median of 7); gathering
     # the rows' own integers (int32 from the entropy decoder) before one conversion, 2.5x
     # faster again than widening them to int64 first (43 against 110 ms for 11,540 rows of
-    # 8^3, float32, median of 7)
-    flat = np.take(q_zz, inv, axis=1).astype(dtype)
+    # 8^3, float32, median of 7).  ``batch_last`` gathers the same values from the rows'
+    # transpose into (m^3, B) memory (512 rows of 8^3, float32, with the projections'
+    # transpose after it: 1.19 against 1.58 ms, a one-off micro-benchmark, medians of 30).
+    if batch_last:
+        mem = np.take(q_zz.T, inv, axis=0).astype(dtype)  # (m^3, B)
+        flat = mem.T  # the same (B, m^3) coefficients as below, as a view
+    else:
+        flat = mem = np.take(q_zz, inv, axis=1).astype(dtype)
     dc = flat[:, 0] * (dc_step * scale)
     if np.all(table == 1.0):  # the flat table (the default): one step per row
         flat *= (ac_steps * scale).astype(dtype)[:, None]
     else:
         flat *= (ac_steps[:, None] * (table.reshape(1, -1) * scale)).astype(dtype, copy=False)
     flat[:, 0] = dc
+    if batch_last:
+        return mem.reshape(m, m, m, B).transpose(3, 0, 1, 2)
     return flat.reshape(B, m, m, m)
 
 

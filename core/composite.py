@@ -35,7 +35,6 @@ __all__ = [
     "mean_depth",
     "xray_alpha",
     "finish_rgba",
-    "window_min",
     "windows_open",
     "open_count_table",
 ]
@@ -135,12 +134,7 @@ def aggregate(
     saturates to ``O_sub = 1`` -- none produce NaN or Inf.
     """
     s = np.asarray(sum_d, dtype=np.float32)
-    n = np.asarray(path_len, dtype=np.float32)
-    # the length clipped at 0; the exponential aggregate with both floors one positive
-    # value (layer compositing) reads it only through max(n, min_len), which clips anyway
-    if not (tf.kind == "exponential" and mass_min_len is min_len and np.ndim(min_len) == 0
-            and min_len > 0):  # fmt: skip
-        n = np.maximum(n, np.float32(0))
+    n = np.maximum(np.asarray(path_len, dtype=np.float32), np.float32(0))
     if tf.kind == "xray":
         s, n = np.broadcast_arrays(s, n)
         rgb = (np.float32(tf.k) * s)[..., None]
@@ -178,24 +172,6 @@ def aggregate(
     return c * alpha[..., None], alpha
 
 
-def window_min(image: np.ndarray, starts: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Smallest value of ``image`` (H, W) over each window, float (B,).
-
-    ``starts`` (B, 2) are the windows' first (column, row); ``size`` is (rows, cols).  Parts
-    of a window outside the image read the nearest edge pixel.  The renderers' early
-    termination: a subcube whose window's accumulated opacity is everywhere above
-    ``1 - eps`` is hidden.
-    """
-    H, W = image.shape
-    S_r, S_c = size
-    rr = np.clip(starts[:, 1, None] + np.arange(S_r)[None, :], 0, H - 1)
-    cc = np.clip(starts[:, 0, None] + np.arange(S_c)[None, :], 0, W - 1)
-    flat = rr[:, :, None] * W + cc[:, None, :]
-    if len(starts) == 0:
-        return np.zeros(0, image.dtype)
-    return image.reshape(-1).take(flat.reshape(len(starts), S_r * S_c)).min(axis=1)
-
-
 def open_count_table(image: np.ndarray, level: float) -> np.ndarray:
     """Summed-area table of ``image < level``, int32 (H + 1, W + 1): entry ``[r, c]``
     counts those pixels in rows ``< r`` and columns ``< c`` (:func:`windows_open`)."""
@@ -214,15 +190,15 @@ def windows_open(
     table: np.ndarray | None = None,
 ) -> np.ndarray:
     """Whether some pixel of ``image`` (H, W) under each window is below ``level``, bool
-    (B,): ``window_min(image, starts, size) < level``, by counting those pixels in a
-    summed-area table (four lookups per window instead of gathering its pixels).
+    (B,), by counting those pixels in a summed-area table (four lookups per window instead
+    of gathering its pixels).  The renderers' early termination: a subcube whose window's
+    accumulated opacity is nowhere below ``1 - eps`` is hidden.
 
     ``starts`` (B, 2) are the windows' first (column, row), ``size`` is (rows, cols), one
     for all or (B, 2) per window; parts of a window outside the image read the nearest edge
-    pixel, as in :func:`window_min` (each window is clipped to the image, at least its edge
-    row or column).  ``table``: :func:`open_count_table` of ``image`` and ``level``, when
-    the caller keeps it for several calls (``image`` is then not read).  A NaN pixel counts
-    as not open (``window_min`` would make the whole window's minimum NaN, i.e. closed).
+    pixel (each window is clipped to the image, at least its edge row or column).
+    ``table``: :func:`open_count_table` of ``image`` and ``level``, when the caller keeps it
+    for several calls (``image`` is then not read).  A NaN pixel is not below ``level``.
     """
     if table is None:
         table = open_count_table(image, level)

@@ -32,6 +32,7 @@ bits) and then ``s`` extra bits (``core.rle``), MSB first.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -384,17 +385,16 @@ def decode_rows(
         raise CvrInputError("windows must be payload_windows(payload_words(payload))")
     if peek + 31 > WINDOW16_BITS:  # a code and its extra bits must fit one window
         windows = None
+    streams = _Streams(words, windows, lut, peek, offsets, ends, total_bits)
     out = np.zeros((n, length), dtype=np.int32)
     for first in range(0, n, _LANES_PER_PASS):
         lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
-        if _decode_lanes_fast(
-            words, windows, lut, peek, offsets, ends, total_bits, lanes, out, limit
-        ):
+        if _decode_lanes_fast(streams, lanes, out, limit):
             continue
         # something is wrong with a stream: decode the pass again, checking every step,
         # for the first damaged row and what is wrong with it
         out[lanes] = 0
-        _decode_lanes(words, lut, peek, offsets, ends, total_bits, lanes, out, limit)
+        _decode_lanes(streams, lanes, out, limit)
     if limit < length:
         out[:, limit:] = 0  # the last token of a stopped lane may lie past the stop
     return out
@@ -417,16 +417,22 @@ def _tokens(
     return entry, value, code_len + size
 
 
+class _Streams(NamedTuple):
+    """What every lane of :func:`decode_rows` reads: the payload as words (and, or ``None``,
+    as :func:`core.bitstream.payload_windows`), the decoder table and its peek width, each
+    requested row's start bit and (or ``None``) end bit, and the payload's size in bits."""
+
+    words: np.ndarray
+    windows: np.ndarray | None
+    lut: np.ndarray
+    peek: int
+    offsets: np.ndarray
+    ends: np.ndarray | None
+    total_bits: int
+
+
 def _decode_lanes(
-    words: np.ndarray,
-    lut: np.ndarray,
-    peek: int,
-    offsets: np.ndarray,
-    ends: np.ndarray | None,
-    total_bits: int,
-    lane: np.ndarray,
-    out: np.ndarray,
-    limit: int | None = None,
+    streams: _Streams, lane: np.ndarray, out: np.ndarray, limit: int | None = None
 ) -> None:
     """Decode the requested rows ``lane`` (int64 indices into ``offsets``) into ``out``,
     checking every lane at every step: raises on the first damaged stream.
@@ -435,6 +441,7 @@ def _decode_lanes(
     token, write its value and advance; finished lanes are dropped, and so are lanes
     whose position reached ``limit`` (default: the row length).
     """
+    words, _, lut, peek, offsets, ends, total_bits = streams
     length = out.shape[1]
     limit = length if limit is None else limit
     flat_out = out.reshape(-1)
@@ -483,18 +490,7 @@ def _decode_lanes(
         bitpos, pos = newbit, newpos
 
 
-def _decode_lanes_fast(
-    words: np.ndarray,
-    windows: np.ndarray | None,
-    lut: np.ndarray,
-    peek: int,
-    offsets: np.ndarray,
-    ends: np.ndarray | None,
-    total_bits: int,
-    lane: np.ndarray,
-    out: np.ndarray,
-    limit: int,
-) -> bool:
+def _decode_lanes_fast(streams: _Streams, lane: np.ndarray, out: np.ndarray, limit: int) -> bool:
     """:func:`_decode_lanes` with the checks made once, on where each lane finished;
     ``False`` when a stream is damaged (the rows of ``lane`` then hold garbage; the caller
     decodes them again with :func:`_decode_lanes`, which names the row and the damage).
@@ -509,6 +505,7 @@ def _decode_lanes_fast(
     at every step, on the final positions (both only grow).  Only damage writes outside a
     lane's row (still inside ``out``, or an ``IndexError``, also reported as damage).
     """
+    words, windows, lut, peek, offsets, ends, total_bits = streams
     length = out.shape[1]
     flat_out = out.reshape(-1)
     first = int(lane[0]) if lane.size else 0

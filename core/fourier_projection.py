@@ -409,11 +409,14 @@ def fused_layers(plan: ProjectionPlan) -> bool:
     phase) on the fused path (:func:`_project_fused_real`), which reads the spectra with
     the subcube index innermost: the layer loop then asks for (m, m, m, B) memory."""
     axes = separable_axes(plan)
-    if axes is None:
-        return False
+    return axes is not None and _separable(plan, axes)["band"] is None
+
+
+def _separable(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
+    """:func:`_separable_ops` of the plan, made on first use and cached on it."""
     if plan._separable is None:
         plan._separable = _separable_ops(plan, axes)
-    return plan._separable["band"] is None
+    return plan._separable
 
 
 def _separable_ops(plan: ProjectionPlan, axes: tuple[int, int, int]) -> dict:
@@ -579,9 +582,7 @@ def _plane_columns(
     plane's spectrum times its column Dirichlet factor, complex64 (B, S_c//2+1, n, u_r)
     (column frequency, plane, row frequency -- or row voxel with ``voxels``), and the row
     factors (n, u_r, S_r) that finish it."""
-    if plan._separable is None:
-        plan._separable = _separable_ops(plan, axes)
-    ops = plan._separable
+    ops = _separable(plan, axes)
     a, r, c = axes
     B, m, n = h.shape[0], plan.m, plan.n
     Sc2 = plan.k_points.shape[1]  # the slice's grid (oversampled: o times the window)
@@ -703,9 +704,7 @@ def _project_separable(
     sub-pixel phase (a layer on the base plane), :func:`_project_fused`; otherwise
     :func:`_slice_separable` then :func:`_inverse_dft`.
     """
-    if plan._separable is None:
-        plan._separable = _separable_ops(plan, axes)
-    if plan._separable["band"] is not None or not _shared_phase(phi):
+    if _separable(plan, axes)["band"] is not None or not _shared_phase(phi):
         return _inverse_dft(plan, _slice_separable(plan, h, axes, voxels), phi)
     return _project_fused(plan, h, axes, voxels, phi[0])
 
@@ -730,12 +729,8 @@ def _plane_spectra_rows(h: np.ndarray, axes: tuple[int, int, int], EaT: np.ndarr
     st = (EaT @ hT.reshape(m, -1)).reshape(n, 2, m, m, B)  # (x, s/t, u_r, u_c, b), halved
     R1 = np.empty((n, m, B, m), np.complex64)
     out = (R1.real.transpose(0, 1, 3, 2), R1.imag.transpose(0, 1, 3, 2))  # (x, u_r, u_c, b)
-    # u -> -u (mod m) keeps 0 and reverses 1..m-1: four blocks of views, no gather
     for k, op in ((0, np.add), (1, np.subtract)):
-        x, o = st[:, k], out[k]
-        for ur, vr in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
-            for uc, vc in ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1))):
-                op(x[:, ur, uc], x[:, vr, vc], out=o[:, ur, uc])
+        _with_reversed(op, st[:, k], out[k], (1, 2))
     return R1
 
 
@@ -782,6 +777,27 @@ def _project_fused(
 _NEG_BLOCKS = ((slice(0, 1), slice(0, 1)), (slice(1, None), slice(None, 0, -1)))
 
 
+def _with_reversed(op: np.ufunc, x: np.ndarray, out: np.ndarray, axes: tuple[int, int]) -> None:
+    """``out = op(x, x^-)`` with ``x^-`` the reversal ``(u, v) -> (-u, -v)`` (mod m) over
+    two axes of ``x``: four blocks of views per axis pair, no gather."""
+    for u, nu in _NEG_BLOCKS:
+        for v, nv in _NEG_BLOCKS:
+            here, there = [slice(None)] * x.ndim, [slice(None)] * x.ndim
+            here[axes[0]], here[axes[1]] = u, v
+            there[axes[0]], there[axes[1]] = nu, nv
+            op(x[tuple(here)], x[tuple(there)], out=out[tuple(here)])
+
+
+def _real_form(z: np.ndarray, out_axis: int, in_axis: int) -> np.ndarray:
+    """The real operator of the complex ``z`` acting on split (re, im) parts, float32:
+    ``[[Re z, -Im z], [Im z, Re z]]`` with its (re/im out) and (re/im in) axes of length 2
+    inserted at ``out_axis`` and ``in_axis`` of the result (``out_axis < in_axis``)."""
+    blocks = np.empty((2, 2, *z.shape), np.float32)
+    blocks[0, 0], blocks[0, 1] = z.real, -z.imag
+    blocks[1, 0], blocks[1, 1] = z.imag, z.real
+    return np.ascontiguousarray(np.moveaxis(blocks, (0, 1), (out_axis, in_axis)))
+
+
 def _fused_real_ops(plan: ProjectionPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Constants of :func:`_project_fused_real` (cached on the plan's separable ops): the
     ``s`` and ``t`` rows of :func:`plane_idft_rows` (x, u_a) and the column factor as one
@@ -791,10 +807,7 @@ def _fused_real_ops(plan: ProjectionPlan) -> tuple[np.ndarray, np.ndarray, np.nd
         n, m = plan.n, plan.m
         Sc2 = plan.k_points.shape[1]
         EaT, Dcx = ops["EaT"], ops["Dcx"]  # (x s/t, u_a), (x, u_c, w_c)
-        Dr, Di = Dcx.real.transpose(0, 2, 1), Dcx.imag.transpose(0, 2, 1)  # (x, w_c, u_c)
-        op = np.empty((n, 2, Sc2, 2, m), np.float32)  # complex product, real parts
-        op[:, 0, :, 0], op[:, 0, :, 1] = Dr, -Di
-        op[:, 1, :, 0], op[:, 1, :, 1] = Di, Dr
+        op = _real_form(Dcx.transpose(0, 2, 1), 1, 3)  # (x, re/im, w_c, re/im, u_c)
         ops["real"] = (
             np.ascontiguousarray(EaT[0::2]), np.ascontiguousarray(EaT[1::2]),
             op.reshape(n, 1, 2 * Sc2, 2 * m),
@@ -829,9 +842,7 @@ def _project_fused_real(
     hm = np.asarray(h, np.float32).transpose(1 + r, 1 + a, 1 + c, 0)  # (u_r, u_a, u_c, b)
     sym = np.empty((2, m, m, m, B), np.float32)  # H + H^-, H - H^-: (u_r, u_a, u_c, b)
     for k, fn in ((0, np.add), (1, np.subtract)):
-        for ur, vr in _NEG_BLOCKS:
-            for uc, vc in _NEG_BLOCKS:
-                fn(hm[ur, :, uc], hm[vr, :, vc], out=sym[k][ur, :, uc])
+        _with_reversed(fn, hm, sym[k], (0, 2))
     R1 = np.empty((n, m, 2, m * B), np.float32)  # (x, u_r, re/im, (u_c, b))
     np.matmul(S, sym[0].reshape(m, m, m * B), out=R1[:, :, 0].transpose(1, 0, 2))
     np.matmul(T, sym[1].reshape(m, m, m * B), out=R1[:, :, 1].transpose(1, 0, 2))
@@ -839,10 +850,7 @@ def _project_fused_real(
     ops = plan._separable
     Drx = ops["Drx"]  # (x, u_r, w_r)
     K = (Drx.reshape(-1, Drx.shape[2]) @ _row_matrix(S_r, o, phi[1])).reshape(n, m, S_r)
-    Kt = K.transpose(2, 0, 1)  # (y_r, x, u_r)
-    KB = np.empty((S_r, 2, n, m, 2), np.float32)  # (y_r, re/im out, x, u_r, re/im in)
-    KB[:, 0, :, :, 0], KB[:, 0, :, :, 1] = Kt.real, -Kt.imag
-    KB[:, 1, :, :, 0], KB[:, 1, :, :, 1] = Kt.imag, Kt.real
+    KB = _real_form(K.transpose(2, 0, 1), 1, 4)  # (y_r, re/im out, x, u_r, re/im in)
     Cint = _column_matrix(S_c, o, phi[0])  # rows (w_c, re/im)
     CT = np.ascontiguousarray(np.concatenate([Cint[0::2], Cint[1::2]]).T)  # (y_c, (re/im, w_c))
     ranges = plan.slab_ranges()

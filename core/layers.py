@@ -132,7 +132,7 @@ def composite_layers(
         if len(sel) == 0:
             return sel
         # Nothing under these windows is opaque yet (the front layers): every window is open,
-        # without gathering each one's pixels.  The box holds every pixel window_min reads
+        # without counting each one's pixels.  The box holds every pixel windows_open reads
         # (it reads the nearest edge pixel for parts of a window outside the frame).  Same
         # image; on the 256x256x128 CT at 512^2, where opacity saturates early, 0.285 / 0.294
         # -> 0.277 / 0.289 s (two alternating runs, medians of 5).

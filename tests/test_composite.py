@@ -12,7 +12,6 @@ from core.composite import (
     composite_front_to_back,
     finish_rgba,
     open_count_table,
-    window_min,
     windows_open,
     xray_alpha,
 )
@@ -207,10 +206,10 @@ def _naive_window_min(image, starts, size):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_window_min_and_windows_open_match_a_loop(seed):
-    """Early termination's window tests: the gathered minimum and the summed-area count
-    agree with a loop over each window, for windows inside, across the edge and wholly
-    outside the image, one size for all and one per window."""
+def test_windows_open_matches_a_loop(seed):
+    """Early termination's window test: the summed-area count agrees with a loop over each
+    window's minimum, for windows inside, across the edge and wholly outside the image, one
+    size for all and one per window."""
     rng = np.random.default_rng(seed)
     H, W = (int(x) for x in rng.integers(1, 30, 2))
     image = rng.random((H, W)).astype(np.float32)
@@ -219,7 +218,6 @@ def test_window_min_and_windows_open_match_a_loop(seed):
     starts = np.stack([rng.integers(-15, W + 15, B), rng.integers(-15, H + 15, B)], axis=1)
     size = (int(rng.integers(1, 12)), int(rng.integers(1, 12)))
     ref = _naive_window_min(image, starts, [size] * B)
-    np.testing.assert_array_equal(window_min(image, starts, size), ref)
     level = np.float32(0.999)
     np.testing.assert_array_equal(windows_open(image, starts, size, level), ref < level)
     sizes = rng.integers(1, 12, (B, 2))
