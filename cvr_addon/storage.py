@@ -5,13 +5,14 @@
   on every update.  The key starts with ``_`` so the Custom Properties panel
   does not try to draw megabytes of bytes.
 * ``SIDECAR``: ``object.cvr.sidecar_path`` names a ``.cvr`` file, ``//``-relative
-  to the .blend file.  Blender does not remap this path on "Save As" to another
-  folder; move the sidecar along with the .blend.
+  to the .blend file.  Only a regular file is read: a sidecar path stored in a .blend
+  someone sent you may name a FIFO or a device, which is refused, not opened.
+  Blender does not remap this path on "Save As" to another folder; move the
+  sidecar along with the .blend.
 """
 
 from __future__ import annotations
 
-import os
 from collections import OrderedDict
 from pathlib import Path
 
@@ -84,14 +85,12 @@ def new_sidecar_path(stem: str) -> tuple[Path, str]:
 
 
 def write_sidecar(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (a partial file never takes the name)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """Write ``data`` to ``path`` atomically (a partial file never takes the name).
+
+    Only a regular file is ever replaced: a folder, FIFO or device at ``path`` is
+    refused with a ``CvrSettingsError``.
+    """
+    core_module("atomic").atomic_write(path, lambda fh: fh.write(data))
 
 
 def sidecar_file(obj: bpy.types.Object) -> Path:
@@ -109,6 +108,8 @@ def sidecar_bytes(obj: bpy.types.Object) -> bytes:
     errors = core_module("errors")
     rel = obj.cvr.sidecar_path
     path = sidecar_file(obj)
+    # A .blend can name any path: a FIFO would block Blender and /dev/zero never ends.
+    core_module("safe_files").regular_input(path, f"the sidecar of '{obj.name}' ({rel})")
     try:
         return path.read_bytes()
     except OSError as e:
@@ -134,13 +135,9 @@ def payload_key(obj: bpy.types.Object) -> tuple:
     errors = core_module("errors")
     if obj.cvr.storage == "SIDECAR":
         path = sidecar_file(obj)
-        try:
-            st = path.stat()
-        except OSError as e:
-            raise errors.CvrInputError(
-                f"cannot read the sidecar of '{obj.name}' ({obj.cvr.sidecar_path} -> {path}): "
-                f"{e.strerror or e}"
-            ) from None
+        st = core_module("safe_files").regular_input(
+            path, f"the sidecar of '{obj.name}' ({obj.cvr.sidecar_path})"
+        )
         return ("sidecar", str(path), st.st_size, st.st_mtime_ns)
     if not has_embedded(obj.data):
         raise errors.CvrFormatError(f"'{obj.name}' holds no embedded compressed volume")

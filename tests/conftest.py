@@ -13,6 +13,7 @@ a clear reason when it is absent::
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -51,3 +52,13 @@ def shared_data_path(*parts: str) -> Path:
 def shared_data_dir() -> Path:
     """The sample data folder; the test is skipped when it is absent."""
     return shared_data_path()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``blender`` need the ``bpy`` module: skip them, saying so, without it."""
+    if importlib.util.find_spec("bpy") is not None:
+        return
+    skip = pytest.mark.skip(reason="needs Blender's bpy module (./run test installs it)")
+    for item in items:
+        if "blender" in item.keywords:
+            item.add_marker(skip)

@@ -132,6 +132,7 @@ def test_exclude_patterns_keep_only_the_package():
     assert [p for p in kept if matcher.test_path(p)] == []
 
 
+@pytest.mark.blender  # validates with Blender's own extension tool, shipped in bpy
 def test_staged_folder_validates(tmp_path):
     src = addon_build.stage(tmp_path / "stage")
     assert (src / "__init__.py").read_text() == addon_build.ROOT_INIT

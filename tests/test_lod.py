@@ -146,7 +146,10 @@ def test_empty_positions_give_zero_blocks_and_batches_keep_order():
     allb = src.spectra(ids, dec, pos)
     assert not allb[src.empty].any()
     part = stored[::-1]  # any order, any subset of the decoded group
-    np.testing.assert_array_equal(src.spectra(part, dec, np.arange(len(stored))[::-1]), allb[part])
+    # Batches of another size may take another BLAS kernel: equal to float32 rounding.
+    tol = 64 * np.finfo(np.float32).eps * float(np.abs(allb).max())
+    got = src.spectra(part, dec, np.arange(len(stored))[::-1])
+    np.testing.assert_allclose(got, allb[part], rtol=0, atol=tol)
 
 
 def test_level_choice_and_slabs():
