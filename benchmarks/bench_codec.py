@@ -1224,7 +1224,7 @@ def write_report(out: Path, data: dict) -> Path:
                 f"- {part}: run {when.get('date', '?')}, {when.get('seconds', 0):.0f} s"
                 f"{' (quick)' if when.get('quick') else ''}"
             )
-    L.append(f"- code: {meta.get('source', '?')}")
+    L.append(f"- code: its git revision is stored in `{JSON_NAME}` (`meta.source`)")
     L.append(
         f"- data: `{meta.get('data_root', '?')}` (volumes: {', '.join(meta.get('volumes', []))})"
     )

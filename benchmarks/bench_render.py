@@ -3,9 +3,11 @@
 Run from the repository root::
 
     PYTHONPATH=. .venv/bin/python -m benchmarks.bench_render [--quick]
-        [--part table3|table4|analysis|speed|skips|layers|peers|all] [--out results/render]
+        [--part table3|table4|analysis|speed|skips|layers|peers|inside|all]
+        [--out results/render] [--report-only]
 
-Parts (see ``results/render/report.md`` for the full write-up):
+Parts (their tables: ``results/render/report.md``; the design notes they measure:
+``docs/rendering.md``):
 
 ``table3``
     MSE between the Fourier X-ray projection (``render`` with ``TransferFunction("xray")``)
@@ -37,6 +39,12 @@ Parts (see ``results/render/report.md`` for the full write-up):
     synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
     base spacing against hard edges and against a hot voxel's X-ray sum, and a skewed,
     anisotropic view.
+``inside``
+    Pinhole eyes inside the volume and next to it (:mod:`core.perspective_split`): the
+    near box ray cast from the subcubes around the eye, depth zones of layers beyond,
+    against one base plane and against decode + ray casting.
+
+``--report-only`` rebuilds the report and plots from the stored JSON of that part.
 
 Views "< a b c >" of the paper are read as rotations by a*pi, b*pi, c*pi about the
 x, y and z axes (applied in that order, ``R = Rz Ry Rx``) of the camera that looks
@@ -833,7 +841,7 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     kernel, margin = render_mod.ortho_layer_window("balanced", False)
     x_kernel, x_margin = render_mod.ortho_layer_window("balanced", True)
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
-    # the slice kernel before session 8: the tent with the quality's own margin
+    # the tent kernel (the one X-ray and `high` use) with the quality's own margin
     cases["tent kernel"] = {
         "oblique_kernel": "tent",
         "margin": render_mod.LAYER_QUALITIES["balanced"][0],
@@ -1136,6 +1144,7 @@ def skips(quick: bool) -> dict:
 
 
 def _plots(res: dict, out: Path, suffix: str) -> list[str]:
+    """Draw the report's plots into ``out``; their file names, or none without matplotlib."""
     try:
         import matplotlib
 
@@ -1146,774 +1155,709 @@ def _plots(res: dict, out: Path, suffix: str) -> list[str]:
     made = []
     sp = res.get("speed")
     if sp and sp["grid"]:
-        fig, ax = plt.subplots(figsize=(6.5, 4.5))
-        marks = {"paper": "s", "fast": "o", "balanced": "D", "high": "^"}
-        for n in sorted({r["n"] for r in sp["grid"]}):
-            rs = [r for r in sp["grid"] if r["n"] == n]
-            for r in rs:
-                ax.loglog(
-                    r["t_render"],
-                    max(r["mse255"], 1e-3),
-                    marks[r["quality"]],
-                    color=f"C{[4, 8, 16].index(n) if n in (4, 8, 16) else 3}",
-                    label=f"n={n} {r['quality']}",
-                )
-            ax.axvline(rs[0]["t_raycast"], color="grey", lw=0.5)
-        for r in sp["large"]:
+        made.append(_plot_time_vs_error(plt, sp, out, suffix))
+    t4 = res.get("table4")
+    if t4 and t4["rows"]:
+        made.append(_plot_table4(plt, t4, out, suffix))
+    t3 = res.get("table3")
+    if t3 and t3["rows"]:
+        made.append(_plot_table3(plt, t3, out, suffix))
+    return made
+
+
+def _plot_time_vs_error(plt, sp: dict, out: Path, suffix: str) -> str:
+    """Render time against MSE: the head grid, the large CT and the ray caster."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    marks = {"paper": "s", "fast": "o", "balanced": "D", "high": "^"}
+    for n in sorted({r["n"] for r in sp["grid"]}):
+        rs = [r for r in sp["grid"] if r["n"] == n]
+        for r in rs:
             ax.loglog(
                 r["t_render"],
                 max(r["mse255"], 1e-3),
-                "*",
-                ms=12,
-                color="k" if r["default"] else "0.6",
+                marks[r["quality"]],
+                color=f"C{[4, 8, 16].index(n) if n in (4, 8, 16) else 3}",
+                label=f"n={n} {r['quality']}",
             )
-            ax.axvline(r["t_raycast"], color="k", lw=0.8, ls="--")
-        ax.axhline(T4_GOAL, color="r", lw=0.8, ls=":")
-        ax.set_xlabel("render time (s, median)")
-        ax.set_ylabel("MSE vs ray casting (x255)")
-        ax.set_title("time vs error (exponential k=1); grey/black lines: ray caster")
-        h, lab = ax.get_legend_handles_labels()
-        uniq = dict(zip(lab, h, strict=True))
-        ax.legend(uniq.values(), uniq.keys(), fontsize=6, ncol=2)
-        fig.tight_layout()
-        p = out / f"time_vs_error{suffix}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p.name)
-    t4 = res.get("table4")
-    if t4 and t4["rows"]:
-        fig, axs = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
-        for ax, kind in zip(axs, ("exponential", "linear"), strict=True):
-            for i, view in enumerate(sorted({r["view"] for r in t4["rows"]})):
-                rs = sorted(
-                    [r for r in t4["rows"] if r["tf"] == kind and r["view"] == view],
-                    key=lambda r: r["n"],
-                )
-                ns = [r["n"] for r in rs]
-                ax.loglog(
-                    ns,
-                    [max(r["spatial"], 0.05) for r in rs],
-                    "o-",
-                    color=f"C{i}",
-                    label=f"{view} (a) spatial",
-                )
-                ax.loglog(
-                    ns,
-                    [max(r["balanced"], 0.05) for r in rs],
-                    "s--",
-                    color=f"C{i}",
-                    label=f"{view} (b) render balanced",
-                )
-            col = {"exponential": (0, 1), "linear": (2, 3)}[kind]
-            pn = sorted(PAPER_T4)
-            for j, c in enumerate(col):
-                ax.loglog(
-                    pn,
-                    [PAPER_T4[k][c] for k in pn],
-                    "k:" if j == 0 else "k-.",
-                    label=f"paper {['<0.5 0 1>', '<0.48 0.1 0.95>'][j]}",
-                )
-            ax.set_xscale("log", base=2)
-            ax.set_xticks(pn, [str(k) for k in pn])
-            ax.set_ylim(bottom=0.05)
-            ax.set_xlabel("subcube size n (values below 0.05 drawn at 0.05)")
-            ax.set_title(f"Table 4, {kind} (k=1)")
-            ax.legend(fontsize=6)
-        axs[0].set_ylabel("MSE (x255)")
-        fig.tight_layout()
-        p = out / f"table4{suffix}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p.name)
-    t3 = res.get("table3")
-    if t3 and t3["rows"]:
-        fig, ax = plt.subplots(figsize=(6.5, 4.5))
-        rs = [r for r in t3["rows"] if r["volume"] == "headsq_ct"]
-        for i, view in enumerate(dict.fromkeys(r["view"] for r in rs)):
-            sel = sorted([r for r in rs if r["view"] == view], key=lambda r: r["n"])
-            ns = [r["n"] for r in sel]
-            ax.semilogy(ns, [max(r["paper"], 1e-4) for r in sel], "s--", color=f"C{i}")
-            ax.semilogy(
-                ns, [max(r["balanced"], 1e-4) for r in sel], "o-", color=f"C{i}", label=view
+        ax.axvline(rs[0]["t_raycast"], color="grey", lw=0.5)
+    for r in sp["large"]:
+        ax.loglog(
+            r["t_render"],
+            max(r["mse255"], 1e-3),
+            "*",
+            ms=12,
+            color="k" if r["default"] else "0.6",
+        )
+        ax.axvline(r["t_raycast"], color="k", lw=0.8, ls="--")
+    ax.axhline(T4_GOAL, color="r", lw=0.8, ls=":")
+    ax.set_xlabel("render time (s, median)")
+    ax.set_ylabel("MSE vs ray casting (x255)")
+    ax.set_title("time vs error (exponential k=1); grey/black lines: ray caster")
+    h, lab = ax.get_legend_handles_labels()
+    uniq = dict(zip(lab, h, strict=True))
+    ax.legend(uniq.values(), uniq.keys(), fontsize=6, ncol=2)
+    fig.tight_layout()
+    p = out / f"time_vs_error{suffix}.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p.name
+
+
+def _plot_table4(plt, t4: dict, out: Path, suffix: str) -> str:
+    """Table 4's MSE against n, beside the paper's figures."""
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, kind in zip(axs, ("exponential", "linear"), strict=True):
+        for i, view in enumerate(sorted({r["view"] for r in t4["rows"]})):
+            rs = sorted(
+                [r for r in t4["rows"] if r["tf"] == kind and r["view"] == view],
+                key=lambda r: r["n"],
             )
-        pn = sorted(PAPER_T3)
-        ax.semilogy(pn, [PAPER_T3[k][3] for k in pn], "k:", label="paper <0.48 0.1 0.95>")
-        ax.semilogy(pn, [PAPER_T3[k][2] for k in pn], "k-.", label="paper <0.25 0.25 0.25>")
+            ns = [r["n"] for r in rs]
+            ax.loglog(
+                ns,
+                [max(r["spatial"], 0.05) for r in rs],
+                "o-",
+                color=f"C{i}",
+                label=f"{view} (a) spatial",
+            )
+            ax.loglog(
+                ns,
+                [max(r["balanced"], 0.05) for r in rs],
+                "s--",
+                color=f"C{i}",
+                label=f"{view} (b) render balanced",
+            )
+        col = {"exponential": (0, 1), "linear": (2, 3)}[kind]
+        pn = sorted(PAPER_T4)
+        for j, c in enumerate(col):
+            ax.loglog(
+                pn,
+                [PAPER_T4[k][c] for k in pn],
+                "k:" if j == 0 else "k-.",
+                label=f"paper {['<0.5 0 1>', '<0.48 0.1 0.95>'][j]}",
+            )
         ax.set_xscale("log", base=2)
-        ax.set_xlabel("subcube size n")
-        ax.set_ylabel("X-ray MSE (0..255 by reference max)")
-        ax.set_title("Table 3 on headsq_ct: solid balanced, dashed paper")
+        ax.set_xticks(pn, [str(k) for k in pn])
+        ax.set_ylim(bottom=0.05)
+        ax.set_xlabel("subcube size n (values below 0.05 drawn at 0.05)")
+        ax.set_title(f"Table 4, {kind} (k=1)")
         ax.legend(fontsize=6)
-        fig.tight_layout()
-        p = out / f"table3{suffix}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        made.append(p.name)
-    return made
+    axs[0].set_ylabel("MSE (x255)")
+    fig.tight_layout()
+    p = out / f"table4{suffix}.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p.name
+
+
+def _plot_table3(plt, t3: dict, out: Path, suffix: str) -> str:
+    """Table 3 on the CT head against n, beside the paper's figures."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    rs = [r for r in t3["rows"] if r["volume"] == "headsq_ct"]
+    for i, view in enumerate(dict.fromkeys(r["view"] for r in rs)):
+        sel = sorted([r for r in rs if r["view"] == view], key=lambda r: r["n"])
+        ns = [r["n"] for r in sel]
+        ax.semilogy(ns, [max(r["paper"], 1e-4) for r in sel], "s--", color=f"C{i}")
+        ax.semilogy(ns, [max(r["balanced"], 1e-4) for r in sel], "o-", color=f"C{i}", label=view)
+    pn = sorted(PAPER_T3)
+    ax.semilogy(pn, [PAPER_T3[k][3] for k in pn], "k:", label="paper <0.48 0.1 0.95>")
+    ax.semilogy(pn, [PAPER_T3[k][2] for k in pn], "k-.", label="paper <0.25 0.25 0.25>")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("subcube size n")
+    ax.set_ylabel("X-ray MSE (0..255 by reference max)")
+    ax.set_title("Table 3 on headsq_ct: solid balanced, dashed paper")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    p = out / f"table3{suffix}.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p.name
 
 
 def _f(x, d=2):
     return "—" if x is None else (f"{x:.{d}f}" if isinstance(x, float) else str(x))
 
 
-def report(res: dict, cmd: str, out: Path, plots: list[str], quick: bool) -> str:
-    L = [f"# Render accuracy and speed{' (quick mode)' if quick else ''}", ""]
-    L += [
+def report(res: dict, cmd: str, plots: list[str], quick: bool) -> str:
+    """The Markdown report of one run's results (``res`` as stored in the JSON)."""
+    L = _md_header(res, cmd, quick)
+    sp = res.get("speed") or {}
+    sections = [
+        (res.get("table3"), _md_table3),
+        (res.get("table4"), _md_table4),
+        (res.get("analysis"), _md_analysis),
+        (sp, _md_speed),
+        (res.get("inside"), lambda ins: _md_inside(ins, res.get("inside_run"))),
+        (res.get("peers"), _md_peers),
+        (sp.get("perspective"), _md_perspective),
+        (sp.get("levers"), lambda lv: _md_levers(lv, res)),
+        (res.get("layers"), _md_layers),
+        (res.get("skips"), _md_skips),
+    ]
+    for data, writer in sections:
+        if data:
+            L += writer(data)
+    for p in plots:
+        L += [f"![{p}]({p})", ""]
+    return "\n".join(L)
+
+
+def _md_header(res: dict, cmd: str, quick: bool) -> list[str]:
+    return [
+        f"# Render accuracy and speed{' (quick mode)' if quick else ''}",
+        "",
         "Command:",
         "",
         f"    {cmd}",
         "",
-        f"Code: commit {res['git']}; run {res['date']}, "
-        f"{res['seconds']:.0f} s in total. Codec: `EncodeSettings(block=n, psnr={PSNR})`.",
+        f"Run {res['date']}, {res['seconds']:.0f} s in total (the code's git revision is "
+        f"stored in the results JSON, `git`). Codec: `EncodeSettings(block=n, psnr={PSNR})`.",
+        "",
+        "Machine:",
+        "",
+        machine_md(res["machine"]),
         "",
     ]
-    L += ["Machine:", "", machine_md(res["machine"]), ""]
-    notes = out / "findings.md"
-    if notes.is_file() and not quick:
-        L += [notes.read_text().rstrip(), ""]
-    t3 = res.get("table3")
-    if t3:
+
+
+def _md_table3(t3: dict) -> list[str]:
+    L = [
+        "## Table 3: Fourier X-ray projection vs spatial line integrals",
+        "",
+        "MSE with both images scaled to 0..255 by the reference image's maximum. "
+        "Reference: `line_integrals` (trilinear, step 1) of the *decoded* volume, so "
+        "codec error is excluded; `vs orig.` uses the original volume instead. "
+        "`paper` = trilinear frequency-domain interpolation, `balanced` = the default "
+        "exact slice. Views `< a b c >`: rotations by a, b, c times pi about x, y, z "
+        "(module docstring); `(x,y,z)`: extra oblique directions in index order.",
+        "",
+    ]
+    for vol in dict.fromkeys(r["volume"] for r in t3["rows"]):
+        L += _md_table3_volume(vol, [r for r in t3["rows"] if r["volume"] == vol])
+    L += [
+        "Paper (head data set):",
+        "",
+        md_table(
+            ["n"] + list(PAPER_ANGLES),
+            [[str(n)] + [f"{x:.3f}" for x in PAPER_T3[n]] for n in sorted(PAPER_T3)],
+        ),
+        "",
+    ]
+    L += _md_table3_floor(t3["floor"])
+    L += _md_table3_padding(t3.get("padding") or [])
+    fine = [r for r in t3["floor"]["rows"] if "ref_step1_vs_step0.25" in r]
+    if fine:
         L += [
-            "## Table 3: Fourier X-ray projection vs spatial line integrals",
-            "",
-            "MSE with both images scaled to 0..255 by the reference image's maximum. "
-            "Reference: `line_integrals` (trilinear, step 1) of the *decoded* volume, so "
-            "codec error is excluded; `vs orig.` uses the original volume instead. "
-            "`paper` = trilinear frequency-domain interpolation, `balanced` = the default "
-            "exact slice. Views `< a b c >`: rotations by a, b, c times pi about x, y, z "
-            "(module docstring); `(x,y,z)`: extra oblique directions in index order.",
+            "The reference's own discretisation, `line_integrals` step 1 vs step 0.25: "
+            + ", ".join(f"{r['view']} {r['ref_step1_vs_step0.25']:.3f}" for r in fine)
+            + ".",
             "",
         ]
-        for vol in dict.fromkeys(r["volume"] for r in t3["rows"]):
-            rs = [r for r in t3["rows"] if r["volume"] == vol]
-            views = list(dict.fromkeys(r["view"] for r in rs))
-            hdr = ["n"] + [f"{v} {q}" for v in views for q in ("paper", "balanced")]
-            rows = []
-            for n in sorted({r["n"] for r in rs}):
-                cells = [str(n)]
-                for v in views:
-                    r = next(r for r in rs if r["n"] == n and r["view"] == v)
-                    cells += [_f(r["paper"], 3), _f(r["balanced"], 3)]
-                rows.append(cells)
-            L += [f"**{vol}**", "", md_table(hdr, rows), ""]
-            if vol == "headsq_ct":
-                vo = [r for r in rs if r["view"] in PAPER_ANGLES]
-                if vo:
-                    L += ["Against the original (not decoded) volume, balanced:", ""]
-                    hdr2 = ["n"] + list(dict.fromkeys(r["view"] for r in vo))
-                    rows2 = []
-                    for n in sorted({r["n"] for r in vo}):
-                        rows2.append(
-                            [str(n)]
-                            + [
-                                _f(
-                                    next(r for r in vo if r["n"] == n and r["view"] == v)[
-                                        "balanced_vs_original"
-                                    ],
-                                    3,
-                                )
-                                for v in hdr2[1:]
-                            ]
-                        )
-                    L += [md_table(hdr2, rows2), ""]
-        L += [
-            "Paper (head data set):",
-            "",
-            md_table(
-                ["n"] + list(PAPER_ANGLES),
-                [[str(n)] + [f"{x:.3f}" for x in PAPER_T3[n]] for n in sorted(PAPER_T3)],
-            ),
-            "",
-        ]
-        fl = t3["floor"]
-        L += [
-            "### Whole-volume slice (model floor)",
-            "",
-            f"{fl['volume']}; n = {fl['side']} is one subcube holding the whole volume "
-            "(no seams, no per-subcube windows), so its MSE is the difference between the "
-            "band-limited projection and the trilinear step-1 line integrals alone.",
-            "",
-        ]
-        views = list(dict.fromkeys(r["view"] for r in fl["rows"]))
-        rows = []
-        for n in sorted({r["n"] for r in fl["rows"]}):
-            cells = [str(n)]
-            for v in views:
-                r = next(r for r in fl["rows"] if r["n"] == n and r["view"] == v)
-                cells += [_f(r["paper"], 3), _f(r["balanced"], 3), _f(r["high"], 3)]
-            rows.append(cells)
-        L += [
-            md_table(
-                ["n"] + [f"{v} {q}" for v in views for q in ("paper", "balanced", "high")], rows
-            ),
-            "",
-        ]
-        pad = t3.get("padding") or []
-        if pad:
-            keys = [k for k in pad[0] if k not in ("n", "view")]
-            L += [
-                "### Paper scheme with more zero padding",
-                "",
-                "Quality `paper` (trilinear interpolation in the zero-padded spectrum) with the "
-                "zero padding Z (= window margin) raised from the default n/2; headsq_ct, MSE "
-                "as above (seconds of one render, single run, in brackets). The error is "
-                "mostly aliasing of the trilinear kernel (ghost copies of each subcube inside "
-                "the P-periodic window), which finer frequency sampling (larger P) reduces.",
-                "",
-                md_table(
-                    ["n", "view"] + keys,
-                    [
-                        [str(r["n"]), r["view"]]
-                        + [f"{r[k][0]:.3f} ({r[k][1]:.1f} s)" for k in keys]
-                        for r in pad
-                    ],
-                ),
-                "",
-            ]
-        fine = [r for r in fl["rows"] if "ref_step1_vs_step0.25" in r]
-        if fine:
-            L += [
-                "The reference's own discretisation, `line_integrals` step 1 vs step 0.25: "
-                + ", ".join(f"{r['view']} {r['ref_step1_vs_step0.25']:.3f}" for r in fine)
-                + ".",
-                "",
-            ]
-    t4 = res.get("table4")
-    if t4:
-        L += [
-            "## Table 4: ray casting vs subcube compositing",
-            "",
-            "MSE x255: colours (premultiplied, in [0, 1]) times 255, i.e. the 0..255 range "
-            "of an 8-bit image; `refmax`: scaled by 255 / max(reference) like Table 3. "
-            "Opacity k = 1 on normalised density (linear: O = min(1, D), the paper's "
-            "K = 1 / (max - min)); colour C(D) = D. Reference: `raycast` of the decoded "
-            "volume (step 1, no early exit). (a) `spatial`: the macro-voxel reference "
-            "(spatial segment sums, the paper's method); (b) `render`: end to end from the "
-            "compressed data. `paper Table 4` is the paper's figure for the same n and "
-            "view (its own head data set and normalisation).",
-            "",
-        ]
-        hdr = [
-            "n",
-            "view",
-            "TF",
-            "(a) spatial",
-            "(b) render paper",
-            "(a') spatial, slabs",
-            "(b) render balanced",
-            "(a) refmax",
-            "(b) balanced refmax",
-            "paper Table 4",
-        ]
-        rows = []
-        for r in t4["rows"]:
-            pv = None
-            if r["n"] in PAPER_T4 and r["view"] in ("<0.5 0 1>", "<0.48 0.1 0.95>"):
-                col = (0 if r["tf"] == "exponential" else 2) + (r["view"] != "<0.5 0 1>")
-                pv = PAPER_T4[r["n"]][col]
-            rows.append(
-                [
-                    str(r["n"]),
-                    r["view"],
-                    r["tf"],
-                    _f(r["spatial"]),
-                    _f(r["paper"]),
-                    f"{_f(r['spatial_slabs'])} ({r['balanced_slabs']})",
-                    _f(r["balanced"]),
-                    _f(r["spatial_refmax"]),
-                    _f(r["balanced_refmax"]),
-                    _f(pv, 3),
-                ]
-            )
-        L += [
-            md_table(hdr, rows),
-            "",
-            "`(a') spatial, slabs`: the spatial reference with each subcube cut into the same "
-            "number of depth slabs (in brackets) as quality `balanced` uses, i.e. the "
-            "like-for-like reference for `(b) render balanced`; `(a)` and `render paper` "
-            "use the paper's n^3 macro-voxels.",
-            "",
-        ]
-    an = res.get("analysis")
-    if an:
-        L += [
-            "## Where render() differs from the spatial reference",
-            "",
-            "Same truth and MSE (x255) as Table 4. Columns: `spatial (tag)` = (a); "
-            "`spatial own-voxel` = the same spatial samples, but each trilinear sample split "
-            "over the subcubes of its 8 corner voxels and the length taken as the same split "
-            "of the indicator -- what projecting each subcube's *own* voxels means, in the "
-            "trilinear model, with no Fourier step at all (both with the quality's depth "
-            "slabs); `render` = (b) at that quality (window margin: fast 2, balanced 3, high "
-            "6 pixels; `render margin 10` = balanced with a 10-pixel margin); `F: n=...` = the "
-            "renderer's own Fourier fragments recomposited with another path length: only "
-            "the projected indicator (dropping the geometric-length fallback for "
-            "coverage <= 0.25), or only the geometric length.",
-            "",
-        ]
-        keys = [
-            "spatial (tag)",
-            "spatial own-voxel",
-            "render",
-            "F: n=cov (cov>0.25)",
-            "F: n=geometric",
-            "render margin 10",
-        ]
-        rows = [
-            [str(r["n"]), r["view"], r["tf"], r["quality"], str(r["slabs"])]
-            + [_f(r.get(k)) for k in keys]
-            for r in an["rows"]
-        ]
-        L += [md_table(["n", "view", "TF", "quality", "slabs"] + keys, rows), ""]
-        md = max(r["recon_maxdiff"] for r in an["rows"])
-        L += [f"(The recomposited fragments reproduce render() to {md:.1e} with its own rule.)", ""]
-        hdr = [
-            "n",
-            "view",
-            "quality",
-            "rms(F - own)",
-            "rms(F - tag)",
-            "rms(own - tag)",
-            "mean sum",
-            "rel. rms F-own",
-            "rel. rms F-tag",
-            "mass off footprint",
-        ]
-        rows = [
+    return L
+
+
+def _md_table3_volume(vol: str, rs: list) -> list[str]:
+    """One volume's Table 3 (paper and balanced per view), and for the CT head the
+    balanced figures against the original volume."""
+    views = list(dict.fromkeys(r["view"] for r in rs))
+    hdr = ["n"] + [f"{v} {q}" for v in views for q in ("paper", "balanced")]
+    rows = []
+    for n in sorted({r["n"] for r in rs}):
+        cells = [str(n)]
+        for v in views:
+            r = next(r for r in rs if r["n"] == n and r["view"] == v)
+            cells += [_f(r["paper"], 3), _f(r["balanced"], 3)]
+        rows.append(cells)
+    L = [f"**{vol}**", "", md_table(hdr, rows), ""]
+    vo = [r for r in rs if r["view"] in PAPER_ANGLES] if vol == "headsq_ct" else []
+    if vo:
+        hdr2 = ["n"] + list(dict.fromkeys(r["view"] for r in vo))
+
+        def cell(n, v):
+            r = next(r for r in vo if r["n"] == n and r["view"] == v)
+            return _f(r["balanced_vs_original"], 3)
+
+        rows2 = [[str(n)] + [cell(n, v) for v in hdr2[1:]] for n in sorted({r["n"] for r in vo})]
+        L += ["Against the original (not decoded) volume, balanced:", ""]
+        L += [md_table(hdr2, rows2), ""]
+    return L
+
+
+def _md_table3_floor(fl: dict) -> list[str]:
+    L = [
+        "### Whole-volume slice (model floor)",
+        "",
+        f"{fl['volume']}; n = {fl['side']} is one subcube holding the whole volume "
+        "(no seams, no per-subcube windows), so its MSE is the difference between the "
+        "band-limited projection and the trilinear step-1 line integrals alone.",
+        "",
+    ]
+    views = list(dict.fromkeys(r["view"] for r in fl["rows"]))
+    rows = []
+    for n in sorted({r["n"] for r in fl["rows"]}):
+        cells = [str(n)]
+        for v in views:
+            r = next(r for r in fl["rows"] if r["n"] == n and r["view"] == v)
+            cells += [_f(r["paper"], 3), _f(r["balanced"], 3), _f(r["high"], 3)]
+        rows.append(cells)
+    hdr = ["n"] + [f"{v} {q}" for v in views for q in ("paper", "balanced", "high")]
+    return L + [md_table(hdr, rows), ""]
+
+
+def _md_table3_padding(pad: list) -> list[str]:
+    if not pad:
+        return []
+    keys = [k for k in pad[0] if k not in ("n", "view")]
+    return [
+        "### Paper scheme with more zero padding",
+        "",
+        "Quality `paper` (trilinear interpolation in the zero-padded spectrum) with the "
+        "zero padding Z (= window margin) raised from the default n/2; headsq_ct, MSE "
+        "as above (seconds of one render, single run, in brackets). The error is "
+        "mostly aliasing of the trilinear kernel (ghost copies of each subcube inside "
+        "the P-periodic window), which finer frequency sampling (larger P) reduces.",
+        "",
+        md_table(
+            ["n", "view"] + keys,
             [
-                str(s["n"]),
-                s["view"],
-                s["quality"],
-                _f(s["rms(F-own)"], 3),
-                _f(s["rms(F-tag)"], 3),
-                _f(s["rms(own-tag)"], 3),
-                _f(s["mean_sum"], 3),
-                _f(s["rms_rel(F-own)"], 3),
-                _f(s["rms_rel(F-tag)"], 3),
-                _f(s["mass_off_footprint"], 4),
-            ]
-            for s in an["sums"]
+                [str(r["n"]), r["view"]] + [f"{r[k][0]:.3f} ({r[k][1]:.1f} s)" for k in keys]
+                for r in pad
+            ],
+        ),
+        "",
+    ]
+
+
+def _md_table4(t4: dict) -> list[str]:
+    L = [
+        "## Table 4: ray casting vs subcube compositing",
+        "",
+        "MSE x255: colours (premultiplied, in [0, 1]) times 255, i.e. the 0..255 range "
+        "of an 8-bit image; `refmax`: scaled by 255 / max(reference) like Table 3. "
+        "Opacity k = 1 on normalised density (linear: O = min(1, D), the paper's "
+        "K = 1 / (max - min)); colour C(D) = D. Reference: `raycast` of the decoded "
+        "volume (step 1, no early exit). (a) `spatial`: the macro-voxel reference "
+        "(spatial segment sums, the paper's method); (b) `render`: end to end from the "
+        "compressed data. `paper Table 4` is the paper's figure for the same n and "
+        "view (its own head data set and normalisation).",
+        "",
+    ]
+    hdr = [
+        "n",
+        "view",
+        "TF",
+        "(a) spatial",
+        "(b) render paper",
+        "(a') spatial, slabs",
+        "(b) render balanced",
+        "(a) refmax",
+        "(b) balanced refmax",
+        "paper Table 4",
+    ]
+    rows = []
+    for r in t4["rows"]:
+        pv = None
+        if r["n"] in PAPER_T4 and r["view"] in ("<0.5 0 1>", "<0.48 0.1 0.95>"):
+            col = (0 if r["tf"] == "exponential" else 2) + (r["view"] != "<0.5 0 1>")
+            pv = PAPER_T4[r["n"]][col]
+        rows.append(
+            [str(r["n"]), r["view"], r["tf"], _f(r["spatial"]), _f(r["paper"]),
+             f"{_f(r['spatial_slabs'])} ({r['balanced_slabs']})", _f(r["balanced"]),
+             _f(r["spatial_refmax"]), _f(r["balanced_refmax"]), _f(pv, 3)]
+        )  # fmt: skip
+    return L + [
+        md_table(hdr, rows),
+        "",
+        "`(a') spatial, slabs`: the spatial reference with each subcube cut into the same "
+        "number of depth slabs (in brackets) as quality `balanced` uses, i.e. the "
+        "like-for-like reference for `(b) render balanced`; `(a)` and `render paper` "
+        "use the paper's n^3 macro-voxels.",
+        "",
+    ]
+
+
+def _md_analysis(an: dict) -> list[str]:
+    L = [
+        "## Where render() differs from the spatial reference",
+        "",
+        "Same truth and MSE (x255) as Table 4. Columns: `spatial (tag)` = (a); "
+        "`spatial own-voxel` = the same spatial samples, but each trilinear sample split "
+        "over the subcubes of its 8 corner voxels and the length taken as the same split "
+        "of the indicator -- what projecting each subcube's *own* voxels means, in the "
+        "trilinear model, with no Fourier step at all (both with the quality's depth "
+        "slabs); `render` = (b) at that quality (window margin: fast 2, balanced 3, high "
+        "6 pixels; `render margin 10` = balanced with a 10-pixel margin); `F: n=...` = the "
+        "renderer's own Fourier fragments recomposited with another path length: only "
+        "the projected indicator (dropping the geometric-length fallback for "
+        "coverage <= 0.25), or only the geometric length.",
+        "",
+    ]
+    keys = [
+        "spatial (tag)",
+        "spatial own-voxel",
+        "render",
+        "F: n=cov (cov>0.25)",
+        "F: n=geometric",
+        "render margin 10",
+    ]
+    rows = [
+        [str(r["n"]), r["view"], r["tf"], r["quality"], str(r["slabs"])]
+        + [_f(r.get(k)) for k in keys]
+        for r in an["rows"]
+    ]
+    L += [md_table(["n", "view", "TF", "quality", "slabs"] + keys, rows), ""]
+    md = max(r["recon_maxdiff"] for r in an["rows"])
+    L += [f"(The recomposited fragments reproduce render() to {md:.1e} with its own rule.)", ""]
+    return L + _md_analysis_sums(an["sums"]) + _md_pixel_size(an["pixel_size"])
+
+
+def _md_analysis_sums(sums: list) -> list[str]:
+    hdr = [
+        "n",
+        "view",
+        "quality",
+        "rms(F - own)",
+        "rms(F - tag)",
+        "rms(own - tag)",
+        "mean sum",
+        "rel. rms F-own",
+        "rel. rms F-tag",
+        "mass off footprint",
+    ]
+    rows = [
+        [str(s["n"]), s["view"], s["quality"], _f(s["rms(F-own)"], 3), _f(s["rms(F-tag)"], 3),
+         _f(s["rms(own-tag)"], 3), _f(s["mean_sum"], 3), _f(s["rms_rel(F-own)"], 3),
+         _f(s["rms_rel(F-tag)"], 3), _f(s["mass_off_footprint"], 4)]
+        for s in sums
+    ]  # fmt: skip
+    return [
+        "Per (pixel, subcube) projection sums (density x voxels): Fourier (balanced) "
+        "against the spatial own-voxel and tag sums; relative figures over segments "
+        "with sum > 0.05 n; `mass off footprint` = share of |Fourier mass| in window "
+        "pixels whose ray misses the subcube box (ringing/spread).",
+        "",
+        md_table(hdr, rows),
+        "",
+    ]
+
+
+def _md_pixel_size(pix: list) -> list[str]:
+    rows = [
+        [r["view"], _f(r["pixel_size"]), _f(r["as_is"]), _f(r["max_ratio"], 3),
+         _f(r.get("band_limited")), _f(r.get("max_ratio_bl"), 3)]
+        for r in pix
+    ]  # fmt: skip
+    return [
+        "Pixels smaller than voxels (X-ray, n = 8, MSE by reference max): as is, and "
+        "with the slice zeroed outside |k_a| <= 1/2 cycles/voxel by a measurement-only "
+        "patch of the view operator (the same figures as is: the renderer masks the "
+        "voxel band itself). What remains when magnified is sinc against trilinear "
+        "interpolation of hard edges; `max ratio` = image max / reference max.",
+        "",
+        md_table(
+            ["view", "pixel size", "MSE as is", "max ratio", "MSE band-limited", "max ratio"],
+            rows,
+        ),
+        "",
+    ]
+
+
+def _md_speed(sp: dict) -> list[str]:
+    rows = [
+        [r["volume"], str(r["n"]), r["quality"], f"{r['image'][0]}x{r['image'][1]}",
+         _f(r["t_render"], 3), _f(r["t_raycast"], 3), _f(r["speedup"]), _f(r["mse255"])]
+        for r in sp["grid"]
+    ]  # fmt: skip
+    L = [
+        "## Run time against error",
+        "",
+        "Exponential k = 1. Times: median of 3 interleaved runs after one warm-up, "
+        "seconds, in the same "
+        "run as the ray caster (`render_raycast`: decode + ray cast, default early "
+        "exit). MSE x255 against that ray casting (same decoded data).",
+        "",
+        md_table(
+            ["volume", "n", "quality", "image", "render s", "ray cast s", "speed-up", "MSE"],
+            rows,
+        ),
+        "",
+    ]
+    if sp["large"]:
+        L += _md_speed_large(sp["large"])
+    return L
+
+
+def _md_speed_large(large: list) -> list[str]:
+    """The large CT at 512^2: CVR against decode + ray casting and the ray caster alone."""
+    rows = [
+        [
+            r["view"],
+            str(r["n"]),
+            r["quality"]
+            + (f", batch_pixels={r['batch_pixels']}" if r.get("batch_pixels") else "")
+            + (" (default)" if r["default"] else ""),
+            _f(r["pixel_size"], 3),
+            _f(r["t_render"]),
+            _f(r["t_raycast"]),
+            _f(r["speedup"]),
+            _f(r.get("t_raycast_raw")),
+            _f(r.get("speedup_raw")),
+            _f(r["mse255"]),
+            _f(r["mse_refmax"]),
+            f"{r['peak_render_bytes'] / 2**20:.0f}",
+            f"{r['peak_raycast_bytes'] / 2**20:.0f}",
+            f"{r['raw_bytes'] / 2**20:.1f}",
+            _f(r["stats"].get("t_decode")),
+            _f(r["stats"].get("t_project")),
+            _f(r["stats"].get("t_composite")),
         ]
-        L += [
-            "Per (pixel, subcube) projection sums (density x voxels): Fourier (balanced) "
-            "against the spatial own-voxel and tag sums; relative figures over segments "
-            "with sum > 0.05 n; `mass off footprint` = share of |Fourier mass| in window "
-            "pixels whose ray misses the subcube box (ringing/spread).",
-            "",
-            md_table(hdr, rows),
-            "",
+        for r in large
+    ]
+    hdr = [
+        "view", "n", "quality", "pixel", "render s", "decode + ray cast s", "speed-up",
+        "ray cast s", "vs ray cast", "MSE", "MSE refmax", "peak MiB", "ray cast peak MiB",
+        "raw MiB", "decode s", "project s", "composite s",
+    ]  # fmt: skip
+    r0 = large[0]
+    return [
+        f"**{r0['volume']}** (index order), image {r0['image'][0]}x{r0['image'][1]}, "
+        f"pixel size chosen so the volume fills the image. Goal: default >= 5x "
+        f"faster than ray casting at MSE <= {T4_GOAL} (paper Table 4, n=4 "
+        "exponential). `decode + ray cast`: what a user of another codec does; "
+        "`ray cast`: the ray caster alone on the already decoded volume. Peak memory: "
+        "tracemalloc peak during one call (MiB), next to "
+        "the raw float32 volume.",
+        "",
+        md_table(hdr, rows),
+        "",
+    ]
+
+
+def _md_inside(ins: dict, run: dict | None) -> list[str]:
+    hdr = [
+        "tf", "eye", "quality", "render s", "near s", "zones", "decode+RC s", "RC only s",
+        "speed-up", "MSE refmax", "peak MiB",
+    ]  # fmt: skip
+    rows = [
+        [
+            r["tf"],
+            "(" + ", ".join(f"{x:.0f}" for x in r["eye"]) + ")",
+            r["quality"],
+            _f(r["t_render"], 3),
+            _f(r["t_near"], 3),
+            r["zones"],
+            _f(r["t_raycast"], 3),
+            _f(r["t_raycast_raw"], 3),
+            _f(r["speedup"]),
+            _f(r["mse_refmax"], 3),
+            _f(r["peak_render_bytes"] / 2**20, 0),
         ]
-        rows = [
-            [
-                r["view"],
-                _f(r["pixel_size"]),
-                _f(r["as_is"]),
-                _f(r["max_ratio"], 3),
-                _f(r.get("band_limited")),
-                _f(r.get("max_ratio_bl"), 3),
-            ]
-            for r in an["pixel_size"]
+        for r in ins["rows"]
+    ]
+    merged = (
+        f" Run {run['date']} (`--part inside`), merged into this report's results." if run else ""
+    )
+    L = [
+        "## Pinhole eye inside the volume",
+        "",
+        f"headsq_ct resampled to {tuple(ins['shape'])}; the eye inside, 400 px focal "
+        "length at 512^2 (a 65-degree view). `core.perspective_split`: the near box "
+        "(two subcubes around the eye) decoded and ray cast, the rest in depth zones "
+        "of layers. Interleaved runs, median; MSE by the reference maximum against "
+        "decode + ray casting. Peak traced memory while rendering." + merged,
+        "",
+        md_table(hdr, rows),
+        "",
+        f"Raw float32 volume: {ins['raw_bytes'] / 2**20:.0f} MiB.",
+        "",
+    ]
+    return L + _md_next_to(ins.get("next_to") or [])
+
+
+def _md_next_to(next_to: list) -> list[str]:
+    if not next_to:
+        return []
+    rows = [
+        [f"{r['gap']:.0f}", _f(r["depth_ratio"], 1),
+         r["case"] + (" (default)" if r.get("default") else ""),
+         _f(r["t_render"], 3), _f(r["t_raycast"], 3), _f(r["mse_refmax"], 3)]
+        for r in next_to
+    ]  # fmt: skip
+    return [
+        "Eyes in front of the volume's first face along axis 2 (`gap` voxels), the "
+        "same focal length, exponential k = 1: the split (`render_split`; the "
+        "default once the far face is more than `perspective_split."
+        "SPLIT_DEPTH_RATIO` times as far as the near one) against one base plane "
+        "through the whole volume (`render_perspective`), both at the `balanced` "
+        "settings; interleaved runs, median.",
+        "",
+        md_table(["gap", "far / near", "case", "render s", "decode+RC s", "MSE refmax"], rows),
+        "",
+    ]
+
+
+def _md_peers(pe: dict) -> list[str]:
+    payload = (
+        f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR payload"
+        if pe.get("compressed_bytes")
+        else ""
+    )
+    rows = [
+        [
+            r["view"],
+            r["method"],
+            _f(r["t"], 3),
+            _f(r["t_precompute"]) if r.get("t_precompute") is not None else "",
+            _f(r["mse_refmax"], 4),
         ]
-        L += [
-            "Pixels smaller than voxels (X-ray, n = 8, MSE by reference max): as is, and "
-            "with the slice zeroed outside |k_a| <= 1/2 cycles/voxel by a measurement-only "
-            "patch of the view operator (identical once core/ masks the voxel band itself, "
-            "as it does since f946581; before, pixel size 0.5 gave 5190 on `<0 0 0>` and "
-            "12.8 on (0.3,0.5,0.81)). What remains when magnified is sinc against trilinear "
-            "interpolation of hard edges; `max ratio` = image max / reference max.",
-            "",
-            md_table(
-                ["view", "pixel size", "MSE as is", "max ratio", "MSE band-limited", "max ratio"],
-                rows,
-            ),
-            "",
+        for r in pe["rows"]
+    ]
+    return [
+        "## X-ray against whole-volume Fourier volume rendering",
+        "",
+        f"headsq_ct resampled to {tuple(pe['shape'])}, image "
+        f"{pe['image'][0]}x{pe['image'][1]}; one warm-up, then interleaved runs, median. "
+        "MSE by the reference maximum against the line integrals of the decoded volume "
+        "(quarter-voxel step). FVR (Malzbender 1993, `benchmarks/fvr.py`): the whole "
+        "volume's 3-D FFT (2x zero padding unless noted) computed once -- precompute "
+        f"time and its {pe['fvr_bytes'] / 2**20:.0f} MiB complex spectrum (2x) beside the "
+        f"{pe['raw_bytes'] / 2**20:.0f} MiB raw volume"
+        + payload
+        + " -- then one trilinear slice and one inverse 2-D FFT per view.",
+        "",
+        md_table(["view", "method", "render s", "precompute s", "MSE refmax"], rows),
+        "",
+    ]
+
+
+def _md_perspective(pr: list) -> list[str]:
+    hdr = [
+        "camera", "case", "render s", "decode + ray cast s", "ray cast s",
+        "vs decode + ray cast", "vs ray cast", "MSE", "plans", "decode s", "project s",
+        "composite s",
+    ]  # fmt: skip
+    rows = [
+        [r["camera"], r["case"], _f(r["t"]), _f(r["t_raycast"]), _f(r["t_raycast_raw"]),
+         _f(r["t_raycast"] / r["t"]), _f(r["t_raycast_raw"] / r["t"]), _f(r["mse255"]),
+         str(r["plans"]), _f(r["t_decode"]), _f(r["t_project"]), _f(r["t_composite"])]
+        for r in pr
+    ]  # fmt: skip
+    return [
+        "**Pinhole cameras** (same large volume, n = 8; image 1.1 volume diagonals wide at "
+        "the centre; perspective ray casting on the decoded data, with and without the "
+        "decode; one warm-up, then interleaved runs, median; stage times from one more "
+        "run). `layers`: perspective shear-warp (`core/perspective_shear_warp.py`); "
+        '`subcubes`: per-subcube compositing (`compositing="subcubes"`: one '
+        "orthographic projection plan per tile of subcubes, `core/placement.py`).",
+        "",
+        md_table(hdr, rows),
+        "",
+    ]
+
+
+def _md_levers(lv: list, res: dict) -> list[str]:
+    hdr = [
+        "view", "case", "render s", "ray cast s", "vs default", "vs ray cast", "MSE",
+        "decode s", "project s", "composite+warp s", "window", "base", "X-ray MSE",
+    ]  # fmt: skip
+    rows = [
+        [
+            r["view"],
+            r["case"],
+            _f(r["t"]),
+            _f(r["t_raycast"]),
+            _f(r["speedup_vs_default"]),
+            _f(r["speedup_vs_raycast"]),
+            _f(r["mse255"], 3),
+            _f(r["t_decode"]),
+            _f(r["t_project"]),
+            _f(r["t_composite"]),
+            "x".join(str(x) for x in r["window"]),
+            "x".join(str(x) for x in r["base"]),
+            _f(r["xray_mse_refmax"], 4) if r.get("xray_mse_refmax") is not None else "",
         ]
-    sp = res.get("speed")
-    if sp:
-        L += [
-            "## Run time against error",
-            "",
-            "Exponential k = 1. Times: median of 3 interleaved runs after one warm-up, "
-            "seconds, in the same "
-            "run as the ray caster (`render_raycast`: decode + ray cast, default early "
-            "exit). MSE x255 against that ray casting (same decoded data).",
-            "",
-        ]
-        rows = [
-            [
-                r["volume"],
-                str(r["n"]),
-                r["quality"],
-                f"{r['image'][0]}x{r['image'][1]}",
-                _f(r["t_render"], 3),
-                _f(r["t_raycast"], 3),
-                _f(r["speedup"]),
-                _f(r["mse255"]),
-            ]
-            for r in sp["grid"]
-        ]
-        L += [
-            md_table(
-                ["volume", "n", "quality", "image", "render s", "ray cast s", "speed-up", "MSE"],
-                rows,
-            ),
-            "",
-        ]
-        rows = [
-            [
-                r["view"],
-                str(r["n"]),
-                r["quality"]
-                + (f", batch_pixels={r['batch_pixels']}" if r.get("batch_pixels") else "")
-                + (" (default)" if r["default"] else ""),
-                _f(r["pixel_size"], 3),
-                _f(r["t_render"]),
-                _f(r["t_raycast"]),
-                _f(r["speedup"]),
-                _f(r.get("t_raycast_raw")),
-                _f(r.get("speedup_raw")),
-                _f(r["mse255"]),
-                _f(r["mse_refmax"]),
-                f"{r['peak_render_bytes'] / 2**20:.0f}",
-                f"{r['peak_raycast_bytes'] / 2**20:.0f}",
-                f"{r['raw_bytes'] / 2**20:.1f}",
-                _f(r["stats"].get("t_decode")),
-                _f(r["stats"].get("t_project")),
-                _f(r["stats"].get("t_composite")),
-            ]
-            for r in sp["large"]
-        ]
-        if sp["large"]:
-            r0 = sp["large"][0]
-            L += [
-                f"**{r0['volume']}** (index order), image {r0['image'][0]}x{r0['image'][1]}, "
-                f"pixel size chosen so the volume fills the image. Goal: default >= 5x "
-                f"faster than ray casting at MSE <= {T4_GOAL} (paper Table 4, n=4 "
-                "exponential). `decode + ray cast`: what a user of another codec does; "
-                "`ray cast`: the ray caster alone on the already decoded volume. Peak memory: "
-                "tracemalloc peak during one call (MiB), next to "
-                "the raw float32 volume.",
-                "",
-                md_table(
-                    [
-                        "view",
-                        "n",
-                        "quality",
-                        "pixel",
-                        "render s",
-                        "decode + ray cast s",
-                        "speed-up",
-                        "ray cast s",
-                        "vs ray cast",
-                        "MSE",
-                        "MSE refmax",
-                        "peak MiB",
-                        "ray cast peak MiB",
-                        "raw MiB",
-                        "decode s",
-                        "project s",
-                        "composite s",
-                    ],
-                    rows,
-                ),
-                "",
-            ]
-    ins = res.get("inside")
-    if ins:
-        L += [
-            "## Pinhole eye inside the volume",
-            "",
-            f"headsq_ct resampled to {tuple(ins['shape'])}; the eye inside, 400 px focal "
-            "length at 512^2 (a 65-degree view). `core.perspective_split`: the near box "
-            "(two subcubes around the eye) decoded and ray cast, the rest in depth zones "
-            "of layers. Interleaved runs, median; MSE by the reference maximum against "
-            "decode + ray casting. Peak traced memory while rendering."
-            + (
-                f" Run {res['inside_run']['date']} (commit {res['inside_run']['git']}, "
-                "`--part inside`), merged into this report's results."
-                if res.get("inside_run")
-                else ""
-            ),
-            "",
-            md_table(
-                [
-                    "tf",
-                    "eye",
-                    "quality",
-                    "render s",
-                    "near s",
-                    "zones",
-                    "decode+RC s",
-                    "RC only s",
-                    "speed-up",
-                    "MSE refmax",
-                    "peak MiB",
-                ],
-                [
-                    [
-                        r["tf"],
-                        "(" + ", ".join(f"{x:.0f}" for x in r["eye"]) + ")",
-                        r["quality"],
-                        _f(r["t_render"], 3),
-                        _f(r["t_near"], 3),
-                        r["zones"],
-                        _f(r["t_raycast"], 3),
-                        _f(r["t_raycast_raw"], 3),
-                        _f(r["speedup"]),
-                        _f(r["mse_refmax"], 3),
-                        _f(r["peak_render_bytes"] / 2**20, 0),
-                    ]
-                    for r in ins["rows"]
-                ],
-            ),  # fmt: skip
-            "",
-            f"Raw float32 volume: {ins['raw_bytes'] / 2**20:.0f} MiB.",
-            "",
-        ]
-        if ins.get("next_to"):
-            L += [
-                "Eyes in front of the volume's first face along axis 2 (`gap` voxels), the "
-                "same focal length, exponential k = 1: the split (`render_split`; the "
-                "default once the far face is more than `perspective_split."
-                "SPLIT_DEPTH_RATIO` times as far as the near one) against one base plane "
-                "through the whole volume (`render_perspective`), both at the `balanced` "
-                "settings; interleaved runs, median.",
-                "",
-                md_table(
-                    ["gap", "far / near", "case", "render s", "decode+RC s", "MSE refmax"],
-                    [
-                        [
-                            f"{r['gap']:.0f}",
-                            _f(r["depth_ratio"], 1),
-                            r["case"] + (" (default)" if r.get("default") else ""),
-                            _f(r["t_render"], 3),
-                            _f(r["t_raycast"], 3),
-                            _f(r["mse_refmax"], 3),
-                        ]
-                        for r in ins["next_to"]
-                    ],
-                ),  # fmt: skip
-                "",
-            ]
-    pe = res.get("peers")
-    if pe:
-        L += [
-            "## X-ray against whole-volume Fourier volume rendering",
-            "",
-            f"headsq_ct resampled to {tuple(pe['shape'])}, image "
-            f"{pe['image'][0]}x{pe['image'][1]}; one warm-up, then interleaved runs, median. "
-            "MSE by the reference maximum against the line integrals of the decoded volume "
-            "(quarter-voxel step). FVR (Malzbender 1993, `benchmarks/fvr.py`): the whole "
-            "volume's 3-D FFT (2x zero padding unless noted) computed once -- precompute "
-            f"time and its {pe['fvr_bytes'] / 2**20:.0f} MiB complex spectrum (2x) beside the "
-            f"{pe['raw_bytes'] / 2**20:.0f} MiB raw volume"
-            + (
-                f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR payload"
-                if pe.get("compressed_bytes")
-                else ""
-            )
-            + " -- then one trilinear slice and one inverse 2-D FFT per view.",
-            "",
-            md_table(
-                ["view", "method", "render s", "precompute s", "MSE refmax"],
-                [
-                    [
-                        r["view"],
-                        r["method"],
-                        _f(r["t"], 3),
-                        _f(r["t_precompute"]) if r.get("t_precompute") is not None else "",
-                        _f(r["mse_refmax"], 4),
-                    ]
-                    for r in pe["rows"]
-                ],
-            ),
-            "",
-        ]
-    pr = (sp or {}).get("perspective") or []
-    if pr:
-        L += [
-            "**Pinhole cameras** (same large volume, n = 8; image 1.1 volume diagonals wide at "
-            "the centre; perspective ray casting on the decoded data, with and without the "
-            "decode; one warm-up, then interleaved runs, median; stage times from one more "
-            "run). `layers`: perspective shear-warp (`core/perspective_shear_warp.py`); "
-            "`subcubes`: per-subcube compositing, the path every pinhole render took before "
-            "this session.",
-            "",
-            md_table(
-                [
-                    "camera",
-                    "case",
-                    "render s",
-                    "decode + ray cast s",
-                    "ray cast s",
-                    "vs decode + ray cast",
-                    "vs ray cast",
-                    "MSE",
-                    "plans",
-                    "decode s",
-                    "project s",
-                    "composite s",
-                ],
-                [
-                    [
-                        r["camera"],
-                        r["case"],
-                        _f(r["t"]),
-                        _f(r["t_raycast"]),
-                        _f(r["t_raycast_raw"]),
-                        _f(r["t_raycast"] / r["t"]),
-                        _f(r["t_raycast_raw"] / r["t"]),
-                        _f(r["mse255"]),
-                        str(r["plans"]),
-                        _f(r["t_decode"]),
-                        _f(r["t_project"]),
-                        _f(r["t_composite"]),
-                    ]
-                    for r in pr
-                ],
-            ),
-            "",
-        ]
-    lv = (sp or {}).get("levers") or []
-    if lv:
-        L += [
-            "**Layer compositing levers** (same large volume, n = 8, `balanced` = "
-            f"{levers_window(res)}, "
-            f"{levers_slabs(res)} slabs, base spacing "
-            f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
-            f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "
-            "one warm-up, then "
-            "interleaved runs, median; stage times from one more run; X-ray MSE by the "
-            "reference maximum at the default).",
-            "",
-            md_table(
-                [
-                    "view",
-                    "case",
-                    "render s",
-                    "ray cast s",
-                    "vs default",
-                    "vs ray cast",
-                    "MSE",
-                    "decode s",
-                    "project s",
-                    "composite+warp s",
-                    "window",
-                    "base",
-                    "X-ray MSE",
-                ],
-                [
-                    [
-                        r["view"],
-                        r["case"],
-                        _f(r["t"]),
-                        _f(r["t_raycast"]),
-                        _f(r["speedup_vs_default"]),
-                        _f(r["speedup_vs_raycast"]),
-                        _f(r["mse255"], 3),
-                        _f(r["t_decode"]),
-                        _f(r["t_project"]),
-                        _f(r["t_composite"]),
-                        "x".join(str(x) for x in r["window"]),
-                        "x".join(str(x) for x in r["base"]),
-                        _f(r["xray_mse_refmax"], 4) if r.get("xray_mse_refmax") is not None else "",
-                    ]
-                    for r in lv
-                    if "t_decode" in r
-                ],
-            ),
-            "",
-        ]
-    ly = res.get("layers")
-    if ly:
-        L += ["## Layer compositing: the measurements behind its settings", ""]
-        L += [
-            "MSE x255 by the reference maximum (as the tests). Thickness: dense 32^3 blobs, "
-            "n = 8, k = 1, voxel ray casting as truth; `subcubes` = per-subcube "
-            "macro-voxels at `balanced`, `paper` = the paper's scheme.",
-            "",
-        ]
-        keys = [k for k in ly["thickness"][0] if k not in ("tf", "view")]
-        L += [
-            md_table(
-                ["TF", "view", *keys],
-                [[r["tf"], r["view"], *(_f(r[k]) for k in keys)] for r in ly["thickness"]],
-            ),
-            "",
-            "Base spacing (x the output pixel): X-ray of a hard-edged 16^3 ball (n = 4) "
-            "against trilinear line integrals, and a hot voxel's X-ray image sum over its "
-            "mass (n = 8, two views).",
-            "",
-            md_table(
-                ["spacing", "hard ball X-ray MSE"],
-                [[_f(r["spacing"]), _f(r["hard ball X-ray"], 3)] for r in ly["spacing"]],
-            ),
-            "",
-            md_table(
-                ["spacing", "view", "sum / mass"],
-                [[_f(r["spacing"]), r["view"], _f(r["sum / mass"], 4)] for r in ly["hot_voxel"]],
-            ),
-            "",
-            "Skewed, anisotropic view (24^3 blobs, n = 4):",
-            "",
-            md_table(
-                ["TF", "layers", "subcubes"],
-                [[r["tf"], _f(r["layers"], 3), _f(r["subcubes"], 3)] for r in ly["skewed"]],
-            ),
-            "",
-        ]
-    sk = res.get("skips")
-    if sk:
-        L += [
-            "## Skips",
-            "",
-            f"{sk['volume']} {tuple(sk['shape'])}, n = {sk['n']}, "
-            f"{100 * sk['empty_fraction']:.0f}% of subcubes empty; view (0.3,0.5,0.81); "
-            "`zoom 2x` shows the middle of the framed image at the same pixel size. "
-            "Each row: baseline (all skips on) against the variant (the named switch off); "
-            "speed-up = variant time / baseline time; the runs of one setting are interleaved, "
-            "median of 3. The last row of each opaque block compares the default batch size "
-            "against small batches (both all on).",
-            "",
-        ]
-        rows = [
-            [
-                r["view"],
-                r["tf"],
-                r["switch"],
-                _f(r["t_on"]),
-                _f(r["t_off"]),
-                _f(r["speedup"]),
-                str(r["stats_on"]["empty"]),
-                str(r["stats_on"]["offscreen"]),
-                str(r["stats_on"]["terminated"]),
-                str(r["stats_on"]["projected"]),
-                _f(r["max_diff"], 4),
-            ]
-            for r in sk["rows"]
-        ]
-        L += [
-            md_table(
-                [
-                    "view",
-                    "TF",
-                    "variant",
-                    "baseline s",
-                    "variant s",
-                    "speed-up",
-                    "empty",
-                    "offscreen",
-                    "terminated",
-                    "projected",
-                    "max |diff|",
-                ],
-                rows,
-            ),
-            "",
-        ]
-    for p in plots:
-        L += [f"![{p}]({p})", ""]
-    return "\n".join(L)
+        for r in lv
+        if "t_decode" in r
+    ]
+    return [
+        "**Layer compositing levers** (same large volume, n = 8, `balanced` = "
+        f"{levers_window(res)}, "
+        f"{levers_slabs(res)} slabs, base spacing "
+        f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
+        f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "
+        "one warm-up, then "
+        "interleaved runs, median; stage times from one more run; X-ray MSE by the "
+        "reference maximum at the default).",
+        "",
+        md_table(hdr, rows),
+        "",
+    ]
+
+
+def _md_layers(ly: dict) -> list[str]:
+    keys = [k for k in ly["thickness"][0] if k not in ("tf", "view")]
+    return [
+        "## Layer compositing: the measurements behind its settings",
+        "",
+        "MSE x255 by the reference maximum (as the tests). Thickness: dense 32^3 blobs, "
+        "n = 8, k = 1, voxel ray casting as truth; `subcubes` = per-subcube "
+        "macro-voxels at `balanced`, `paper` = the paper's scheme.",
+        "",
+        md_table(
+            ["TF", "view", *keys],
+            [[r["tf"], r["view"], *(_f(r[k]) for k in keys)] for r in ly["thickness"]],
+        ),
+        "",
+        "Base spacing (x the output pixel): X-ray of a hard-edged 16^3 ball (n = 4) "
+        "against trilinear line integrals, and a hot voxel's X-ray image sum over its "
+        "mass (n = 8, two views).",
+        "",
+        md_table(
+            ["spacing", "hard ball X-ray MSE"],
+            [[_f(r["spacing"]), _f(r["hard ball X-ray"], 3)] for r in ly["spacing"]],
+        ),
+        "",
+        md_table(
+            ["spacing", "view", "sum / mass"],
+            [[_f(r["spacing"]), r["view"], _f(r["sum / mass"], 4)] for r in ly["hot_voxel"]],
+        ),
+        "",
+        "Skewed, anisotropic view (24^3 blobs, n = 4):",
+        "",
+        md_table(
+            ["TF", "layers", "subcubes"],
+            [[r["tf"], _f(r["layers"], 3), _f(r["subcubes"], 3)] for r in ly["skewed"]],
+        ),
+        "",
+    ]
+
+
+def _md_skips(sk: dict) -> list[str]:
+    hdr = [
+        "view", "TF", "variant", "baseline s", "variant s", "speed-up", "empty", "offscreen",
+        "terminated", "projected", "max |diff|",
+    ]  # fmt: skip
+    rows = [
+        [r["view"], r["tf"], r["switch"], _f(r["t_on"]), _f(r["t_off"]), _f(r["speedup"]),
+         str(r["stats_on"]["empty"]), str(r["stats_on"]["offscreen"]),
+         str(r["stats_on"]["terminated"]), str(r["stats_on"]["projected"]),
+         _f(r["max_diff"], 4)]
+        for r in sk["rows"]
+    ]  # fmt: skip
+    return [
+        "## Skips",
+        "",
+        f"{sk['volume']} {tuple(sk['shape'])}, n = {sk['n']}, "
+        f"{100 * sk['empty_fraction']:.0f}% of subcubes empty; view (0.3,0.5,0.81); "
+        "`zoom 2x` shows the middle of the framed image at the same pixel size. "
+        "Each row: baseline (all skips on) against the variant (the named switch off); "
+        "speed-up = variant time / baseline time; the runs of one setting are interleaved, "
+        "median of 3. The last row of each opaque block compares the default batch size "
+        "against small batches (both all on).",
+        "",
+        md_table(hdr, rows),
+        "",
+    ]
 
 
 # --------------------------------------------------------------------------- peers
@@ -2125,7 +2069,7 @@ def main(argv: list[str] | None = None) -> int:
         res = json.loads((out / f"results{tag}{suffix}.json").read_text())
         plots = _plots(res, out, tag + suffix)
         (out / f"report{tag}{suffix}.md").write_text(
-            report(res, res.get("command", "?"), out, plots, args.quick)
+            report(res, res.get("command", "?"), plots, args.quick)
         )
         log(f"rebuilt {out}/report{tag}{suffix}.md")
         return 0
@@ -2146,7 +2090,7 @@ def main(argv: list[str] | None = None) -> int:
     res["command"] = cmd
     write_json(out / f"results{tag}{suffix}.json", res)
     plots = _plots(res, out, tag + suffix)
-    (out / f"report{tag}{suffix}.md").write_text(report(res, cmd, out, plots, args.quick))
+    (out / f"report{tag}{suffix}.md").write_text(report(res, cmd, plots, args.quick))
     log(f"wrote {out}/report{tag}{suffix}.md in {res['seconds']:.1f} s")
     return 0
 

@@ -20,9 +20,10 @@ Parts:
 * ``large``: one 1024^3 run that does not fit the old way (:mod:`benchmarks.bench_large`):
   encoded and rendered under a memory limit that decode + ray casting cannot run in;
 * ``zoom``: zoomed-out views (1 to 9 voxels per pixel) of the 256^3 phantom and of MNI T1
-  (when the shared data is there), exponential and X-ray, every quality preset and the
-  session-5 renderer's choice (base plane at the pixel, no coarse levels), against a
-  4x4-supersampled ray casting (the antialiased image) and the plain one.
+  (when the shared data is there), exponential and X-ray, every quality preset and two
+  alternatives (a base plane at the pixel for opacity; the stored subcubes, no coarse
+  levels, for X-ray), against a 4x4-supersampled ray casting (the antialiased image) and
+  the plain one.
 
 Each part writes ``<part>.json``; ``report.md`` holds every part measured so far.
 """
