@@ -214,9 +214,13 @@ def _unit(v: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
         raise CvrSettingsError(f"{name} must be 3 numbers, got shape {a.shape}")
     if not np.isfinite(a).all():
         raise CvrSettingsError(f"{name} must be finite, got {a.tolist()}")
-    n = np.linalg.norm(a)
-    if not n > 1e-300:
+    big = float(np.abs(a).max())
+    if big == 0.0:
         raise CvrSettingsError(f"{name} must be a non-zero vector, got {a.tolist()}")
+    n = np.linalg.norm(a)
+    if not 1e-150 < n < 1e150:  # the norm of (1e308, 1e308, 1e308) overflows: scale first
+        a = a / big
+        n = np.linalg.norm(a)
     return a / n
 
 

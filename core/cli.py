@@ -2,25 +2,35 @@
 
 Every CvrError (missing file, unknown format, bad flags, corrupt .cvr) prints one
 line ``cvr: error: ...`` on stderr and exits with status 2; nothing prints a traceback.
+A write that fails (no space left, file size limit, read-only folder) is such an error
+too, and leaves the file it would have replaced untouched.
+
+Outputs (``-o``, ``--preview``) can write anywhere the user running the command may
+write.  They are written atomically and only ever replace a regular file: a folder,
+device, FIFO or socket is refused, and so is an output that names one of the command's
+inputs or another of its outputs, all checked before any work starts.  A symbolic link
+is followed deliberately: the file it points to is replaced and the link stays.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from .errors import CvrError, CvrSettingsError
+from .safe_files import shown
 
 __all__ = ["main", "build_parser"]
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2, like CvrErrors
-        self.exit(2, f"cvr: error: {message}\n")
+        self.exit(2, f"cvr: error: {shown(message)}\n")
 
 
 def _triple(kind):
@@ -48,13 +58,26 @@ def _pair(text: str):
         raise argparse.ArgumentTypeError(f"expected two integers W,H, got {text!r}") from None
 
 
+_OUTPUTS_HELP = (
+    "Outputs are written atomically wherever the user may write; only a regular file is "
+    "replaced (never a folder, device or FIFO, an input or another output), and a "
+    "symbolic link is followed: the file it points to is replaced, the link stays."
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="cvr", description="Compressed-domain volume rendering (CVR).")
+    p = _Parser(
+        prog="cvr",
+        description="Compressed-domain volume rendering (CVR).",
+        epilog=_OUTPUTS_HELP,
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     e = sub.add_parser("encode", help="compress a volume file into a .cvr")
     e.add_argument("input", help="volume file (.npy, .nrrd/.nhdr, .nii[.gz], .mrc, .tif, raw)")
-    e.add_argument("-o", "--output", required=True, help="output .cvr path")
+    e.add_argument(
+        "-o", "--output", required=True, help="output .cvr path (a regular file, not the input)"
+    )
     e.add_argument("--block", type=int, default=None, help="subcube size n (2..64, default 8)")
     q = e.add_mutually_exclusive_group()
     q.add_argument("--bits", type=int, help="the paper's c: step = AC range / 2^c per subcube")
@@ -87,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("decode", help="reconstruct a .cvr into a float32 .npy")
     d.add_argument("input")
-    d.add_argument("-o", "--output", required=True)
+    d.add_argument(
+        "-o", "--output", required=True, help="output .npy path (a regular file, not the input)"
+    )
 
     i = sub.add_parser("info", help="describe a .cvr file")
     i.add_argument("input")
@@ -95,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("render", help="render a .cvr to OpenEXR (and optionally PNG)")
     r.add_argument("input")
-    r.add_argument("-o", "--output", required=True, help="output .exr")
+    r.add_argument("-o", "--output", required=True, help="output .exr (a regular file)")
     r.add_argument("--view-dir", type=_triple(float), default=(1.0, 0.0, 0.0))
     r.add_argument("--up", type=_triple(float), default=None)
     r.add_argument("--size", type=_pair, default=None, help="W,H in pixels")
@@ -114,13 +139,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --method raycast: K x K rays per pixel, averaged (antialiased ground truth)",
     )
     r.add_argument("--half", action="store_true", help="write half-float channels")
-    r.add_argument("--preview", help="also write an 8-bit PNG preview here")
+    r.add_argument(
+        "--preview",
+        help="also write an 8-bit PNG preview here (an old preview is removed before the "
+        "new EXR takes its name, so a kill never leaves a new EXR beside an old PNG)",
+    )
     return p
 
 
 def _encode(a) -> int:
     from . import codec, cvrfile, io_formats
+    from .safe_files import output_targets, shown
 
+    output_targets([a.output], [a.input])  # before the read: a bad output costs nothing
     vol = io_formats.read(
         a.input,
         raw_shape=a.raw_shape,
@@ -142,7 +173,7 @@ def _encode(a) -> int:
     nbytes = cvrfile.write(a.output, cv)
     ps = cv.stats.get("psnr_db")
     print(
-        f"{a.output}: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} {vol.source_dtype}, "
+        f"{shown(a.output)}: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} {vol.source_dtype}, "
         f"{cv.stats['raw_bytes']} -> {nbytes} bytes ({cv.stats['raw_bytes'] / nbytes:.1f}:1), "
         f"PSNR {'inf' if ps is None else f'{ps:.2f}'} dB, "
         f"{cv.stats['n_empty']}/{cv.stats['n_subcubes']} subcubes empty"
@@ -153,20 +184,24 @@ def _encode(a) -> int:
 def _decode(a) -> int:
     from . import codec, cvrfile
     from .atomic import atomic_write
+    from .safe_files import output_targets, shown
 
-    cv = cvrfile.read(a.input)
-    vol = codec.decode(cv)
     out = Path(a.output)
     if out.suffix.lower() != ".npy":
         raise CvrSettingsError(f"decode writes .npy files; got output {out.name!r}")
-    atomic_write(out, lambda f: np.save(f, vol))
-    print(f"{out}: float32 {vol.shape}")
+    output_targets([out], [a.input])  # before the decode: a bad output costs nothing
+    cv = cvrfile.read(a.input)
+    vol = codec.decode(cv)
+    atomic_write(out, lambda f: np.save(f, vol), inputs=[a.input])
+    print(f"{shown(out)}: float32 {vol.shape}")
     return 0
 
 
 def _info(a) -> int:
     from . import cvrfile
+    from .safe_files import shown
 
+    checked = cvrfile.verify(a.input)  # every CRC, streamed: damage fails before any output
     h = cvrfile.read_header(a.input)
     st = h.get("stats") or {}
     raw = st.get("raw_bytes") or 0
@@ -190,13 +225,15 @@ def _info(a) -> int:
         "psnr_db": st.get("psnr_db"),
         "max_abs_error": st.get("max_abs_error"),
         "tool": h.get("tool"),
+        "checks": {"checksums_verified": len(checked), "sections": list(checked)},
     }
     if a.json:
         print(json.dumps(info, indent=2))
         return 0
     s = h["settings"]
     mode = f"c = {s['bits']}" if s.get("bits") is not None else f"target {s['psnr']} dB"
-    print(f"{a.input}")
+    ps, err = info["psnr_db"], info["max_abs_error"]
+    print(shown(a.input))
     print(
         f"  shape     {' x '.join(map(str, h['shape']))} {h['source_dtype']}, spacing "
         f"{', '.join(f'{v:g}' for v in h['spacing'])}"
@@ -210,12 +247,12 @@ def _info(a) -> int:
         f"  size      {size} bytes (raw {raw}), ratio {info['ratio']:.2f}:1, "
         f"{info['bits_per_voxel']:.3f} bits/voxel"
     )
-    ps = info["psnr_db"]
     print(
         f"  quality   PSNR {'inf' if ps is None else f'{ps:.2f}'} dB, max error "
-        f"{info['max_abs_error']:g}"
+        f"{'unknown' if err is None else f'{err:g}'}"
     )
     print(f"  subcubes  {n_sub} ({info['empty_subcubes']} empty)")
+    print(f"  checksums: all {len(checked)} verified ({', '.join(checked)})")
     return 0
 
 
@@ -225,15 +262,34 @@ def _render(a) -> int:
     return render_command(a)
 
 
+def _ignore_sigxfsz() -> tuple | None:
+    """Ignore SIGXFSZ so a write past the file size limit fails with EFBIG, not a kill."""
+    sig = getattr(signal, "SIGXFSZ", None)
+    if sig is None:
+        return None
+    try:
+        return sig, signal.signal(sig, signal.SIG_IGN)
+    except ValueError:  # signals can be set from the main thread only
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit status."""
+    from .safe_files import shown
+
     args = build_parser().parse_args(argv)
+    saved = _ignore_sigxfsz()
     try:
         return {"encode": _encode, "decode": _decode, "info": _info, "render": _render}[
             args.command
         ](args)
     except CvrError as e:
-        print(f"cvr: error: {e}", file=sys.stderr)
+        print(f"cvr: error: {shown(str(e))}", file=sys.stderr)  # a name's newline stays escaped
+        return 2
+    except OSError as e:  # a system error no check turned into a CvrError: still one line
+        name = e.filename if isinstance(e.filename, str | bytes) else str(e.filename)
+        where = f"{shown(name)}: " if e.filename is not None else ""
+        print(f"cvr: error: {where}{shown(e.strerror or str(e))}", file=sys.stderr)
         return 2
     except MemoryError:
         print("cvr: error: out of memory (try a smaller volume or image)", file=sys.stderr)
@@ -241,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cvr: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if saved is not None and saved[1] is not None:  # an in-process caller keeps its own
+            signal.signal(*saved)
 
 
 if __name__ == "__main__":  # pragma: no cover

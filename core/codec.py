@@ -72,6 +72,7 @@ __all__ = [
 DEFAULT_BLOCK = 8
 DEFAULT_PSNR = 45.0
 DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2^16
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 BATCH_VOXELS = 1 << 22  # expanded-subcube voxels per FFT batch (32 MiB of float64)
 # The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
 # voxels (a memory-mapped volume larger than memory is read once per pass, never whole) ...
@@ -321,20 +322,40 @@ def _value_range(data: np.ndarray, cancel: Cancel | None = None) -> tuple[float,
     return lo, hi
 
 
+def wide_range(value_min: float, value_max: float) -> bool:
+    """Whether values minus ``value_min`` may overflow float32 (a range over half its maximum,
+    e.g. a volume spanning -3.4e38 .. 3.4e38): the offset is then added in float64, block by
+    block, before the cast to float32."""
+    return float(value_max) - float(value_min) > FLOAT32_MAX / 2
+
+
+def _add_offset(vox: np.ndarray, value_min: float) -> np.ndarray:
+    """``vox + value_min`` in float64, in place, clipped to the float32 range (the true
+    values lie in it, so the clip only removes quantization overshoot)."""
+    vox += value_min
+    return np.clip(vox, -FLOAT32_MAX, FLOAT32_MAX, out=vox)
+
+
 def _slab_ids(rows: tuple[int, int], grid: tuple[int, int, int], local: np.ndarray) -> np.ndarray:
     """Flat block ids of the slab's blocks numbered ``local`` (C order within the slab)."""
     return rows[0] * grid[1] * grid[2] + np.asarray(local, dtype=np.int64)
 
 
 def _nonzero_blocks(
-    data: np.ndarray, vmin: float, n: int, overlap: int, slabs: list, cancel: Cancel | None
+    data: np.ndarray,
+    vmin: float,
+    n: int,
+    overlap: int,
+    slabs: list,
+    cancel: Cancel | None,
+    dtype: type = np.float32,
 ) -> np.ndarray:
     """Flat ids of blocks whose (expanded) region holds a voxel other than ``vmin``."""
     grid = blocks.block_grid(data.shape, n)
     out = []
     for rows in slabs:
         _check_cancel(cancel)
-        win = blocks.slab_windows(data, n, overlap, rows, vmin, np.float32)
+        win = blocks.slab_windows(data, n, overlap, rows, vmin, dtype)
         live = (win != 0).any(axis=(3, 4, 5)).reshape(-1)
         out.append(_slab_ids(rows, grid, np.flatnonzero(live)))
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
@@ -503,7 +524,8 @@ def encode(
     if progress is not None:
         progress = _monotone(progress)
     vmin, vmax = _value_range(data, cancel)
-    vrange = vmax - vmin
+    vrange = vmax - vmin  # Python floats: a float32 range of +-3.4e38 does not overflow
+    wide = wide_range(vmin, vmax)
     grid = blocks.block_grid(data.shape, n)
     nblocks = int(np.prod(grid))
     slabs = blocks.slab_rows(data.shape, n, SLAB_VOXELS)
@@ -512,7 +534,7 @@ def encode(
     if progress:
         progress(0.0, "finding empty subcubes")
     ids = (
-        _nonzero_blocks(data, vmin, n, ov, slabs, cancel)
+        _nonzero_blocks(data, vmin, n, ov, slabs, cancel, np.float64 if wide else np.float32)
         if vrange > 0
         else np.zeros(0, dtype=np.int64)
     )
@@ -567,8 +589,9 @@ def encode(
             _check_cancel(cancel)
             sl = _in_slab(ids, rows, grid)
             coded = _code_slab(
-                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s, huff
-            )
+                data, vmin, rows, ids[sl], spec[sl] if whole else None, base, dc_step, s, huff,
+                wide,
+            )  # fmt: skip
             parts += coded[0]
             if huff is None:
                 token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in coded[0])
@@ -680,9 +703,11 @@ def _sample_table(
 
 
 def _bits_codes(R: np.ndarray, bits: int) -> np.ndarray:
-    """Reference (bits) mode step codes of Eq. 4: each subcube's AC range over ``2^bits``."""
+    """Reference (bits) mode step codes of Eq. 4: each subcube's AC range over ``2^bits``,
+    at most :data:`quantize.MAX_STEP_CODE` (a smaller step only lowers the error)."""
     with np.errstate(divide="ignore"):
-        return quantize.code_for_step(np.where(R > 0, R, 1.0) / 2.0**bits)
+        codes = quantize.code_for_step(np.where(R > 0, R, 1.0) / 2.0**bits)
+    return np.minimum(codes, quantize.MAX_STEP_CODE)
 
 
 def _code_slab(
@@ -695,6 +720,7 @@ def _code_slab(
     dc_step: float,
     s: EncodeSettings,
     huff: HuffmanTable | None,
+    wide: bool = False,
 ) -> tuple[list, np.ndarray, float, float]:
     """Quantize and code the non-empty subcubes ``ids`` of one slab, batch by batch.
 
@@ -702,7 +728,8 @@ def _code_slab(
     Returns the coded parts (run-length tokens, or rows packed with ``huff``), the ids of
     the subcubes stored, and the summed squared and the largest voxel error over the
     slab's true voxels of what :func:`decode` returns (float32, with the value offset: its
-    rounding can matter when the offset dwarfs the range).
+    rounding can matter when the offset dwarfs the range; ``wide``: the offset added in
+    float64, as :func:`decode` does for a :func:`wide_range`).
     """
     n, ov = s.block, s.overlap
     m = n + 2 * ov
@@ -711,7 +738,7 @@ def _code_slab(
     table = quantize.frequency_table(m, s.freq_weight)
     z0, z1 = rows[0] * n, min(rows[1] * n, data.shape[0])
     slab_shape = (z1 - z0, int(data.shape[1]), int(data.shape[2]))
-    out = np.zeros(slab_shape, dtype=np.float32)
+    out = np.full(slab_shape, vmin, np.float32) if wide else np.zeros(slab_shape, np.float32)
     local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
     win = None
     if spec is None and len(ids):
@@ -727,8 +754,11 @@ def _code_slab(
         tokens = tokenize_rows(q_rows)
         parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
         deq = rows_to_spectra(q_rows, base, dc_step, s)
-        blocks.assemble(hartley.idht3(deq), slab_shape, n, ov, local[i : i + per][keep], out)
-    if vmin != 0:
+        vox = hartley.idht3(deq)
+        if wide:
+            _add_offset(vox, vmin)
+        blocks.assemble(vox, slab_shape, n, ov, local[i : i + per][keep], out)
+    if vmin != 0 and not wide:
         out += np.float32(vmin)
     err = out.astype(np.float64)
     del out
@@ -827,20 +857,23 @@ def _search_step(
                 hi = mid
         return lo
 
+    # Codes above MAX_STEP_CODE are not stored: the search treats them as failing, so a
+    # volume near the float32 limits gets the largest storable (smaller, safe) step.
+    top_code = quantize.MAX_STEP_CODE
     guess = float(np.sqrt(12.0 * target_mse / m**3))
-    lo_code = int(quantize.code_for_step(guess)) - 8
+    lo_code = min(int(quantize.code_for_step(guess)) - 8, top_code)
     while mse_parseval(lo_code) > target_mse and lo_code > -4000:
         lo_code -= 16
-    hi_code = lo_code + 16
-    while mse_parseval(hi_code) <= target_mse and hi_code < 4000:
-        lo_code, hi_code = hi_code, hi_code + 16
+    hi_code = min(lo_code + 16, top_code + 1)
+    while hi_code <= top_code and mse_parseval(hi_code) <= target_mse:
+        lo_code, hi_code = hi_code, min(hi_code + 16, top_code + 1)
     code = largest_passing(lo_code, hi_code, mse_parseval)
     if progress:
         progress(0.7, "refining the quantization step")
-    if mse_exact(code + 1) <= target_mse:
-        top = code + 17
-        while mse_exact(top) <= target_mse and top < 4000:
-            top += 16
+    if code < top_code and mse_exact(code + 1) <= target_mse:
+        top = min(code + 17, top_code + 1)
+        while top <= top_code and mse_exact(top) <= target_mse:
+            top = min(top + 16, top_code + 1)
         code = largest_passing(code + 1, top, mse_exact)
     return code, float(quantize.step_from_code(code))
 
@@ -1064,16 +1097,19 @@ def decode(cv: CompressedVolume, progress: Progress | None = None) -> np.ndarray
         )
     n, ov = cv.settings.block, cv.settings.overlap
     m = cv.m
-    out = np.zeros(cv.shape, dtype=np.float32)
+    wide = wide_range(cv.value_min, cv.value_max)
+    out = np.full(cv.shape, cv.value_min, np.float32) if wide else np.zeros(cv.shape, np.float32)
     ids = cv.block_ids
     done = 0
     for b in _batches(ids, m):
         spec = decode_spectra(cv, b)
         vox = hartley.idht3(spec)
+        if wide:
+            _add_offset(vox, cv.value_min)
         blocks.assemble(vox, cv.shape, n, ov, b, out)
         done += len(b)
         if progress:
             progress(done / max(1, len(ids)), "decoding subcubes")
-    if cv.value_min != 0:
+    if cv.value_min != 0 and not wide:
         out += np.float32(cv.value_min)
     return out

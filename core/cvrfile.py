@@ -30,6 +30,10 @@ The file size must be exactly ``40 + H + T + I + P + 16``.  Every length is
 checked against that size and against the header (grid, number of stored
 subcubes) before anything of the size the header declares is allocated, so a
 truncated, corrupt or hostile file is rejected with :class:`CvrFormatError`.
+The header is parsed with bounded nesting and integer length
+(:func:`core.safe_files.loads_json`) and every field's type and range is checked
+(a forged header with valid checksums gets no further).  :func:`verify` checks
+every checksum, reading the file in chunks, without decoding anything.
 One subcube can be read without reading the others: :func:`read_subcube_spectrum`
 reads the header, table and index, then seeks to that subcube's bytes.
 
@@ -43,9 +47,10 @@ from __future__ import annotations
 import binascii
 import io
 import json
+import math
 import os
 import struct
-from dataclasses import fields, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,8 +59,9 @@ from . import quantize
 from .atomic import atomic_write
 from .codec import CompressedVolume, EncodeSettings, rows_to_spectra
 from .entropy import EncodedRows, decode_rows
-from .errors import CvrFormatError, CvrInputError
+from .errors import CvrFormatError, CvrInputError, CvrSettingsError
 from .huffman import HuffmanTable
+from .safe_files import loads_json, regular_input, shown
 
 __all__ = [
     "MAGIC",
@@ -67,6 +73,7 @@ __all__ = [
     "read",
     "read_header",
     "read_subcube_spectrum",
+    "verify",
 ]
 
 MAGIC = b"\x89CVR\r\n\x1a\n"
@@ -163,43 +170,163 @@ def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int]:
 
 def _section(buf: bytes, pos: int, length: int, name: str) -> tuple[bytes, int]:
     sec = buf[pos : pos + length]
-    (crc,) = struct.unpack("<I", buf[pos + length : pos + length + 4])
+    tail = buf[pos + length : pos + length + 4]
+    if len(tail) != 4:  # the file shrank after its size was checked
+        raise CvrFormatError(f".cvr {name} is truncated (file is corrupt)")
+    (crc,) = struct.unpack("<I", tail)
     if crc != _crc(sec):
         raise CvrFormatError(f".cvr {name} checksum mismatch (file is corrupt)")
     return sec, pos + length + 4
 
 
-def _parse_header(raw: bytes) -> dict:
+def _brief(v: object) -> str:
+    """A header value as a short single line for a message."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)  # JSON true/false are not counts
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _field(h: dict, key: str, ok, what: str):
+    """``h[key]`` after checking it is present and ``ok``; ``what`` names the expected kind."""
+    if key not in h:
+        raise CvrFormatError(f".cvr header is malformed: field {key!r} is missing")
+    v = h[key]
+    if not ok(v):
+        raise CvrFormatError(f".cvr header is malformed: {key!r} must be {what}, got {_brief(v)}")
+    return v
+
+
+def _triple_of(ok):
+    return lambda v: isinstance(v, list) and len(v) == 3 and all(ok(x) for x in v)
+
+
+def _optional(ok):
+    return lambda v: v is None or ok(v)
+
+
+_SETTING_KINDS = {
+    "block": (_is_int, "an integer"),
+    "overlap": (_is_int, "an integer"),
+    "pad": (_optional(_is_int), "an integer or null"),
+    "bits": (_optional(_is_int), "an integer or null"),
+    "psnr": (_optional(_is_number), "a finite number or null"),
+    "freq_weight": (_is_number, "a finite number"),
+    "deadzone": (_optional(_is_number), "a finite number or null"),
+    "zigzag": (lambda v: isinstance(v, str), "a string"),
+}
+
+# Figures of the header's 'stats' that readers display; other entries are left alone.
+_STAT_KINDS = {
+    "psnr_db": (_optional(_is_number), "a finite number or null"),
+    "max_abs_error": (_optional(lambda v: _is_number(v) and v >= 0), "a number >= 0 or null"),
+    "rmse": (_optional(lambda v: _is_number(v) and v >= 0), "a number >= 0 or null"),
+    "raw_bytes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "payload_bytes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "n_subcubes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "n_empty": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "encode_seconds": (_optional(_is_number), "a finite number or null"),
+}
+
+
+def _numeric_dtype(v: object) -> bool:
+    if not isinstance(v, str) or len(v) > 32:
+        return False
     try:
-        h = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CvrFormatError(f".cvr header is not valid JSON: {e}") from None
+        dt = np.dtype(v)
+    except (TypeError, ValueError):
+        return False
+    return dt.kind in "biuf" and dt.shape == () and dt.fields is None
+
+
+def _settings(h: dict) -> EncodeSettings:
+    sd = _field(h, "settings", lambda v: isinstance(v, dict), "a JSON object")
+    known = {f.name for f in fields(EncodeSettings)}
+    if set(sd) - known:
+        raise CvrFormatError(f".cvr header has unknown settings {sorted(set(sd) - known)}")
+    for key, v in sd.items():
+        ok, what = _SETTING_KINDS[key]
+        if not ok(v):
+            raise CvrFormatError(
+                f".cvr header is malformed: setting {key!r} must be {what}, got {_brief(v)}"
+            )
+    try:
+        return EncodeSettings(**sd).resolved()
+    except CvrSettingsError as e:
+        raise CvrFormatError(f".cvr header is malformed: settings: {e}") from None
+
+
+def _check_stats(h: dict) -> None:
+    st = h.get("stats")
+    if st is None:
+        return
+    if not isinstance(st, dict):
+        raise CvrFormatError(".cvr header: 'stats' must be a JSON object")
+    for key, (ok, what) in _STAT_KINDS.items():
+        if key in st and not ok(st[key]):
+            raise CvrFormatError(
+                f".cvr header: stats {key!r} must be {what}, got {_brief(st[key])}"
+            )
+
+
+def _header_object(raw: bytes) -> dict:
+    """The header's JSON object (bounded parse; no field checked yet)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CvrFormatError(".cvr header is not valid JSON (not UTF-8 text)") from None
+    h = loads_json(text, ".cvr header")
     if not isinstance(h, dict):
         raise CvrFormatError(".cvr header is not a JSON object")
-    try:
-        shape = tuple(int(x) for x in h["shape"])
-        grid = tuple(int(x) for x in h["grid"])
-        sd = dict(h["settings"])
-        known = {f.name for f in fields(EncodeSettings)}
-        if set(sd) - known:
-            raise CvrFormatError(f".cvr header has unknown settings {sorted(set(sd) - known)}")
-        settings = EncodeSettings(**sd).resolved()
-        vmin, vmax = float(h["value_min"]), float(h["value_max"])
-        spacing = tuple(float(x) for x in h["spacing"])
-        origin = tuple(float(x) for x in h["origin"])
-        row_length = int(h["row_length"])
-        n_stored = int(h["n_stored"])
-        step_base = int(h["step_base"])
-        dc_step = float(h["dc_step"])
-        np.dtype(h["source_dtype"])
-    except CvrFormatError:
-        raise
-    except Exception as e:  # noqa: BLE001 - any malformed field is a format error
-        raise CvrFormatError(f".cvr header is malformed: {type(e).__name__}: {e}") from None
-    if len(shape) != 3 or min(shape) < 1:
-        raise CvrFormatError(f".cvr header: invalid shape {shape}")
+    return h
+
+
+def _check_geometry(h: dict) -> tuple:
+    shape = h.get("shape")
+    if not _triple_of(lambda x: _is_int(x) and x >= 1)(shape):
+        raise CvrFormatError(
+            f".cvr header: invalid shape {_brief(shape)} (three positive integers expected)"
+        )
     if any(s > MAX_VOXELS for s in shape) or shape[0] * shape[1] * shape[2] > MAX_VOXELS:
-        raise CvrFormatError(f".cvr header: shape {shape} exceeds the limit of {MAX_VOXELS} voxels")
+        raise CvrFormatError(
+            f".cvr header: shape {tuple(shape)} exceeds the limit of {MAX_VOXELS} voxels"
+        )
+    spacing = _field(
+        h, "spacing", _triple_of(lambda x: _is_number(x) and x > 0), "three positive finite numbers"
+    )
+    origin = _field(h, "origin", _triple_of(_is_number), "three finite numbers")
+    grid = _field(h, "grid", _triple_of(_is_int), "three integers")
+    return tuple(shape), tuple(grid), tuple(map(float, spacing)), tuple(map(float, origin))
+
+
+def _parse_header(raw: bytes) -> dict:
+    """The validated header of the raw section (:func:`_validated`)."""
+    return _validated(_header_object(raw))
+
+
+def _validated(h: dict) -> dict:
+    """A new dict of the header ``h`` with every field's type and range checked, sizes
+    cross-checked and values converted (tuples, :class:`EncodeSettings`); ``h`` is unchanged."""
+    shape, grid, spacing, origin = _check_geometry(h)
+    settings = _settings(h)
+    vmin = float(_field(h, "value_min", _is_number, "a finite number"))
+    vmax = float(_field(h, "value_max", _is_number, "a finite number"))
+    row_length = _field(h, "row_length", _is_int, "an integer")
+    n_stored = _field(h, "n_stored", _is_int, "an integer")
+    step_base = _field(h, "step_base", _is_int, "an integer")
+    dc_step = float(_field(h, "dc_step", _is_number, "a finite number"))
+    _field(h, "source_dtype", _numeric_dtype, "a numeric dtype name such as 'float32'")
+    _field(h, "transform", lambda v: v == "dht", "'dht'")
+    _check_stats(h)
+    for key in ("source", "tool"):
+        if key in h and not isinstance(h[key], str):
+            raise CvrFormatError(f".cvr header: {key!r} must be a string, got {_brief(h[key])}")
     n = settings.block
     if grid != tuple(-(-s // n) for s in shape):
         raise CvrFormatError(f".cvr header: grid {grid} does not match shape {shape} and block {n}")
@@ -209,20 +336,14 @@ def _parse_header(raw: bytes) -> dict:
     n_blocks = grid[0] * grid[1] * grid[2]
     if not 0 <= n_stored <= n_blocks:
         raise CvrFormatError(".cvr header: stored subcube count out of range")
-    if not (np.isfinite(vmin) and np.isfinite(vmax) and vmax >= vmin):
-        raise CvrFormatError(".cvr header: invalid value range")
-    if not (abs(vmin) <= FLOAT32_MAX and abs(vmax) <= FLOAT32_MAX and vmax - vmin <= FLOAT32_MAX):
-        raise CvrFormatError(".cvr header: value range beyond float32")
-    if (
-        not (np.isfinite(dc_step) and 0 < dc_step <= FLOAT32_MAX)
-        or abs(step_base) > quantize.MAX_STEP_CODE
-    ):
+    if not vmax >= vmin:
+        raise CvrFormatError(f".cvr header: invalid value range {vmin:g} .. {vmax:g}")
+    if not (abs(vmin) <= FLOAT32_MAX and abs(vmax) <= FLOAT32_MAX):
+        raise CvrFormatError(f".cvr header: value range {vmin:g} .. {vmax:g} beyond float32")
+    if not 0 < dc_step <= FLOAT32_MAX or abs(step_base) > quantize.MAX_STEP_CODE:
         raise CvrFormatError(".cvr header: invalid quantization steps")
-    if not isinstance(h.get("stats", {}), dict | type(None)):
-        raise CvrFormatError(".cvr header: 'stats' must be a JSON object")
-    if len(spacing) != 3 or len(origin) != 3 or not all(s > 0 for s in spacing):
-        raise CvrFormatError(".cvr header: invalid spacing/origin")
-    h.update(
+    return dict(
+        h,
         shape=shape,
         grid=grid,
         settings=settings,
@@ -235,7 +356,6 @@ def _parse_header(raw: bytes) -> dict:
         step_base=step_base,
         dc_step=dc_step,
     )
-    return h
 
 
 def _build(
@@ -296,40 +416,104 @@ def write(path: str | os.PathLike, cv: CompressedVolume) -> int:
 
 
 def _open(path: str | os.PathLike):
-    p = Path(path)
-    if not p.is_file():
-        raise CvrInputError(f"file not found: {p}")
-    return p, p.stat().st_size
+    st = regular_input(path, ".cvr file")  # a folder, FIFO or device is refused by name
+    return Path(path), st.st_size
+
+
+def _reader(p: Path):
+    try:
+        return open(p, "rb")
+    except OSError as exc:
+        raise CvrInputError(f"cannot read .cvr file {shown(p)}: {exc.strerror}") from None
 
 
 def read(path: str | os.PathLike) -> CompressedVolume:
     """Read and validate a ``.cvr`` file."""
     p, size = _open(path)
     if size < PREAMBLE + 16:
-        raise CvrFormatError(f"{p.name}: not a .cvr file ({size} bytes is too short)")
-    with open(p, "rb") as f:
+        raise CvrFormatError(f"{shown(p.name)}: not a .cvr file ({size} bytes is too short)")
+    with _reader(p) as f:
         pre = f.read(PREAMBLE)
         H, T, I, P = _parse_preamble(pre, size)  # validates lengths before reading the rest
-        rest = f.read()
+        rest = f.read(size - PREAMBLE + 1)  # one byte more shows a file that grew
     try:
         cv = from_bytes(pre + rest)
     except CvrFormatError as e:
-        raise CvrFormatError(f"{p.name}: {e}") from None
+        raise CvrFormatError(f"{shown(p.name)}: {e}") from None
     return replace(cv, stats={**cv.stats, "file_bytes": size})
 
 
 def read_header(path: str | os.PathLike) -> dict:
-    """The JSON header of a ``.cvr`` file plus its file size, without reading the payload."""
+    """The JSON header of a ``.cvr`` file plus its file size, without reading the payload.
+
+    Validated like :func:`read`; ``settings`` holds the resolved settings (defaults filled).
+    """
     p, size = _open(path)
-    with open(p, "rb") as f:
+    with _reader(p) as f:
         pre = f.read(PREAMBLE)
         H, _, _, _ = _parse_preamble(pre, size)
         raw = f.read(H + 4)
     sec, _ = _section(raw, 0, H, "header")
-    _parse_header(sec)  # validates (and rejects non-JSON) before the raw view is returned
-    h = json.loads(sec.decode("utf-8"))
+    h = _header_object(sec)
+    h["settings"] = asdict(_validated(h)["settings"])
     h["file_bytes"] = size
     return h
+
+
+CRC_CHUNK = 1 << 22
+"""Bytes read at a time when :func:`verify` checksums a section."""
+
+SECTIONS = ("preamble", "header", "Huffman table", "index", "payload")
+"""The checksummed parts of a ``.cvr`` file, in file order."""
+
+
+def _stream_crc(f, length: int, name: str) -> None:
+    """Check the CRC of the next ``length`` bytes of ``f`` and the 4 stored after them."""
+    crc, left = 0, length
+    while left:
+        chunk = f.read(min(CRC_CHUNK, left))
+        if not chunk:
+            raise CvrFormatError(f".cvr {name} is truncated (file is corrupt)")
+        crc = binascii.crc32(chunk, crc)
+        left -= len(chunk)
+    stored = f.read(4)
+    if len(stored) != 4 or struct.unpack("<I", stored)[0] != crc & 0xFFFFFFFF:
+        raise CvrFormatError(f".cvr {name} checksum mismatch (file is corrupt)")
+
+
+def verify(path: str | os.PathLike) -> tuple[str, ...]:
+    """Check every checksum of a ``.cvr`` file and the sizes the header implies.
+
+    Reads the file once in :data:`CRC_CHUNK` pieces (memory does not grow with it): the
+    preamble, header, Huffman table, index and payload CRCs; the header's fields
+    (:func:`read_header`), the table's code lengths and the index length against the
+    number of stored subcubes.  Returns the names of the sections verified
+    (:data:`SECTIONS`); raises :class:`CvrFormatError` on the first damage found.
+    """
+    p, size = _open(path)
+    try:
+        with _reader(p) as f:
+            _verify_open(f, size)
+    except CvrFormatError as e:
+        raise CvrFormatError(f"{shown(p.name)}: {e}") from None
+    return SECTIONS
+
+
+def _verify_open(f, size: int) -> None:
+    pre = f.read(PREAMBLE)
+    H, T, I, P = _parse_preamble(pre, size)
+    raw, _ = _section(f.read(H + 4), 0, H, "header")
+    h = _parse_header(raw)
+    table, _ = _section(f.read(T + 4), 0, T, "Huffman table")
+    HuffmanTable.from_bytes(table)
+    index_at = f.tell()
+    _stream_crc(f, I, "index")
+    _stream_crc(f, P, "payload")
+    nf = (h["grid"][0] * h["grid"][1] * h["grid"][2] + 7) // 8
+    f.seek(index_at + nf)
+    w = f.read(1)  # the stream-length width, inside the index when I > nf
+    if I < nf + 1 or not 1 <= w[0] <= 63 or I != nf + 1 + (h["n_stored"] * w[0] + 7) // 8:
+        raise CvrFormatError("index section length does not match the number of stored subcubes")
 
 
 def read_subcube_spectrum(path: str | os.PathLike, block_id: int) -> np.ndarray:
@@ -339,7 +523,7 @@ def read_subcube_spectrum(path: str | os.PathLike, block_id: int) -> np.ndarray:
     (it covers the whole payload, which this function deliberately does not read).
     """
     p, size = _open(path)
-    with open(p, "rb") as f:
+    with _reader(p) as f:
         pre = f.read(PREAMBLE)
         H, T, I, P = _parse_preamble(pre, size)
         meta = pre + f.read(H + T + I + 12)

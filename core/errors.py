@@ -14,6 +14,7 @@ __all__ = [
     "CvrFormatError",
     "CvrDependencyError",
     "CvrCancelled",
+    "AtomicWriteError",
 ]
 
 
@@ -39,3 +40,10 @@ class CvrDependencyError(CvrError, ImportError):
 
 class CvrCancelled(CvrError):
     """A long operation was cancelled through its ``cancel`` callback; nothing was produced."""
+
+
+class AtomicWriteError(CvrSettingsError, OSError):
+    """An output file could not be written; the file it would replace is untouched.
+
+    Also an :class:`OSError`, so callers that handle operating-system errors keep working.
+    """

@@ -29,6 +29,7 @@ import numpy as np
 
 from .atomic import atomic_write
 from .errors import CvrDependencyError, CvrFormatError, CvrInputError, CvrSettingsError
+from .safe_files import shown
 
 __all__ = ["write_exr", "read_exr", "matrix_text", "HALF_MAX"]
 
@@ -122,7 +123,8 @@ def write_exr(
     Parameters
     ----------
     path : str or path-like
-        Output file (replaced atomically, see :func:`core.atomic.atomic_write`).
+        Output file, replaced atomically through :func:`core.atomic.atomic_write` (only a
+        regular file is replaced; a symbolic link is followed and stays).
     rgba : ndarray, shape (H, W, 4)
         Premultiplied linear RGBA; row 0 is the top scanline.  Must be finite.
     depth : ndarray, shape (H, W), optional
@@ -144,7 +146,8 @@ def write_exr(
     CvrInputError
         Wrong shapes, non-numeric or non-finite pixels.
     CvrSettingsError
-        Bad attributes, half-float overflow, unusable output path.
+        Bad attributes, half-float overflow, unusable output path, or the write failed
+        (an :class:`core.errors.AtomicWriteError`: no space left, file too large...).
     CvrFormatError
         The OpenEXR library refused to write the file.
     """
@@ -178,7 +181,7 @@ def write_exr(
             with exr.File(header, channels) as f:
                 f.write(fh)
         except RuntimeError as exc:
-            raise CvrFormatError(f"OpenEXR could not write {os.fspath(path)}: {exc}") from None
+            raise CvrFormatError(f"OpenEXR could not write {shown(path)}: {exc}") from None
 
     atomic_write(path, _write)
 
@@ -211,12 +214,12 @@ def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, 
     exr = _openexr()
     p = os.fspath(path)
     if not os.path.isfile(p):
-        raise CvrInputError(f"EXR file not found: {p}")
+        raise CvrInputError(f"EXR file not found: {shown(p)}")
     try:
         with exr.File(p, separate_channels=True) as f:
             header = dict(f.header())
             channels = {name: np.array(ch.pixels) for name, ch in f.channels().items()}
     except RuntimeError as exc:
-        raise CvrFormatError(f"{p} is not a readable OpenEXR file ({exc})") from None
+        raise CvrFormatError(f"{shown(p)} is not a readable OpenEXR file ({exc})") from None
     header.pop("channels", None)
     return channels, header

@@ -19,8 +19,10 @@ Geometry
 --------
 ``Volume.spacing[k]`` is the distance between voxel centres along array axis
 ``k`` in the file's unit (mm for NRRD/NIfTI, Angstrom for MRC, the ImageJ unit
-for TIFF).  Where a file has no (or an invalid, <= 0 or non-finite) spacing for
-an axis, 1.0 is used and ``meta["spacing_source"]`` says ``"default"``.
+for ImageJ TIFF, mm for OME-TIFF: ``PhysicalSizeX/Y/Z`` converted from their
+``PhysicalSize*Unit``, micrometres where none is given, as OME specifies).
+Where a file has no (or an invalid, <= 0 or non-finite) spacing for an axis,
+1.0 is used and ``meta["spacing_source"]`` says ``"default"``.
 ``Volume.origin[k]`` is the position of voxel ``(0, 0, 0)``'s centre measured
 along axis ``k``'s own direction: for a file whose index axes map to world
 directions ``d_k`` (NRRD ``space directions``, NIfTI affine columns) and whose
@@ -42,13 +44,25 @@ index ``(i0, i1, i2, 1)`` to world coordinates of the file's space
 
 Safety
 ------
-A header that declares more than :data:`MAX_VOXELS` voxels is refused before
-anything is allocated; headerless raw files must match their declared size
-exactly.  Sizes a header declares are checked against the file before a
-library reads them: the ``.npy`` header length, NIfTI ``vox_offset`` + data
-(the decompressed stream for ``.nii.gz``), the MRC extended header (NSYMBT),
-TIFF strips/tiles, the NRRD ``data file`` count; a looping TIFF directory chain
-is refused.  Library exceptions on damaged files become one-line
+Every file read is first checked to be a regular file (a folder, FIFO, socket or
+device such as ``/dev/zero`` is refused by name, never read).  Header sizes are
+validated as positive integers whose product is at most :data:`MAX_VOXELS` before
+anything is allocated, and a volume that must be held in memory (compressed or
+text data, small volumes) is refused up front when it needs more memory than the
+process can still get (:func:`core.safe_files.memory_headroom`).  Sizes a header
+declares are checked against the file before it is read: the ``.npy`` header
+length, headerless raw files (exact size), NRRD raw data (at least the declared
+bytes, of which no more are read), NIfTI ``vox_offset`` + data, the MRC extended
+header (NSYMBT), TIFF strips/tiles; a looping TIFF directory chain is refused.
+Compressed data (NRRD gzip/bzip2, ``.nii.gz``, ``.mrc.gz``/``.map.bz2``, zlib/LZMA
+TIFF strips) is inflated piece by piece and never past the size the header
+declares: a stream that holds more is refused as soon as the first extra byte
+appears.  NRRD ``line skip`` and ``byte skip`` must stay inside the file, and a
+``data file`` range is counted (and compared with the sizes) before any name is
+built.  A detached NRRD header may name any readable regular file as its data, as
+the format allows (an absolute path or one relative to the header's folder): it
+is read with the same checks, and only as far as the header declares.  Library
+exceptions and warnings on damaged files become one-line
 :class:`~core.errors.CvrInputError` messages naming the file and the format.
 Integer data up to 16 bits is exact in float32; 32/64-bit integers with
 ``|value| > 2**24`` are rounded to the nearest float32.
@@ -57,12 +71,16 @@ Integer data up to 16 bits is exact in float32; 32/64-bit integers with
 from __future__ import annotations
 
 import glob
-import gzip
 import importlib
+import io
+import logging
+import lzma
 import math
 import os
 import re
 import struct
+import warnings
+import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
@@ -73,6 +91,7 @@ import numpy as np
 
 from . import volume as volume_mod
 from .errors import CvrDependencyError, CvrError, CvrInputError, CvrSettingsError
+from .safe_files import BoundedReader, decompressed, memory_headroom, regular_input, shown
 from .volume import Volume, as_volume
 
 __all__ = [
@@ -89,6 +108,10 @@ MAX_VOXELS: int = 2**34
 
 _MAX_NRRD_HEADER_BYTES = 16 * 2**20  # a LIST of ~500k data file names still fits
 _MAX_NRRD_LINE_BYTES = 2**16
+_MAX_NRRD_DIM = 16  # the NRRD format's own limit (NRRD_DIM_MAX)
+_MAX_NRRD_FILES = 2**17  # data files one header may name (a volume of 131,072 slices)
+_MAX_ASCII_TOKEN = 4096  # longest number accepted in NRRD ascii data
+_MAX_SKIP_BYTES = 2**28  # compressed bytes inflated only to be skipped (extensions, byte skip)
 _GLOB_CHARS = frozenset("*?[")
 _TIFF_SUFFIXES = (".tif", ".tiff")
 _RAW_DTYPE_HINTS = ("uint8", "int16", "uint16", "float32", "float64")
@@ -115,8 +138,18 @@ _FORMATS: tuple[_Format, ...] = (
         "pynrrd",
         "attached or detached header, including multi-file 'data file:' lists",
     ),
-    _Format("NIfTI", (".nii", ".nii.gz"), "nibabel", "spacing from the header zooms"),
-    _Format("MRC/CCP4", (".mrc", ".map", ".ccp4", ".mrcs"), "mrcfile", "voxel size in Angstrom"),
+    _Format(
+        "NIfTI",
+        (".nii", ".nii.gz", ".hdr", ".img"),
+        "nibabel",
+        "NIfTI-1/2, single file or .hdr/.img pair; spacing from the header zooms",
+    ),
+    _Format(
+        "MRC/CCP4",
+        (".mrc", ".map", ".ccp4", ".mrcs", ".mrc.gz", ".mrc.bz2", ".map.gz", ".map.bz2"),
+        "mrcfile",
+        "voxel size in Angstrom; .gz/.bz2 compressed too",
+    ),
     _Format(
         "TIFF",
         _TIFF_SUFFIXES,
@@ -184,31 +217,99 @@ def _import(module: str, package: str, fmt: str) -> Any:
 
 
 def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
+    text = shown(" ".join(str(exc).split())) or type(exc).__name__
     return text if len(text) <= 240 else text[:237] + "..."
+
+
+def _label(path: Path) -> str:
+    """The file's name as one printable line, for messages."""
+    return shown(path.name)
+
+
+_QUIET_LOGGERS = ("tifffile", "nibabel", "nrrd", "mrcfile")
+
+
+@contextmanager
+def _quiet() -> Iterator[None]:
+    """Silence warnings and log records while a file is read: the outcome is a volume or
+    one error, never lines printed before it."""
+    logs = [logging.getLogger(name) for name in _QUIET_LOGGERS]
+    levels = [log.level for log in logs]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for log in logs:
+            log.setLevel(logging.CRITICAL + 1)
+        try:
+            yield
+        finally:
+            for log, level in zip(logs, levels, strict=True):
+                log.setLevel(level)
+
+
+@contextmanager
+def _plain_errors() -> Iterator[None]:
+    """Quiet reading, and every :class:`CvrError` message kept to one printable line (a
+    file name may hold a newline)."""
+    try:
+        with _quiet():
+            yield
+    except CvrError as exc:
+        text = str(exc)
+        if text.isprintable():
+            raise
+        raise type(exc)(shown(text)) from exc
 
 
 @contextmanager
 def _library_errors(path: Path, fmt: str) -> Iterator[None]:
     """Turn a third-party parser's exception into a one-line :class:`CvrInputError`."""
     try:
-        yield
+        with _quiet():
+            yield
     except (CvrError, MemoryError):
         raise
     except FileNotFoundError as exc:
-        raise CvrInputError(f"file not found: {exc.filename or path}") from exc
+        raise CvrInputError(f"file not found: {shown(exc.filename or path)}") from exc
     except Exception as exc:  # the libraries raise many unrelated types on bad files
         raise CvrInputError(
-            f"cannot read {path.name} as {fmt} (corrupt or not a {fmt} file): "
+            f"cannot read {_label(path)} as {fmt} (corrupt or not a {fmt} file): "
             f"{type(exc).__name__}: {_one_line(exc)}"
         ) from exc
 
 
+def _regular(path: Path, what: str = "file") -> None:
+    """:func:`regular_input`, with a name the OS cannot take (a NUL byte) refused too."""
+    try:
+        regular_input(path, what)
+    except ValueError as exc:
+        if isinstance(exc, CvrError):
+            raise
+        raise CvrInputError(f"cannot open {what} {shown(path)}: {exc}") from None
+
+
+def _gib(nbytes: float) -> str:
+    return f"{nbytes / 2**30:.1f} GiB"
+
+
+def _check_memory(nbytes: int, voxels: int, where: str) -> None:
+    """Refuse a volume held in memory (``nbytes`` as stored, then ``voxels`` float32 values)
+    that needs more than this process can still allocate."""
+    need = int(nbytes) + 4 * int(voxels)
+    room = memory_headroom()
+    if room is not None and need > room:
+        raise CvrInputError(
+            f"{where}: reading this volume needs about {_gib(need)} of memory ({int(nbytes):,} "
+            f"bytes of data + float32 copy), more than the {_gib(room)} available"
+        )
+
+
 def _check_voxels(shape: Sequence[int], where: str) -> None:
-    """Refuse a declared shape that is negative or larger than :data:`MAX_VOXELS`."""
+    """Refuse a declared shape that is negative, empty or larger than :data:`MAX_VOXELS`."""
     dims = [int(s) for s in shape]
     if any(s < 0 for s in dims):
         raise CvrInputError(f"{where}: header declares a negative size {tuple(dims)}")
+    if any(s == 0 for s in dims):
+        raise CvrInputError(f"{where}: header declares an empty axis: shape {tuple(dims)}")
     n = math.prod(dims)
     if n > MAX_VOXELS:
         raise CvrInputError(
@@ -241,10 +342,16 @@ def _spatial_axes(shape: Sequence[int], where: str) -> tuple[int, ...]:
             "(for a stack of 2-D slices give their directory or a glob pattern)"
         )
     keep = tuple(k for k, s in enumerate(shape) if s != 1)
-    if len(keep) != 3:
+    if len(keep) > 3:
         raise CvrInputError(
             f"{where}: data is {len(shape)}-D with shape {shape}; only a single-channel 3-D "
             "volume is supported (extra axes are accepted only when they have length 1)"
+        )
+    if len(keep) < 3:
+        raise CvrInputError(
+            f"{where}: data is {len(shape)}-D with shape {shape}, of which only {len(keep)} "
+            "axes are longer than 1; data with more than 3 axes is read as a volume only when "
+            "exactly 3 of them are (a 3-D file may have axes of length 1)"
         )
     return keep
 
@@ -325,7 +432,7 @@ def _read_npy(path: Path) -> _Parsed:
 
     The format stores no geometry, so spacing defaults to 1.
     """
-    where = f"{path.name} (NumPy .npy)"
+    where = f"{_label(path)} (NumPy .npy)"
     with _library_errors(path, "NumPy .npy"), open(path, "rb") as fh:
         version = np.lib.format.read_magic(fh)
         if version not in ((1, 0), (2, 0), (3, 0)):
@@ -412,7 +519,7 @@ def _read_raw(
     missing = [n for n, v in (("raw_shape", raw_shape), ("raw_dtype", raw_dtype)) if v is None]
     if missing:
         raise CvrInputError(
-            f"{path.name} is a headerless raw file: give {' and '.join(missing)} "
+            f"{_label(path)} is a headerless raw file: give {' and '.join(missing)} "
             "(raw_shape=(n0, n1, n2) with axis 2 fastest, raw_dtype e.g. 'uint8' or 'int16')"
             + _name_hint(path)
         )
@@ -423,7 +530,7 @@ def _read_raw(
     offset = int(raw_offset)
     if offset < 0:
         raise CvrSettingsError(f"raw_offset must be >= 0 bytes, got {offset}")
-    _check_voxels(shape, f"{path.name} (raw)")
+    _check_voxels(shape, f"{_label(path)} (raw)")
     n = math.prod(shape)
     expected = n * dt.itemsize + offset
     actual = path.stat().st_size
@@ -435,7 +542,7 @@ def _read_raw(
         ]
         hint = f"; the size would fit raw_dtype {' or '.join(fits)}" if fits else ""
         raise CvrInputError(
-            f"{path.name} has {actual:,} bytes but raw_shape {shape} x {dt.name} "
+            f"{_label(path)} has {actual:,} bytes but raw_shape {shape} x {dt.name} "
             f"({dt.itemsize} byte(s)) + raw_offset {offset} needs {expected:,} bytes; "
             f"check raw_shape, raw_dtype and raw_offset{hint}"
         )
@@ -462,7 +569,9 @@ def _nrrd_header_lines(path: Path) -> tuple[list[str], list[str] | None, int]:
     consumed = 0
     with open(path, "rb") as fh:
         if fh.read(4) != b"NRRD":
-            raise CvrInputError(f"{path.name} is not a NRRD file (it does not start with 'NRRD')")
+            raise CvrInputError(
+                f"{_label(path)} is not a NRRD file (it does not start with 'NRRD')"
+            )
         fh.seek(0)
         while True:
             raw = fh.readline(_MAX_NRRD_LINE_BYTES)
@@ -473,7 +582,7 @@ def _nrrd_header_lines(path: Path) -> tuple[list[str], list[str] | None, int]:
                 len(raw) == _MAX_NRRD_LINE_BYTES and not raw.endswith(b"\n")
             ):
                 raise CvrInputError(
-                    f"{path.name}: NRRD header is longer than {_MAX_NRRD_HEADER_BYTES:,} bytes "
+                    f"{_label(path)}: NRRD header is longer than {_MAX_NRRD_HEADER_BYTES:,} bytes "
                     "or has an overlong line (missing blank line before the data?)"
                 )
             line = raw.decode("utf-8", "replace").rstrip()
@@ -506,6 +615,47 @@ def _nrrd_subdim(tokens: list[str], k: int, dim: int, where: str) -> int:
     return subdim
 
 
+# one printf integer conversion of bounded width: "%1000000000d" would build gigabyte names
+_NRRD_NAME_FORMAT = re.compile(r"(?:[^%]|%%)*%[-+ 0#]?\d{0,3}[diuoxX](?:[^%]|%%)*")
+
+
+def _nrrd_range_names(
+    tokens: list[str], sizes_f: Sequence[int], where: str
+) -> tuple[list[str], int]:
+    """Names of ``<format> <min> <max> <step> [<subdim>]``, counted before one is built."""
+    dim = len(sizes_f)
+    lo, hi, step = (int(t) for t in tokens[1:4])
+    subdim = _nrrd_subdim(tokens, 4, dim, where)
+    if step == 0:
+        raise CvrInputError(f"{where}: 'data file' step must not be 0")
+    count = (hi - lo) // step + 1
+    if count < 1:
+        raise CvrInputError(f"{where}: 'data file' range {lo}..{hi} step {step} is empty")
+    need = math.prod(sizes_f[subdim:])
+    if count != need:
+        raise CvrInputError(
+            f"{where}: 'data file' range {lo}..{hi} step {step} names {count:,} data "
+            f"file(s) but sizes {tuple(sizes_f)} with subdim {subdim} need {need:,}"
+        )
+    _check_file_count(count, where)
+    fmt = tokens[0]
+    if not _NRRD_NAME_FORMAT.fullmatch(fmt):
+        raise CvrInputError(
+            f"{where}: 'data file' format {shown(fmt[:120])!r} must hold one integer "
+            "conversion such as %d or %03d (width up to 3 digits)"
+        )
+    return [fmt % (lo + k * step) for k in range(count)], subdim
+
+
+def _check_file_count(count: int, where: str) -> None:
+    """Refuse more data files than :data:`_MAX_NRRD_FILES` (each is stat-ed and opened)."""
+    if count > _MAX_NRRD_FILES:
+        raise CvrInputError(
+            f"{where}: header names {count:,} data files, more than the {_MAX_NRRD_FILES:,} "
+            "accepted; the header is probably corrupt"
+        )
+
+
 def _nrrd_data_files(
     spec: str, listed: list[str] | None, sizes_f: Sequence[int], where: str
 ) -> tuple[list[str], int]:
@@ -526,29 +676,18 @@ def _nrrd_data_files(
     elif (
         len(tokens) in (4, 5)
         and "%" in tokens[0]
-        and all(re.fullmatch(r"[+-]?\d+", t) for t in tokens[1:])
+        and all(re.fullmatch(r"[+-]?\d{1,18}", t) for t in tokens[1:4])
     ):
-        lo, hi, step = (int(t) for t in tokens[1:4])
-        subdim = _nrrd_subdim(tokens, 4, dim, where)
-        if step == 0:
-            raise CvrInputError(f"{where}: 'data file' step must not be 0")
-        count = (hi - lo) // step + 1
-        if count < 1:
-            raise CvrInputError(f"{where}: 'data file' range {lo}..{hi} step {step} is empty")
-        need = math.prod(sizes_f[subdim:])
-        if count != need:
-            raise CvrInputError(
-                f"{where}: 'data file' range {lo}..{hi} step {step} names {count:,} data "
-                f"file(s) but sizes {tuple(sizes_f)} with subdim {subdim} need {need:,}"
-            )
-        try:
-            names = [tokens[0] % i for i in range(lo, hi + (1 if step > 0 else -1), step)]
-        except (TypeError, ValueError) as exc:
-            raise CvrInputError(
-                f"{where}: cannot format data file names from {tokens[0]!r}: {exc}"
-            ) from exc
+        return _nrrd_range_names(tokens, sizes_f, where)
     else:
         return [spec], dim
+    need = math.prod(sizes_f[subdim:])
+    if len(names) != need:
+        raise CvrInputError(
+            f"{where}: header names {len(names)} data file(s) but sizes {tuple(sizes_f)} with "
+            f"subdim {subdim} need {need}"
+        )
+    _check_file_count(len(names), where)
     return names, subdim
 
 
@@ -581,107 +720,265 @@ _NRRD_TYPES = {
     "float": "f4",
     "double": "f8",
 }
+_NRRD_ENCODINGS = {
+    "raw": "raw",
+    **dict.fromkeys(("ascii", "text", "txt"), "ascii"),
+    **dict.fromkeys(("gzip", "gz"), "gzip"),
+    **dict.fromkeys(("bzip2", "bz2"), "bzip2"),
+}
 
 
-def _nrrd_mapped(header: dict, path: Path, offset: int, shape: tuple, where: str):
-    """The attached data of a raw-encoded NRRD file as a read-only memory map (array order),
-    or None where it must be read (other encodings, skips, small volumes: see
-    :data:`core.volume.MAP_MIN_VOXELS`), so that a volume larger than memory is encoded slab
-    by slab as from ``.npy`` and raw files."""
-    small = math.prod(shape) < volume_mod.MAP_MIN_VOXELS
-    if str(header.get("encoding", "")).lower() != "raw" or small:
-        return None
-    if int(header.get("line skip", header.get("lineskip", 0)) or 0) != 0:
-        return None
-    if int(header.get("byte skip", header.get("byteskip", 0)) or 0) != 0:
-        return None
-    kind = _NRRD_TYPES.get(str(header.get("type", "")).strip().lower())
+class _NrrdLayout(NamedTuple):
+    """How the data of one NRRD block is stored (the same for every data file)."""
+
+    dtype: np.dtype
+    encoding: str  # "raw", "ascii", "gzip" or "bzip2"
+    line_skip: int  # lines skipped before the data (in the file, before decompression)
+    byte_skip: int  # bytes skipped after the lines (decompressed ones for gzip/bzip2); -1: end
+
+
+def _nrrd_int_field(header: dict, names: tuple[str, str], low: int, where: str) -> int:
+    value = header.get(names[0], header.get(names[1], 0))
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+        raise CvrInputError(
+            f"cannot read {where} as NRRD: '{names[0]}' must be an integer >= {low}, got {value!r}"
+        )
+    return int(value)
+
+
+def _nrrd_layout(header: dict, where: str) -> _NrrdLayout:
+    """Type, encoding, endianness and skips of the header, checked (``where``: the file's name)."""
+    type_name = str(header.get("type", "")).strip().lower()
+    kind = _NRRD_TYPES.get(type_name)
     if kind is None:
-        return None
-    order = {"little": "<", "big": ">"}.get(str(header.get("endian", "little")).lower(), "<")
-    dt = np.dtype((order if kind[1] != "1" else "|") + kind)
-    needed = offset + math.prod(shape) * dt.itemsize
-    have = path.stat().st_size
-    if have < needed:
         raise CvrInputError(
-            f"{where}: header declares {needed:,} bytes (header + voxels x item size) but the "
-            f"file has only {have:,}; the file is truncated or its header is corrupt"
+            f"cannot read {where} as NRRD: type {type_name or '(missing)'!r} is not supported"
         )
-    with _library_errors(path, "NRRD"):
-        return np.memmap(path, dtype=dt, mode="r", offset=offset, shape=tuple(shape))
-
-
-def _read_nrrd(path: Path) -> _Parsed:
-    """NRRD (``.nrrd`` attached, ``.nhdr`` detached): pynrrd parses, this module assembles.
-
-    NRRD lists per-axis fields fastest axis first; they are reversed into array
-    order.  Spacing comes from ``spacings`` or else the norms of ``space
-    directions``; ``space origin`` + ``space directions`` give ``origin`` and
-    ``meta["index_to_world"]``.
-    """
-    nrrd = _import("nrrd", "pynrrd", "NRRD")
-    where = f"{path.name} (NRRD)"
-    lines, listed, data_offset = _nrrd_header_lines(path)
-    with _library_errors(path, "NRRD"):
-        header = nrrd.read_header(lines)
-        sizes_f = [int(s) for s in header["sizes"]]  # file order: fastest axis first
-    dim = int(header.get("dimension", len(sizes_f)))
-    if dim != len(sizes_f):
-        raise CvrInputError(f"{where}: dimension {dim} but {len(sizes_f)} sizes")
-    _check_voxels(sizes_f[::-1], where)
-    spacings = header.get("spacings")
-    if spacings is not None and np.size(spacings) != dim:
+    enc_name = str(header.get("encoding", "")).strip().lower()
+    encoding = _NRRD_ENCODINGS.get(enc_name)
+    if encoding is None:
         raise CvrInputError(
-            f"{where}: 'spacings' has {np.size(spacings)} value(s) but dimension is {dim}; "
-            "give one spacing per axis"
+            f"cannot read {where} as NRRD: encoding {enc_name or '(missing)'!r} is not supported "
+            "(raw, ascii, gzip and bzip2 are)"
         )
-    spec = header.get("data file", header.get("datafile"))
-    n_files = 1
-    data = None
-    if spec is None:
-        data = _nrrd_mapped(header, path, data_offset, tuple(sizes_f[::-1]), where)
-    if spec is None and data is None:
-        with _library_errors(path, "NRRD"), open(path, "rb") as fh:
-            fh.seek(data_offset)
-            data = nrrd.read_data(header, fh, str(path), index_order="C")
-    elif spec is not None:
-        names, subdim = _nrrd_data_files(str(spec), listed, sizes_f, where)
-        per_file = math.prod(sizes_f[:subdim])
-        n_files = len(names)
-        if n_files != math.prod(sizes_f[subdim:]):
+    order = "|"
+    if kind[1] != "1" and encoding != "ascii":
+        endian = str(header.get("endian", "")).strip().lower()
+        if endian not in ("little", "big"):
             raise CvrInputError(
-                f"{where}: header names {n_files} data file(s) but sizes {tuple(sizes_f)} with "
-                f"subdim {subdim} need {math.prod(sizes_f[subdim:])}"
+                f"cannot read {where} as NRRD: type {type_name!r} needs 'endian: little' or "
+                "'endian: big'"
             )
-        # absolute: pynrrd joins a relative name with the header's folder once more
-        files = [Path(n) if os.path.isabs(n) else path.absolute().parent / n for n in names]
-        for k, f in enumerate(files):
-            try:
-                found = f.is_file()
-            except (OSError, ValueError) as exc:  # e.g. a name longer than the OS allows
-                shown = str(f) if len(str(f)) <= 120 else str(f)[:117] + "..."
-                reason = getattr(exc, "strerror", None) or _one_line(exc)
-                raise CvrInputError(
-                    f"{where}: cannot use data file {k + 1} of {n_files} ({shown}): {reason}"
-                ) from exc
-            if not found:
-                raise CvrInputError(
-                    f"file not found: {f} (data file {k + 1} of {n_files} named by {path.name})"
-                )
-        sub = dict(header)
-        sub["dimension"] = subdim
-        sub["sizes"] = np.asarray(sizes_f[:subdim], dtype=np.int64)
-        out = None
-        for k, f in enumerate(files):  # one read per data file: I/O bound, not per voxel
-            sub["data file"] = str(f)
-            sub.pop("datafile", None)
-            with _library_errors(f, "NRRD data"):
-                block = nrrd.read_data(sub, None, str(path), index_order="C")
-            if out is None:
-                out = np.empty((n_files, per_file), dtype=block.dtype)
-            out[k] = block.reshape(-1)
-        data = out.reshape(sizes_f[::-1])
-    ndim = data.ndim
+        order = "<" if endian == "little" else ">"
+    line_skip = _nrrd_int_field(header, ("line skip", "lineskip"), 0, where)
+    byte_skip = _nrrd_int_field(header, ("byte skip", "byteskip"), -1, where)
+    if byte_skip == -1 and encoding != "raw":
+        raise CvrInputError(
+            f"cannot read {where} as NRRD: 'byte skip: -1' is only valid with raw encoding"
+        )
+    if encoding in ("gzip", "bzip2") and byte_skip > _MAX_SKIP_BYTES:
+        raise CvrInputError(
+            f"cannot read {where} as NRRD: 'byte skip' {byte_skip:,} of decompressed data is "
+            "more than the "
+            f"{_MAX_SKIP_BYTES:,} accepted"
+        )
+    return _NrrdLayout(np.dtype(order + kind), encoding, line_skip, byte_skip)
+
+
+def _nrrd_sizes(header: dict, lines: list[str], where: str) -> list[int]:
+    """The ``sizes`` field (file order, fastest first) checked from its text: positive
+    integers (pynrrd would turn 10**20 into a negative int64) of a bounded product."""
+    text = next((m.group(1) for ln in lines if (m := re.match(r"sizes\s*:(?!=)(.*)$", ln))), None)
+    if text is None or "sizes" not in header:
+        raise CvrInputError(f"{where}: NRRD header has no 'sizes' field")
+    tokens = text.split()
+    for t in tokens:
+        if not re.fullmatch(r"\d{1,40}", t):
+            raise CvrInputError(
+                f"{where}: 'sizes' must be positive integers, got {shown(t[:40])!r}"
+            )
+    sizes_f = [int(t) for t in tokens]
+    if not 1 <= len(sizes_f) <= _MAX_NRRD_DIM:
+        raise CvrInputError(
+            f"{where}: 'sizes' has {len(sizes_f)} values; NRRD allows 1..{_MAX_NRRD_DIM} axes"
+        )
+    _check_voxels(sizes_f[::-1], where)
+    return sizes_f
+
+
+def _skip_lines(fh: Any, count: int, size: int, name: str) -> int:
+    """Skip ``count`` lines (``line skip``) and return the position; the loop reads at least
+    one byte per turn, so it stops at the end of the file."""
+    if count > size - fh.tell():
+        raise CvrInputError(
+            f"cannot read {name} as NRRD: 'line skip: {count}' is more lines than the "
+            f"{size - fh.tell():,} bytes after the header can hold"
+        )
+    done = 0
+    while done < count:
+        line = fh.readline(_MAX_NRRD_LINE_BYTES)
+        if not line:
+            raise CvrInputError(
+                f"cannot read {name} as NRRD: 'line skip: {count}' runs past the end of the "
+                f"file after {done:,} lines"
+            )
+        done += line.endswith(b"\n")
+    return fh.tell()
+
+
+def _ascii_values(tokens: list[bytes], dtype: np.dtype, name: str) -> np.ndarray:
+    try:
+        text = np.array(tokens)
+        if dtype.kind == "f":
+            return text.astype(np.float64).astype(dtype)
+        wide = text.astype(np.uint64 if dtype == np.uint64 else np.int64)
+    except (ValueError, OverflowError):
+        raise CvrInputError(
+            f"cannot read {name} as NRRD: the ascii data holds text that is not a "
+            f"{dtype.name} number"
+        ) from None
+    info = np.iinfo(dtype)
+    if wide.size and (wide.min() < info.min or wide.max() > info.max):
+        raise CvrInputError(
+            f"cannot read {name} as NRRD: the ascii data holds a value outside {dtype.name}"
+        )
+    return wide.astype(dtype)
+
+
+def _read_ascii(fh: Any, out: np.ndarray, name: str) -> None:
+    """Parse whitespace-separated numbers into ``out`` (flat) a piece at a time, stopping
+    after the last value declared."""
+    n, got, carry = out.size, 0, b""
+    while got < n:
+        chunk = fh.read(1 << 20)
+        tokens = (carry + chunk).split()
+        carry = tokens.pop() if chunk and tokens and not chunk[-1:].isspace() else b""
+        if len(carry) > _MAX_ASCII_TOKEN:
+            raise CvrInputError(
+                f"cannot read {name} as NRRD: the ascii data holds a word longer than "
+                f"{_MAX_ASCII_TOKEN} characters"
+            )
+        take = tokens[: n - got]
+        if take:
+            out[got : got + len(take)] = _ascii_values(take, out.dtype, name)
+            got += len(take)
+        if not chunk:
+            break
+    if got < n:
+        raise CvrInputError(
+            f"cannot read {name} as NRRD: the ascii data holds only {got:,} of the {n:,} "
+            "values the header declares; the file is truncated or its header is corrupt"
+        )
+
+
+def _nrrd_locate(path: Path, start: int, lay: _NrrdLayout, n: int, name: str) -> int:
+    """Where the block of ``n`` values in ``path`` starts (data from byte ``start``): after the
+    line skip and, for raw and ascii data, the byte skip.  Raw data must fit in the file (at
+    least its bytes from there; no more are read), ascii data must have room for ``n`` numbers.
+    """
+    nbytes = n * lay.dtype.itemsize
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        fh.seek(start)
+        pos = _skip_lines(fh, lay.line_skip, size, name)
+    if lay.encoding == "raw":
+        at = size - nbytes if lay.byte_skip == -1 else pos + lay.byte_skip
+        if at < pos or at + nbytes > size:
+            raise CvrInputError(
+                f"cannot read {name} as NRRD: the header declares {nbytes:,} bytes of data "
+                f"from byte {pos + max(lay.byte_skip, 0):,} but the file has only {size:,}; "
+                "the file is truncated or its header is corrupt"
+            )
+        return at
+    if lay.encoding == "ascii":
+        pos += lay.byte_skip
+        if n > (size - pos + 1) // 2:  # a number and a separator each, but the last
+            raise CvrInputError(
+                f"cannot read {name} as NRRD: {n:,} ascii values cannot fit in the "
+                f"{max(size - pos, 0):,} bytes after the header; the file is truncated or its "
+                "header is corrupt"
+            )
+    return pos
+
+
+def _nrrd_fill(path: Path, pos: int, lay: _NrrdLayout, out: np.ndarray, name: str) -> None:
+    """Read the raw or ascii block at ``pos`` into ``out`` (flat, exactly its size)."""
+    with open(path, "rb") as fh:
+        fh.seek(pos)
+        if lay.encoding == "ascii":
+            _read_ascii(fh, out, name)
+        else:
+            BoundedReader(fh, f"cannot read {name} as NRRD", out.nbytes).fill(out)
+
+
+def _nrrd_inflate(
+    path: Path, pos: int, lay: _NrrdLayout, nbytes: int, name: str, buf: bytearray
+) -> None:
+    """Append the ``nbytes`` of the gzip/bzip2 stream at ``pos`` to ``buf``, after the byte
+    skip; ``buf`` grows only as the stream delivers, and a stream holding more is refused."""
+    what = f"cannot read {name} as NRRD"
+    with open(path, "rb") as fh:
+        fh.seek(pos)
+        reader = BoundedReader(decompressed(fh, lay.encoding), what, lay.byte_skip + nbytes)
+        reader.skip(lay.byte_skip)
+        reader.take(nbytes, buf)
+        reader.expect_end()
+
+
+def _nrrd_file_paths(names: Sequence[str], path: Path) -> list[Path]:
+    """The data files (relative names are in the header's folder), each checked to be an
+    existing regular file before any is read: ``/dev/zero`` or a FIFO is refused, not read."""
+    folder = path.absolute().parent
+    files = []
+    for k, n in enumerate(names):
+        f = Path(n) if os.path.isabs(n) else folder / n
+        try:
+            _regular(f)
+        except CvrInputError as exc:
+            text = str(exc) if len(str(exc)) <= 300 else str(exc)[:297] + "..."
+            raise CvrInputError(
+                f"{text} (data file {k + 1} of {len(names)} named by {_label(path)})"
+            ) from None
+        files.append(f)
+    return files
+
+
+def _nrrd_data(
+    header: dict, path: Path, offset: int, listed: list[str] | None, sizes_f: list[int], where: str
+) -> tuple[np.ndarray, int]:
+    """The data in array order, and the number of files it came from."""
+    lay = _nrrd_layout(header, _label(path))
+    shape = tuple(sizes_f[::-1])
+    n = math.prod(sizes_f)
+    spec = header.get("data file", header.get("datafile"))
+    if spec is None:
+        files, per, name = [path], n, [_label(path)]
+    else:
+        names, subdim = _nrrd_data_files(str(spec), listed, sizes_f, where)
+        files, per = _nrrd_file_paths(names, path), math.prod(sizes_f[:subdim])
+        offset = 0
+        name = [
+            f"{shown(f.name)} (data file {k + 1} of {len(files)} named by {_label(path)})"
+            for k, f in enumerate(files)
+        ]
+    starts = [_nrrd_locate(f, offset, lay, per, name[k]) for k, f in enumerate(files)]
+    if len(files) == 1 and lay.encoding == "raw" and n >= volume_mod.MAP_MIN_VOXELS:
+        # mapped, not read: a volume larger than memory is encoded slab by slab
+        return np.memmap(files[0], dtype=lay.dtype, mode="r", offset=starts[0], shape=shape), 1
+    _check_memory(n * lay.dtype.itemsize, n, where)
+    if lay.encoding in ("gzip", "bzip2"):
+        buf = bytearray()
+        for k, f in enumerate(files):  # one stream per data file: I/O bound, not per voxel
+            _nrrd_inflate(f, starts[k], lay, per * lay.dtype.itemsize, name[k], buf)
+        return np.frombuffer(buf, dtype=lay.dtype).reshape(shape), len(files)
+    out = np.empty((len(files), per), dtype=lay.dtype)
+    for k, f in enumerate(files):  # one read per data file: I/O bound, not per voxel
+        _nrrd_fill(f, starts[k], lay, out[k], name[k])
+    return out.reshape(shape), len(files)
+
+
+def _nrrd_geometry(header: dict, ndim: int) -> tuple[list, list, dict, Any, Any]:
+    """Spacing, origin, meta, directions and world origin (array order) from the header."""
     spacing = [math.nan] * ndim
     dirs_f = header.get("space directions")
     directions = None
@@ -690,6 +987,7 @@ def _read_nrrd(path: Path) -> _Parsed:
         if dirs_f.ndim == 2 and dirs_f.shape[0] == ndim:
             directions = dirs_f[::-1]
             spacing = np.linalg.norm(directions, axis=1).tolist()
+    spacings = header.get("spacings")
     if spacings is not None:
         sp_c = np.asarray(spacings, dtype=np.float64).reshape(-1)[::-1]
         spacing = [
@@ -704,44 +1002,169 @@ def _read_nrrd(path: Path) -> _Parsed:
             origin = _projected_origin(directions, world_origin)
         else:
             world_origin = None
-    meta: dict[str, Any] = {"files": n_files}
+    meta: dict[str, Any] = {}
     if header.get("space"):
         meta["world_space"] = str(header["space"])
     if directions is not None and directions.shape[1] != 3:
         directions = None
+    return spacing, origin, meta, directions, world_origin
+
+
+def _read_nrrd(path: Path) -> _Parsed:
+    """NRRD (``.nrrd`` attached, ``.nhdr`` detached): pynrrd parses the header, this module
+    reads the data (bounded: pynrrd would read a data file or inflate a stream whole).
+
+    NRRD lists per-axis fields fastest axis first; they are reversed into array
+    order.  Spacing comes from ``spacings`` or else the norms of ``space
+    directions``; ``space origin`` + ``space directions`` give ``origin`` and
+    ``meta["index_to_world"]``.
+    """
+    nrrd = _import("nrrd", "pynrrd", "NRRD")
+    where = f"{_label(path)} (NRRD)"
+    lines, listed, data_offset = _nrrd_header_lines(path)
+    with _library_errors(path, "NRRD"):
+        header = nrrd.read_header(lines)
+    sizes_f = _nrrd_sizes(header, lines, where)  # file order: fastest axis first
+    dim = header.get("dimension", len(sizes_f))
+    if dim != len(sizes_f):
+        raise CvrInputError(f"{where}: dimension {dim} but {len(sizes_f)} sizes")
+    spacings = header.get("spacings")
+    if spacings is not None and np.size(spacings) != dim:
+        raise CvrInputError(
+            f"{where}: 'spacings' has {np.size(spacings)} value(s) but dimension is {dim}; "
+            "give one spacing per axis"
+        )
+    data, n_files = _nrrd_data(header, path, data_offset, listed, sizes_f, where)
+    spacing, origin, meta, directions, world_origin = _nrrd_geometry(header, data.ndim)
+    meta["files"] = n_files
     return _Parsed(data, spacing, origin, meta, directions, world_origin)
 
 
 # --------------------------------------------------------------------------- NIfTI
 
+# header size -> {magic: (nibabel module, header class)}; Analyze 7.5 has no magic
+_NIFTI_MAGIC = {
+    348: {b"n+1": ("nifti1", "Nifti1Header"), b"ni1": ("nifti1", "Nifti1PairHeader")},
+    540: {b"n+2": ("nifti2", "Nifti2Header"), b"ni2": ("nifti2", "Nifti2PairHeader")},
+}
+_CIFTI_INTENTS = range(3000, 3100)  # NIFTI_INTENT_CONNECTIVITY_*: CIFTI-2 grayordinate data
 
-def _check_nifti_size(path: Path, needed: int, where: str) -> None:
-    """Refuse a NIfTI file whose data (``vox_offset + voxels * itemsize``) runs past its end.
 
-    For ``.nii.gz`` the decompressed stream is counted in 1 MiB pieces, stopping as
-    soon as ``needed`` bytes have been seen (nothing large is held in memory).
+def _nifti_files(path: Path) -> tuple[Path, Path]:
+    """(header file, image file): the same file for ``.nii``/``.nii.gz``, else the pair."""
+    low = path.name.lower()
+    if not low.endswith((".hdr", ".img")):
+        return path, path
+    stem, ext = path.name[:-4], path.name[-4:]
+    want = {".hdr": ".img", ".img": ".hdr"}[ext.lower()]
+    other = [path.with_name(stem + e) for e in (want, want.upper())]
+    found = next((p for p in other if p.exists()), other[0])
+    try:
+        _regular(found)
+    except CvrInputError as exc:
+        raise CvrInputError(f"{exc} (the {want} half of the NIfTI pair {_label(path)})") from None
+    return (path, found) if ext.lower() == ".hdr" else (found, path)
+
+
+def _nifti_header(nib: Any, path: Path, gz: bool, pair: bool, where: str) -> Any:
+    """The fixed NIfTI-1/2 header, parsed by nibabel from its first 348 or 540 bytes.
+
+    Extensions are left out (nothing here uses them), so a hostile extension size is never
+    read; the bytes are read from the decompressed stream for ``.gz``, at most 544 of them.
     """
-    if path.name.lower().endswith(".gz"):
-        have = 0
-        with _library_errors(path, "NIfTI"), gzip.open(path, "rb") as fh:
-            while have < needed:
-                piece = fh.read(1 << 20)
-                if not piece:
-                    break
-                have += len(piece)
-        what = "decompressed data"
+    with open(path, "rb") as fh:
+        src = BoundedReader(decompressed(fh, "gzip") if gz else fh, where)
+        head = src.read(544)
+    for order in "<>":
+        size = struct.unpack(order + "i", head[:4])[0] if len(head) >= 4 else 0
+        if size in _NIFTI_MAGIC and len(head) >= size:
+            break
     else:
-        have = path.stat().st_size
-        what = "file"
-    if have < needed:
         raise CvrInputError(
-            f"{where}: header declares {needed:,} bytes (offset + voxels x item size) but the "
-            f"{what} has only {have:,}; the file is truncated or its header is corrupt"
+            f"cannot read {_label(path)} as NIfTI (corrupt or not a NIfTI file): it does not "
+            "start with a 348-byte (NIfTI-1) or 540-byte (NIfTI-2) header"
         )
+    magic = bytes(head[344:347] if size == 348 else head[4:7])
+    if magic not in _NIFTI_MAGIC[size]:
+        raise CvrInputError(
+            f"{where}: the header has no NIfTI magic (an Analyze 7.5 file?); only NIfTI-1 "
+            "and NIfTI-2 files are supported"
+        )
+    if pair != (magic[1:2] == b"i"):
+        raise CvrInputError(
+            f"{where}: the header says it is "
+            + ("a .hdr/.img pair" if magic[1:2] == b"i" else "a single .nii file")
+            + f" but the file is named {_label(path)}"
+        )
+    module, cls = _NIFTI_MAGIC[size][magic]
+    klass = getattr(getattr(nib, module), cls)
+    with _library_errors(path, "NIfTI"):
+        return klass.from_fileobj(io.BytesIO(bytes(head[:size]) + bytes(4)))
+
+
+def _nifti_shape(header: Any, path: Path, where: str) -> tuple[tuple[int, ...], np.dtype, int]:
+    """Shape, stored dtype and data offset, refused for CIFTI-2 and other non-volume data."""
+    intent = int(header["intent_code"])
+    if intent in _CIFTI_INTENTS:
+        raise CvrInputError(
+            f"{where}: a CIFTI-2 file (intent code {intent}: grayordinate or connectivity "
+            "data, not a voxel grid); CIFTI-2 and other non-volume NIfTI files are not supported"
+        )
+    with _library_errors(path, "NIfTI"):
+        shape = tuple(int(s) for s in header.get_data_shape())
+        stored = np.dtype(header.get_data_dtype())
+        offset = int(header.get_data_offset())
+    if len(shape) < 3:
+        _spatial_axes(shape, where)  # raises the 2-D message
+    if len(shape) > 4 and math.prod(shape[4:]) != 1:
+        raise CvrInputError(
+            f"{where}: each voxel holds {math.prod(shape[4:])} values (shape {shape}, intent "
+            f"code {intent}); only scalar volumes are supported, not vector/matrix NIfTI data"
+        )
+    if math.prod(shape[3:]) != 1:
+        raise CvrInputError(
+            f"{where}: image has shape {shape} ({math.prod(shape[3:])} volumes); only a single "
+            "3-D volume is supported (extract one volume first)"
+        )
+    _check_voxels(shape, where)
+    _check_dtype(stored, where)
+    return shape, stored, offset
+
+
+def _nifti_data(path: Path, gz: bool, offset: int, shape: tuple, stored: np.dtype, where: str):
+    """The stored array (nibabel's (i, j, k, ...) order): mapped from an uncompressed file that
+    holds ``offset`` + the declared bytes, else inflated, never past the declared bytes."""
+    n = math.prod(shape)
+    nbytes = n * stored.itemsize
+    if not gz:
+        size = path.stat().st_size
+        if offset < 0 or offset + nbytes > size:
+            raise CvrInputError(
+                f"{where}: header declares {offset + nbytes:,} bytes (offset + voxels x item "
+                f"size) but the file has only {size:,}; the file is truncated or its header is "
+                "corrupt"
+            )
+        with _library_errors(path, "NIfTI"):
+            return np.memmap(path, dtype=stored, mode="r", offset=offset, shape=shape, order="F")
+    if not 0 <= offset <= _MAX_SKIP_BYTES:
+        raise CvrInputError(
+            f"{where}: vox_offset {offset:,} is not a plausible data offset "
+            f"(0..{_MAX_SKIP_BYTES:,} in a .nii.gz)"
+        )
+    _check_memory(nbytes, n, where)
+    buf = bytearray()
+    with open(path, "rb") as fh:
+        reader = BoundedReader(decompressed(fh, "gzip"), where, offset + nbytes)
+        reader.skip(offset)
+        reader.take(nbytes, buf)
+        reader.expect_end()
+    return np.frombuffer(buf, dtype=stored).reshape(shape, order="F")
 
 
 def _read_nifti(path: Path) -> _Parsed:
-    """NIfTI-1/2 (``.nii``, ``.nii.gz``) via nibabel, keeping the stored voxel axes.
+    """NIfTI-1/2 (``.nii``, ``.nii.gz``, ``.hdr``/``.img`` pairs): nibabel parses the header,
+    the data is mapped or inflated here (bounded by the header's size), keeping the stored
+    voxel axes.
 
     nibabel indexes ``(i, j, k)`` with ``i`` fastest on disk; the array is
     transposed to ``(k, j, i)`` so the file's fastest axis is axis 2 (as in the
@@ -753,27 +1176,18 @@ def _read_nifti(path: Path) -> _Parsed:
     ``slope * stored + inter``) and ``source_dtype`` stays the stored dtype.
     """
     nib = _import("nibabel", "nibabel", "NIfTI")
-    where = f"{path.name} (NIfTI)"
+    where = f"{_label(path)} (NIfTI)"
+    hdr_path, img_path = _nifti_files(path)
+    gz = hdr_path.name.lower().endswith(".gz")
+    header = _nifti_header(nib, hdr_path, gz, hdr_path != img_path, where)
+    shape, stored, offset = _nifti_shape(header, hdr_path, where)
+    raw = _nifti_data(img_path, gz, offset, shape, stored, where)
     with _library_errors(path, "NIfTI"):
-        img = nib.load(str(path))
-        shape = tuple(int(s) for s in img.shape)
-        stored = np.dtype(img.get_data_dtype())
-        zooms = [float(z) for z in img.header.get_zooms()]
-        affine = np.asarray(img.affine, dtype=np.float64)
-        vox_offset = int(img.dataobj.offset)
-    if len(shape) < 3:
-        _spatial_axes(shape, where)  # raises the 2-D message
-    if math.prod(shape[3:]) != 1:
-        raise CvrInputError(
-            f"{where}: image has shape {shape} ({math.prod(shape[3:])} volumes); only a single "
-            "3-D volume is supported (extract one volume first)"
-        )
-    _check_voxels(shape, where)
-    _check_dtype(stored, where)
-    _check_nifti_size(path, vox_offset + math.prod(shape) * stored.itemsize, where)
-    with _library_errors(path, "NIfTI"):
-        raw = np.asanyarray(img.dataobj.get_unscaled())
-        slope, inter = float(img.dataobj.slope), float(img.dataobj.inter)
+        slope, inter = header.get_slope_inter()
+        zooms = [float(z) for z in header.get_zooms()]
+        affine = np.asarray(header.get_best_affine(), dtype=np.float64)
+    slope = 1.0 if slope is None else float(slope)
+    inter = 0.0 if inter is None else float(inter)
     raw = raw[(slice(None),) * 3 + (0,) * (raw.ndim - 3)]
     data = raw.T  # (i, j, k) -> (k, j, i): file's fastest axis becomes axis 2
     meta: dict[str, Any] = {"world_space": "RAS+"}
@@ -817,8 +1231,95 @@ def _check_mrc_extended_header(path: Path, where: str) -> None:
         )
 
 
+def _mrc_info(mrcfile: Any, mrc: Any) -> dict:
+    """What the reader needs from an open mrcfile object's header."""
+    h = mrc.header
+    vox = mrc.voxel_size
+    return {
+        "shape": tuple(int(s) for s in mrcfile.utils.data_shape_from_header(h)),
+        "dtype": np.dtype(mrcfile.utils.data_dtype_from_header(h)),
+        "vsize": {1: float(vox.x), 2: float(vox.y), 3: float(vox.z)},
+        "axes": (int(h.maps), int(h.mapr), int(h.mapc)),
+        "origin": (float(h.origin.z), float(h.origin.y), float(h.origin.x)),
+        "start": (int(h.nzstart), int(h.nystart), int(h.nxstart)),
+    }
+
+
+def _check_mrc_info(info: dict, where: str) -> int:
+    """Refuse an absurd or non-numeric header; the data's size in bytes."""
+    _check_voxels(info["shape"], where)
+    _check_dtype(info["dtype"], where)
+    n = math.prod(info["shape"])
+    _check_memory(n * info["dtype"].itemsize, n, where)
+    return n * info["dtype"].itemsize
+
+
+def _mrc_parsed(info: dict, data: np.ndarray, where: str) -> _Parsed:
+    axes = info["axes"]
+    if sorted(axes) != [1, 2, 3]:
+        axes = (3, 2, 1)
+    sp3 = [info["vsize"][a] for a in axes]
+    h_origin = info["origin"]
+    if any(h_origin):
+        phys = {3: h_origin[0], 2: h_origin[1], 1: h_origin[2]}
+        org3 = [phys[a] for a in axes]
+    else:
+        org3 = [s * (v if v > 0 else 1.0) for s, v in zip(info["start"], sp3, strict=True)]
+    lead = data.ndim - 3
+    if lead < 0:
+        _spatial_axes(data.shape, where)
+    spacing = [1.0] * lead + sp3
+    origin = [0.0] * lead + org3
+    return _Parsed(data, spacing, origin, {"mrc_axis_map": axes[::-1]})
+
+
+def _stream_mrc(mrcfile: Any) -> type:
+    """mrcfile's interpreter reading from a :class:`BoundedReader`: each block it asks for
+    (extended header, data) grows as it is inflated instead of being allocated up front
+    (the documented way to read from a stream without ``readinto``)."""
+
+    class _StreamMrc(mrcfile.mrcinterpreter.MrcInterpreter):
+        def _read_bytearray_from_stream(self, number_of_bytes):
+            buf = bytearray()
+            self._iostream.take(int(number_of_bytes), buf)
+            return buf, len(buf)
+
+    return _StreamMrc
+
+
+def _read_mrc_compressed(mrcfile: Any, path: Path, codec: str, where: str) -> _Parsed:
+    """``.mrc.gz``/``.map.bz2``...: the header is read first, then the stream is inflated
+    through mrcfile, never past 1024 + NSYMBT + the declared data bytes."""
+    what = f"cannot read {_label(path)} as MRC"
+    with open(path, "rb") as fh:
+        head = bytearray(BoundedReader(decompressed(fh, codec), what).read(1024))
+    if len(head) < 1024:
+        raise CvrInputError(f"{what}: it holds {len(head)} bytes, less than a 1024-byte header")
+    order = ">" if head[212:214] == b"\x11\x11" else "<"
+    (nsymbt,) = struct.unpack(order + "i", head[92:96])
+    if not 0 <= nsymbt <= _MAX_SKIP_BYTES:
+        raise CvrInputError(
+            f"{where}: extended header size NSYMBT = {nsymbt:,} bytes is not in "
+            f"0..{_MAX_SKIP_BYTES:,}; the header is corrupt"
+        )
+    head[92:96] = bytes(4)  # the header alone: its extended header is not in these bytes
+    interp = _stream_mrc(mrcfile)
+    with _library_errors(path, "MRC"):
+        info = _mrc_info(
+            mrcfile, interp(iostream=BoundedReader(io.BytesIO(head), what), header_only=True)
+        )
+    nbytes = _check_mrc_info(info, where)
+    with open(path, "rb") as fh:
+        reader = BoundedReader(decompressed(fh, codec), what, 1024 + nsymbt + nbytes)
+        with _library_errors(path, "MRC"):
+            data = interp(iostream=reader).data
+        reader.expect_end()
+    return _mrc_parsed(info, data, where)
+
+
 def _read_mrc(path: Path) -> _Parsed:
-    """MRC/CCP4 (``.mrc``, ``.map``, ``.ccp4``, ``.mrcs``) via mrcfile.
+    """MRC/CCP4 (``.mrc``, ``.map``, ``.ccp4``, ``.mrcs``; ``.gz``/``.bz2`` compressed) via
+    mrcfile.
 
     The array keeps mrcfile's stored order (sections, rows, columns), i.e.
     ``(z, y, x)`` for the standard ``mapc, mapr, maps = 1, 2, 3``.  Spacing per
@@ -827,36 +1328,20 @@ def _read_mrc(path: Path) -> _Parsed:
     times the spacing.
     """
     mrcfile = _import("mrcfile", "mrcfile", "MRC")
-    where = f"{path.name} (MRC)"
+    where = f"{_label(path)} (MRC)"
+    low = path.name.lower()
+    if low.endswith((".gz", ".bz2")):
+        return _read_mrc_compressed(
+            mrcfile, path, "gzip" if low.endswith(".gz") else "bzip2", where
+        )
     _check_mrc_extended_header(path, where)
     with _library_errors(path, "MRC"):
         with mrcfile.open(str(path), mode="r", header_only=True) as mrc:
-            h = mrc.header
-            nx, ny, nz = int(h.nx), int(h.ny), int(h.nz)
-            dtype = mrcfile.utils.data_dtype_from_header(h)
-            vox = mrc.voxel_size
-            vsize = {1: float(vox.x), 2: float(vox.y), 3: float(vox.z)}
-            axes = (int(h.maps), int(h.mapr), int(h.mapc))
-            h_origin = (float(h.origin.z), float(h.origin.y), float(h.origin.x))
-            start = (int(h.nzstart), int(h.nystart), int(h.nxstart))
-    _check_voxels((nz, ny, nx), where)
-    _check_dtype(dtype, where)
+            info = _mrc_info(mrcfile, mrc)
+    _check_mrc_info(info, where)
     with _library_errors(path, "MRC"), mrcfile.mmap(str(path), mode="r") as mrc:
         data = np.array(mrc.data)  # copy out of the map before it is closed
-    if sorted(axes) != [1, 2, 3]:
-        axes = (3, 2, 1)
-    sp3 = [vsize[a] for a in axes]
-    if any(h_origin):
-        phys = {3: h_origin[0], 2: h_origin[1], 1: h_origin[2]}
-        org3 = [phys[a] for a in axes]
-    else:
-        org3 = [s * (v if v > 0 else 1.0) for s, v in zip(start, sp3, strict=True)]
-    lead = data.ndim - 3
-    if lead < 0:
-        _spatial_axes(data.shape, where)
-    spacing = [1.0] * lead + sp3
-    origin = [0.0] * lead + org3
-    return _Parsed(data, spacing, origin, {"mrc_axis_map": axes[::-1]})
+    return _mrc_parsed(info, data, where)
 
 
 # --------------------------------------------------------------------------- TIFF
@@ -957,10 +1442,87 @@ def _check_tiff_series(series: Any, size: int, where: str) -> None:
                 )
 
 
+# OME UnitsLength symbols -> millimetres (pixel and reference-frame units have no length)
+_OME_MM = {
+    "km": 1e6, "hm": 1e5, "dam": 1e4, "m": 1e3, "dm": 1e2, "cm": 10.0, "mm": 1.0,
+    "\u00b5m": 1e-3, "\u03bcm": 1e-3, "um": 1e-3, "nm": 1e-6, "pm": 1e-9, "fm": 1e-12,
+    "\u00c5": 1e-7, "\u212b": 1e-7, "thou": 0.0254, "in": 25.4, "ft": 304.8, "yd": 914.4,
+    "pt": 25.4 / 72, "mi": 1609344.0,
+}  # fmt: skip
+
+
+def _ome_spacing(tif: Any, axes: str) -> list[float]:
+    """Per-axis spacing in mm from the first OME ``Pixels`` element's ``PhysicalSizeX/Y/Z``
+    (unit ``PhysicalSize*Unit``, micrometres when absent as OME specifies); NaN where the
+    file gives none or an unknown unit."""
+    from xml.etree import ElementTree
+
+    out = [math.nan] * len(axes)
+    try:
+        root = ElementTree.fromstring(tif.ome_metadata or "")
+    except (ElementTree.ParseError, TypeError, ValueError):
+        return out  # unreadable OME-XML: the spacing is defaulted
+    pixels = next((e for e in root.iter() if str(e.tag).rsplit("}", 1)[-1] == "Pixels"), None)
+    if pixels is None:
+        return out
+    for k, ax in enumerate(axes):
+        if ax not in "XYZ":
+            continue
+        scale = _OME_MM.get(pixels.get(f"PhysicalSize{ax}Unit", "\u00b5m"))
+        try:
+            value = float(pixels.get(f"PhysicalSize{ax}", "nan"))
+        except ValueError:
+            continue
+        if scale is not None:
+            out[k] = value * scale
+    return out
+
+
+# TIFF compression codes whose pure-Python fallback in tifffile inflates a segment whole
+_TIFF_INFLATE = {
+    8: zlib.decompressobj,
+    32946: zlib.decompressobj,
+    50013: zlib.decompressobj,
+    34925: lzma.LZMADecompressor,
+}
+
+
+def _check_tiff_segments(path: Path, series: Any, where: str) -> None:
+    """Inflate every zlib/LZMA strip or tile once, at most one byte past its declared size
+    (rows x columns x item size of a segment), and refuse one that holds more.
+
+    Without the ``imagecodecs`` package tifffile inflates a segment whole before cutting it
+    to size, so a small file could otherwise take gigabytes.  Damaged streams are left to
+    tifffile, which reports them.
+    """
+    with open(path, "rb") as fh:
+        for k, page in enumerate(series.pages):
+            if page is None:
+                continue
+            key = page.keyframe
+            factory = _TIFF_INFLATE.get(int(key.compression))
+            if factory is None:
+                continue
+            limit = math.prod(key.chunks) * np.dtype(series.dtype).itemsize
+            limit *= max(1, int(key.samplesperpixel))
+            for off, cnt in zip(page.dataoffsets, page.databytecounts, strict=False):
+                fh.seek(int(off))
+                try:
+                    got = len(factory().decompress(fh.read(int(cnt)), limit + 1))
+                except (zlib.error, lzma.LZMAError):
+                    continue
+                if got > limit:
+                    raise CvrInputError(
+                        f"{where}: a compressed strip/tile of page {k} inflates to more than "
+                        f"the {limit:,} bytes of its declared size; the file is corrupt (or a "
+                        "decompression bomb)"
+                    )
+
+
 def _read_tiff(path: Path) -> _Parsed:
     """Multi-page TIFF via tifffile (first image series), pages along axis 0."""
     tifffile = _import("tifffile", "tifffile", "TIFF")
-    where = f"{path.name} (TIFF)"
+    where = f"{_label(path)} (TIFF)"
     _check_tiff_ifd_chain(path, where)
     with _library_errors(path, "TIFF"), tifffile.TiffFile(str(path)) as tif:
         series = tif.series[0]
@@ -973,8 +1535,10 @@ def _read_tiff(path: Path) -> _Parsed:
                 f"{where}: image has {shape[axes.index('S')]} colour/sample channels (axes "
                 f"{axes!r}, shape {shape}); only single-channel (grayscale) TIFF is supported"
             )
-        spacing = _imagej_spacing(tif, axes)
+        spacing = _ome_spacing(tif, axes) if tif.is_ome else _imagej_spacing(tif, axes)
         _check_tiff_series(series, path.stat().st_size, where)
+        _check_tiff_segments(path, series, where)
+        _check_memory(int(series.nbytes), math.prod(shape), where)
         data = series.asarray()
         n_series = len(tif.series)
     return _Parsed(data, spacing, [0.0] * data.ndim, {"tiff_series": n_series})
@@ -1007,6 +1571,17 @@ def read_tiff_stack(
     Volume
         float32 data of shape ``(len(files), n1, n2)``.
     """
+    with _plain_errors():
+        return _read_tiff_stack(files, spacing, nan_policy, source)
+
+
+def _read_tiff_stack(
+    files: Sequence[str | os.PathLike],
+    spacing: tuple[float, float, float] | None,
+    nan_policy: str,
+    source: str | None,
+) -> Volume:
+    """:func:`read_tiff_stack` itself (which keeps its messages to one line)."""
     tifffile = _import("tifffile", "tifffile", "TIFF")
     _check_nan_policy(nan_policy)
     spacing = _check_spacing(spacing)
@@ -1017,33 +1592,36 @@ def read_tiff_stack(
             + (f" ({paths[0].name})" if paths else "")
         )
     for p in paths:
-        if not p.is_file():
-            raise CvrInputError(f"file not found: {p}")
+        _regular(p)
     out = None
     pix = [math.nan, math.nan]
     for k, p in enumerate(paths):  # one read per slice file (I/O bound)
-        _check_tiff_ifd_chain(p, f"{p.name} (TIFF)")
+        _check_tiff_ifd_chain(p, f"{_label(p)} (TIFF)")
         with _library_errors(p, "TIFF"), tifffile.TiffFile(str(p)) as tif:
             series = tif.series[0]
             shape = tuple(s for s in series.shape if s != 1)
             if len(shape) != 2:
                 raise CvrInputError(
-                    f"{p.name}: a stack slice must be one 2-D image, got shape "
+                    f"{_label(p)}: a stack slice must be one 2-D image, got shape "
                     f"{tuple(series.shape)}"
                 )
             if out is None:
-                _check_dtype(series.dtype, f"{p.name} (TIFF)")
-                _check_voxels((len(paths), *shape), f"{p.name} (TIFF stack)")
+                _check_dtype(series.dtype, f"{_label(p)} (TIFF)")
+                _check_voxels((len(paths), *shape), f"{_label(p)} (TIFF stack)")
+                n = len(paths) * math.prod(shape)
+                _check_memory(n * np.dtype(series.dtype).itemsize, n, f"{_label(p)} (TIFF stack)")
                 out = np.empty((len(paths), *shape), dtype=series.dtype)
                 axes = str(series.axes)
                 if len(axes) == 2:
                     pix = _imagej_spacing(tif, axes)
             elif shape != out.shape[1:] or np.dtype(series.dtype) != out.dtype:
                 raise CvrInputError(
-                    f"{p.name}: slice shape {shape} / dtype {np.dtype(series.dtype)} differs from "
+                    f"{_label(p)}: slice shape {shape} / dtype {np.dtype(series.dtype)} differs "
+                    "from "
                     f"the first slice {paths[0].name} ({out.shape[1:]}, {out.dtype})"
                 )
-            _check_tiff_series(series, p.stat().st_size, f"{p.name} (TIFF)")
+            _check_tiff_series(series, p.stat().st_size, f"{_label(p)} (TIFF)")
+            _check_tiff_segments(p, series, f"{_label(p)} (TIFF)")
             out[k] = series.asarray().reshape(shape)
     first = paths[0]
     # The slice distance is never stored in a 2-D slice: NaN marks it defaulted (1.0).
@@ -1063,17 +1641,18 @@ def _stack_files(path: Path) -> list[Path]:
         ]
         if not files:
             raise CvrInputError(
-                f"directory {path} holds no .tif/.tiff files; a directory is read as a TIFF "
-                "stack of 2-D slices"
+                f"folder {shown(path)} holds no .tif/.tiff files; give a volume file, or a "
+                "folder of 2-D TIFF slices (read as a stack)"
             )
     else:
         files = [Path(p) for p in glob.glob(os.fspath(path)) if os.path.isfile(p)]
         if not files:
-            raise CvrInputError(f"no files match the pattern {path}")
+            raise CvrInputError(f"no files match the pattern {shown(path)}")
         other = [p.name for p in files if p.suffix.lower() not in _TIFF_SUFFIXES]
         if other:
             raise CvrInputError(
-                f"the pattern {path} matches files that are not .tif/.tiff (e.g. {other[0]}); "
+                f"the pattern {shown(path)} matches files that are not .tif/.tiff (e.g. "
+                f"{shown(other[0])}); "
                 "a glob pattern is read as a TIFF stack"
             )
     return sorted(files, key=natural_sort_key)
@@ -1087,10 +1666,16 @@ _READERS = {
     ".nhdr": _read_nrrd,
     ".nii": _read_nifti,
     ".nii.gz": _read_nifti,
+    ".hdr": _read_nifti,
+    ".img": _read_nifti,
     ".mrc": _read_mrc,
     ".map": _read_mrc,
     ".ccp4": _read_mrc,
     ".mrcs": _read_mrc,
+    ".mrc.gz": _read_mrc,
+    ".mrc.bz2": _read_mrc,
+    ".map.gz": _read_mrc,
+    ".map.bz2": _read_mrc,
     ".tif": _read_tiff,
     ".tiff": _read_tiff,
 }
@@ -1169,9 +1754,11 @@ def read(
     Raises
     ------
     CvrInputError
-        Missing file, unknown extension, damaged file, wrong dimensionality,
-        non-numeric values, NaN/Inf under ``nan_policy="raise"``, a header
-        declaring more than :data:`MAX_VOXELS` voxels, a raw size mismatch.
+        Missing file, a folder/FIFO/device where a file is needed, unknown
+        extension, damaged file, wrong dimensionality, non-numeric values,
+        NaN/Inf under ``nan_policy="raise"``, a header declaring more than
+        :data:`MAX_VOXELS` voxels or more than memory can hold, compressed data
+        holding more than its header declares, a raw size mismatch.
     CvrSettingsError
         Malformed option values.
     CvrDependencyError
@@ -1180,21 +1767,22 @@ def read(
     _check_nan_policy(nan_policy)
     spacing = _check_spacing(spacing)
     p = Path(os.fspath(path)).expanduser()
-    if p.is_dir() or (not p.exists() and _GLOB_CHARS & set(str(p))):
-        vol = read_tiff_stack(
-            _stack_files(p), spacing=spacing, nan_policy=nan_policy, source=p.name
-        )
-        return replace(vol, meta=dict(vol.meta, path=str(p.absolute())))
-    if not p.is_file():
-        raise CvrInputError(f"file not found: {p}")
-    ext = _extension(p)
-    if ext is None:
-        raise CvrInputError(
-            f"unknown volume file type {p.name!r}; supported extensions: "
-            f"{', '.join(SUPPORTED_EXTENSIONS)} (or a directory / glob pattern of TIFF slices)"
-        )
-    if ext in _RAW_EXTENSIONS:
-        parsed = _read_raw(p, raw_shape, raw_dtype, raw_endian, raw_offset)
-    else:
-        parsed = _READERS[ext](p)
-    return _finish(parsed, p, _FORMAT_NAME[ext], nan_policy, spacing)
+    with _plain_errors():
+        if p.is_dir() or (not p.exists() and _GLOB_CHARS & set(str(p))):
+            vol = read_tiff_stack(
+                _stack_files(p), spacing=spacing, nan_policy=nan_policy, source=p.name
+            )
+            return replace(vol, meta=dict(vol.meta, path=str(p.absolute())))
+        _regular(p)  # a FIFO or device is refused by name, never opened
+        ext = _extension(p)
+        if ext is None:
+            raise CvrInputError(
+                f"unknown volume file type {p.name!r}; supported extensions: "
+                f"{', '.join(SUPPORTED_EXTENSIONS)} (or a directory / glob pattern of TIFF "
+                "slices)"
+            )
+        if ext in _RAW_EXTENSIONS:
+            parsed = _read_raw(p, raw_shape, raw_dtype, raw_endian, raw_offset)
+        else:
+            parsed = _READERS[ext](p)
+        return _finish(parsed, p, _FORMAT_NAME[ext], nan_policy, spacing)

@@ -108,6 +108,8 @@ def write_png(
     Parameters
     ----------
     path : str or path-like
+        Output file, replaced atomically through :func:`core.atomic.atomic_write` (only a
+        regular file is replaced; a symbolic link is followed and stays).
     rgba_premultiplied : ndarray, shape (H, W, 4)
         Premultiplied linear RGBA, row 0 at the top; finite.
     exposure : float, "auto" or None
@@ -124,7 +126,8 @@ def write_png(
     CvrInputError
         Wrong shape, non-numeric or non-finite pixels.
     CvrSettingsError
-        Bad exposure or unusable output path.
+        Bad exposure or unusable output path, or the write failed (an
+        :class:`core.errors.AtomicWriteError`: no space left, file too large...).
     """
     a = np.asarray(rgba_premultiplied)
     if a.ndim != 3 or a.shape[2] != 4 or 0 in a.shape:

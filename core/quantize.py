@@ -45,7 +45,9 @@ __all__ = [
 ]
 
 STEP_CODE_SCALE = 16  # step codes are in 1/16 octave
-MAX_STEP_CODE = 16 * 120  # |code| <= 1920, i.e. steps 2^-120..2^120: all a float32 volume needs
+# |code| <= 1920, i.e. steps 2^-120..2^120; the encoder caps larger codes (a volume spanning
+# +-3.4e38 asks for up to 2^130): a smaller step only lowers the error.
+MAX_STEP_CODE = 16 * 120
 
 
 def step_from_code(code: np.ndarray | int) -> np.ndarray:

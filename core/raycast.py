@@ -32,10 +32,12 @@ tiles still marching at depth step ``j`` are a prefix of the chunk.  The only
 Python loop is over depth steps; each step is a few vectorised passes over the
 live rays: float32 positions, flat indices into the zero-padded volume,
 ``np.take`` gathers (4 per sample on the paired layout, see :class:`_Trilinear`)
-and an in-place lerp.  Memory: the padded (paired) copy of the volume, 8 bytes per
-voxel (4 above :data:`PAIR_BYTES_MAX`), plus about 10 MiB of scratch, plus the
-whole-image buffers (:data:`BYTES_PER_PIXEL` bytes per pixel); images of more than
-:data:`MAX_PIXELS` pixels are refused up front.
+and an in-place lerp.  Memory of :func:`raycast`, beyond the caller's density: the RGBA
+result (:data:`BYTES_PER_PIXEL` = 16 bytes per pixel; the rays accumulate straight into
+it), the padded (paired) copy of the volume, 8 bytes per voxel (4 above
+:data:`PAIR_BYTES_MAX`), and at most :data:`SCRATCH_BYTES` of per-chunk scratch.  Images
+of more than :data:`MAX_PIXELS` pixels are refused up front, so at that limit (8192 x 8192)
+the ray caster holds 1 GiB of result plus the volume copy and the scratch.
 """
 
 from __future__ import annotations
@@ -43,15 +45,20 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import View
-from .composite import aggregate_avg, composite_front_to_back, finish_rgba, mean_depth
+from .composite import aggregate_avg, composite_front_to_back, mean_depth, xray_alpha
 from .errors import CvrInputError, CvrSettingsError
 from .perspective import PerspectiveView
 from .transfer import TransferFunction
 
 __all__ = ["MAX_PIXELS", "line_integrals", "march", "raycast", "ray_intervals", "supersampled"]
 
-#: Rays per chunk (about 10 MiB of scratch buffers).
+#: Rays per chunk (the scratch of one chunk stays under :data:`SCRATCH_BYTES`).
 CHUNK_RAYS = 1 << 16
+
+#: Bound on the memory :func:`raycast` and :func:`line_integrals` use besides their result
+#: and the padded volume copy: the sampler's buffers and one chunk's rays (about 400 bytes
+#: per ray of :data:`CHUNK_RAYS`, pinhole views included).
+SCRATCH_BYTES = 48 << 20
 
 #: Smallest accepted sampling step (voxels).
 MIN_STEP = 1e-3
@@ -62,13 +69,13 @@ TILE = 16
 #: Largest paired copy of the volume the sampler makes (bytes); beyond it, 8 gathers.
 PAIR_BYTES_MAX = 1 << 30
 
-#: Largest image (width x height) accepted: the whole-image accumulators and the RGBA
-#: result take about :data:`BYTES_PER_PIXEL` bytes per pixel (3 GiB at this limit).
+#: Largest image (width x height) accepted: its RGBA result takes
+#: :data:`BYTES_PER_PIXEL` bytes per pixel (1 GiB at this limit).
 MAX_PIXELS = 1 << 26
 
-#: Bytes per pixel of the whole-image buffers (float32 RGB + alpha accumulators, the
-#: float32 RGBA result and its temporaries).
-BYTES_PER_PIXEL = 48
+#: Bytes per pixel of the whole-image buffers: the float32 RGBA result, which the rays
+#: accumulate into (colour and opacity channels) and finish in place.
+BYTES_PER_PIXEL = 16
 
 #: Early-terminated rays are removed from the working set every this many steps.
 _COMPACT_EVERY = 8
@@ -103,7 +110,7 @@ def _check_image_size(view: View | PerspectiveView) -> None:
         gib = n * BYTES_PER_PIXEL / 2**30
         raise CvrSettingsError(
             f"image of {view.width}x{view.height} = {n:,} pixels exceeds the ray caster's limit "
-            f"MAX_PIXELS = 2**26 = {MAX_PIXELS:,} (it would need about {gib:.0f} GiB); "
+            f"MAX_PIXELS = 2**26 = {MAX_PIXELS:,} (its result alone would take {gib:.1f} GiB); "
             "use a smaller view size"
         )
 
@@ -429,8 +436,20 @@ def line_integrals(
     d = _check_density(density)
     step = _check_step(step)
     out = np.empty((view.height, view.width), np.float32)
+    _integrate_into(out.reshape(-1), d, view, step, s_max)
+    return out
+
+
+def _integrate_into(
+    flat_out: np.ndarray,
+    d: np.ndarray,
+    view: View | PerspectiveView,
+    step: float,
+    s_max: np.ndarray | None,
+) -> None:
+    """:func:`line_integrals` of checked arguments, written into ``flat_out`` (H * W,), which
+    may be a strided view (a channel of the RGBA result)."""
     sampler = _Trilinear(d, _max_chunk(view))
-    flat_out = out.reshape(-1)
     for rows in _chunks(view):
         batch = _Batch(view, rows, d.shape, step, s_max)
         acc = np.zeros(batch.ids.shape[0], np.float64)
@@ -441,7 +460,6 @@ def line_integrals(
             else:
                 acc[:m] += dv * (batch.lengths(m, j, step32) / step32)
         flat_out[batch.ids] = acc * step
-    return out
 
 
 def raycast(
@@ -493,14 +511,25 @@ def raycast(
         raise CvrSettingsError(f"early_exit must be within [0, 1), got {early_exit!r}")
     _check_view(view)
     _check_image_size(view)
-    if tf.kind == "xray":
-        x = line_integrals(density, view, step)
-        return finish_rgba(tf, (np.float32(tf.k) * x)[..., None], np.zeros_like(x))
-
     d = _check_density(density)
     step = _check_step(step)
-    rgb, alpha, _ = march(d, view, tf, step, ee)
-    return finish_rgba(tf, rgb, alpha)
+    # The rays accumulate into the result's channels and are finished there, chunk by chunk
+    # (the same values as finish_rgba of separate accumulators, without their memory).
+    out = np.zeros((view.height, view.width, 4), np.float32)
+    flat = out.reshape(-1, 4)
+    if tf.kind == "xray":
+        _integrate_into(flat[:, 0], d, view, step, None)
+    else:
+        _march_into(flat[:, : 1 if tf.is_grey else 3], flat[:, 3], None, d, view, tf, step, ee)
+    for r0 in range(0, flat.shape[0], CHUNK_RAYS):
+        part = flat[r0 : r0 + CHUNK_RAYS]
+        if tf.kind == "xray":
+            part[:, 0] *= np.float32(tf.k)
+            part[:, 3] = xray_alpha(part[:, 0], 1.0)
+        if tf.kind == "xray" or tf.is_grey:
+            part[:, 1] = part[:, 0]
+            part[:, 2] = part[:, 0]
+    return out
 
 
 def march(
@@ -521,13 +550,35 @@ def march(
     the segment ``[0, s_max]`` can be composited in front of what lies behind it
     (:mod:`core.perspective_split`).  ``density`` must be float32 (``_check_density``).
     """
-    d = density
     h, w = view.height, view.width
     nch = 1 if tf.is_grey else 3
     acc_rgb_img = np.zeros((h * w, nch), np.float32)
     acc_a_img = np.zeros(h * w, np.float32)
-    dnum_img = np.zeros(h * w, np.float32) if depth else None
-    dw_img = np.zeros(h * w, np.float32) if depth else None
+    dep_img = (np.zeros(h * w, np.float32), np.zeros(h * w, np.float32)) if depth else None
+    _march_into(acc_rgb_img, acc_a_img, dep_img, density, view, tf, step, early_exit, s_max)
+    dep = None
+    if depth:
+        dep = mean_depth(*dep_img).astype(np.float32).reshape(h, w)
+    return acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w), dep
+
+
+def _march_into(
+    acc_rgb_img: np.ndarray,
+    acc_a_img: np.ndarray,
+    dep_img: tuple[np.ndarray, np.ndarray] | None,
+    d: np.ndarray,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    step: float,
+    early_exit: float,
+    s_max: np.ndarray | None = None,
+) -> None:
+    """The loop of :func:`march`, accumulating into the given (H * W, C) colour and (H * W,)
+    opacity arrays (which may be strided views of the RGBA result) and, with ``dep_img``,
+    the depth numerator and weight (H * W,) each."""
+    depth = dep_img is not None
+    dnum_img, dw_img = dep_img if depth else (None, None)
+    nch = acc_rgb_img.shape[1]
     sampler = _Trilinear(d, _max_chunk(view))
     step32 = np.float32(step)
     ee = float(early_exit)
@@ -566,10 +617,6 @@ def march(
         if depth:
             dnum_img[batch.ids] = dnum
             dw_img[batch.ids] = dw
-    dep = None
-    if depth:
-        dep = mean_depth(dnum_img, dw_img).astype(np.float32).reshape(h, w)
-    return acc_rgb_img.reshape(h, w, nch), acc_a_img.reshape(h, w), dep
 
 
 #: Fine pixels ray cast per band of output rows by :func:`supersampled`.

@@ -673,9 +673,12 @@ def render_raycast(
 
     t0 = time.perf_counter()
     vol = codec.decode(cv)
-    dens = vol - np.float32(cv.value_min)
-    if cv.value_range > 0:
-        dens *= np.float32(1.0 / cv.value_range)
+    if cv.value_range > np.finfo(np.float32).max / 2:  # vol - min would overflow float32
+        dens = ((vol - np.float64(cv.value_min)) / cv.value_range).astype(np.float32)
+    else:
+        dens = vol - np.float32(cv.value_min)
+        if cv.value_range > 0:
+            dens *= np.float32(1.0 / cv.value_range)
     t1 = time.perf_counter()
     if samples == 1:
         rgba = raycast.raycast(dens, view, tf, **kwargs)

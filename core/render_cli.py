@@ -1,4 +1,11 @@
-"""``python -m core render``: render a .cvr to a self-describing OpenEXR (and PNG preview)."""
+"""``python -m core render``: render a .cvr to a self-describing OpenEXR (and PNG preview).
+
+Both outputs are checked before the render starts (different files, neither an input,
+each a writable regular-file path) and written as one :func:`core.atomic.atomic_batch`:
+the EXR and the PNG are complete in temporaries before either is renamed, and the old
+preview is removed before the new EXR takes its name, so an interrupted command leaves
+the old pair, the old EXR or the new EXR without a preview, or the new pair.
+"""
 
 from __future__ import annotations
 
@@ -64,7 +71,10 @@ def render_file(
 def render_command(a) -> int:
     """The CLI handler (arguments from core.cli)."""
     from . import exr, png
+    from .atomic import atomic_batch
+    from .safe_files import output_targets, shown
 
+    output_targets([a.output, a.preview], [a.input, a.table])  # before any work
     tf = _transfer(a.tf, a.k, a.table)
     res, view, cv, seconds = render_file(
         a.input,
@@ -90,10 +100,12 @@ def render_command(a) -> int:
         "cvr.supersample": int(a.supersample),
     }
     depth = np.where(np.isfinite(res.depth), res.depth, np.float32(1e10)).astype(np.float32)
-    exr.write_exr(a.output, res.rgba, depth=depth, attributes=attrs, half=a.half)
-    msg = f"{a.output}: {view.width}x{view.height}, {a.method}/{tf.kind}, {seconds:.3f} s"
+    with atomic_batch():  # renamed only when both are complete, the EXR first
+        exr.write_exr(a.output, res.rgba, depth=depth, attributes=attrs, half=a.half)
+        if a.preview:
+            png.write_png(a.preview, res.rgba, exposure="auto" if tf.kind == "xray" else None)
+    msg = f"{shown(a.output)}: {view.width}x{view.height}, {a.method}/{tf.kind}, {seconds:.3f} s"
     if a.preview:
-        png.write_png(a.preview, res.rgba, exposure="auto" if tf.kind == "xray" else None)
-        msg += f", preview {a.preview}"
+        msg += f", preview {shown(a.preview)}"
     print(msg)
     return 0

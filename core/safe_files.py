@@ -13,8 +13,15 @@ fail in one line and in bounded time and memory:
   A symbolic link is followed deliberately: the file it points to is replaced and
   the link stays.
 * :func:`distinct_outputs` -- the outputs of one command name different files.
+* :func:`output_targets` -- all of a command's outputs checked together before it
+  starts work, so a bad second output does not cost the work of the first.
 * :func:`loads_json` -- JSON parsed with a bound on nesting depth and on the
   digits of an integer, so a small file cannot exhaust the stack or the CPU.
+* :func:`decompressed` and :class:`BoundedReader` -- a gzip/bzip2 stream inflated
+  piece by piece, never past the size its header declares, and refused when it holds
+  more (a small compressed file cannot inflate to gigabytes).
+* :func:`memory_headroom` -- how much memory an allocation may still take, so a
+  reader can refuse a declared size up front instead of running out of memory.
 """
 
 from __future__ import annotations
@@ -23,15 +30,20 @@ import json
 import os
 import stat
 from collections.abc import Iterable
+from typing import Any, BinaryIO
 
 from .errors import CvrFormatError, CvrInputError, CvrSettingsError
 
 __all__ = [
+    "BoundedReader",
     "JSON_MAX_DEPTH",
     "JSON_MAX_INT_DIGITS",
+    "decompressed",
     "distinct_outputs",
     "loads_json",
+    "memory_headroom",
     "output_target",
+    "output_targets",
     "read_bounded",
     "regular_input",
     "shown",
@@ -181,6 +193,42 @@ def distinct_outputs(paths: Iterable[str | os.PathLike | None]) -> None:
         seen[key] = os.fspath(p)
 
 
+def output_targets(
+    paths: Iterable[str | os.PathLike | None],
+    inputs: Iterable[str | os.PathLike | None] = (),
+) -> list[str]:
+    """Check every output of one command before it reads or computes anything.
+
+    The outputs (``None`` entries, options not given, are skipped) must name different
+    files (:func:`distinct_outputs`), each must pass :func:`output_target` against every
+    input, and each folder must be writable by this process.
+
+    Returns
+    -------
+    list of str
+        The absolute files the outputs will create or replace, in order.
+
+    Raises
+    ------
+    CvrSettingsError
+        The first output that fails one of these checks, named in one line.
+    """
+    given = [p for p in paths if p is not None]
+    sources = [s for s in inputs if s is not None]
+    distinct_outputs(given)
+    targets = []
+    for p in given:
+        dest = output_target(p, sources)
+        folder = os.path.dirname(dest)
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise CvrSettingsError(
+                f"cannot write {shown(p)}: the folder {shown(folder)} is not writable "
+                "(permissions or a read-only file system)"
+            )
+        targets.append(dest)
+    return targets
+
+
 def _bounded_int(text: str) -> int:
     digits = len(text.lstrip("-"))
     if digits > JSON_MAX_INT_DIGITS:
@@ -239,3 +287,181 @@ def loads_json(text: str | bytes, what: str = "JSON"):
         raise CvrFormatError(f"{what} is not valid JSON ({exc})") from None
     except (ValueError, RecursionError) as exc:
         raise CvrFormatError(f"{what} is not acceptable JSON: {exc}") from None
+
+
+# --------------------------------------------------------------------------- bounded streams
+
+_PIECE = 1 << 24
+"""Largest piece one read asks of a decompressor (16 MiB), so no read holds two copies."""
+
+
+def decompressed(fh: BinaryIO, codec: str) -> BinaryIO:
+    """A reader of the ``codec`` (``"gzip"`` or ``"bzip2"``) stream starting at ``fh``'s position.
+
+    Both readers inflate at most ``n`` bytes per ``read(n)`` (the standard library passes
+    ``max_length`` to the decompressor), so wrapping one in :class:`BoundedReader` bounds
+    the output by what the caller asks for, not by what the stream holds.
+    """
+    if codec == "gzip":
+        import gzip
+
+        return gzip.GzipFile(fileobj=fh, mode="rb")
+    if codec == "bzip2":
+        import bz2
+
+        return bz2.BZ2File(fh, mode="rb")
+    raise ValueError(f"unknown codec {codec!r}")
+
+
+class BoundedReader:
+    """Read a stream in pieces, never more than ``limit`` bytes in all.
+
+    ``what`` names the data in messages (e.g. ``"v.nrrd (NRRD)"``); ``limit`` is the
+    number of bytes its header declares (``None``: not known yet; set it once it is).
+    Errors of the underlying decompressor become :class:`CvrInputError`.
+    """
+
+    def __init__(self, stream: BinaryIO, what: str, limit: int | None = None) -> None:
+        self.stream = stream
+        self.what = what
+        self.limit = limit
+        self.done = 0
+
+    def _call(self, fn: Any, arg: Any) -> Any:
+        import lzma
+        import zlib
+
+        try:
+            return fn(arg)
+        except (OSError, EOFError, zlib.error, lzma.LZMAError) as exc:
+            raise CvrInputError(f"{self.what}: the data is corrupt or truncated ({exc})") from None
+
+    def _room(self, n: int) -> int:
+        if self.limit is not None and self.done + n > self.limit:
+            raise CvrInputError(
+                f"{self.what}: reading past the {self.limit:,} bytes the header declares"
+            )
+        return n
+
+    def read(self, n: int) -> bytes:
+        """Up to ``n`` bytes (fewer only at the end of the stream)."""
+        parts = []
+        n = self._room(n)
+        while n > 0:
+            piece = self._call(self.stream.read, min(n, _PIECE))
+            if not piece:
+                break
+            parts.append(piece)
+            self.done += len(piece)
+            n -= len(piece)
+        return b"".join(parts)
+
+    def readinto(self, buf: Any) -> int:
+        """Fill ``buf`` (any writable buffer) as far as the stream goes; the bytes stored."""
+        view = memoryview(buf).cast("B")
+        self._room(len(view))
+        got = 0
+        while got < len(view):
+            n = self._call(self.stream.readinto, view[got : got + _PIECE])
+            if not n:
+                break
+            got += n
+        self.done += got
+        return got
+
+    def fill(self, buf: Any) -> None:
+        """Fill ``buf`` exactly; refuse a stream that ends first."""
+        got = self.readinto(buf)
+        need = memoryview(buf).nbytes
+        if got < need:
+            total = self.limit if self.limit is not None else self.done - got + need
+            raise CvrInputError(
+                f"{self.what}: the data ends after {self.done:,} of the {total:,} bytes the "
+                "header declares; the file is truncated or its header is corrupt"
+            )
+
+    def take(self, n: int, buf: bytearray) -> None:
+        """Append exactly ``n`` bytes to ``buf``, which grows only as the stream delivers (a
+        short stream costs what it holds, not what its header claims); refuse a short one."""
+        self._room(n)
+        end = len(buf) + n
+        while len(buf) < end:
+            piece = self.read(min(end - len(buf), _PIECE))
+            if not piece:
+                total = self.limit if self.limit is not None else self.done + end - len(buf)
+                raise CvrInputError(
+                    f"{self.what}: the data ends after {self.done:,} of the {total:,} bytes "
+                    "the header declares; the file is truncated or its header is corrupt"
+                )
+            buf += piece
+
+    def skip(self, n: int) -> None:
+        """Discard ``n`` bytes, one piece at a time; refuse a stream that ends first."""
+        self._room(n)
+        while n > 0:
+            piece = self.read(min(n, _PIECE))
+            if not piece:
+                raise CvrInputError(
+                    f"{self.what}: the data ends after {self.done:,} bytes, inside the "
+                    "bytes the header says to skip; the file is truncated or corrupt"
+                )
+            n -= len(piece)
+
+    def expect_end(self) -> None:
+        """Refuse a stream that holds more than the bytes read (one more byte is inflated)."""
+        import lzma
+        import zlib
+
+        try:
+            extra = self.stream.read(1)
+        except EOFError:
+            return  # the stream stops after the declared data, before its end marker
+        except (OSError, zlib.error, lzma.LZMAError) as exc:
+            if str(exc).startswith("Not a gzipped file"):
+                return  # bytes after the last gzip member (padding), as gzip tools allow
+            raise CvrInputError(f"{self.what}: the data is corrupt ({exc})") from None
+        if extra:
+            raise CvrInputError(
+                f"{self.what}: the compressed data holds more than the {self.done:,} bytes "
+                "the header declares; the file is corrupt (or a decompression bomb)"
+            )
+
+
+def _proc_kib(path: str, key: str) -> int | None:
+    """A ``key: N kB`` field of a Linux ``/proc`` file, in bytes (None where unknown)."""
+    try:
+        with open(path, encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def memory_headroom() -> int | None:
+    """Bytes this process can still allocate, as far as the system says; None if unknown.
+
+    The smaller of the address-space limit (``RLIMIT_AS``) less the address space in
+    use, and the memory the system has available (Linux ``MemAvailable`` + ``SwapFree``,
+    else the free physical pages).
+    """
+    known = []
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+        if soft != resource.RLIM_INFINITY:
+            used = _proc_kib("/proc/self/status", "VmSize") or 0
+            known.append(max(0, soft - used))
+    except (ImportError, OSError, ValueError, AttributeError):
+        pass  # no resource module (Windows) or no such limit
+    avail = _proc_kib("/proc/meminfo", "MemAvailable")
+    if avail is not None:
+        known.append(avail + (_proc_kib("/proc/meminfo", "SwapFree") or 0))
+    else:
+        try:
+            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            pass
+    return min(known) if known else None

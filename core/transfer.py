@@ -31,13 +31,13 @@ finite input.
 from __future__ import annotations
 
 import csv
-import json
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import CvrFormatError, CvrInputError, CvrSettingsError
+from .safe_files import loads_json, read_bounded, shown
 
 __all__ = ["TransferFunction", "KINDS", "load_table"]
 
@@ -48,6 +48,9 @@ K_MAX = 1e30
 
 #: Samples of a table resampled from a file whose D column is not uniformly spaced.
 RESAMPLE_T = 1024
+
+#: Largest table file read (bytes): far above any real table, small enough to parse at once.
+TABLE_MAX_BYTES = 1 << 22
 
 
 def _f32(x: np.ndarray | float) -> np.ndarray:
@@ -290,23 +293,24 @@ def load_table(path: str | os.PathLike, k: float = 1.0) -> TransferFunction:
     Raises
     ------
     CvrInputError
-        The file does not exist or cannot be read.
+        The file does not exist, is not a regular file (a folder, FIFO or device), is larger
+        than :data:`TABLE_MAX_BYTES` or cannot be read.
     CvrFormatError
-        The file cannot be parsed or lacks columns.
+        The file cannot be parsed (JSON nested too deep or with huge integers included) or
+        lacks columns.
     CvrSettingsError
         Values out of range, non-monotone ``D``, fewer than 2 rows.
     """
-    p = os.fspath(path)
-    ext = os.path.splitext(p)[1].lower()
+    path = os.fspath(path)
+    p = shown(path)  # messages name the file on one line
+    ext = os.path.splitext(path)[1].lower()
     if ext not in (".csv", ".json"):
-        raise CvrInputError(f"transfer-function table {p!r}: use a .csv or .json file")
+        raise CvrInputError(f"transfer-function table {p}: use a .csv or .json file")
+    data = read_bounded(path, "transfer-function table", TABLE_MAX_BYTES)
     try:
-        with open(p, encoding="utf-8") as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise CvrInputError(f"transfer-function table not found: {p}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CvrInputError(f"cannot read transfer-function table {p}: {exc}") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CvrInputError(f"cannot read transfer-function table {p}: not UTF-8 text") from None
     cols = _parse_csv(text, p) if ext == ".csv" else _parse_json(text, p)
     return _table_from_columns(cols, p, k)
 
@@ -343,10 +347,7 @@ def _parse_csv(text: str, p: str) -> np.ndarray:
 
 
 def _parse_json(text: str, p: str) -> np.ndarray:
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CvrFormatError(f"{p}: invalid JSON ({exc})") from None
+    obj = loads_json(text, f"transfer-function table {p}")  # bounded depth and digits
     try:
         if isinstance(obj, dict):
             lower = {str(key).upper(): v for key, v in obj.items()}

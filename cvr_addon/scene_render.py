@@ -232,17 +232,19 @@ def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
         raise errors.CvrSettingsError(
             f"cannot create the output folder {prepared.exr_path.parent}: {e.strerror or e}"
         ) from None
-    exr.write_exr(
-        prepared.exr_path, rgba, depth=layers.exr_depth(z), attributes=attrs, multilayer=True
-    )
-    if prepared.png_path is not None:
-        if all(job.tf.kind == "xray" for job in prepared.jobs):
-            # An X-ray image is emission only: shown over black, at an automatic exposure.
-            flat = rgba.copy()
-            flat[..., 3] = 1.0
-            png.write_png(prepared.png_path, flat, exposure="auto")
-        else:
-            png.write_png(prepared.png_path, rgba)
+    # One unit: a kill never leaves the new EXR beside the previous frame's PNG.
+    with core_module("atomic").atomic_batch():
+        exr.write_exr(
+            prepared.exr_path, rgba, depth=layers.exr_depth(z), attributes=attrs, multilayer=True
+        )
+        if prepared.png_path is not None:
+            if all(job.tf.kind == "xray" for job in prepared.jobs):
+                # An X-ray image is emission only: shown over black, at an automatic exposure.
+                flat = rgba.copy()
+                flat[..., 3] = 1.0
+                png.write_png(prepared.png_path, flat, exposure="auto")
+            else:
+                png.write_png(prepared.png_path, rgba)
 
 
 def _image(name: str, width: int, height: int, is_data: bool) -> bpy.types.Image:

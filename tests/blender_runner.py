@@ -724,6 +724,22 @@ def check_sidecar(s: Session) -> None:
         expect("orb.cvr" in str(e), f"message does not name the sidecar: {e}")
     else:
         raise AssertionError("a missing sidecar was not reported")
+    # A .blend may name a FIFO (reading it would hang Blender) or a device (endless):
+    # both are refused at once, without opening them.
+    fifo = folder / "pipe.cvr"
+    os.mkfifo(fifo)
+    for path, kind in ((str(fifo), "FIFO"), ("/dev/zero", "device")):
+        obj.cvr.sidecar_path = path
+        for read in (storage.payload_bytes, storage.payload_key):
+            start = time.perf_counter()
+            try:
+                read(obj)
+            except addon("core.errors").CvrInputError as e:
+                expect(kind in str(e) and "regular file" in str(e), f"{kind} sidecar: {e}")
+            else:
+                raise AssertionError(f"a {kind} sidecar was read")
+            expect(time.perf_counter() - start < 5, f"a {kind} sidecar took long to refuse")
+    fifo.unlink()
 
 
 @check("install")

@@ -1,13 +1,17 @@
 """Nothing lost: a writer killed with SIGKILL mid-write never damages the file it replaces.
 
 ``core.atomic.atomic_write`` (used by ``cvrfile.write``, ``exr.write_exr``, PNG previews
-and ``cvr decode``) writes a temporary file ``.<name>.<random>.tmp`` in the destination
-folder, fsyncs it and renames it over the destination.  A process killed before the
-rename cannot run any clean-up: the previous file must stay byte-identical, nothing
-partial may appear under the final name, and the orphaned temporary file keeps its own
-hidden name, which no reader mistakes for a volume, a ``.cvr`` or a TIFF slice (a later
-successful write does not remove it: atomic_write only cleans up after exceptions in its
-own process, as its docstring says).
+and ``cvr decode``) writes a temporary file ``.<name>.<pid>.<random>.tmp`` in the
+destination folder, fsyncs it and renames it over the destination.  A process killed
+before the rename cannot run any clean-up: the previous file must stay byte-identical,
+nothing partial may appear under the final name, and the orphaned temporary file keeps
+its own hidden name, which no reader mistakes for a volume, a ``.cvr`` or a TIFF slice.
+The next write of the same name removes it, since the pid it carries is gone.
+
+``cvr render -o X.exr --preview X.png`` writes both files as one
+:func:`core.atomic.atomic_batch`: killed at any point it leaves the old pair, the old
+EXR without a preview, the new EXR without a preview or the new pair, never a new EXR
+beside the old PNG.
 
 Each test runs the writer in a child interpreter:
 
@@ -163,6 +167,7 @@ def test_sigkill_mid_write_keeps_the_previous_file(tmp_path, kind, name):
         _wait_for(ready, proc)
         temps = _leftovers(folder, dest)
         assert len(temps) == 1 and _temp_pattern(dest).match(temps[0].name), temps
+        assert temps[0].name.startswith(f".{name}.{proc.pid}."), temps  # the writer's pid
         temp = temps[0]
         assert temp.stat().st_size >= 8192  # the new data are on their way
         assert dest.read_bytes() == old
@@ -180,9 +185,10 @@ def test_sigkill_mid_write_keeps_the_previous_file(tmp_path, kind, name):
         with pytest.raises(CvrInputError, match="unknown volume file type"):
             io_formats.read(temp)
         assert sorted(folder.glob("*.cvr")) == [dest]  # hidden: globs skip it
-        # a later write replaces the file and leaves the other process's orphan alone
+        # a later write replaces the file and removes the dead writer's orphan
         cvrfile.write(dest, cvrfile.from_bytes(old))
-        assert dest.read_bytes() == old and temp.exists()
+        assert dest.read_bytes() == old and not temp.exists()
+        assert _leftovers(folder, dest) == []
 
 
 def test_orphaned_temp_files_are_ignored_by_a_tiff_stack(tmp_path):
@@ -263,3 +269,73 @@ def test_killing_cvr_encode_never_leaves_a_partial_file(tmp_path):
         for p in tmp_path.iterdir():
             if p.name not in ("a.npy", "a.cvr"):
                 assert _temp_pattern(dest).match(p.name), p.name
+
+
+RENDER_CHILD = textwrap.dedent(
+    """
+    import os, signal, sys
+    from core import cli, png
+
+    point = sys.argv[1]
+    real_replace, renames = os.replace, []
+
+    def replace(src, dst):  # dies right before the n-th rename of the batch
+        renames.append(dst)
+        if point == f"rename{len(renames)}":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real_replace(src, dst)
+
+    os.replace = replace
+    if point == "staging":  # dies while the PNG's temporary is half written
+        real_write = png.atomic_write
+        def dying(path, fn, **kw):
+            def half(fh):
+                fh.write(b"half a png")
+                fh.flush()
+                os.kill(os.getpid(), signal.SIGKILL)
+            return real_write(path, half, **kw)
+        png.atomic_write = dying
+    sys.exit(cli.main(sys.argv[2:]))
+    """
+)
+
+
+@pytest.mark.parametrize(
+    "point, exr_state, png_state",
+    [("staging", "old", "old"), ("rename1", "old", "missing"), ("rename2", "new", "missing")],
+)
+def test_a_killed_render_never_leaves_a_new_exr_beside_an_old_preview(
+    tmp_path, point, exr_state, png_state
+):
+    exr = pytest.importorskip("core.exr")
+    pytest.importorskip("OpenEXR")
+    cvrfile.write(tmp_path / "v.cvr", cvrfile.from_bytes(_old_cvr()))
+    out, preview = tmp_path / "v.exr", tmp_path / "v.png"
+    out.write_bytes(b"old exr")
+    preview.write_bytes(b"old png")
+    args = ["render", str(tmp_path / "v.cvr"), "-o", str(out), "--preview", str(preview)]
+    proc = subprocess.run(
+        [sys.executable, "-c", RENDER_CHILD, point, *args],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        timeout=120,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+
+    def state(path: Path, old: bytes) -> str:
+        if not path.exists():
+            return "missing"
+        return "old" if path.read_bytes() == old else "new"
+
+    assert (state(out, b"old exr"), state(preview, b"old png")) == (exr_state, png_state)
+    if exr_state == "new":
+        channels, _ = exr.read_exr(out)
+        assert set("RGBA") <= set(channels)
+    # the next render completes the pair and removes the killed writer's temporaries
+    done = subprocess.run(
+        [sys.executable, "-m", "core", *args], cwd=ROOT, env=_env(), capture_output=True
+    )
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    assert state(out, b"old exr") == "new" and state(preview, b"old png") == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.cvr", "v.exr", "v.png"]

@@ -1163,7 +1163,7 @@ def test_regression_cvr_stats_not_an_object(stats):
 def test_regression_cvr_shape_overflow(dim):
     """Found by fuzzing (OverflowError from the float product); fixed in cvrfile."""
     blob = _cvr_with_header(lambda h: h.update(shape=[dim, 7, 9]))
-    with pytest.raises(CvrFormatError, match="shape"):
+    with pytest.raises(CvrFormatError, match="shape|digits"):  # 10**400: refused as JSON
         cvrfile.from_bytes(blob)
 
 
