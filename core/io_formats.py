@@ -277,16 +277,6 @@ def _library_errors(path: Path, fmt: str) -> Iterator[None]:
         ) from exc
 
 
-def _regular(path: Path, what: str = "file") -> None:
-    """:func:`regular_input`, with a name the OS cannot take (a NUL byte) refused too."""
-    try:
-        regular_input(path, what)
-    except ValueError as exc:
-        if isinstance(exc, CvrError):
-            raise
-        raise CvrInputError(f"cannot open {what} {shown(path)}: {exc}") from None
-
-
 def _gib(nbytes: float) -> str:
     return f"{nbytes / 2**30:.1f} GiB"
 
@@ -933,7 +923,7 @@ def _nrrd_file_paths(names: Sequence[str], path: Path) -> list[Path]:
     for k, n in enumerate(names):
         f = Path(n) if os.path.isabs(n) else folder / n
         try:
-            _regular(f)
+            regular_input(f)
         except CvrInputError as exc:
             text = str(exc) if len(str(exc)) <= 300 else str(exc)[:297] + "..."
             raise CvrInputError(
@@ -1060,7 +1050,7 @@ def _nifti_files(path: Path) -> tuple[Path, Path]:
     other = [path.with_name(stem + e) for e in (want, want.upper())]
     found = next((p for p in other if p.exists()), other[0])
     try:
-        _regular(found)
+        regular_input(found)
     except CvrInputError as exc:
         raise CvrInputError(f"{exc} (the {want} half of the NIfTI pair {_label(path)})") from None
     return (path, found) if ext.lower() == ".hdr" else (found, path)
@@ -1592,7 +1582,7 @@ def _read_tiff_stack(
             + (f" ({paths[0].name})" if paths else "")
         )
     for p in paths:
-        _regular(p)
+        regular_input(p)
     out = None
     pix = [math.nan, math.nan]
     for k, p in enumerate(paths):  # one read per slice file (I/O bound)
@@ -1773,7 +1763,7 @@ def read(
                 _stack_files(p), spacing=spacing, nan_policy=nan_policy, source=p.name
             )
             return replace(vol, meta=dict(vol.meta, path=str(p.absolute())))
-        _regular(p)  # a FIFO or device is refused by name, never opened
+        regular_input(p)  # a FIFO or device is refused by name, never opened
         ext = _extension(p)
         if ext is None:
             raise CvrInputError(

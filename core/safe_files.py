@@ -107,6 +107,8 @@ def regular_input(
         raise CvrInputError(f"{what} not found: {shown(path)}") from None
     except OSError as exc:
         raise CvrInputError(f"cannot open {what} {shown(path)}: {exc.strerror}") from None
+    except ValueError:  # a NUL byte, which no file name can hold
+        raise CvrInputError(f"{what} {shown(path)} is not a valid file name") from None
     if not stat.S_ISREG(st.st_mode):
         raise CvrInputError(f"{what} {shown(path)} is {_kind(st.st_mode)}, not a regular file")
     if max_bytes is not None and st.st_size > max_bytes:
