@@ -70,9 +70,10 @@ from benchmarks.common import (  # noqa: E402
     shared_data_root,
     write_json,
 )
-from core import codec, cvrfile  # noqa: E402
-from core.entropy import decode_rows  # noqa: E402
-from core.volume import as_volume  # noqa: E402
+from core.codec import volume_codec as codec
+from core.codec.entropy import decode_rows
+from core.format import cvrfile
+from core.volume import as_volume
 
 try:  # benchmark-only comparison
     import zfpy
@@ -142,7 +143,7 @@ _PRE = struct.Struct("<8sHHIIQQ")
 
 
 def cvr_sections(blob: bytes) -> dict:
-    """Byte counts of the sections of a .cvr file (see core.cvrfile)."""
+    """Byte counts of the sections of a .cvr file (see core.format.cvrfile)."""
     _, _, _, H, T, I, P = _PRE.unpack(blob[: _PRE.size])
     return {
         "total": len(blob),
@@ -703,7 +704,7 @@ def report_table2(res: dict) -> str:
     L = ["## 1. Table 2 of the paper (bits mode, c = 10)", ""]
     L.append(
         "Ratio = original bytes (stored dtype) / bytes of the real `.cvr` file "
-        "(`len(core.cvrfile.to_bytes(cv))`: header, Huffman table, index and payload). "
+        "(`len(core.format.cvrfile.to_bytes(cv))`: header, Huffman table, index and payload). "
         "PSNR uses peak = the volume's value range. \"ov1\" is the paper's (n+2)^3 "
         'expanded subcube, "ov0" stores n^3. The paper\'s figures are hipip, which has '
         "exactly neghip's size (66^3 bytes); for headsq_ct the nearest paper figures are its "
@@ -1104,7 +1105,7 @@ def report_throughput(res: dict) -> str:
         "raw), PSNR mode at the default 45 dB. MB/s = raw source bytes (1 byte/voxel, so also "
         f"Mvoxel/s) per second; median of {res['repeat']} run(s) after {res['warmup']} warm-up. "
         "Encode includes the step search and the verification decode that fills the stats; "
-        '"decode" is `core.codec.decode(cv)`, "file decode" is '
+        '"decode" is `core.codec.volume_codec.decode(cv)`, "file decode" is '
         "`decode(from_bytes(blob))` (checksums + parse + decode)."
     )
     L.append("")

@@ -1,4 +1,4 @@
-"""Throughput and compactness of the lossless stage (core.entropy).
+"""Throughput and compactness of the lossless stage (core.codec.entropy).
 
 Run ``python benchmarks/bench_entropy.py`` (B=4096 rows of L=512 coefficients)
 or ``--quick`` for a small smoke configuration.  The rows imitate quantized,
@@ -26,8 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.entropy import decode_rows, encode_rows  # noqa: E402
-from core.rle import symbol_size, tokenize_rows  # noqa: E402
+from core.codec.entropy import decode_rows, encode_rows
+from core.codec.rle import symbol_size, tokenize_rows
 
 
 def make_rows(n_rows: int, length: int, decay: float, seed: int = 0) -> np.ndarray:

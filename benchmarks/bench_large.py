@@ -45,14 +45,18 @@ CAPPED = ("encode", "render", "decode_raycast", "raycast")
 
 
 def _tf():
-    from core.transfer import TransferFunction
+    from core.render.transfer import TransferFunction
 
     return TransferFunction("exponential", 1.0)
 
 
 def _step(name: str, d: Path, side: int, reps: int) -> dict:
     """Run one step in this process; returns what it measured."""
-    from core import codec, cvrfile, io_formats, raycast, render
+    from core.codec import volume_codec as codec
+    from core.format import cvrfile
+    from core.io import formats as io_formats
+    from core.render import pipeline as render
+    from core.render import raycast
 
     vol_path, cvr_path = d / "volume.npy", d / "volume.cvr"
     if name == "make":

@@ -11,7 +11,7 @@ Parts (their tables: ``results/render/report.md``; the design notes they measure
 
 ``table3``
     MSE between the Fourier X-ray projection (``render`` with ``TransferFunction("xray")``)
-    and the spatial line integrals (``core.raycast.line_integrals``) of the *decoded*
+    and the spatial line integrals (``core.render.raycast.line_integrals``) of the *decoded*
     volume (codec error excluded; also against the original volume), for n = 4..32,
     the paper's view angles and a few oblique directions, quality ``paper``
     (trilinear frequency interpolation) and ``balanced`` (exact slice).  A whole-volume
@@ -35,12 +35,12 @@ Parts (their tables: ``results/render/report.md``; the design notes they measure
     X-ray time against error: CVR, whole-volume Fourier volume rendering
     (:mod:`benchmarks.fvr`) and the spatial line integrals, in one run.
 ``layers``
-    The measurements behind layer compositing's settings (:mod:`core.shear_warp`), on small
+    The measurements behind layer compositing's settings (:mod:`core.render.shear_warp`), on small
     synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
     base spacing against hard edges and against a hot voxel's X-ray sum, and a skewed,
     anisotropic view.
 ``inside``
-    Pinhole eyes inside the volume and next to it (:mod:`core.perspective_split`): the
+    Pinhole eyes inside the volume and next to it (:mod:`core.render.perspective_split`): the
     near box ray cast from the subcubes around the eye, depth zones of layers beyond,
     against one base plane and against decode + ray casting.
 
@@ -80,10 +80,12 @@ from benchmarks.common import (
     write_json,
 )
 from benchmarks.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
-from core import blocks, codec, fourier_projection, perspective_split, raycast
-from core import render as render_mod
-from core.camera import orthographic_view
-from core.transfer import TransferFunction
+from core.codec import blocks
+from core.codec import volume_codec as codec
+from core.render import fourier_projection, perspective_split, raycast
+from core.render import pipeline as render_mod
+from core.render.camera import orthographic_view
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 
 PSNR = 45.0  # codec target for every encode here (the default)
@@ -456,7 +458,7 @@ def fourier_fragments(cv, view, rec) -> dict:
 def composite_fragments(tf, fr: dict, lens: np.ndarray, keep: np.ndarray, hw) -> np.ndarray:
     """Composite Fourier fragments with the renderer's own batch compositor (grey channel).
 
-    Uses ``core.render._composite_batch`` (so only the path lengths differ from render());
+    Uses ``core.render.pipeline._composite_batch`` (so only the path lengths differ from render());
     falls back to the reference compositor if that private function is gone.
     """
     o = np.lexsort((fr["depth"][keep], fr["pix"][keep]))
@@ -755,7 +757,7 @@ PERSPECTIVE_CAMERAS = [((-0.3, -0.9, -0.3), 2.1), ((0.5, -0.2, 0.85), 3.0)]
 
 def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
     """Pinhole cameras on the large volume: perspective shear-warp
-    (:mod:`core.perspective_shear_warp`) and per-subcube compositing against perspective ray
+    (:mod:`core.render.perspective_shear_warp`) and per-subcube compositing against perspective ray
     casting, the runs interleaved; the ray caster both on the decoded data (decode + ray
     cast) and on the raw volume (ray cast only)."""
     shape, side, arr, reps = large_ct(quick)
@@ -830,9 +832,9 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     error at the default.
 
     One warm-up, then interleaved runs of each (median), so that the ratios are robust to
-    the load of a shared machine.  Calls :func:`core.shear_warp.render_layers` directly.
+    the load of a shared machine.  Calls :func:`core.render.shear_warp.render_layers` directly.
     """
-    from core import shear_warp
+    from core.render import shear_warp
 
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
@@ -990,7 +992,7 @@ def _cv_bytes(cv) -> int | None:
 
 def layers(quick: bool) -> dict:
     """Layer compositing's choices, measured (MSE x255 by the reference maximum, as the tests)."""
-    from core import shear_warp
+    from core.render import shear_warp
 
     def enc(a, n):
         return codec.encode(as_volume(a), codec.EncodeSettings(block=n, psnr=80.0))
@@ -1661,7 +1663,7 @@ def _md_inside(ins: dict, run: dict | None) -> list[str]:
         "## Pinhole eye inside the volume",
         "",
         f"headsq_ct resampled to {tuple(ins['shape'])}; the eye inside, 400 px focal "
-        "length at 512^2 (a 65-degree view). `core.perspective_split`: the near box "
+        "length at 512^2 (a 65-degree view). `core.render.perspective_split`: the near box "
         "(two subcubes around the eye) decoded and ray cast, the rest in depth zones "
         "of layers. Interleaved runs, median; MSE by the reference maximum against "
         "decode + ray casting. Peak traced memory while rendering." + merged,
@@ -1943,7 +1945,7 @@ NEXT_TO_GAPS = (3.0, 15.0, 60.0, 240.0)
 
 
 def inside(quick: bool) -> dict:
-    """Pinhole eyes inside the volume (core.perspective_split: near box ray cast, layers
+    """Pinhole eyes inside the volume (core.render.perspective_split: near box ray cast, layers
     beyond), against decode + ray casting and the ray caster on the raw volume, the runs
     interleaved; exponential k = 1 and X-ray (k = 0.02).  Then eyes next to the volume
     (``NEXT_TO_GAPS`` voxels in front of it): the split (the default there) against one
@@ -1995,7 +1997,7 @@ def inside(quick: bool) -> dict:
 
 
 def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
-    from core import perspective_shear_warp as psw
+    from core.render import perspective_shear_warp as psw
 
     tf = TransferFunction("exponential", 1.0)
     rows = []

@@ -41,9 +41,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import load_shared
-from core import codec, cvrfile, raycast, render
-from core.camera import orthographic_view
-from core.transfer import TransferFunction
+from core.codec import volume_codec as codec
+from core.format import cvrfile
+from core.render import pipeline as render
+from core.render import raycast
+from core.render.camera import orthographic_view
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,7 +304,7 @@ HEAD = {
     "512x512)",
     "large": "One run that does not fit the old way (`python -m benchmarks.bench_large`)",
     "zoom": "Zoomed-out views: accuracy against an antialiased reference (view (0.3, 0.5, "
-    "0.81), the image holds the volume; `level`: coarse super-blocks of core.lod; the "
+    "0.81), the image holds the volume; `level`: coarse super-blocks of core.render.lod; the "
     "reference is the ray caster at 4x4 samples per pixel, averaged)",
 }
 

@@ -311,7 +311,7 @@ def skewed_view(shape):
     """A non-orthogonal, anisotropic affine view of a volume of ``shape`` (what a Blender
     object with voxel spacing and shear gives): the default view along (0.3, -0.5, 0.8)
     with its columns mapped by a sheared, anisotropic scale about the volume centre."""
-    from core.camera import View, orthographic_view
+    from core.render.camera import View, orthographic_view
 
     v = orthographic_view(shape, (0.3, -0.5, 0.8))
     M = v.pixel_to_index.copy()
@@ -325,7 +325,7 @@ def skewed_view(shape):
 def look_at(eye, target, width: int, height: int, focal: float, up=(1.0, 0.0, 0.0)):
     """A pinhole camera at ``eye`` looking at ``target`` (index space), ``focal`` pixels
     from the image plane, image rows along ``up`` x forward (a PerspectiveView)."""
-    from core.perspective import PerspectiveView
+    from core.render.perspective import PerspectiveView
 
     eye = np.asarray(eye, float)
     f = np.asarray(target, float) - eye

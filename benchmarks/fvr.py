@@ -3,11 +3,11 @@
 X-ray only: one 3-D FFT of the whole zero-padded volume, computed once; then per view one
 central slice perpendicular to the view, interpolated trilinearly between the DFT samples,
 and one inverse 2-D FFT (the Fourier projection-slice theorem, as in
-:mod:`core.fourier_projection`, but for the whole volume at once).  A benchmark baseline,
+:mod:`core.render.fourier_projection`, but for the whole volume at once).  A benchmark baseline,
 not part of CVR: it needs the whole volume's spectrum in memory (complex64 of the padded
 grid: ``8 * pad^3`` bytes per voxel) and gives no occlusion.
 
-Frame: the views of :mod:`core.camera` (array-index space, pixel centre ``c + 1/2``).
+Frame: the views of :mod:`core.render.camera` (array-index space, pixel centre ``c + 1/2``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft
 
-from core.camera import View
+from core.render.camera import View
 
 
 class WholeVolumeFVR:

@@ -3,10 +3,10 @@
 The paper (Sec. 4, Table 4) isolates the error of the macro-voxel aggregate
 (Eqs. 24, 26, 28) from the error of the Fourier projection sums by computing the
 per-subcube sums ``sum D`` with *spatial-domain* summing.  This module does the
-same, independently of :mod:`core.render` and :mod:`core.fourier_projection`:
+same, independently of :mod:`core.render` and :mod:`core.render.fourier_projection`:
 
-* rays and samples are those of the ground-truth ray caster (:mod:`core.raycast`):
-  pixel-centre rays of the :class:`~core.camera.View`, samples at index-space
+* rays and samples are those of the ground-truth ray caster (:mod:`core.render.raycast`):
+  pixel-centre rays of the :class:`~core.render.camera.View`, samples at index-space
   distances ``s in step * Z`` inside the support ``[-1, N]`` of the trilinear
   interpolant (zero outside the array);
 * each sample is tagged with the subcube it falls in: subcube ``b`` along an axis
@@ -17,11 +17,11 @@ same, independently of :mod:`core.render` and :mod:`core.fourier_projection`:
   same tag: its sum ``step * sum D`` and length ``step * (number of samples)``
   (the paper's ``n`` of Eq. 26: the voxels on the ray inside the subcube);
 * when the ray leaves a subcube the segment becomes a macro-voxel with
-  :func:`core.composite.aggregate` and is composited front to back with
-  :func:`core.composite.composite_front_to_back` (Eqs. 29-30).
+  :func:`core.render.composite.aggregate` and is composited front to back with
+  :func:`core.render.composite.composite_front_to_back` (Eqs. 29-30).
 
 Only the transfer-function arithmetic is shared with the renderers (the functions
-of :mod:`core.composite`), so the reference measures the aggregate approximation
+of :mod:`core.render.composite`), so the reference measures the aggregate approximation
 and nothing else.  Closed forms it satisfies (tests/test_macrovoxel_reference.py):
 ``n = 1`` on axis-aligned views is the ray caster (one sample per macro-voxel);
 X-ray is the line integral; the exponential opacity (Eq. 24) is exact for any
@@ -34,9 +34,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.camera import View
-from core.composite import aggregate, composite_front_to_back, finish_rgba
-from core.transfer import TransferFunction
+from core.render.camera import View
+from core.render.composite import aggregate, composite_front_to_back, finish_rgba
+from core.render.transfer import TransferFunction
 
 __all__ = ["ray_samples", "macrovoxel_render", "segment_table", "composite_segments"]
 
@@ -103,7 +103,7 @@ class _Sampler:
 
 
 def _slab_edges(n: int, slabs: int) -> np.ndarray:
-    """Own-voxel edges of the depth slabs (as :meth:`core.fourier_projection.ProjectionPlan
+    """Own-voxel edges of the depth slabs (as :meth:`core.render.fourier_projection.ProjectionPlan
     .slab_ranges`): ``round(linspace(0, n, slabs + 1))``."""
     return np.linspace(0, n, slabs + 1).round().astype(np.int64)
 
@@ -164,7 +164,7 @@ def macrovoxel_render(
     Parameters
     ----------
     density : ndarray (N0, N1, N2)
-        Normalised density (as for :func:`core.raycast.raycast`).
+        Normalised density (as for :func:`core.render.raycast.raycast`).
     view : View
     tf : TransferFunction
     n : int
@@ -178,7 +178,7 @@ def macrovoxel_render(
 
     Returns
     -------
-    ndarray, float32, (H, W, 4): premultiplied RGBA like :func:`core.raycast.raycast`.
+    ndarray, float32, (H, W, 4): premultiplied RGBA like :func:`core.render.raycast.raycast`.
     """
     if n < 1 or not 1 <= slabs <= n:
         raise ValueError(f"need n >= 1 and 1 <= slabs <= n, got n={n}, slabs={slabs}")

@@ -22,7 +22,7 @@ def core_package_name() -> str:
 
 
 def core_module(name: str = "") -> ModuleType:
-    """Import ``core`` (``name=""``) or one of its submodules, e.g. ``core_module("codec")``.
+    """Import ``core`` (``name=""``) or a submodule, e.g. ``core_module("render.camera")``.
 
     Submodules are imported on demand so that the add-on registers even while a
     core module it only needs for one operation is missing or broken; the error

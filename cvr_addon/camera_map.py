@@ -149,7 +149,7 @@ class ViewMapping:
     width, height : int
         Image size in pixels.
     pixel_to_index : ndarray (4, 4)
-        ORTHO: ``M`` of :class:`core.camera.View`.  PERSP: ``[[K, eye], [0, 0, 0, 1]]``,
+        ORTHO: ``M`` of :class:`core.render.camera.View`.  PERSP: ``[[K, eye], [0, 0, 0, 1]]``,
         so that ``pixel_to_index @ [s (c+.5), s (r+.5), s, 1] = eye + s K [c+.5, r+.5, 1]``.
     eye : ndarray (3,) or None
         PERSP only: the camera centre in index space.
@@ -175,11 +175,11 @@ class ViewMapping:
         return self.kind == PERSP
 
     def core_view(self):
-        """The core's view object: ``core.camera.View`` or ``core.perspective.PerspectiveView``."""
+        """The core's view (``core.render.camera.View`` or ``...perspective.PerspectiveView``)."""
         if self.is_perspective:
-            pv = core_module("perspective").PerspectiveView
+            pv = core_module("render.perspective").PerspectiveView
             return pv(self.eye, self.pixel_to_ray, self.width, self.height)
-        return core_module("camera").View(self.pixel_to_index, self.width, self.height)
+        return core_module("render.camera").View(self.pixel_to_index, self.width, self.height)
 
     def t_to_z(self, t: np.ndarray) -> np.ndarray:
         """Blender Z of ray parameter ``t`` (ORTHO) or ``s`` (PERSP); ``inf`` stays ``inf``."""

@@ -19,13 +19,13 @@ __all__ = [
 ]
 
 CVR_SUFFIX = ".cvr"
-# Headerless voxel dumps (core.io_formats' "headerless raw" format): the shape,
+# Headerless voxel dumps (core.io.formats' "headerless raw" format): the shape,
 # dtype and byte order come from the operator's settings.
 RAW_SUFFIXES: tuple[str, ...] = (".raw", ".bin", ".dat")
-# Everything core.io_formats reads, plus already compressed .cvr files.
+# Everything core.io.formats reads, plus already compressed .cvr files.
 IMPORT_SUFFIXES: tuple[str, ...] = (
     CVR_SUFFIX,
-    *core_module("io_formats").SUPPORTED_EXTENSIONS,
+    *core_module("io.formats").SUPPORTED_EXTENSIONS,
 )
 
 

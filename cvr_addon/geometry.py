@@ -7,7 +7,7 @@ Axis mapping (array index -> object-local axis)::
     array axis 0 (slowest, "slices")  -> local z
 
 so a CT stored slice by slice (z, y, x order, the order every reader in
-``core.io_formats`` produces) stands upright in Blender, whose z axis points up.
+``core.io.formats`` produces) stands upright in Blender, whose z axis points up.
 
 One Blender unit is one unit of the file's voxel spacing (usually mm).  The box
 covers whole voxel cells: along each axis it is ``shape[k] * spacing[k]`` long

@@ -81,9 +81,9 @@ class VolumeJob:
     """One volume to render: data, view and settings (no Blender objects)."""
 
     name: str
-    compressed: Any  # core.codec.CompressedVolume
+    compressed: Any  # core.codec.volume_codec.CompressedVolume
     mapping: ViewMapping
-    tf: Any  # core.transfer.TransferFunction
+    tf: Any  # core.render.transfer.TransferFunction
     method: str = "FOURIER"
     quality: str = "BALANCED"
     source: str = ""
@@ -109,16 +109,16 @@ class VolumeJob:
         Balanced Fourier renders on the layer paths (orthographic, or a pinhole camera whose
         volume's far face is at most ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its
         near face), which keep the base plane at the voxels themselves.  A pinhole eye
-        inside or next to the volume is split (core.perspective_split): its near box is ray
+        inside or next to the volume is split (core.render.perspective_split): its near box is ray
         cast at the full pixel resolution, so it is rendered coarser and resampled as
         before."""
         if self.method != "FOURIER" or self.quality not in FULL_SIZE_QUALITIES:
             return False
         if not self.mapping.is_perspective:
             return True
-        psw = core_module("perspective_shear_warp")
+        psw = core_module("render.perspective_shear_warp")
         ratio = psw.depth_ratio(self.mapping.core_view(), self.compressed.shape)
-        return ratio <= core_module("perspective_split").SPLIT_DEPTH_RATIO
+        return ratio <= core_module("render.perspective_split").SPLIT_DEPTH_RATIO
 
     def render_mapping(self) -> ViewMapping:
         """The view actually rendered: the camera's, or a coarser one (module docstring)."""
@@ -183,7 +183,7 @@ def resample(rgba: np.ndarray, z: np.ndarray, width: int, height: int, fx: float
 
 
 def _call_renderer(job: VolumeJob, view, progress: Progress | None, cancel: Cancel | None):
-    render = core_module("render")
+    render = core_module("render.pipeline")
     errors = core_module("errors")
     if job.method == "RAYCAST":  # orthographic or perspective: the ground truth for both
         if cancel is not None and cancel():

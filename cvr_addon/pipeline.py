@@ -52,7 +52,7 @@ class PreparedVolume:
     name: str
     source_path: str
     data: bytes
-    compressed: Any  # core.codec.CompressedVolume
+    compressed: Any  # core.codec.volume_codec.CompressedVolume
     reencoded: bool
 
     @property
@@ -83,7 +83,7 @@ class PreparedVolume:
 
 
 def _read_volume(req: ImportRequest):
-    io_formats = core_module("io_formats")
+    io_formats = core_module("io.formats")
     if is_raw_path(req.path):
         return io_formats.read(
             req.path,
@@ -95,7 +95,7 @@ def _read_volume(req: ImportRequest):
 
 
 def _settings(req: ImportRequest):
-    codec = core_module("codec")
+    codec = core_module("codec.volume_codec")
     errors = core_module("errors")
     if req.rate_mode == "PSNR":
         rate = {"psnr": float(req.psnr)}
@@ -114,7 +114,7 @@ def prepare(
     Raises ``CvrError`` for anything wrong with the file or the settings.
     """
     errors = core_module("errors")
-    cvrfile = core_module("cvrfile")
+    cvrfile = core_module("format.cvrfile")
     if not req.path:
         raise errors.CvrInputError("no file was given")
     path = Path(req.path)
@@ -142,7 +142,9 @@ def prepare(
         if progress:
             progress(0.05 + 0.9 * fraction, message)
 
-    cv = core_module("codec").encode(volume, settings, progress=encode_progress, cancel=cancel)
+    cv = core_module("codec.volume_codec").encode(
+        volume, settings, progress=encode_progress, cancel=cancel
+    )
     data = cvrfile.to_bytes(cv)
     if progress:
         progress(1.0, "done")

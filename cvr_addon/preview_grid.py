@@ -2,7 +2,7 @@
 
 The DHT of the codec is normalised so that coefficient ``(0, 0, 0)`` of a stored
 subcube is the mean of its ``m^3`` (stored) voxels above the volume minimum
-(:mod:`core.hartley`, Eq. 12 with ``S = 1/N^3``).  One value per subcube is a
+(:mod:`core.codec.hartley`, Eq. 12 with ``S = 1/N^3``).  One value per subcube is a
 ``g0 x g1 x g2`` picture of the volume at ``1/n`` of its resolution, obtained
 without the inverse transform: only the entropy-coded streams are read.
 
@@ -30,7 +30,7 @@ def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
 
     ``0`` is the volume minimum and ``1`` its maximum; empty subcubes are 0.
     """
-    codec = core_module("codec")
+    codec = core_module("codec.volume_codec")
     errors = core_module("errors")
     means = np.zeros(int(np.prod(cv.grid)), np.float64)
     ids = cv.block_ids

@@ -224,7 +224,7 @@ def job_key(prepared: Prepared) -> tuple:
 
 
 def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
-    exr, png = core_module("exr"), core_module("png")
+    exr, png = core_module("image.exr"), core_module("image.png")
     errors = _errors()
     try:
         prepared.exr_path.parent.mkdir(parents=True, exist_ok=True)
@@ -233,7 +233,7 @@ def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
             f"cannot create the output folder {prepared.exr_path.parent}: {e.strerror or e}"
         ) from None
     # One unit: a kill never leaves the new EXR beside the previous frame's PNG.
-    with core_module("atomic").atomic_batch():
+    with core_module("files.atomic").atomic_batch():
         exr.write_exr(
             prepared.exr_path, rgba, depth=layers.exr_depth(z), attributes=attrs, multilayer=True
         )

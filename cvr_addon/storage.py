@@ -90,7 +90,7 @@ def write_sidecar(path: Path, data: bytes) -> None:
     Only a regular file is ever replaced: a folder, FIFO or device at ``path`` is
     refused with a ``CvrSettingsError``.
     """
-    core_module("atomic").atomic_write(path, lambda fh: fh.write(data))
+    core_module("files.atomic").atomic_write(path, lambda fh: fh.write(data))
 
 
 def sidecar_file(obj: bpy.types.Object) -> Path:
@@ -109,7 +109,7 @@ def sidecar_bytes(obj: bpy.types.Object) -> bytes:
     rel = obj.cvr.sidecar_path
     path = sidecar_file(obj)
     # A .blend can name any path: a FIFO would block Blender and /dev/zero never ends.
-    core_module("safe_files").regular_input(path, f"the sidecar of '{obj.name}' ({rel})")
+    core_module("files.guards").regular_input(path, f"the sidecar of '{obj.name}' ({rel})")
     try:
         return path.read_bytes()
     except OSError as e:
@@ -127,7 +127,7 @@ def payload_bytes(obj: bpy.types.Object) -> bytes:
 
 def load_compressed(obj: bpy.types.Object):
     """Decode ``obj``'s bytes into a ``core`` CompressedVolume."""
-    return core_module("cvrfile").from_bytes(payload_bytes(obj))
+    return core_module("format.cvrfile").from_bytes(payload_bytes(obj))
 
 
 def payload_key(obj: bpy.types.Object) -> tuple:
@@ -135,7 +135,7 @@ def payload_key(obj: bpy.types.Object) -> tuple:
     errors = core_module("errors")
     if obj.cvr.storage == "SIDECAR":
         path = sidecar_file(obj)
-        st = core_module("safe_files").regular_input(
+        st = core_module("files.guards").regular_input(
             path, f"the sidecar of '{obj.name}' ({obj.cvr.sidecar_path})"
         )
         return ("sidecar", str(path), st.st_size, st.st_mtime_ns)

@@ -3,7 +3,7 @@ own ColorRamp widget, held by a Blend texture, and sampled into the core's table
 
 The ramp's position is the normalised density ``D`` in [0, 1]; its RGB is the
 colour ``C(D)`` and its alpha the opacity per voxel of path length ``A(D)`` at
-``k = 1`` (:class:`core.transfer.TransferFunction`, kind ``"table"``).
+``k = 1`` (:class:`core.render.transfer.TransferFunction`, kind ``"table"``).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def sample_ramp(ramp: bpy.types.ColorRamp, samples: int = TABLE_SAMPLES):
 
 def transfer_function(obj: bpy.types.Object):
     """The core TransferFunction of a CVR object's settings (``CvrSettingsError`` if unusable)."""
-    transfer = core_module("transfer")
+    transfer = core_module("render.transfer")
     s = obj.cvr
     kind = _KINDS[s.transfer_function]
     if kind != "table":

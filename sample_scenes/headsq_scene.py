@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> dict:
     timings[f"{args.engine.lower()}_render_with_layer_s"] = time.perf_counter() - t0
     if scene.cvr.last_error:
         raise blender_setup.SetupError(f"the CVR layer failed: {scene.cvr.last_error}")
-    exr = importlib.import_module(f"{blender_setup.MODULE}.core.exr")
+    exr = importlib.import_module(f"{blender_setup.MODULE}.core.image.exr")
     attrs = exr.read_exr(args.out / "cvr_layer.exr")[1]
     timings["cvr_layer_s"] = float(attrs["cvr.render_seconds"])
     timings["cvr_layer_render_size"] = json.loads(attrs["cvr.render_size"])

@@ -512,7 +512,11 @@ def check_import_headsq(s: Session) -> None:
     path = headsq_path()
     if not path.is_file():
         raise Skip(f"sample data not found: {path} (set CVR_SHARED_DATA)")
-    codec, cvrfile, io_formats = core("codec"), core("cvrfile"), core("io_formats")
+    codec, cvrfile, io_formats = (
+        core("codec.volume_codec"),
+        core("format.cvrfile"),
+        core("io.formats"),
+    )
     storage = addon("cvr_addon.storage")
     b = bpy()
     reset()
@@ -557,7 +561,11 @@ def check_import_headsq(s: Session) -> None:
 def check_save_reload(s: Session) -> None:
     """Save the .blend, clear, reopen: object, settings and bytes are all still there."""
     b = bpy()
-    storage, cvrfile, codec = addon("cvr_addon.storage"), core("cvrfile"), core("codec")
+    storage, cvrfile, codec = (
+        addon("cvr_addon.storage"),
+        core("format.cvrfile"),
+        core("codec.volume_codec"),
+    )
     blend = s.scratch / "headsq.blend"
     b.ops.wm.save_as_mainfile(filepath=str(blend))
     reset()
@@ -576,7 +584,7 @@ def check_save_reload(s: Session) -> None:
 @check("install")
 def check_import_cvr_file(s: Session) -> None:
     """A .cvr input is loaded as it is (the stored bytes are the file's), not re-encoded."""
-    codec, cvrfile, volume = core("codec"), core("cvrfile"), core("volume")
+    codec, cvrfile, volume = core("codec.volume_codec"), core("format.cvrfile"), core("volume")
     storage = addon("cvr_addon.storage")
     reset()
     vol = volume.as_volume(sphere(), spacing=(2.0, 1.0, 0.5))
@@ -597,7 +605,7 @@ def check_import_raw(s: Session) -> None:
     """Headerless raw with shape, dtype and byte order from the operator."""
     import numpy as np
 
-    codec, cvrfile = core("codec"), core("cvrfile")
+    codec, cvrfile = core("codec.volume_codec"), core("format.cvrfile")
     storage = addon("cvr_addon.storage")
     reset()
     arr = (sphere(12) - 300).astype(">i2")
@@ -678,7 +686,11 @@ def check_sidecar(s: Session) -> None:
     import numpy as np
 
     b = bpy()
-    storage, codec, cvrfile = addon("cvr_addon.storage"), core("codec"), core("cvrfile")
+    storage, codec, cvrfile = (
+        addon("cvr_addon.storage"),
+        core("codec.volume_codec"),
+        core("format.cvrfile"),
+    )
     reset()
     folder = s.scratch / "sidecar"
     folder.mkdir()
@@ -880,8 +892,8 @@ def blob(shape=BLOB_SHAPE, centre=BLOB_INDEX, sigma: float = 1.3):
 
 
 def exr_channels(path: Path) -> tuple[dict, dict]:
-    """Channels and header of an EXR file, via the packaged core.exr."""
-    return core("exr").read_exr(path)
+    """Channels and header of an EXR file, via the packaged core.image.exr."""
+    return core("image.exr").read_exr(path)
 
 
 def exr_rgba(channels: dict, prefix: str = "ViewLayer.Combined."):
@@ -934,8 +946,10 @@ def blob_scene(s: Session, kind: str):
     vol = core("volume").as_volume(np.load(path), spacing=BLOB_SPACING)
     cvr_path = s.scratch / "blob.cvr"
     if not cvr_path.exists():
-        codec = core("codec")
-        core("cvrfile").write(cvr_path, codec.encode(vol, codec.EncodeSettings(block=4, psnr=55.0)))
+        codec = core("codec.volume_codec")
+        core("format.cvrfile").write(
+            cvr_path, codec.encode(vol, codec.EncodeSettings(block=4, psnr=55.0))
+        )
     expect(import_volume(filepath=str(cvr_path)) == {"FINISHED"}, "blob import failed")
     obj = b.data.objects["blob"]
     obj.location = (5.0, -3.0, 2.0)
@@ -1011,7 +1025,7 @@ def core_layer(cv, mapping, tf):
     """What the layer must be, straight from core.render: a balanced Fourier render of the
     camera's view at full size (fast and balanced are never resampled, whatever the
     magnification; see cvr_addon.layers).  Returns (rgba, [rendered width, height])."""
-    ref = core("render").render(cv, mapping.core_view(), tf, quality="balanced").rgba
+    ref = core("render.pipeline").render(cv, mapping.core_view(), tf, quality="balanced").rgba
     return ref, [mapping.width, mapping.height]
 
 
@@ -1038,7 +1052,7 @@ def check_camera_render(s: Session, kind: str) -> None:
     b = bpy()
     obj, cam = blob_scene(s, kind)
     scene = b.context.scene
-    cv = core("cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
+    cv = core("format.cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
     mapping = addon("cvr_addon.scene_render").mapping_for(scene, cam, obj, cv.shape, cv.spacing)
     # camera_map against Blender's world_to_camera_view: the 8 corners of the box.
     corners = box_corners_index(cv.shape)
@@ -1049,7 +1063,7 @@ def check_camera_render(s: Session, kind: str) -> None:
     expect(err[2] < 1e-4 * np.abs(want[:, 2]).max(), f"corner Z off by {err[2]}")
     centre_world = index_to_world(obj, cv.shape, cv.spacing, np.array([BLOB_INDEX], float))
     ((c0, r0, z0),) = to_pixels(scene, cam, centre_world[:, :3])
-    transfer = core("transfer")
+    transfer = core("render.transfer")
     for tf_kind, k in (("XRAY", 0.05), ("EXPONENTIAL", 3.0)):
         obj.cvr.transfer_function, obj.cvr.k = tf_kind, k
         out = s.scratch / f"layer_{kind.lower()}_{tf_kind.lower()}.exr"
@@ -1080,7 +1094,7 @@ def check_camera_render(s: Session, kind: str) -> None:
         mse = float(np.mean((ref - rgba) ** 2))
         expect(mse < 1e-8, f"{tf_kind}: EXR differs from core.render (MSE {mse:.3g})")
         if kind == "ORTHO":  # and close to the ground truth, ray casting at full size
-            truth = core("render").render_raycast(cv, mapping.core_view(), tf).rgba
+            truth = core("render.pipeline").render_raycast(cv, mapping.core_view(), tf).rgba
             err = float(np.sqrt(np.mean((truth - rgba) ** 2)) / max(truth.max(), 1e-9))
             s.data[f"ortho_{tf_kind.lower()}_rel_rms_vs_raycast"] = err
             expect(err < 0.05, f"{tf_kind}: relative RMS {err:.3f} against ray casting")
@@ -1111,7 +1125,7 @@ def check_render_perspective(s: Session) -> None:
     """Perspective camera: corners, blob position and depth match world_to_camera_view."""
     import inspect
 
-    params = inspect.signature(core("render").render).parameters
+    params = inspect.signature(core("render.pipeline").render).parameters
     if "PerspectiveView" not in str(params["view"].annotation):
         raise Skip("core.render does not accept a PerspectiveView yet")
     check_camera_render(s, "PERSP")
@@ -1138,8 +1152,10 @@ def check_render_colour_ramp(s: Session) -> None:
     expect(seen.any(), "the ramp render shows nothing")
     expect(np.all(rgba[seen, 0] > rgba[seen, 1]) and np.all(rgba[seen, 2] < 1e-3), "not red")
     opacity, colour = addon("cvr_addon.transfer_ramp").sample_ramp(ramp)
-    tf = core("transfer").TransferFunction("table", 2.0, opacity_table=opacity, color_table=colour)
-    cv = core("cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
+    tf = core("render.transfer").TransferFunction(
+        "table", 2.0, opacity_table=opacity, color_table=colour
+    )
+    cv = core("format.cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
     mapping = addon("cvr_addon.scene_render").mapping_for(
         b.context.scene, b.context.scene.camera, obj, cv.shape, cv.spacing
     )
@@ -1500,7 +1516,7 @@ def check_preview(s: Session) -> None:
 
     b = bpy()
     obj, _cam = blob_scene(s, "ORTHO")
-    cv = core("cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
+    cv = core("format.cvrfile").from_bytes(addon("cvr_addon.storage").payload_bytes(obj))
     out1 = s.scratch / "no_preview.exr"
     expect(b.ops.cvr.render(filepath=str(out1)) == {"FINISHED"}, "render failed")
     b.context.view_layer.objects.active = obj

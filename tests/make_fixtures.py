@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core import codec, cvrfile
+from core.codec import volume_codec as codec
+from core.format import cvrfile
 from core.volume import as_volume
 
 HERE = Path(__file__).parent / "fixtures"

@@ -1,6 +1,6 @@
 """Nothing lost: a writer killed with SIGKILL mid-write never damages the file it replaces.
 
-``core.atomic.atomic_write`` (used by ``cvrfile.write``, ``exr.write_exr``, PNG previews
+``core.files.atomic.atomic_write`` (used by ``cvrfile.write``, ``exr.write_exr``, PNG previews
 and ``cvr decode``) writes a temporary file ``.<name>.<pid>.<random>.tmp`` in the
 destination folder, fsyncs it and renames it over the destination.  A process killed
 before the rename cannot run any clean-up: the previous file must stay byte-identical,
@@ -9,7 +9,7 @@ its own hidden name, which no reader mistakes for a volume, a ``.cvr`` or a TIFF
 The next write of the same name removes it, since the pid it carries is gone.
 
 ``cvr render -o X.exr --preview X.png`` writes both files as one
-:func:`core.atomic.atomic_batch`: killed at any point it leaves the old pair, the old
+:func:`core.files.atomic.atomic_batch`: killed at any point it leaves the old pair, the old
 EXR without a preview, the new EXR without a preview or the new pair, never a new EXR
 beside the old PNG.
 
@@ -37,8 +37,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core import codec, cvrfile, io_formats
+from core.codec import volume_codec as codec
 from core.errors import CvrInputError
+from core.format import cvrfile
+from core.io import formats as io_formats
 from core.volume import as_volume
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +53,10 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from core import atomic, codec, cvrfile, exr
+    from core.files import atomic
+    from core.codec import volume_codec as codec
+    from core.format import cvrfile
+    from core.image import exr
     from core.volume import as_volume
 
     kind, dest, ready = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -274,7 +279,8 @@ def test_killing_cvr_encode_never_leaves_a_partial_file(tmp_path):
 RENDER_CHILD = textwrap.dedent(
     """
     import os, signal, sys
-    from core import cli, png
+    from core.cli import commands as cli
+    from core.image import png
 
     point = sys.argv[1]
     real_replace, renames = os.replace, []
@@ -307,7 +313,7 @@ RENDER_CHILD = textwrap.dedent(
 def test_a_killed_render_never_leaves_a_new_exr_beside_an_old_preview(
     tmp_path, point, exr_state, png_state
 ):
-    exr = pytest.importorskip("core.exr")
+    exr = pytest.importorskip("core.image.exr")
     pytest.importorskip("OpenEXR")
     cvrfile.write(tmp_path / "v.cvr", cvrfile.from_bytes(_old_cvr()))
     out, preview = tmp_path / "v.exr", tmp_path / "v.png"

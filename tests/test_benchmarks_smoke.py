@@ -15,7 +15,7 @@ import pytest
 
 from benchmarks import bench_codec
 from benchmarks.common import geomean, md_table, median_time
-from core import render
+from core.render import pipeline as render
 
 
 def test_bench_codec_quick(tmp_path):

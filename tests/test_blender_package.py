@@ -30,7 +30,7 @@ from blender_support import (  # noqa: E402
     run_checks,
 )
 
-from core.errors import CvrError, CvrFormatError, CvrInputError, CvrSettingsError  # noqa: E402
+from core.errors import CvrError, CvrFormatError, CvrInputError, CvrSettingsError
 from cvr_addon import build as addon_build  # noqa: E402
 from cvr_addon import chunks, formats, geometry  # noqa: E402
 
@@ -298,7 +298,7 @@ def test_core_located_beside_the_addon_package(tmp_path):
     spec.loader.exec_module(mod)
     assert mod.core_package_name() == "bl_ext_test.repo.cvr.core"
     with pytest.raises(ModuleNotFoundError, match="bl_ext_test"):
-        mod.core_module("codec")
+        mod.core_module("codec.volume_codec")
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -328,7 +328,7 @@ def test_box_geometry_axes_and_normals():
 
 
 def test_formats():
-    from core import io_formats
+    from core.io import formats as io_formats
 
     assert set(formats.IMPORT_SUFFIXES) == {".cvr", *io_formats.SUPPORTED_EXTENSIONS}
     assert set(formats.RAW_SUFFIXES) <= set(io_formats.SUPPORTED_EXTENSIONS)
@@ -383,7 +383,8 @@ def pipeline():
 
 
 def test_pipeline_encodes_and_loads(pipeline, tmp_path):
-    from core import codec, cvrfile
+    from core.codec import volume_codec as codec
+    from core.format import cvrfile
 
     src = tmp_path / "ball.npy"
     np.save(src, _ball())

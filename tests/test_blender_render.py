@@ -24,7 +24,7 @@ from blender_support import (  # noqa: E402
     run_checks,
 )
 
-from core.errors import CvrSettingsError  # noqa: E402
+from core.errors import CvrSettingsError
 from cvr_addon import camera_map, geometry, layers, outputs  # noqa: E402
 
 # ------------------------------------------------------------------ synthetic scenes
@@ -227,7 +227,7 @@ def test_perspective_view_and_depth_conversion():
     dist = s * m.ray_step_lengths()
     assert np.allclose(m.depth_to_z(dist), m.depth_scale * 2.5)
     assert np.isinf(m.depth_to_z(np.full((m.height, m.width), np.inf))).all()
-    # core.perspective's own projection agrees with ours
+    # core.render.perspective's own projection agrees with ours
     p = np.array([[3.0, 4.0, 5.0], [20.0, 1.0, 30.0]])
     assert np.allclose(pv.project(p)[:, :2], m.index_to_pixel(p)[:, :2])
 
@@ -341,7 +341,8 @@ def test_composite_per_pixel_order():
 
 @pytest.fixture(scope="module")
 def small_cv():
-    from core import codec, volume
+    from core import volume
+    from core.codec import volume_codec as codec
 
     idx = np.indices(SHAPE, dtype=np.float32)
     r2 = sum((idx[a] - c) ** 2 for a, c in enumerate((12, 14, 16)))
@@ -350,7 +351,7 @@ def small_cv():
 
 
 def test_render_volume_depth_and_attributes(small_cv):
-    from core import transfer
+    from core.render import transfer
 
     m, *_ = mapping_for("ortho", 48, 36)
     exp = layers.VolumeJob("v", small_cv, m, transfer.TransferFunction("exponential", 2.0))
@@ -380,7 +381,7 @@ def test_magnified_views_resample_only_high_and_ray_casting(small_cv):
     """Pixels narrower than a voxel: ray casting and ``HIGH`` render a coarser view of
     one-voxel pixels (then resample); ``FAST`` and ``BALANCED`` Fourier renders stay at full
     size (the core floors their base plane itself); ``min_footprint=None`` never resamples."""
-    from core import transfer
+    from core.render import transfer
 
     m, *_ = mapping_for("ortho", 480, 360)
     assert m.pixel_footprint(SHAPE) < 1.0
@@ -399,9 +400,9 @@ def test_magnified_views_resample_only_high_and_ray_casting(small_cv):
 
 
 def test_a_pinhole_eye_inside_the_volume_is_still_resampled(small_cv):
-    """Inside the volume the core splits the view (core.perspective_split), its near box ray
+    """Inside the volume the core splits the view (core.render.perspective_split), its near box ray
     cast at the pixels' resolution: the add-on keeps resampling that magnified view."""
-    from core import transfer
+    from core.render import transfer
 
     centre = index_to_world(np.array([[12.0, 14.0, 16.0]]))[0]
     cam = look_at(tuple(centre), tuple(centre + np.array([1.0, 0.2, 0.1])))
@@ -420,7 +421,7 @@ def test_a_pinhole_eye_right_next_to_the_volume_is_resampled_like_one_inside(sma
     """An eye just outside a face: the volume's far face is many times as far as its near
     face, so the core splits the view (perspective_split.SPLIT_DEPTH_RATIO) and the add-on
     resamples it, as for an eye inside; the same camera backed off takes the layer path."""
-    from core import perspective_shear_warp, perspective_split, transfer
+    from core.render import perspective_shear_warp, perspective_split, transfer
 
     tf = transfer.TransferFunction("exponential", 1.0)
     corners = frame("PERSP", 0.4, 0.3, (0.0, 0.0), 1.0)
@@ -438,8 +439,8 @@ def test_a_pinhole_eye_right_next_to_the_volume_is_resampled_like_one_inside(sma
 
 
 def test_render_all_cancel_and_empty(small_cv):
-    from core import transfer
     from core.errors import CvrCancelled, CvrInputError
+    from core.render import transfer
 
     m, *_ = mapping_for("ortho", 16, 12)
     job = layers.VolumeJob("v", small_cv, m, transfer.TransferFunction("exponential", 1.0))
@@ -472,7 +473,8 @@ def test_output_paths(tmp_path):
 
 
 def test_dc_grid_is_the_mean_of_each_decoded_subcube():
-    from core import codec, volume
+    from core import volume
+    from core.codec import volume_codec as codec
     from cvr_addon import preview_grid
 
     rng = np.random.default_rng(3)

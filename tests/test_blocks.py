@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core import blocks
+from core.codec import blocks
 from core.errors import CvrSettingsError
 
 

@@ -1,12 +1,12 @@
-"""Tests of core.camera: framing, pixel <-> index maps, validation."""
+"""Tests of core.render.camera: framing, pixel <-> index maps, validation."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.camera import View, default_up, orthographic_view
 from core.errors import CvrSettingsError
+from core.render.camera import View, default_up, orthographic_view
 
 SHAPE = (6, 5, 4)
 AXES = [np.eye(3)[a] * s for a in range(3) for s in (1.0, -1.0)]

@@ -6,7 +6,8 @@ from conftest import shared_data_path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core import codec, entropy, hartley, quantize
+from core.codec import entropy, hartley, quantize
+from core.codec import volume_codec as codec
 from core.errors import CvrCancelled, CvrInputError, CvrSettingsError
 from core.volume import as_volume
 
@@ -36,7 +37,7 @@ def test_bits_mode_coefficient_error_at_most_half_step(n, overlap):
     c = 6
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=n, bits=c, overlap=overlap))
     ids = cv.block_ids
-    from core import blocks
+    from core.codec import blocks
 
     exact = hartley.dht3(blocks.split(a.astype(np.float64) - a.min(), n, overlap, ids))
     got = codec.decode_spectra(cv)
@@ -96,7 +97,7 @@ def test_empty_subcubes_cost_nothing_and_are_flagged():
     a = np.zeros((32, 32, 32), np.float32)
     a[3:9, 4:7, 5:11] = smooth((6, 3, 6)) * 50
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=8, psnr=40))
-    from core import blocks
+    from core.codec import blocks
 
     zero = np.abs(blocks.split(a, 8)).reshape(64, -1).max(axis=1) == 0
     assert zero.sum() == 60 and np.all(cv.empty[zero])  # every all-zero subcube is flagged

@@ -8,7 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core import bitstream, blocks, codec, entropy, rle, volume
+from core import volume
+from core.codec import bitstream, blocks, entropy, rle
+from core.codec import volume_codec as codec
 from core.errors import CvrCancelled, CvrInputError
 from core.volume import as_volume
 
@@ -264,7 +266,7 @@ def test_encoding_a_mapped_volume_stays_in_bounded_memory(tmp_path, monkeypatch)
 
 
 def test_raw_files_are_mapped(tmp_path, monkeypatch):
-    from core import io_formats
+    from core.io import formats as io_formats
 
     a = np.arange(6 * 7 * 8, dtype=np.uint16).reshape(6, 7, 8)
     path = tmp_path / "v.raw"

@@ -1,12 +1,13 @@
-"""Tests of core.composite: macro-voxel aggregates (Sec. 3.3) and Eqs. 29-30."""
+"""Tests of core.render.composite: macro-voxel aggregates (Sec. 3.3) and Eqs. 29-30."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.camera import orthographic_view
-from core.composite import (
+from core.errors import CvrSettingsError
+from core.render.camera import orthographic_view
+from core.render.composite import (
     aggregate,
     aggregate_avg,
     composite_front_to_back,
@@ -15,9 +16,8 @@ from core.composite import (
     windows_open,
     xray_alpha,
 )
-from core.errors import CvrSettingsError
-from core.raycast import raycast
-from core.transfer import TransferFunction
+from core.render.raycast import raycast
+from core.render.transfer import TransferFunction
 
 TABLE = TransferFunction(
     "table",

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core import codec, cvrfile
+from core.codec import volume_codec as codec
 from core.errors import CvrFormatError, CvrInputError
+from core.format import cvrfile
 from core.volume import as_volume
 
 FIX = Path(__file__).parent / "fixtures"
@@ -181,7 +182,7 @@ def test_failed_write_keeps_existing_file(tmp_path, blob, monkeypatch):
 
 
 def test_cli_encode_info_decode(tmp_path, capsys):
-    from core.cli import main
+    from core.cli.commands import main
 
     a = sample((9, 9, 9)).astype(np.float32)
     src = tmp_path / "a.npy"
@@ -209,7 +210,7 @@ def test_cli_encode_info_decode(tmp_path, capsys):
     ],
 )
 def test_cli_errors_are_one_line(tmp_path, monkeypatch, capsys, argv, message):
-    from core.cli import main
+    from core.cli.commands import main
 
     monkeypatch.chdir(tmp_path)
     np.save("a.npy", sample((5, 5, 5)))
@@ -230,8 +231,8 @@ def test_cli_errors_are_one_line(tmp_path, monkeypatch, capsys, argv, message):
 def test_cli_render_fourier_raycast_and_supersampled(tmp_path, capsys):
     """``python -m core render``: both methods write a self-describing EXR (and a PNG
     preview); ``--supersample`` gives the raycast method's antialiased ground truth."""
-    from core import exr
-    from core.cli import main
+    from core.cli.commands import main
+    from core.image import exr
 
     g = np.mgrid[0:24, 0:20, 0:28].astype(np.float32)
     a = 200 * np.exp(-(((g[0] - 12) / 5) ** 2 + ((g[1] - 10) / 4) ** 2 + ((g[2] - 14) / 6) ** 2))

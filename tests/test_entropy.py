@@ -1,4 +1,4 @@
-"""Run-length + Huffman coding of coefficient rows (core.entropy, core.bitstream)."""
+"""Run-length + Huffman coding of coefficient rows (core.codec.entropy, core.codec.bitstream)."""
 
 import importlib.util
 from pathlib import Path
@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import core.entropy as entropy
-from core.bitstream import (
+import core.codec.entropy as entropy
+from core.codec.bitstream import (
     WINDOW16_BITS,
     pack_bits,
     payload_windows,
@@ -17,10 +17,10 @@ from core.bitstream import (
     peek_windows,
     peek_windows16,
 )
-from core.entropy import EncodedRows, bit_offsets_from_lengths, decode_rows, encode_rows
+from core.codec.entropy import EncodedRows, bit_offsets_from_lengths, decode_rows, encode_rows
+from core.codec.huffman import HuffmanTable
+from core.codec.rle import EOB, MAX_MAGNITUDE, NUM_SYMBOLS, make_symbol, tokenize_rows
 from core.errors import CvrFormatError, CvrInputError
-from core.huffman import HuffmanTable
-from core.rle import EOB, MAX_MAGNITUDE, NUM_SYMBOLS, make_symbol, tokenize_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""Tests of core.exr (OpenEXR output) and core.atomic (atomic replacement)."""
+"""Tests of core.image.exr (OpenEXR output) and core.files.atomic (atomic replacement)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import zlib
 import numpy as np
 import pytest
 
-from core import exr
-from core.atomic import atomic_write
 from core.errors import CvrDependencyError, CvrFormatError, CvrInputError, CvrSettingsError
+from core.files.atomic import atomic_write
+from core.image import exr
 
 pytest.importorskip("OpenEXR")
 
@@ -241,7 +241,7 @@ def test_failed_write_keeps_existing_file(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ["keep.exr"]
 
 
-# -- core.atomic ---------------------------------------------------------------------------
+# -- core.files.atomic ---------------------------------------------------------------------------
 
 
 def test_atomic_write_creates_and_replaces(tmp_path):

@@ -1,4 +1,4 @@
-"""The separable slice of the base plane (core.fourier_projection) against the dense
+"""The separable slice of the base plane (core.render.fourier_projection) against the dense
 per-point operator and numpy's inverse real FFT (an independent evaluation of the same
 formula)."""
 
@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom, skewed_view
-from core import blocks, codec, fourier_projection, hartley, shear_warp
-from core.camera import orthographic_view
+from core.codec import blocks, hartley
+from core.codec import volume_codec as codec
+from core.render import fourier_projection, shear_warp
+from core.render.camera import orthographic_view
 from core.volume import as_volume
 
 OBLIQUE = [(0.3, 0.5, 0.8), (1, 1, 1), (-0.2, 0.9, -0.4), (0.05, -0.1, 1.0), (0.9, -0.3, 0.2)]

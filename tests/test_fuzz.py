@@ -1,7 +1,7 @@
 """Hostile inputs: mutated .cvr files, damaged volume files and corrupt entropy streams.
 
 Every reader either succeeds or raises a :class:`~core.errors.CvrError` subclass with a
-message (for ``core.cvrfile.from_bytes``: :class:`~core.errors.CvrFormatError`), and
+message (for ``core.format.cvrfile.from_bytes``: :class:`~core.errors.CvrFormatError`), and
 nothing else:
 
 * never another exception type (a ``TypeError`` escaping from a parser is a bug);
@@ -52,9 +52,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis_profiles import examples
 
-from core import codec, cvrfile, entropy, io_formats
+from core.codec import entropy
+from core.codec import volume_codec as codec
+from core.codec.huffman import HuffmanTable
 from core.errors import CvrError, CvrFormatError, CvrInputError
-from core.huffman import HuffmanTable
+from core.format import cvrfile
+from core.io import formats as io_formats
 from core.volume import as_volume
 
 try:  # POSIX only: the address-space cap
@@ -1194,9 +1197,9 @@ def test_regression_cvr_hostile_steps_decode_to_inf(change):
 
     Accepting such a header is fine only if decoding and rendering stay finite.
     """
-    from core import render
-    from core.camera import orthographic_view
-    from core.transfer import TransferFunction
+    from core.render import pipeline as render
+    from core.render.camera import orthographic_view
+    from core.render.transfer import TransferFunction
 
     def apply(h):
         for key, v in change.items():

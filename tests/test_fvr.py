@@ -5,8 +5,8 @@ import numpy as np
 
 from benchmarks.common import blob_phantom
 from benchmarks.fvr import WholeVolumeFVR
-from core import raycast
-from core.camera import orthographic_view
+from core.render import raycast
+from core.render.camera import orthographic_view
 
 
 def _mse_refmax(img, ref):

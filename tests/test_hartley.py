@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core.hartley import dht3, dht_to_dft, idht3
+from core.codec.hartley import dht3, dht_to_dft, idht3
 
 
 def direct_dht(f: np.ndarray) -> np.ndarray:

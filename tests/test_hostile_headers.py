@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 from bounded_run import assert_one_line_error, run_cli
 
-import core.raycast as rc
-from core import codec, cvrfile
-from core.camera import orthographic_view
-from core.cli import main
-from core.composite import finish_rgba
+import core.render.raycast as rc
+from core.cli.commands import main
+from core.codec import volume_codec as codec
 from core.errors import CvrError, CvrFormatError, CvrInputError
-from core.transfer import TransferFunction, load_table
+from core.format import cvrfile
+from core.render.camera import orthographic_view
+from core.render.composite import finish_rgba
+from core.render.transfer import TransferFunction, load_table
 from core.volume import as_volume
 
 F32_MAX = float(np.finfo(np.float32).max)

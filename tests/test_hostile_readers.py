@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from bounded_run import assert_one_line_error, run_cli
 
-from core import io_formats
 from core.errors import CvrInputError
+from core.io import formats as io_formats
 
 MIB = 1 << 20
 BOMB = 200 * MIB  # what each compressed bomb inflates to (its file is ~0.2-1 MB)
@@ -604,7 +604,7 @@ def test_core_imports_with_numpy_alone(tmp_path):
         "import sys\n"
         "for m in ('nrrd', 'nibabel', 'mrcfile', 'tifffile'):\n"
         "    sys.modules[m] = None\n"
-        "import core.io_formats, core.safe_files\n"
+        "import core.io.formats, core.files.guards\n"
         "print('ok')\n"
     )
     root = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""Length-limited canonical Huffman codes (core.huffman)."""
+"""Length-limited canonical Huffman codes (core.codec.huffman)."""
 
 import heapq
 import itertools
@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from core.codec.huffman import MAX_CODE_LENGTH, HuffmanTable, code_lengths
 from core.errors import CvrFormatError, CvrInputError
-from core.huffman import MAX_CODE_LENGTH, HuffmanTable, code_lengths
 
 
 def heap_huffman_lengths(freqs):

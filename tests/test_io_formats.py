@@ -1,4 +1,4 @@
-"""Tests of core.io_formats: every reader against files written by an independent writer."""
+"""Tests of core.io.formats: every reader against files written by an independent writer."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from conftest import shared_data_path
 
 from core.errors import CvrDependencyError, CvrInputError, CvrSettingsError
-from core.io_formats import (
+from core.io.formats import (
     MAX_VOXELS,
     SUPPORTED_EXTENSIONS,
     describe_formats,

@@ -1,9 +1,9 @@
-"""The layer loop's overlap-add (core.layers) against an independent per-window sum."""
+"""The layer loop's overlap-add (core.render.layers) against an independent per-window sum."""
 
 import numpy as np
 import pytest
 
-from core import layers
+from core.render import layers
 
 
 def _naive(img, starts, box):

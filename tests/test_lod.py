@@ -1,4 +1,4 @@
-"""Coarse levels of detail (core.lod) and the minifying warp (core.shear_warp)."""
+"""Coarse levels of detail (core.render.lod) and the minifying warp (core.render.shear_warp)."""
 
 from collections import defaultdict
 
@@ -6,20 +6,13 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom as phantom
-from core import (
-    blocks,
-    codec,
-    fourier_projection,
-    hartley,
-    lod,
-    raycast,
-    render,
-    shear_warp,
-    zigzag,
-)
-from core.camera import orthographic_view
+from core.codec import blocks, hartley, zigzag
+from core.codec import volume_codec as codec
 from core.errors import CvrInputError, CvrSettingsError
-from core.transfer import TransferFunction
+from core.render import fourier_projection, lod, raycast, shear_warp
+from core.render import pipeline as render
+from core.render.camera import orthographic_view
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, mse255
 
@@ -299,7 +292,7 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
     plane of one far-face voxel (capped) and averaged down, closer to a supersampled
     perspective ray casting than the plane at the pixel."""
     from benchmarks.common import framing_camera
-    from core import perspective_shear_warp
+    from core.render import perspective_shear_warp
 
     a = phantom((40, 36, 44), edge=0.7) * 4.0
     cv = _encode(a)

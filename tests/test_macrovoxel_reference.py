@@ -10,9 +10,9 @@ from benchmarks.macrovoxel_reference import (
     macrovoxel_render,
     segment_table,
 )
-from core.camera import View, orthographic_view
-from core.raycast import line_integrals, raycast
-from core.transfer import TransferFunction
+from core.render.camera import View, orthographic_view
+from core.render.raycast import line_integrals, raycast
+from core.render.transfer import TransferFunction
 
 TFS = {
     "exponential": TransferFunction("exponential", 3.0),

@@ -1,6 +1,6 @@
 """Outputs never destroy what they should not: devices, FIFOs, inputs, old files.
 
-Every output of ``cvr encode|decode|render`` goes through :mod:`core.atomic`, which
+Every output of ``cvr encode|decode|render`` goes through :mod:`core.files.atomic`, which
 replaces only a regular file, follows a symbolic link to the file it names, turns a
 failed write (no space, file too large) into one error line with the old file intact,
 and removes orphaned temporaries of earlier, killed writers.  The commands check all
@@ -25,11 +25,14 @@ import numpy as np
 import pytest
 from bounded_run import assert_one_line_error, run_cli
 
-from core import atomic, codec, cvrfile, safe_files
-from core.atomic import STALE_SECONDS, atomic_batch, atomic_write
-from core.cli import main
+from core.cli.commands import main
+from core.codec import volume_codec as codec
 from core.errors import AtomicWriteError, CvrError, CvrSettingsError
-from core.safe_files import output_target, output_targets
+from core.files import atomic
+from core.files import guards as safe_files
+from core.files.atomic import STALE_SECONDS, atomic_batch, atomic_write
+from core.files.guards import output_target, output_targets
+from core.format import cvrfile
 from core.volume import as_volume
 
 posix_only = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs POSIX FIFOs")

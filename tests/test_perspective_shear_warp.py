@@ -1,13 +1,15 @@
-"""Perspective shear-warp (core.perspective_shear_warp) against perspective ray casting,
+"""Perspective shear-warp (core.render.perspective_shear_warp) against perspective ray casting,
 the per-subcube path and closed forms."""
 
 import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom, framing_camera, look_at
-from core import codec, perspective_shear_warp, perspective_split, raycast, render
+from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
-from core.transfer import TransferFunction
+from core.render import perspective_shear_warp, perspective_split, raycast
+from core.render import pipeline as render
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_raycast import _unit_rays
 from tests.test_render import XRAY, density, encode, mse255
@@ -40,7 +42,7 @@ def test_xray_matches_perspective_line_integrals(blobs, eye, distance):
     pv = _camera(eye, distance)
     res = render.render(cv, pv, XRAY, quality="high")
     # eyes one diagonal away see the far face at up to 2.2 times the near face's distance;
-    # beyond SPLIT_DEPTH_RATIO views are split into depth zones (core.perspective_split)
+    # beyond SPLIT_DEPTH_RATIO views are split into depth zones (core.render.perspective_split)
     ratio = perspective_shear_warp.depth_ratio(pv, SHAPE)
     want = "layers" if ratio <= perspective_split.SPLIT_DEPTH_RATIO else "split"
     assert res.stats["compositing"] == want
@@ -125,7 +127,7 @@ def test_min_spacing_is_met_on_the_far_face():
 
 def test_eye_inside_the_volume_is_split_not_refused(blobs):
     """No layer axis: the default (and ``layers``) split the view
-    (core.perspective_split); per-subcube compositing is still there on request."""
+    (core.render.perspective_split); per-subcube compositing is still there on request."""
     cv, _ = blobs
     inside = look_at([11.5, 9.5, 14.0], [11.5, 9.5, 27.0], 16, 16, 12.0)
     tf = TransferFunction("exponential", 1.0)

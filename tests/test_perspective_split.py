@@ -1,4 +1,4 @@
-"""Pinhole eyes inside the volume (core.perspective_split) and the pieces it is built from:
+"""Pinhole eyes inside the volume (core.render.perspective_split) and the pieces it is built from:
 region decoding, ray casting up to a per-pixel distance, layer renders of a range of planes
 for some pixels, against ray casting, closed forms and the unsplit renderer."""
 
@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom, look_at
-from core import codec, perspective_shear_warp, perspective_split, raycast, render
-from core.transfer import TransferFunction
+from core.codec import volume_codec as codec
+from core.render import perspective_shear_warp, perspective_split, raycast
+from core.render import pipeline as render
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, encode, mse255
 

@@ -1,8 +1,8 @@
-"""The pinhole layer projector (core.perspective_shear_warp._Projector) and its pieces,
+"""The pinhole layer projector (core.render.perspective_shear_warp._Projector) and its pieces,
 against independent straightforward forms: the shift phases, the whole projection in the
 old per-plane form, the bilinear kernel's closed form for one voxel, the kernel choice of
-pinhole renders (core.render.pinhole_layer_window) and the general overlap-add of
-core.layers on the projector's transposed image layout."""
+pinhole renders (core.render.pipeline.pinhole_layer_window) and the general overlap-add of
+core.render.layers on the projector's transposed image layout."""
 
 from collections import defaultdict
 from types import SimpleNamespace
@@ -11,11 +11,19 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom, look_at
-from core import blocks, codec, layers, perspective_shear_warp, perspective_split, raycast, render
+from core.codec import blocks
+from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
-from core.fourier_projection import _dirichlet, dft_from_dht, plane_idft
-from core.perspective_shear_warp import PerspectiveFrame, _phases, _Projector, perspective_frame
-from core.transfer import TransferFunction
+from core.render import layers, perspective_shear_warp, perspective_split, raycast
+from core.render import pipeline as render
+from core.render.fourier_projection import _dirichlet, dft_from_dht, plane_idft
+from core.render.perspective_shear_warp import (
+    PerspectiveFrame,
+    _phases,
+    _Projector,
+    perspective_frame,
+)
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_layers import _naive as _naive_overlap
 from tests.test_perspective_shear_warp import CENTRE, SHAPE, _camera
@@ -414,7 +422,7 @@ def test_invalid_kernel_is_refused(blobs):
 
 
 # ---------------------------------------------------------------------------------------
-# 6. the general overlap-add of core.layers
+# 6. the general overlap-add of core.render.layers
 
 
 def _projector_layout(rng, B, ns, S_r, S_c):

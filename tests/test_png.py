@@ -1,4 +1,4 @@
-"""Tests of core.png, decoding the files with an independent zlib-based PNG reader."""
+"""Tests of core.image.png, decoding the files with an independent zlib-based PNG reader."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from core.errors import CvrInputError, CvrSettingsError
-from core.png import auto_exposure, write_png
+from core.image.png import auto_exposure, write_png
 
 
 def _decode_png(data: bytes):

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core import quantize as qz
+from core.codec import quantize as qz
 from core.errors import CvrSettingsError
 
 

@@ -1,4 +1,4 @@
-"""Tests of core.raycast against closed forms and an independent sampler (SciPy)."""
+"""Tests of core.render.raycast against closed forms and an independent sampler (SciPy)."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-import core.raycast as rc
+import core.render.raycast as rc
 from benchmarks.common import look_at
-from core.camera import View, orthographic_view
 from core.errors import CvrInputError, CvrSettingsError
-from core.raycast import line_integrals, ray_intervals, raycast
-from core.transfer import TransferFunction
+from core.render.camera import View, orthographic_view
+from core.render.raycast import line_integrals, ray_intervals, raycast
+from core.render.transfer import TransferFunction
 
 AXES = [np.eye(3)[a] * s for a in range(3) for s in (1.0, -1.0)]
 OBLIQUE = [(0.48, 0.1, 0.95), (0.25, 0.25, 0.25), (-0.3, 0.8, -0.52), (1.0, -1e-7, 2e-7)]

@@ -4,11 +4,13 @@ import numpy as np
 import pytest
 
 from benchmarks.common import blob_phantom as phantom
-from core import codec, raycast, render
-from core.camera import View, orthographic_view
+from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
-from core.perspective import PerspectiveView
-from core.transfer import TransferFunction
+from core.render import pipeline as render
+from core.render import raycast
+from core.render.camera import View, orthographic_view
+from core.render.perspective import PerspectiveView
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 
 XRAY = TransferFunction("xray", 1.0)
@@ -73,11 +75,11 @@ def test_hard_edges_match_trilinear_ray_sums():
     # layer compositing: the cubic warp from the base plane is the residual (measured 2.76);
     # a base plane at half the pixel size brings it to the same floor (measured 0.24)
     assert mse255(render.render(cv, view, XRAY).rgba[..., 0], ref) < 3.0
-    from core import shear_warp
+    from core.render import shear_warp
 
     rgb, *_ = shear_warp.render_layers(cv, view, XRAY, margin=3, slabs=1, spacing_factor=0.5)
     assert mse255(rgb[..., 0], ref) < 0.5
-    from core import fourier_projection
+    from core.render import fourier_projection
 
     plan = fourier_projection.plan_projection(view, 4, 0, "exact", 3, 1, "band")
     assert plan.oversample == 1

@@ -1,4 +1,4 @@
-"""Run-length tokens (core.rle): exact token sequences, inverse, value bits, errors."""
+"""Run-length tokens (core.codec.rle): exact token sequences, inverse, value bits, errors."""
 
 import numpy as np
 import pytest
@@ -6,8 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from core.errors import CvrFormatError, CvrInputError
-from core.rle import (
+from core.codec.rle import (
     EOB,
     MAX_MAGNITUDE,
     NUM_SYMBOLS,
@@ -24,6 +23,7 @@ from core.rle import (
     valid_symbol_mask,
     value_to_bits,
 )
+from core.errors import CvrFormatError, CvrInputError
 
 
 def tokens_of(row):

@@ -1,21 +1,16 @@
-"""Layer compositing on the base plane (core.shear_warp) against geometry and ray casting."""
+"""Layer compositing on the base plane (core.render.shear_warp) against geometry and ray casting."""
 
 import numpy as np
 import pytest
 
 from benchmarks.common import skewed_view
-from core import (
-    blocks,
-    codec,
-    fourier_projection,
-    perspective_shear_warp,
-    raycast,
-    render,
-    shear_warp,
-)
-from core.camera import View, orthographic_view
+from core.codec import blocks
+from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
-from core.transfer import TransferFunction
+from core.render import fourier_projection, perspective_shear_warp, raycast, shear_warp
+from core.render import pipeline as render
+from core.render.camera import View, orthographic_view
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, encode, mse255, phantom
 

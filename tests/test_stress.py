@@ -34,10 +34,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis_profiles import examples
 
-from core import blocks, codec, cvrfile, hartley, io_formats, quantize, raycast, render
-from core.camera import MAX_IMAGE_SIDE, View, orthographic_view
+from core.codec import blocks, hartley, quantize
+from core.codec import volume_codec as codec
 from core.errors import CvrInputError, CvrSettingsError
-from core.transfer import TransferFunction
+from core.format import cvrfile
+from core.io import formats as io_formats
+from core.render import pipeline as render
+from core.render import raycast
+from core.render.camera import MAX_IMAGE_SIDE, View, orthographic_view
+from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_codec import rows_of
 
@@ -505,9 +510,11 @@ def test_batch_size_does_not_change_the_image(tf):
 _THREAD_SCRIPT = textwrap.dedent(
     """
     import sys, numpy as np
-    from core import codec, raycast, render
-    from core.camera import orthographic_view
-    from core.transfer import TransferFunction
+    from core.codec import volume_codec as codec
+    from core.render import raycast
+    from core.render import pipeline as render
+    from core.render.camera import orthographic_view
+    from core.render.transfer import TransferFunction
     from core.volume import as_volume
     a = np.random.default_rng(1).normal(size=(12, 10, 11)).astype(np.float32)
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=45))
@@ -569,9 +576,12 @@ _LIMIT_SCRIPT = textwrap.dedent(
         for line in open("/proc/self/status"):
             if line.startswith("VmSize:"):
                 return int(line.split()[1]) * 1024
-    from core import codec, cvrfile, raycast, render
-    from core.camera import View, orthographic_view
-    from core.transfer import TransferFunction
+    from core.codec import volume_codec as codec
+    from core.format import cvrfile
+    from core.render import raycast
+    from core.render import pipeline as render
+    from core.render.camera import View, orthographic_view
+    from core.render.transfer import TransferFunction
     from core.volume import as_volume
     budget = int(sys.argv[2])
     resource.setrlimit(resource.RLIMIT_AS, (vm() + budget, resource.RLIM_INFINITY))

@@ -1,4 +1,4 @@
-"""Tests of core.transfer: closed-form opacities, tables, table files."""
+"""Tests of core.render.transfer: closed-form opacities, tables, table files."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from core.errors import CvrFormatError, CvrInputError, CvrSettingsError
-from core.transfer import TransferFunction, load_table
+from core.render.transfer import TransferFunction, load_table
 
 D = np.linspace(-0.25, 1.25, 61, dtype=np.float32)  # includes values outside [0, 1]
 DC = np.clip(D.astype(np.float64), 0, 1)

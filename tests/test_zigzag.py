@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core.zigzag import coefficient_order, frequency_rank, zigzag_3d
+from core.codec.zigzag import coefficient_order, frequency_rank, zigzag_3d
 
 
 @pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 8, 10, 17])

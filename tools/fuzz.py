@@ -22,7 +22,7 @@ Exit status: 0 when no new failure was found, 1 otherwise, 2 on bad arguments.
 
 Targets: ``cvr`` = ``cvrfile.from_bytes`` (+ decode of accepted files), the file readers
 ``read``/``read_header``/``read_subcube_spectrum`` and ``entropy.decode_rows``; the
-others = ``core.io_formats.read`` on files written to a temporary folder (``nrrd``
+others = ``core.io.formats.read`` on files written to a temporary folder (``nrrd``
 covers attached, gzip and detached headers; ``nifti`` .nii and .nii.gz; ``tiff`` plain
 and zlib).
 """

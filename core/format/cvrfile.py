@@ -1,0 +1,551 @@
+"""The ``.cvr`` file: a versioned, indexed, checksummed container for a CompressedVolume.
+
+Layout (all integers little-endian; format version 1.0)::
+
+    offset  size  field
+    0       8     magic  b"\\x89CVR\\r\\n\\x1a\\n"
+    8       2     version major (1)        -- a reader refuses other majors
+    10      2     version minor (0)        -- newer minors stay readable
+    12      4     H = header length        (<= 1 MiB)
+    16      4     T = Huffman table length (<= 64 KiB)
+    20      8     I = index length
+    28      8     P = payload length
+    36      4     CRC32 of bytes 0..35
+    40      H     header: UTF-8 JSON (shape, dtype, spacing, origin, value range,
+                  settings n/Z/c/PSNR/table/dead zone/zig-zag, transform, grid,
+                  step base, DC step, row length, stats, tool version)
+            4     CRC32 of the header
+            T     Huffman table (code length per symbol, see core.codec.huffman)
+            4     CRC32 of the table
+            I     index: ceil(G/8) bytes of "empty" flags (one bit per subcube,
+                  C order over the grid, MSB first), 1 byte w, then the bit length
+                  of each stored subcube's stream in w bits each (MSB first),
+                  padded to a byte
+            4     CRC32 of the index
+            P     payload: the stored subcubes' streams, concatenated bit-wise in
+                  subcube order; stream k starts at the sum of the lengths before it
+            4     CRC32 of the payload
+
+The file size must be exactly ``40 + H + T + I + P + 16``.  Every length is
+checked against that size and against the header (grid, number of stored
+subcubes) before anything of the size the header declares is allocated, so a
+truncated, corrupt or hostile file is rejected with :class:`CvrFormatError`.
+The header is parsed with bounded nesting and integer length
+(:func:`core.files.guards.loads_json`) and every field's type and range is checked
+(a forged header with valid checksums gets no further).  :func:`verify` checks
+every checksum, reading the file in chunks, without decoding anything.
+One subcube can be read without reading the others: :func:`read_subcube_spectrum`
+reads the header, table and index, then seeks to that subcube's bytes.
+
+Writes are atomic (temporary file in the same folder, fsync, rename): a crash
+never leaves a half-written file under the final name, and an existing file is
+replaced only by a complete new one.
+"""
+
+from __future__ import annotations
+
+import binascii
+import io
+import json
+import math
+import os
+import struct
+from dataclasses import asdict, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..codec import quantize
+from ..codec.entropy import EncodedRows, decode_rows
+from ..codec.huffman import HuffmanTable
+from ..codec.volume_codec import CompressedVolume, EncodeSettings, rows_to_spectra
+from ..errors import CvrFormatError, CvrInputError, CvrSettingsError
+from ..files.atomic import atomic_write
+from ..files.guards import loads_json, regular_input, shown
+
+__all__ = [
+    "MAGIC",
+    "VERSION",
+    "MAX_VOXELS",
+    "to_bytes",
+    "from_bytes",
+    "write",
+    "read",
+    "read_header",
+    "read_subcube_spectrum",
+    "verify",
+]
+
+MAGIC = b"\x89CVR\r\n\x1a\n"
+VERSION = (1, 0)
+MAX_VOXELS = 2**34
+MAX_HEADER = 1 << 20
+MAX_TABLE = 1 << 16
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+_PRE = struct.Struct("<8sHHIIQQ")  # 36 bytes, then its CRC
+PREAMBLE = _PRE.size + 4
+
+
+def _crc(b: bytes | memoryview) -> int:
+    return binascii.crc32(b) & 0xFFFFFFFF
+
+
+def _pack_index(empty: np.ndarray, bit_lengths: np.ndarray) -> bytes:
+    flags = np.packbits(empty.astype(np.uint8))
+    bl = np.asarray(bit_lengths, dtype=np.uint64)
+    w = int(bl.max()).bit_length() if bl.size else 0
+    w = max(w, 1)
+    if bl.size:
+        bits = ((bl[:, None] >> np.arange(w - 1, -1, -1, dtype=np.uint64)) & 1).astype(np.uint8)
+        packed = np.packbits(bits.ravel())
+    else:
+        packed = np.zeros(0, dtype=np.uint8)
+    return flags.tobytes() + bytes([w]) + packed.tobytes()
+
+
+def _unpack_index(b: bytes, n_blocks: int, n_stored: int) -> tuple[np.ndarray, np.ndarray]:
+    nf = (n_blocks + 7) // 8
+    if len(b) < nf + 1:
+        raise CvrFormatError("index section is too short for the subcube grid")
+    flags = np.unpackbits(np.frombuffer(b, dtype=np.uint8, count=nf))[:n_blocks].astype(bool)
+    w = b[nf]
+    if not 1 <= w <= 63:
+        raise CvrFormatError(f"index: invalid stream-length width {w}")
+    if len(b) != nf + 1 + (n_stored * w + 7) // 8:
+        raise CvrFormatError("index section length does not match the number of stored subcubes")
+    if int(np.count_nonzero(~flags)) != n_stored:
+        raise CvrFormatError("index: empty flags disagree with the number of stored subcubes")
+    bits = np.unpackbits(np.frombuffer(b, dtype=np.uint8, offset=nf + 1))[: n_stored * w]
+    bits = bits.reshape(n_stored, w).astype(np.uint64)
+    lengths = (bits << np.arange(w - 1, -1, -1, dtype=np.uint64)).sum(axis=1, dtype=np.uint64)
+    return flags, lengths
+
+
+def to_bytes(cv: CompressedVolume) -> bytes:
+    """Serialise a CompressedVolume to the bytes of a ``.cvr`` file."""
+    header = json.dumps(cv.header(), allow_nan=False, separators=(",", ":")).encode("utf-8")
+    table = cv.encoded.table.to_bytes()
+    index = _pack_index(cv.empty, cv.encoded.bit_lengths)
+    payload = np.ascontiguousarray(cv.encoded.payload, dtype=np.uint8).tobytes()
+    pre = _PRE.pack(
+        MAGIC, VERSION[0], VERSION[1], len(header), len(table), len(index), len(payload)
+    )
+    out = io.BytesIO()
+    out.write(pre)
+    out.write(struct.pack("<I", _crc(pre)))
+    for sec in (header, table, index, payload):
+        out.write(sec)
+        out.write(struct.pack("<I", _crc(sec)))
+    return out.getvalue()
+
+
+def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int]:
+    if len(pre) < PREAMBLE:
+        raise CvrFormatError(
+            f"not a .cvr file: only {len(pre)} bytes (a .cvr has at least {PREAMBLE + 16})"
+        )
+    magic, major, minor, H, T, I, P = _PRE.unpack(pre[: _PRE.size])
+    if magic != MAGIC:
+        raise CvrFormatError("not a .cvr file (wrong magic bytes)")
+    if major != VERSION[0]:
+        raise CvrFormatError(
+            f".cvr format version {major}.{minor} is not supported by this reader "
+            f"(version {VERSION[0]}.x)"
+        )
+    (crc,) = struct.unpack("<I", pre[_PRE.size : PREAMBLE])
+    if crc != _crc(pre[: _PRE.size]):
+        raise CvrFormatError(".cvr preamble checksum mismatch (file is corrupt)")
+    if H > MAX_HEADER:
+        raise CvrFormatError(f".cvr header of {H} bytes exceeds the limit of {MAX_HEADER}")
+    if T > MAX_TABLE:
+        raise CvrFormatError(f".cvr Huffman table of {T} bytes exceeds the limit of {MAX_TABLE}")
+    expected = PREAMBLE + H + T + I + P + 16
+    if expected != file_size:
+        raise CvrFormatError(
+            f".cvr section lengths add up to {expected} bytes but the file has {file_size} "
+            "(truncated or corrupt)"
+        )
+    return H, T, I, P
+
+
+def _section(buf: bytes, pos: int, length: int, name: str) -> tuple[bytes, int]:
+    sec = buf[pos : pos + length]
+    tail = buf[pos + length : pos + length + 4]
+    if len(tail) != 4:  # the file shrank after its size was checked
+        raise CvrFormatError(f".cvr {name} is truncated (file is corrupt)")
+    (crc,) = struct.unpack("<I", tail)
+    if crc != _crc(sec):
+        raise CvrFormatError(f".cvr {name} checksum mismatch (file is corrupt)")
+    return sec, pos + length + 4
+
+
+def _brief(v: object) -> str:
+    """A header value as a short single line for a message."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)  # JSON true/false are not counts
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _field(h: dict, key: str, ok, what: str):
+    """``h[key]`` after checking it is present and ``ok``; ``what`` names the expected kind."""
+    if key not in h:
+        raise CvrFormatError(f".cvr header is malformed: field {key!r} is missing")
+    v = h[key]
+    if not ok(v):
+        raise CvrFormatError(f".cvr header is malformed: {key!r} must be {what}, got {_brief(v)}")
+    return v
+
+
+def _triple_of(ok):
+    return lambda v: isinstance(v, list) and len(v) == 3 and all(ok(x) for x in v)
+
+
+def _optional(ok):
+    return lambda v: v is None or ok(v)
+
+
+_SETTING_KINDS = {
+    "block": (_is_int, "an integer"),
+    "overlap": (_is_int, "an integer"),
+    "pad": (_optional(_is_int), "an integer or null"),
+    "bits": (_optional(_is_int), "an integer or null"),
+    "psnr": (_optional(_is_number), "a finite number or null"),
+    "freq_weight": (_is_number, "a finite number"),
+    "deadzone": (_optional(_is_number), "a finite number or null"),
+    "zigzag": (lambda v: isinstance(v, str), "a string"),
+}
+
+# Figures of the header's 'stats' that readers display; other entries are left alone.
+_STAT_KINDS = {
+    "psnr_db": (_optional(_is_number), "a finite number or null"),
+    "max_abs_error": (_optional(lambda v: _is_number(v) and v >= 0), "a number >= 0 or null"),
+    "rmse": (_optional(lambda v: _is_number(v) and v >= 0), "a number >= 0 or null"),
+    "raw_bytes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "payload_bytes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "n_subcubes": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "n_empty": (_optional(lambda v: _is_int(v) and v >= 0), "an integer >= 0 or null"),
+    "encode_seconds": (_optional(_is_number), "a finite number or null"),
+}
+
+
+def _numeric_dtype(v: object) -> bool:
+    if not isinstance(v, str) or len(v) > 32:
+        return False
+    try:
+        dt = np.dtype(v)
+    except (TypeError, ValueError):
+        return False
+    return dt.kind in "biuf" and dt.shape == () and dt.fields is None
+
+
+def _settings(h: dict) -> EncodeSettings:
+    sd = _field(h, "settings", lambda v: isinstance(v, dict), "a JSON object")
+    known = {f.name for f in fields(EncodeSettings)}
+    if set(sd) - known:
+        raise CvrFormatError(f".cvr header has unknown settings {sorted(set(sd) - known)}")
+    for key, v in sd.items():
+        ok, what = _SETTING_KINDS[key]
+        if not ok(v):
+            raise CvrFormatError(
+                f".cvr header is malformed: setting {key!r} must be {what}, got {_brief(v)}"
+            )
+    try:
+        return EncodeSettings(**sd).resolved()
+    except CvrSettingsError as e:
+        raise CvrFormatError(f".cvr header is malformed: settings: {e}") from None
+
+
+def _check_stats(h: dict) -> None:
+    st = h.get("stats")
+    if st is None:
+        return
+    if not isinstance(st, dict):
+        raise CvrFormatError(".cvr header: 'stats' must be a JSON object")
+    for key, (ok, what) in _STAT_KINDS.items():
+        if key in st and not ok(st[key]):
+            raise CvrFormatError(
+                f".cvr header: stats {key!r} must be {what}, got {_brief(st[key])}"
+            )
+
+
+def _header_object(raw: bytes) -> dict:
+    """The header's JSON object (bounded parse; no field checked yet)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CvrFormatError(".cvr header is not valid JSON (not UTF-8 text)") from None
+    h = loads_json(text, ".cvr header")
+    if not isinstance(h, dict):
+        raise CvrFormatError(".cvr header is not a JSON object")
+    return h
+
+
+def _check_geometry(h: dict) -> tuple:
+    shape = h.get("shape")
+    if not _triple_of(lambda x: _is_int(x) and x >= 1)(shape):
+        raise CvrFormatError(
+            f".cvr header: invalid shape {_brief(shape)} (three positive integers expected)"
+        )
+    if any(s > MAX_VOXELS for s in shape) or shape[0] * shape[1] * shape[2] > MAX_VOXELS:
+        raise CvrFormatError(
+            f".cvr header: shape {tuple(shape)} exceeds the limit of {MAX_VOXELS} voxels"
+        )
+    spacing = _field(
+        h, "spacing", _triple_of(lambda x: _is_number(x) and x > 0), "three positive finite numbers"
+    )
+    origin = _field(h, "origin", _triple_of(_is_number), "three finite numbers")
+    grid = _field(h, "grid", _triple_of(_is_int), "three integers")
+    return tuple(shape), tuple(grid), tuple(map(float, spacing)), tuple(map(float, origin))
+
+
+def _parse_header(raw: bytes) -> dict:
+    """The validated header of the raw section (:func:`_validated`)."""
+    return _validated(_header_object(raw))
+
+
+def _validated(h: dict) -> dict:
+    """A new dict of the header ``h`` with every field's type and range checked, sizes
+    cross-checked and values converted (tuples, :class:`EncodeSettings`); ``h`` is unchanged."""
+    shape, grid, spacing, origin = _check_geometry(h)
+    settings = _settings(h)
+    vmin = float(_field(h, "value_min", _is_number, "a finite number"))
+    vmax = float(_field(h, "value_max", _is_number, "a finite number"))
+    row_length = _field(h, "row_length", _is_int, "an integer")
+    n_stored = _field(h, "n_stored", _is_int, "an integer")
+    step_base = _field(h, "step_base", _is_int, "an integer")
+    dc_step = float(_field(h, "dc_step", _is_number, "a finite number"))
+    _field(h, "source_dtype", _numeric_dtype, "a numeric dtype name such as 'float32'")
+    _field(h, "transform", lambda v: v == "dht", "'dht'")
+    _check_stats(h)
+    for key in ("source", "tool"):
+        if key in h and not isinstance(h[key], str):
+            raise CvrFormatError(f".cvr header: {key!r} must be a string, got {_brief(h[key])}")
+    n = settings.block
+    if grid != tuple(-(-s // n) for s in shape):
+        raise CvrFormatError(f".cvr header: grid {grid} does not match shape {shape} and block {n}")
+    m = n + 2 * settings.overlap
+    if row_length != m**3 + 1:
+        raise CvrFormatError(f".cvr header: row length {row_length} does not match block size")
+    n_blocks = grid[0] * grid[1] * grid[2]
+    if not 0 <= n_stored <= n_blocks:
+        raise CvrFormatError(".cvr header: stored subcube count out of range")
+    if not vmax >= vmin:
+        raise CvrFormatError(f".cvr header: invalid value range {vmin:g} .. {vmax:g}")
+    if not (abs(vmin) <= FLOAT32_MAX and abs(vmax) <= FLOAT32_MAX):
+        raise CvrFormatError(f".cvr header: value range {vmin:g} .. {vmax:g} beyond float32")
+    if not 0 < dc_step <= FLOAT32_MAX or abs(step_base) > quantize.MAX_STEP_CODE:
+        raise CvrFormatError(".cvr header: invalid quantization steps")
+    return dict(
+        h,
+        shape=shape,
+        grid=grid,
+        settings=settings,
+        spacing=spacing,
+        origin=origin,
+        value_min=vmin,
+        value_max=vmax,
+        row_length=row_length,
+        n_stored=n_stored,
+        step_base=step_base,
+        dc_step=dc_step,
+    )
+
+
+def _build(
+    h: dict, table: HuffmanTable, empty: np.ndarray, lengths: np.ndarray, payload: np.ndarray
+) -> CompressedVolume:
+    return CompressedVolume(
+        shape=h["shape"],
+        spacing=h["spacing"],
+        origin=h["origin"],
+        source_dtype=str(h["source_dtype"]),
+        source=str(h.get("source", "")),
+        value_min=h["value_min"],
+        value_max=h["value_max"],
+        settings=h["settings"],
+        grid=h["grid"],
+        empty=empty,
+        step_base=h["step_base"],
+        dc_step=h["dc_step"],
+        encoded=EncodedRows(
+            payload=payload, bit_lengths=lengths, table=table, row_length=h["row_length"]
+        ),
+        stats=dict(h.get("stats") or {}),
+    )
+
+
+def _read_meta(buf: bytes, file_size: int):
+    H, T, I, P = _parse_preamble(buf[:PREAMBLE], file_size)
+    pos = PREAMBLE
+    raw_h, pos = _section(buf, pos, H, "header")
+    h = _parse_header(raw_h)
+    raw_t, pos = _section(buf, pos, T, "Huffman table")
+    table = HuffmanTable.from_bytes(raw_t)
+    raw_i, pos = _section(buf, pos, I, "index")
+    n_blocks = int(np.prod(h["grid"]))
+    empty, lengths = _unpack_index(raw_i, n_blocks, h["n_stored"])
+    total_bits = int(lengths.sum(dtype=np.uint64)) if lengths.size else 0
+    if (total_bits + 7) // 8 != P:
+        raise CvrFormatError(
+            f".cvr payload is {P} bytes but the index describes {total_bits} bits of streams"
+        )
+    return h, table, empty, lengths, pos, P
+
+
+def from_bytes(data: bytes | bytearray | memoryview) -> CompressedVolume:
+    """Parse the bytes of a ``.cvr`` file (validated; raises :class:`CvrFormatError`)."""
+    buf = bytes(data)
+    h, table, empty, lengths, pos, P = _read_meta(buf, len(buf))
+    raw_p, _ = _section(buf, pos, P, "payload")
+    payload = np.frombuffer(raw_p, dtype=np.uint8)
+    return _build(h, table, empty, lengths, payload)
+
+
+def write(path: str | os.PathLike, cv: CompressedVolume) -> int:
+    """Write ``cv`` to ``path`` atomically; returns the number of bytes written."""
+    blob = to_bytes(cv)
+    atomic_write(path, lambda f: f.write(blob))
+    return len(blob)
+
+
+def _open(path: str | os.PathLike):
+    st = regular_input(path, ".cvr file")  # a folder, FIFO or device is refused by name
+    return Path(path), st.st_size
+
+
+def _reader(p: Path):
+    try:
+        return open(p, "rb")
+    except OSError as exc:
+        raise CvrInputError(f"cannot read .cvr file {shown(p)}: {exc.strerror}") from None
+
+
+def read(path: str | os.PathLike) -> CompressedVolume:
+    """Read and validate a ``.cvr`` file."""
+    p, size = _open(path)
+    if size < PREAMBLE + 16:
+        raise CvrFormatError(f"{shown(p.name)}: not a .cvr file ({size} bytes is too short)")
+    with _reader(p) as f:
+        pre = f.read(PREAMBLE)
+        H, T, I, P = _parse_preamble(pre, size)  # validates lengths before reading the rest
+        rest = f.read(size - PREAMBLE + 1)  # one byte more shows a file that grew
+    try:
+        cv = from_bytes(pre + rest)
+    except CvrFormatError as e:
+        raise CvrFormatError(f"{shown(p.name)}: {e}") from None
+    return replace(cv, stats={**cv.stats, "file_bytes": size})
+
+
+def read_header(path: str | os.PathLike) -> dict:
+    """The JSON header of a ``.cvr`` file plus its file size, without reading the payload.
+
+    Validated like :func:`read`; ``settings`` holds the resolved settings (defaults filled).
+    """
+    p, size = _open(path)
+    with _reader(p) as f:
+        pre = f.read(PREAMBLE)
+        H, _, _, _ = _parse_preamble(pre, size)
+        raw = f.read(H + 4)
+    sec, _ = _section(raw, 0, H, "header")
+    h = _header_object(sec)
+    h["settings"] = asdict(_validated(h)["settings"])
+    h["file_bytes"] = size
+    return h
+
+
+CRC_CHUNK = 1 << 22
+"""Bytes read at a time when :func:`verify` checksums a section."""
+
+SECTIONS = ("preamble", "header", "Huffman table", "index", "payload")
+"""The checksummed parts of a ``.cvr`` file, in file order."""
+
+
+def _stream_crc(f, length: int, name: str) -> None:
+    """Check the CRC of the next ``length`` bytes of ``f`` and the 4 stored after them."""
+    crc, left = 0, length
+    while left:
+        chunk = f.read(min(CRC_CHUNK, left))
+        if not chunk:
+            raise CvrFormatError(f".cvr {name} is truncated (file is corrupt)")
+        crc = binascii.crc32(chunk, crc)
+        left -= len(chunk)
+    stored = f.read(4)
+    if len(stored) != 4 or struct.unpack("<I", stored)[0] != crc & 0xFFFFFFFF:
+        raise CvrFormatError(f".cvr {name} checksum mismatch (file is corrupt)")
+
+
+def verify(path: str | os.PathLike) -> tuple[str, ...]:
+    """Check every checksum of a ``.cvr`` file and the sizes the header implies.
+
+    Reads the file once in :data:`CRC_CHUNK` pieces (memory does not grow with it): the
+    preamble, header, Huffman table, index and payload CRCs; the header's fields
+    (:func:`read_header`), the table's code lengths and the index length against the
+    number of stored subcubes.  Returns the names of the sections verified
+    (:data:`SECTIONS`); raises :class:`CvrFormatError` on the first damage found.
+    """
+    p, size = _open(path)
+    try:
+        with _reader(p) as f:
+            _verify_open(f, size)
+    except CvrFormatError as e:
+        raise CvrFormatError(f"{shown(p.name)}: {e}") from None
+    return SECTIONS
+
+
+def _verify_open(f, size: int) -> None:
+    pre = f.read(PREAMBLE)
+    H, T, I, P = _parse_preamble(pre, size)
+    raw, _ = _section(f.read(H + 4), 0, H, "header")
+    h = _parse_header(raw)
+    table, _ = _section(f.read(T + 4), 0, T, "Huffman table")
+    HuffmanTable.from_bytes(table)
+    index_at = f.tell()
+    _stream_crc(f, I, "index")
+    _stream_crc(f, P, "payload")
+    nf = (h["grid"][0] * h["grid"][1] * h["grid"][2] + 7) // 8
+    f.seek(index_at + nf)
+    w = f.read(1)  # the stream-length width, inside the index when I > nf
+    if I < nf + 1 or not 1 <= w[0] <= 63 or I != nf + 1 + (h["n_stored"] * w[0] + 7) // 8:
+        raise CvrFormatError("index section length does not match the number of stored subcubes")
+
+
+def read_subcube_spectrum(path: str | os.PathLike, block_id: int) -> np.ndarray:
+    """Dequantized DHT spectrum (m, m, m) of one subcube, reading only that subcube's stream.
+
+    Returns zeros for an empty subcube.  The payload checksum is not verified
+    (it covers the whole payload, which this function deliberately does not read).
+    """
+    p, size = _open(path)
+    with _reader(p) as f:
+        pre = f.read(PREAMBLE)
+        H, T, I, P = _parse_preamble(pre, size)
+        meta = pre + f.read(H + T + I + 12)
+        h, table, empty, lengths, pos, P = _read_meta(meta, size)
+        if not 0 <= block_id < empty.size:
+            raise CvrInputError(f"subcube {block_id} is out of range 0..{empty.size - 1}")
+        m = h["settings"].block + 2 * h["settings"].overlap
+        if empty[block_id]:
+            return np.zeros((m, m, m))
+        k = int(np.count_nonzero(~empty[:block_id]))
+        start = int(lengths[:k].sum(dtype=np.uint64))
+        nbits = int(lengths[k])
+        first, last = start // 8, (start + nbits + 7) // 8
+        f.seek(pos + first)
+        chunk = np.frombuffer(f.read(last - first), dtype=np.uint8)
+    row = decode_rows(
+        chunk,
+        np.array([start - 8 * first], dtype=np.uint64),
+        table,
+        h["row_length"],
+        np.array([nbits], dtype=np.uint64),
+    )
+    return rows_to_spectra(
+        np.asarray(row, dtype=np.int64), h["step_base"], h["dc_step"], h["settings"]
+    )[0]
