@@ -19,7 +19,7 @@ Parts (their tables: ``results/render/report.md``; the design notes they measure
 ``table4``
     MSE between voxel ray casting and subcube compositing, exponential and linear
     opacity with k = 1 on normalised density: (a) the spatial macro-voxel reference
-    (:mod:`benchmarks.macrovoxel_reference`, the paper's method) and (b) ``render``.
+    (:mod:`tests.macrovoxel_reference`, the paper's method) and (b) ``render``.
 ``analysis``
     Where (b) differs from (a): the same compositing fed with per-subcube sums from
     different models (spatial own-voxel attribution; the renderer's Fourier fragments
@@ -33,7 +33,7 @@ Parts (their tables: ``results/render/report.md``; the design notes they measure
     On/off speed-ups of ``skip_empty``, ``skip_offscreen`` and ``early_termination``.
 ``peers``
     X-ray time against error: CVR, whole-volume Fourier volume rendering
-    (:mod:`benchmarks.fvr`) and the spatial line integrals, in one run.
+    (:mod:`tests.fvr`) and the spatial line integrals, in one run.
 ``layers``
     The measurements behind layer compositing's settings (:mod:`core.render.shear_warp`), on small
     synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
@@ -79,7 +79,6 @@ from benchmarks.common import (
     skewed_view,
     write_json,
 )
-from benchmarks.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
 from core.codec import blocks
 from core.codec import volume_codec as codec
 from core.render import fourier_projection, perspective_split, raycast
@@ -87,6 +86,7 @@ from core.render import pipeline as render_mod
 from core.render.camera import orthographic_view
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
+from tests.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
 
 PSNR = 45.0  # codec target for every encode here (the default)
 SMALL_BATCH = 1 << 18  # window pixels per batch for the early-termination comparison
@@ -1720,7 +1720,7 @@ def _md_peers(pe: dict) -> list[str]:
         f"headsq_ct resampled to {tuple(pe['shape'])}, image "
         f"{pe['image'][0]}x{pe['image'][1]}; one warm-up, then interleaved runs, median. "
         "MSE by the reference maximum against the line integrals of the decoded volume "
-        "(quarter-voxel step). FVR (Malzbender 1993, `benchmarks/fvr.py`): the whole "
+        "(quarter-voxel step). FVR (Malzbender 1993, `tests/fvr.py`): the whole "
         "volume's 3-D FFT (2x zero padding unless noted) computed once -- precompute "
         f"time and its {pe['fvr_bytes'] / 2**20:.0f} MiB complex spectrum (2x) beside the "
         f"{pe['raw_bytes'] / 2**20:.0f} MiB raw volume"
@@ -1867,12 +1867,12 @@ def _md_skips(sk: dict) -> list[str]:
 
 def peers(quick: bool) -> dict:
     """X-ray time against error next to the classic frequency-domain peer: CVR (from the
-    compressed data), whole-volume Fourier volume rendering (:mod:`benchmarks.fvr`, one
+    compressed data), whole-volume Fourier volume rendering (:mod:`tests.fvr`, one
     3-D FFT precomputed, one slice per view) with and without precompensation, and the
     spatial line integrals (decode + integrate, integrate only).  MSE by the reference
     maximum (Table 3's normalisation) against the line integrals of the decoded volume at
     a quarter-voxel step."""
-    from benchmarks.fvr import WholeVolumeFVR
+    from tests.fvr import WholeVolumeFVR
 
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)

@@ -11,8 +11,9 @@ benchmark report the same facts the same way:
 * :func:`results_dir`, :func:`write_json`, :func:`read_json` -- the output folder;
 * :func:`shared_data_root`, :func:`load_shared` -- the sample volumes that live beside
   the repository (``$CVR_SHARED_DATA`` or ``<repo>/../shared/data``);
-* :func:`blob_phantom`, :func:`skewed_view` -- the small synthetic volume and the skewed
-  view that the render tests and the layer measurements share.
+* :func:`blob_phantom`, :func:`skewed_view` (from ``tests/phantoms.py``) -- the small
+  synthetic volume and the skewed view that the render tests and the layer measurements
+  share; :func:`look_at`, :func:`framing_camera` (from :mod:`core.render.perspective`).
 """
 
 from __future__ import annotations
@@ -29,12 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
+from core.render.perspective import framing_camera, look_at
+from tests.phantoms import blob_phantom, skewed_view
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA_ENV = "CVR_SHARED_DATA"
 
 __all__ = [
     "ROOT",
     "blob_phantom",
+    "framing_camera",
+    "look_at",
     "skewed_view",
     "git_state",
     "machine_info",
@@ -289,62 +295,3 @@ def load_shared(name: str) -> np.ndarray | None:
     return np.load(p)
 
 
-def blob_phantom(shape=(20, 18, 22), seed: int = 0, edge: float = 1.5) -> np.ndarray:
-    """Smooth blobs plus a ball whose edge is ``edge`` voxels wide (0: hard-edged), float32.
-
-    Values about 0..100 (93-100 at the sizes the tests use): normalised densities near 1, so a
-    few voxels of path are opaque under ``exponential`` with k = 1, which is where
-    macro-voxel models differ.
-    """
-    rng = np.random.default_rng(seed)
-    g = np.indices(shape).astype(np.float64)
-    c = np.array(shape)[:, None, None, None] / 2.0
-    r = np.sqrt(((g - c) ** 2).sum(0)) - min(shape) / 3.0
-    vol = 0.6 * (r < 0) if edge == 0 else 0.6 / (1 + np.exp(r / edge))
-    for _ in range(3):
-        p = rng.random(3)[:, None, None, None] * np.array(shape)[:, None, None, None]
-        vol += 0.5 * np.exp(-((g - p) ** 2).sum(0) / 8.0)
-    return (vol * 100).astype(np.float32)
-
-
-def skewed_view(shape):
-    """A non-orthogonal, anisotropic affine view of a volume of ``shape`` (what a Blender
-    object with voxel spacing and shear gives): the default view along (0.3, -0.5, 0.8)
-    with its columns mapped by a sheared, anisotropic scale about the volume centre."""
-    from core.render.camera import View, orthographic_view
-
-    v = orthographic_view(shape, (0.3, -0.5, 0.8))
-    M = v.pixel_to_index.copy()
-    S = np.diag([1.0, 0.7, 1.3])
-    S[0, 1] = 0.2
-    M[:3, :3] = S @ M[:3, :3]
-    M[:3, 3] = S @ (M[:3, 3] - np.array(shape) / 2) + np.array(shape) / 2
-    return View(M, v.width, v.height)
-
-
-def look_at(eye, target, width: int, height: int, focal: float, up=(1.0, 0.0, 0.0)):
-    """A pinhole camera at ``eye`` looking at ``target`` (index space), ``focal`` pixels
-    from the image plane, image rows along ``up`` x forward (a PerspectiveView)."""
-    from core.render.perspective import PerspectiveView
-
-    eye = np.asarray(eye, float)
-    f = np.asarray(target, float) - eye
-    f /= np.linalg.norm(f)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(f, right)
-    K = np.column_stack([right, down, focal * f - (width / 2) * right - (height / 2) * down])
-    return PerspectiveView(eye, K, width, height)
-
-
-def framing_camera(shape, direction, diagonals: float, size: int, fill: float = 1.1):
-    """A square pinhole camera ``diagonals`` volume diagonals from the centre along
-    ``direction``, looking at the centre, its image ``fill`` times the volume's diagonal
-    wide at the centre (what a Blender camera framing an object gives)."""
-    centre = (np.asarray(shape, float) - 1) / 2.0
-    diag = float(np.linalg.norm(shape))
-    d = np.asarray(direction, float)
-    eye = centre + d / np.linalg.norm(d) * diagonals * diag
-    focal = size / 2 / (fill * diag / 2 / (diagonals * diag))
-    up = (1.0, 0.0, 0.0) if abs(d[0]) < 0.9 * np.linalg.norm(d) else (0.0, 1.0, 0.0)
-    return look_at(eye, centre, size, size, focal, up=up)

@@ -4,8 +4,8 @@ formula)."""
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom, skewed_view
 
-from benchmarks.common import blob_phantom, skewed_view
 from core.codec import blocks, hartley
 from core.codec import volume_codec as codec
 from core.render import fourier_projection, shear_warp

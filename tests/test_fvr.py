@@ -1,10 +1,10 @@
-"""The whole-volume Fourier volume rendering baseline (benchmarks.fvr) against the spatial
+"""The whole-volume Fourier volume rendering baseline (tests/fvr.py) against the spatial
 line integrals."""
 
 import numpy as np
+from fvr import WholeVolumeFVR
+from phantoms import blob_phantom
 
-from benchmarks.common import blob_phantom
-from benchmarks.fvr import WholeVolumeFVR
 from core.render import raycast
 from core.render.camera import orthographic_view
 

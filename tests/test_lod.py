@@ -4,8 +4,8 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom as phantom
 
-from benchmarks.common import blob_phantom as phantom
 from core.codec import blocks, hartley, zigzag
 from core.codec import volume_codec as codec
 from core.errors import CvrInputError, CvrSettingsError
@@ -291,8 +291,8 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
     """A pinhole camera whose pixels are several voxels wide: opacity is composited on a
     plane of one far-face voxel (capped) and averaged down, closer to a supersampled
     perspective ray casting than the plane at the pixel."""
-    from benchmarks.common import framing_camera
     from core.render import perspective_shear_warp
+    from core.render.perspective import framing_camera
 
     a = phantom((40, 36, 44), edge=0.7) * 4.0
     cv = _encode(a)

@@ -1,15 +1,15 @@
-"""The spatial macro-voxel reference (benchmarks/macrovoxel_reference.py) against closed forms."""
+"""The spatial macro-voxel reference (tests/macrovoxel_reference.py) against closed forms."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from benchmarks.macrovoxel_reference import (
+from macrovoxel_reference import (
     composite_segments,
     macrovoxel_render,
     segment_table,
 )
+
 from core.render.camera import View, orthographic_view
 from core.render.raycast import line_integrals, raycast
 from core.render.transfer import TransferFunction

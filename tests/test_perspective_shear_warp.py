@@ -3,12 +3,13 @@ the per-subcube path and closed forms."""
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom
 
-from benchmarks.common import blob_phantom, framing_camera, look_at
 from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
 from core.render import perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
+from core.render.perspective import framing_camera, look_at
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_raycast import _unit_rays

@@ -4,11 +4,12 @@ for some pixels, against ray casting, closed forms and the unsplit renderer."""
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom
 
-from benchmarks.common import blob_phantom, look_at
 from core.codec import volume_codec as codec
 from core.render import perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
+from core.render.perspective import look_at
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, encode, mse255

@@ -9,14 +9,15 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom
 
-from benchmarks.common import blob_phantom, look_at
 from core.codec import blocks
 from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
 from core.render import layers, perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
 from core.render.fourier_projection import _dirichlet, dft_from_dht, plane_idft
+from core.render.perspective import look_at
 from core.render.perspective_shear_warp import (
     PerspectiveFrame,
     _phases,

@@ -7,9 +7,9 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 import core.render.raycast as rc
-from benchmarks.common import look_at
 from core.errors import CvrInputError, CvrSettingsError
 from core.render.camera import View, orthographic_view
+from core.render.perspective import look_at
 from core.render.raycast import line_integrals, ray_intervals, raycast
 from core.render.transfer import TransferFunction
 
@@ -454,7 +454,7 @@ def _manual_supersample(dens, view, tf, k):
 
 @pytest.mark.parametrize("kind", ["xray", "exponential"])
 def test_supersampled_is_the_mean_of_a_finer_image_in_any_band_size(kind, monkeypatch):
-    from benchmarks.common import framing_camera
+    from core.render.perspective import framing_camera
 
     rng = np.random.default_rng(3)
     dens = rng.random((20, 18, 22)).astype(np.float32)

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
+from phantoms import blob_phantom as phantom
 
-from benchmarks.common import blob_phantom as phantom
 from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
 from core.render import pipeline as render

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
+from phantoms import skewed_view
 
-from benchmarks.common import skewed_view
 from core.codec import blocks
 from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
@@ -270,7 +270,7 @@ def test_render_floors_the_base_plane_for_opacity_only():
     """``render`` passes the presets' floor: balanced opacity on half-voxel pixels gets a
     voxel-spaced base plane, X-ray and ``high`` the pixel's spacing; a pinhole camera's
     floor is one voxel of the far face."""
-    from benchmarks.common import framing_camera
+    from core.render.perspective import framing_camera
 
     a = phantom((24, 24, 24))
     cv = encode(a, 4)

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import CvrSettingsError
 
-__all__ = ["PerspectiveView"]
+__all__ = ["PerspectiveView", "framing_camera", "look_at"]
 
 
 @dataclass(frozen=True)
@@ -83,3 +83,33 @@ class PerspectiveView:
             c = h[..., 0] / s - 0.5
             r = h[..., 1] / s - 0.5
         return np.stack([c, r, s], axis=-1)
+
+
+def look_at(
+    eye, target, width: int, height: int, focal: float, up=(1.0, 0.0, 0.0)
+) -> PerspectiveView:
+    """A pinhole camera at ``eye`` looking at ``target`` (index space), ``focal`` pixels
+    from the image plane, image rows along ``up`` x forward (a PerspectiveView)."""
+    eye = np.asarray(eye, float)
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    right = np.cross(f, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    K = np.column_stack([right, down, focal * f - (width / 2) * right - (height / 2) * down])
+    return PerspectiveView(eye, K, width, height)
+
+
+def framing_camera(
+    shape, direction, diagonals: float, size: int, fill: float = 1.1
+) -> PerspectiveView:
+    """A square pinhole camera ``diagonals`` volume diagonals from the centre along
+    ``direction``, looking at the centre, its image ``fill`` times the volume's diagonal
+    wide at the centre (what a Blender camera framing an object gives)."""
+    centre = (np.asarray(shape, float) - 1) / 2.0
+    diag = float(np.linalg.norm(shape))
+    d = np.asarray(direction, float)
+    eye = centre + d / np.linalg.norm(d) * diagonals * diag
+    focal = size / 2 / (fill * diag / 2 / (diagonals * diag))
+    up = (1.0, 0.0, 0.0) if abs(d[0]) < 0.9 * np.linalg.norm(d) else (0.0, 1.0, 0.0)
+    return look_at(eye, centre, size, size, focal, up=up)
