@@ -1,21 +1,26 @@
-"""Regenerate the golden .cvr fixtures (run only when the format version changes on purpose).
+"""Add the golden .cvr fixtures of the current format version (never rewrites a file).
 
     python tests/make_fixtures.py
 
-Writes tests/fixtures/<name>.cvr and <name>.decoded.npy.  Every test run decodes
-the committed .cvr files and compares with the committed arrays, so a change of
-the file format or of the decoder can never slip in unnoticed.
+Writes tests/fixtures/v<major>/<name>.cvr and <name>.decoded.npy for the fixtures that
+folder does not hold yet; existing files are left as they are.  Every test run decodes the
+committed .cvr files of every version and compares with the committed arrays, so a change
+of the file format or of the decoder can never slip in unnoticed, and an old version's
+files stay readable.
 """
 
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.codec import volume_codec as codec
 from core.format import cvrfile
 from core.volume import as_volume
 
-HERE = Path(__file__).parent / "fixtures"
+HERE = Path(__file__).parent / "fixtures" / f"v{cvrfile.VERSION[0]}"
 
 
 def volumes() -> dict[str, tuple[np.ndarray, codec.EncodeSettings]]:
@@ -31,13 +36,16 @@ def volumes() -> dict[str, tuple[np.ndarray, codec.EncodeSettings]]:
 
 
 def main() -> None:
-    HERE.mkdir(exist_ok=True)
+    HERE.mkdir(parents=True, exist_ok=True)
     for name, (arr, s) in volumes().items():
+        cvr, decoded = HERE / f"{name}.cvr", HERE / f"{name}.decoded.npy"
+        if cvr.exists() or decoded.exists():
+            print(name, "kept (fixtures are append-only)")
+            continue
         cv = codec.encode(as_volume(arr, spacing=(1.0, 0.5, 2.0), source=name), s)
-        cvrfile.write(HERE / f"{name}.cvr", cv)
-        np.save(HERE / f"{name}.decoded.npy", codec.decode(cv))
-        print(name, (HERE / f"{name}.cvr").stat().st_size, "bytes")
-
+        cvrfile.write(cvr, cv)
+        np.save(decoded, codec.decode(cv))
+        print(name, cvr.stat().st_size, "bytes")
 
 if __name__ == "__main__":
     main()

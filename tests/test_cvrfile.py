@@ -14,7 +14,8 @@ from core.format import cvrfile
 from core.volume import as_volume
 
 FIX = Path(__file__).parent / "fixtures"
-GOLDEN = sorted(p.stem for p in FIX.glob("*.cvr"))
+# One folder per format version (v1, v2, ...): every version's files keep decoding.
+GOLDEN = sorted(f"{p.parent.name}/{p.stem}" for p in FIX.glob("v[0-9]*/*.cvr"))
 
 
 def sample(shape=(10, 12, 9), seed=0):
@@ -49,7 +50,7 @@ def test_round_trip_bytes_and_file(tmp_path, blob):
 
 @pytest.mark.parametrize("name", GOLDEN)
 def test_golden_fixtures_decode_unchanged(name):
-    """Frozen files from format 1.0: decoding must reproduce the committed arrays."""
+    """Frozen files of every format version: decoding reproduces the committed arrays."""
     cv = cvrfile.read(FIX / f"{name}.cvr")
     want = np.load(FIX / f"{name}.decoded.npy")
     got = codec.decode(cv)
@@ -60,6 +61,7 @@ def test_golden_fixtures_decode_unchanged(name):
 
 def test_golden_set_is_present():
     assert len(GOLDEN) >= 3
+    assert (FIX / f"v{cvrfile.VERSION[0]}").is_dir()  # the current version has its fixtures
 
 
 def test_one_subcube_read_on_its_own(tmp_path, blob):
