@@ -70,7 +70,7 @@ from benchmarks.common import (  # noqa: E402
     shared_data_root,
     write_json,
 )
-from core.codec import volume_codec as codec
+from core import codec
 from core.codec.entropy import decode_rows
 from core.format import cvrfile
 from core.volume import as_volume
@@ -1105,7 +1105,7 @@ def report_throughput(res: dict) -> str:
         "raw), PSNR mode at the default 45 dB. MB/s = raw source bytes (1 byte/voxel, so also "
         f"Mvoxel/s) per second; median of {res['repeat']} run(s) after {res['warmup']} warm-up. "
         "Encode includes the step search and the verification decode that fills the stats; "
-        '"decode" is `core.codec.volume_codec.decode(cv)`, "file decode" is '
+        '"decode" is `core.codec.decode(cv)`, "file decode" is '
         "`decode(from_bytes(blob))` (checksums + parse + decode)."
     )
     L.append("")

@@ -52,7 +52,7 @@ def _tf():
 
 def _step(name: str, d: Path, side: int, reps: int) -> dict:
     """Run one step in this process; returns what it measured."""
-    from core.codec import volume_codec as codec
+    from core import codec
     from core.format import cvrfile
     from core.io import formats as io_formats
     from core.render import pipeline as render

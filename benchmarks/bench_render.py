@@ -57,6 +57,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import dataclasses
 import json
 import sys
 import time
@@ -79,14 +80,16 @@ from benchmarks.common import (
     skewed_view,
     write_json,
 )
+from core import codec
 from core.codec import blocks
-from core.codec import volume_codec as codec
 from core.render import fourier_projection, perspective_split, raycast
 from core.render import pipeline as render_mod
 from core.render.camera import orthographic_view
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
+
+PRESETS = render_mod.QUALITY_PRESETS  # benchmarks vary them with dataclasses.replace
 
 PSNR = 45.0  # codec target for every encode here (the default)
 SMALL_BATCH = 1 << 18  # window pixels per batch for the early-termination comparison
@@ -270,15 +273,10 @@ def _table3_padding(quick: bool) -> list:
             r = render_mod.render(cv, v, xray, quality="paper")
             row["Z=n/2 (default)"] = (mse_refmax(r.rgba[..., 0], ref), time.perf_counter() - t0)
             for mult in mults:
-                spec = list(render_mod.QUALITIES["paper"])
-                spec[1] = int(mult * n)
-                render_mod.QUALITIES["_paper_pad"] = tuple(spec)
-                try:
-                    t0 = time.perf_counter()
-                    r = render_mod.render(cv, v, xray, quality="_paper_pad")
-                    row[f"Z={mult}n"] = (mse_refmax(r.rgba[..., 0], ref), time.perf_counter() - t0)
-                finally:
-                    render_mod.QUALITIES.pop("_paper_pad", None)
+                padded = dataclasses.replace(PRESETS["paper"], subcube_margin=int(mult * n))
+                t0 = time.perf_counter()
+                r = render_mod.render(cv, v, xray, quality=padded)
+                row[f"Z={mult}n"] = (mse_refmax(r.rgba[..., 0], ref), time.perf_counter() - t0)
             rows.append(row)
             log(
                 f"padding n={n} {view_name}: "
@@ -337,7 +335,7 @@ def table4(quick: bool) -> dict:
                 tf = TransferFunction(kind, 1.0)
                 truth = raycast.raycast(D, v, tf, early_exit=0.0)[..., 0]
                 ref = macrovoxel_render(D, v, tf, n)[..., 0]
-                sl = min(render_mod.layer_slabs("balanced", n), n)
+                sl = min(PRESETS["balanced"].slabs_for(n), n)
                 ref_sl = macrovoxel_render(D, v, tf, n, slabs=sl)[..., 0]
                 row = {
                     "n": n,
@@ -403,9 +401,8 @@ def _ray_box(view, pix: np.ndarray, lo: np.ndarray, hi: np.ndarray):
 
 
 def quality_slabs(q: str) -> int:
-    """Depth slabs per subcube of a render quality (1 where the quality has none)."""
-    spec = render_mod.QUALITIES[q]
-    return int(spec[2]) if len(spec) > 2 else 1
+    """Depth slabs per subcube of a render quality (per-subcube compositing)."""
+    return int(PRESETS[q].subcube_slabs)
 
 
 def fourier_fragments(cv, view, rec) -> dict:
@@ -477,16 +474,9 @@ def composite_fragments(tf, fr: dict, lens: np.ndarray, keep: np.ndarray, hw) ->
     return np.asarray(rgb[:, 0], np.float32).reshape(hw)
 
 
-@contextlib.contextmanager
-def extra_quality(name: str, margin: int, like: str = "balanced"):
-    """A temporary render quality: ``like`` with another window margin."""
-    spec = list(render_mod.QUALITIES[like])
-    spec[1] = margin
-    render_mod.QUALITIES[name] = tuple(spec)
-    try:
-        yield name
-    finally:
-        render_mod.QUALITIES.pop(name, None)
+def extra_quality(name: str, margin: int, like: str = "balanced") -> render_mod.QualityPreset:
+    """A render quality of one's own: ``like`` with another per-subcube window margin."""
+    return dataclasses.replace(PRESETS[like], name=name, subcube_margin=margin)
 
 
 @contextlib.contextmanager
@@ -574,13 +564,13 @@ def analysis(quick: bool) -> dict:
                     row["F: n=cov (cov>0.25)"] = mse255(frag(fr["cov"], fr["cov"] > 0.25), truth)
                     row["F: n=geometric"] = mse255(frag(fr["glen"], fr["glen"] > 0), truth)
                     if q == "balanced":
-                        with extra_quality("margin10", 10) as q10:
-                            row["render margin 10"] = mse255(
-                                render_mod.render(
-                                    cv, v, tf, quality=q10, compositing="subcubes"
-                                ).rgba[..., 0],
-                                truth,
-                            )
+                        q10 = extra_quality("margin10", 10)
+                        row["render margin 10"] = mse255(
+                            render_mod.render(cv, v, tf, quality=q10, compositing="subcubes").rgba[
+                                ..., 0
+                            ],
+                            truth,
+                        )
                     rows.append(row)
                     log(
                         f"analysis n={n} {view_name} {kind} {q}: "
@@ -794,11 +784,11 @@ def _speed_perspective(quick: bool, tf: TransferFunction) -> list:
                     "t_raycast": tm["decode + ray cast"][0],
                     "t_raycast_raw": tm["ray cast (raw)"][0],
                     "mse255": mse255(res.rgba[..., 0], ref),
-                    "compositing": res.stats["compositing"],
-                    "plans": res.stats["plans"],
-                    "t_decode": res.stats["t_decode"],
-                    "t_project": res.stats["t_project"],
-                    "t_composite": res.stats["t_composite"],
+                    "compositing": res.stats.compositing,
+                    "plans": res.stats.plans,
+                    "t_decode": res.stats.t_decode,
+                    "t_project": res.stats.t_project,
+                    "t_composite": res.stats.t_composite,
                     "times": tm[c][1],
                 }
             )
@@ -838,15 +828,16 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
     shape, side, arr, reps = large_ct(quick)
     cv = encode(arr, 8)
-    _, _, factor, min_sp = render_mod.LAYER_QUALITIES["balanced"]
-    slabs = render_mod.layer_slabs("balanced", 8)  # what render() passes at n = 8
-    kernel, margin = render_mod.ortho_layer_window("balanced", False)
-    x_kernel, x_margin = render_mod.ortho_layer_window("balanced", True)
+    bal = PRESETS["balanced"]
+    factor, min_sp = bal.spacing_factor, bal.min_spacing
+    slabs = bal.slabs_for(8)  # what render() passes at n = 8
+    kernel, margin = bal.ortho_window(False)
+    x_kernel, x_margin = bal.ortho_window(True)
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
     # the tent kernel (the one X-ray and `high` use) with the quality's own margin
     cases["tent kernel"] = {
         "oblique_kernel": "tent",
-        "margin": render_mod.LAYER_QUALITIES["balanced"][0],
+        "margin": bal.layer_margin,
     }
     for sl in sorted({1, 3, 4, 8} - {slabs}):
         cases[f"slabs={sl}"] = {"slabs": sl}
@@ -969,7 +960,9 @@ def _speed_large(quick: bool, tf: TransferFunction) -> list:
                     "peak_raycast_bytes": peak_rc,
                     "raw_bytes": int(np.prod(shape)) * 4,
                     "compressed_bytes": _cv_bytes(cv),
-                    "stats": {k: x for k, x in res.stats.items() if not isinstance(x, list)},
+                    "stats": {
+                        k: x for k, x in res.stats.to_dict().items() if not isinstance(x, list)
+                    },
                     "times": tm[(q, bp)][1],
                 }
                 rows.append(row)
@@ -1095,7 +1088,7 @@ def skips(quick: bool) -> dict:
                 if c in ("all on", "small batches, all on"):
                     continue
                 base = "small batches, all on" if c.startswith("small") else "all on"
-                st = res[base].stats
+                st = res[base].stats.to_dict()
                 rows.append(
                     {
                         "volume": name,
@@ -1125,7 +1118,7 @@ def skips(quick: bool) -> dict:
                         "t_off": tm["all on"][0],
                         "speedup": tm["all on"][0] / tm["small batches, all on"][0],
                         "stats_on": {
-                            k: res["small batches, all on"].stats[k]
+                            k: getattr(res["small batches, all on"].stats, k)
                             for k in ("empty", "offscreen", "terminated", "projected")
                         },
                         "max_diff": float(
@@ -1785,8 +1778,8 @@ def _md_levers(lv: list, res: dict) -> list[str]:
         "**Layer compositing levers** (same large volume, n = 8, `balanced` = "
         f"{levers_window(res)}, "
         f"{levers_slabs(res)} slabs, base spacing "
-        f"{render_mod.LAYER_QUALITIES['balanced'][2]} x the pixel and at least "
-        f"{render_mod.LAYER_QUALITIES['balanced'][3]} voxel (`pixel spacing`: no floor); "
+        f"{PRESETS['balanced'].spacing_factor} x the pixel and at least "
+        f"{PRESETS['balanced'].min_spacing} voxel (`pixel spacing`: no floor); "
         "one warm-up, then "
         "interleaved runs, median; stage times from one more run; X-ray MSE by the "
         "reference maximum at the default).",
@@ -1982,8 +1975,8 @@ def inside(quick: bool) -> dict:
                     "t_raycast_raw": tm["raycast raw"][0],
                     "speedup": tm["raycast"][0] / tm[q][0],
                     "mse_refmax": mse_refmax(res.rgba[..., 0], ref),
-                    "t_near": res.stats.get("t_near"),
-                    "zones": res.stats.get("zones"),
+                    "t_near": res.stats.t_near,
+                    "zones": res.stats.zones,
                     "peak_render_bytes": _peak_mem(fns[q]),
                 }
                 rows.append(row)
@@ -2006,14 +1999,14 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
         g = max(2.0, gap * shape[2] / 256)  # outside the support [-1, N]
         pv = look_at(np.array([c[0], c[1], -g]), np.array([c[0], c[1], c[2]]), side, side,
                      400.0 * side / 512)  # fmt: skip
-        m = render_mod.LAYER_QUALITIES["balanced"]
-        base = dict(slabs=render_mod.layer_slabs("balanced", 8), spacing_factor=m[2],
-                    min_spacing=m[3], max_spacing=1.0)  # fmt: skip
-        k1, m1 = render_mod.pinhole_layer_window("balanced", False)  # a classic view's
-        k2, m2 = render_mod.pinhole_layer_window("balanced", False, split=True)
+        m = PRESETS["balanced"]
+        base = dict(slabs=m.slabs_for(8), spacing_factor=m.spacing_factor,
+                    min_spacing=m.min_spacing, max_spacing=1.0)  # fmt: skip
+        k1, m1 = m.pinhole_window(False)  # a classic view's
+        k2, m2 = m.pinhole_window(False, split=True)
         one_plane = dict(base, kernel=k1, margin=m1)
         split = dict(base, kernel=k2, margin=m2, radius=render_mod.near_radius(8), stats={})
-        split["max_spacing"] = render_mod.LAYER_MAX_SPACING["balanced"]
+        split["max_spacing"] = m.max_spacing
         fns = {
             "raycast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),
             "split": lambda pv=pv, kw=split: perspective_split.render_split(cv, pv, tf, **kw),
@@ -2025,7 +2018,7 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
             "split": perspective_split.render_split(cv, pv, tf, **split)[0][..., 0],
             "one base plane": psw.render_perspective(cv, pv, tf, **one_plane)[0][..., 0],
         }
-        default = render_mod.render(cv, pv, tf).stats["compositing"]
+        default = render_mod.render(cv, pv, tf).stats.compositing
         for case, img in imgs.items():
             rows.append(
                 {

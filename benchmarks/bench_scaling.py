@@ -31,7 +31,7 @@ Each part writes ``<part>.json``; ``report.md`` holds every part measured so far
 from __future__ import annotations
 
 import argparse
-import contextlib
+import dataclasses
 import json
 import time
 import tracemalloc
@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import load_shared
-from core.codec import volume_codec as codec
+from core import codec
 from core.format import cvrfile
 from core.render import pipeline as render
 from core.render import raycast
@@ -122,7 +122,7 @@ def _three_ways(arr: np.ndarray, cv, view, reps: int) -> dict:
         "peak_decode_raycast_MB": m_dr / 1e6,
         "mse": mse,
         "empty_fraction": float(cv.empty.mean()),
-        "projected": int(res.stats.get("projected", 0)),
+        "projected": int(res.stats.projected),
     }
 
 
@@ -183,15 +183,11 @@ ZOOM_PIXELS = (1.0, 2.0, 4.5, 9.0)
 ZOOM_VIEW = (0.3, 0.5, 0.81)
 
 
-@contextlib.contextmanager
-def _preset(quality: str, max_spacing: float, lod_ratio: float):
-    """Temporarily give ``quality`` another base-plane cap and coarse-level ratio."""
-    old = render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality]
-    render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality] = max_spacing, lod_ratio
-    try:
-        yield
-    finally:
-        render.LAYER_MAX_SPACING[quality], render.LAYER_LOD_RATIO[quality] = old
+def _preset(quality: str, max_spacing: float, lod_ratio: float) -> render.QualityPreset:
+    """``quality``'s preset with another base-plane cap (voxels) and coarse-level ratio."""
+    return dataclasses.replace(
+        render.QUALITY_PRESETS[quality], max_spacing=max_spacing, lod_ratio=lod_ratio
+    )
 
 
 def part_zoom(quick: bool, reps: int):
@@ -226,13 +222,12 @@ def part_zoom(quick: bool, reps: int):
                     methods = [(q, q, None) for q in ("fast", "balanced", "high")]
                     methods.append(("balanced, plane at the pixel", "balanced", (np.inf, 0.0)))
                 for label, q, alt in methods:
-                    ctx = _preset(q, *alt) if alt else contextlib.nullcontext()
-                    with ctx:
-                        t, _, res = _measure(partial(render.render, cv, view, tf, quality=q), reps)
+                    preset = _preset(q, *alt) if alt else q
+                    t, _, res = _measure(partial(render.render, cv, view, tf, quality=preset), reps)
                     rows.append(base | {
                         "method": label, "t": t, "mse_ss": _mse(res.rgba, ref),
-                        "mse_rc": _mse(res.rgba, point), "level": res.stats.get("level", 1),
-                        "spacing": res.stats.get("spacing"),
+                        "mse_rc": _mse(res.rgba, point), "level": res.stats.level or 1,
+                        "spacing": res.stats.spacing,
                     })  # fmt: skip
                     print(json.dumps(rows[-1]), flush=True)
     return rows, "pixel"

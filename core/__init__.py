@@ -15,7 +15,7 @@ Map
              (``files.guards``: regular files only, bounded sizes, bounded JSON)
 ``io``       volume file readers (npy, raw, NRRD, NIfTI, MRC, TIFF) -> ``Volume``
 ``codec``    the subcube transform codec: transform, quantization, zig-zag, run-length and
-             Huffman coding; ``codec.volume_codec`` encodes and decodes whole volumes
+             Huffman coding; ``codec.encode`` and ``codec.decode`` do whole volumes
 ``format``   the ``.cvr`` container (``format.cvrfile``)
 ``render``   rendering straight from the coefficients: cameras, Fourier projection,
              compositing, shear-warp and perspective paths, the reference ray caster

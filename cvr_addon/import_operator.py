@@ -25,6 +25,9 @@ from .volume_object import create_volume_object, remove_volume_object
 
 __all__ = ["CVR_OT_import_volume", "CVR_FH_import_volume", "menu_func_import"]
 
+# the codec's ranges and defaults (cvr_addon.pipeline.encode_limits)
+LIMITS = pipeline.ENCODE_LIMITS
+
 MENU_LABEL = "Compressed Volume (.cvr, .nrrd, .nii, .mrc, .tif, .npy, raw)"
 
 RATE_ITEMS = [
@@ -57,25 +60,25 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
     block: IntProperty(
         name="Block",
         description="Edge length n of the coding subcubes, in voxels",
-        default=8,
-        min=2,
-        max=64,
+        default=LIMITS.block_default,
+        min=LIMITS.block_min,
+        max=LIMITS.block_max,
     )
     rate_mode: EnumProperty(name="Rate", items=RATE_ITEMS, default="PSNR")
     psnr: FloatProperty(
         name="PSNR Target",
         description="Quality of the compressed volume (peak = value range), in dB",
-        default=45.0,
-        min=1.0,
-        max=140.0,
+        default=LIMITS.psnr_default,
+        min=LIMITS.psnr_min,
+        max=LIMITS.psnr_max,
         unit="NONE",
     )
     bits: IntProperty(
         name="Bits",
         description="The paper's c: quantization step = subcube AC range / 2^c",
-        default=8,
-        min=0,
-        max=24,
+        default=LIMITS.bits_default,
+        min=LIMITS.bits_min,
+        max=LIMITS.bits_max,
     )
     auto_pad: BoolProperty(
         name="Automatic Padding",
@@ -85,9 +88,9 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
     pad: IntProperty(
         name="Padding",
         description="Zero padding Z applied around each subcube when rendering",
-        default=4,
+        default=LIMITS.block_default // 2,
         min=0,
-        max=130,
+        max=LIMITS.pad_max,
     )
     raw_shape: IntVectorProperty(
         name="Raw Shape",

@@ -14,19 +14,14 @@ close to a small volume) the volume is rendered (with the exceptions below) at a
 resolution whose pixels are ``min_footprint`` voxels wide, and the image is
 resampled bilinearly to the full size (:func:`resample`).  A volume holds no
 detail below a voxel, so this loses little, costs fewer pixels, and avoids the
-Fourier projection's artefacts at sub-voxel pixel spacing.  Measured against ray
-casting at full size: CT head at 4x magnification 28.8 dB resampled vs 22.1 dB
-direct; a 256x256x128 brain at 1920x1080 (6.6x) 33.5 dB in 3.2 s vs 22.0 dB in
-14.1 s.  ``min_footprint=None`` renders at full size.  Fast and Balanced Fourier renders on
-the core's layer paths (orthographic cameras, and pinhole cameras with the eye outside the
-volume along some axis) are not resampled: the core keeps their base plane at the voxel
-spacing itself for opacity (one voxel of the far face for pinhole cameras; X-ray, a plain
-sum, is cheap at any size) and warps it to the pixels, so resampling stopped paying.
-Measured on that brain at 1920x1080 in Blender (`sample_scenes/measure_blender.py`,
-balanced, runs of session 4 with the cubic warp): orthographic 0.95 s at 38.4 dB at full
-size against 1.59 s at 37.5 dB resampled; pinhole 1.61 s at 39.4 dB against 1.55 s at
-36.2 dB before pinhole cameras got the floor.  ``HIGH``, ray casting and a pinhole eye
-inside the volume (its near box ray cast at the pixels' resolution) are still resampled.
+Fourier projection's artefacts at sub-voxel pixel spacing.  ``min_footprint=None``
+renders at full size.  Fourier renders the core puts on a layer path
+(``core.render.pipeline.render_path``: ``layers`` or ``pinhole-layers``) with a preset
+that floors the base plane at the voxels (``QualityPreset.min_spacing >= 1``: Fast and
+Balanced) are not resampled: the core keeps the base plane at the voxel spacing itself
+and warps it to the pixels, so resampling gains nothing.  ``HIGH``, ray casting and a
+pinhole eye inside the volume (its near box ray cast at the pixels' resolution) are still
+resampled.  docs/rendering.md ("Magnified views in Blender") names the measurement.
 
 Several volumes are composited front to back per pixel, ordered by their depth at
 that pixel, with the premultiplied *over* operator.  This treats each volume as a
@@ -40,7 +35,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -51,6 +46,7 @@ from .camera_map import ViewMapping
 __all__ = [
     "METHODS",
     "QUALITIES",
+    "quality_items",
     "EMPTY_Z",
     "VolumeJob",
     "Layer",
@@ -64,13 +60,29 @@ __all__ = [
 ]
 
 METHODS = ("FOURIER", "RAYCAST")
-QUALITIES = ("FAST", "BALANCED", "HIGH")
+
+
+def _presets() -> dict[str, Any]:
+    """The core's quality presets the add-on offers (those on the layer paths), by the
+    add-on's upper-case name."""
+    table = core_module("render.pipeline").QUALITY_PRESETS
+    return {name.upper(): p for name, p in table.items() if p.layers}
+
+
+#: Quality presets offered (``core.render.pipeline.QUALITY_PRESETS`` on the layer paths).
+QUALITIES = tuple(_presets())
+
+
+def quality_items() -> list[tuple[str, str, str]]:
+    """Blender enum items ``(KEY, label, description)`` of :data:`QUALITIES`, each with its
+    preset's own one-line description."""
+    return [(key, key.title(), p.description) for key, p in _presets().items()]
+
+
 #: Depth written for empty pixels (what Blender's own Z pass holds for the background).
 EMPTY_Z = 1e10
 #: Narrowest pixel (in voxels) rendered directly; narrower ones are resampled.
 DEFAULT_MIN_FOOTPRINT = 1.0
-#: Fourier qualities always rendered at full size (module docstring, "Magnified views").
-FULL_SIZE_QUALITIES = ("FAST", "BALANCED")
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
@@ -81,7 +93,7 @@ class VolumeJob:
     """One volume to render: data, view and settings (no Blender objects)."""
 
     name: str
-    compressed: Any  # core.codec.volume_codec.CompressedVolume
+    compressed: Any  # core.codec.CompressedVolume
     mapping: ViewMapping
     tf: Any  # core.render.transfer.TransferFunction
     method: str = "FOURIER"
@@ -104,21 +116,24 @@ class VolumeJob:
         centre = (np.asarray(self.compressed.shape, dtype=np.float64) - 1.0) / 2.0
         return float(self.mapping.index_to_pixel(centre)[2])
 
+    def options(self) -> Any:
+        """The core's ``RenderOptions`` of this job's Fourier render."""
+        return core_module("render.pipeline").RenderOptions(quality=self.quality.lower())
+
     def core_handles_magnification(self) -> bool:
-        """Whether the core renders this job's magnified view well at full size: Fast and
-        Balanced Fourier renders on the layer paths (orthographic, or a pinhole camera whose
-        volume's far face is at most ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its
-        near face), which keep the base plane at the voxels themselves.  A pinhole eye
-        inside or next to the volume is split (core.render.perspective_split): its near box is ray
-        cast at the full pixel resolution, so it is rendered coarser and resampled as
-        before."""
-        if self.method != "FOURIER" or self.quality not in FULL_SIZE_QUALITIES:
+        """Whether the core renders this job's magnified view well at full size: a Fourier
+        render the core puts on a layer path (``render_path``: orthographic, or a pinhole
+        camera with the eye well outside the volume) with a preset whose base plane is
+        floored at the voxels (``min_spacing >= 1``).  A pinhole eye inside or next to the
+        volume is split (its near box is ray cast at the full pixel resolution), so it is
+        rendered coarser and resampled."""
+        if self.method != "FOURIER" or _presets()[self.quality].min_spacing < 1.0:
             return False
-        if not self.mapping.is_perspective:
-            return True
-        psw = core_module("render.perspective_shear_warp")
-        ratio = psw.depth_ratio(self.mapping.core_view(), self.compressed.shape)
-        return ratio <= core_module("render.perspective_split").SPLIT_DEPTH_RATIO
+        render = core_module("render.pipeline")
+        path = render.render_path(
+            self.compressed, self.mapping.core_view(), self.tf, self.options()
+        )
+        return path in ("layers", "pinhole-layers")
 
     def render_mapping(self) -> ViewMapping:
         """The view actually rendered: the camera's, or a coarser one (module docstring)."""
@@ -141,7 +156,7 @@ class Layer:
     rgba: np.ndarray
     z: np.ndarray
     seconds: float
-    stats: dict = field(default_factory=dict)
+    stats: Any = None  # core.render.pipeline.RenderStats of the render
     size: tuple[int, int] = (0, 0)
 
 
@@ -190,12 +205,7 @@ def _call_renderer(job: VolumeJob, view, progress: Progress | None, cancel: Canc
             raise errors.CvrCancelled("render cancelled")
         return render.render_raycast(job.compressed, view, job.tf)
     return render.render(
-        job.compressed,
-        view,
-        job.tf,
-        quality=job.quality.lower(),
-        progress=progress,
-        cancel=cancel,
+        job.compressed, view, job.tf, job.options(), progress=progress, cancel=cancel
     )
 
 
@@ -217,9 +227,8 @@ def render_volume(
             full.pixel_to_index[:3, 0]
         )
         rgba, z = resample(rgba, z, full.width, full.height, f, f)
-    stats = dict(result.stats or {})
     return Layer(
-        job.name, rgba, z, time.perf_counter() - t0, stats, (mapping.width, mapping.height)
+        job.name, rgba, z, time.perf_counter() - t0, result.stats, (mapping.width, mapping.height)
     )
 
 
@@ -241,18 +250,18 @@ def composite(layers: Sequence[Layer]) -> tuple[np.ndarray, np.ndarray]:
     z = np.take_along_axis(z, order, axis=0)
     rgba = np.stack([layer.rgba for layer in layers])
     rgba = np.take_along_axis(rgba, order[..., None], axis=0)
-    out = np.zeros(shape, np.float64)
-    trans = np.ones(shape[:2], np.float64)
+    over = core_module("render.composite").composite_front_to_back
+    out = np.zeros(shape, np.float64)  # premultiplied RGBA, alpha channel included
+    acc_a = np.zeros(shape[:2], np.float64)  # accumulated opacity (clipped to [0, 1])
     znum = np.zeros(shape[:2], np.float64)
     zden = np.zeros(shape[:2], np.float64)
     for i in range(len(layers)):
         a = np.clip(rgba[i, ..., 3].astype(np.float64), 0.0, 1.0)
-        out += trans[..., None] * rgba[i]
-        w = trans * a
+        w = (1.0 - acc_a) * a  # the light this layer adds, for its depth
         finite = np.isfinite(z[i])
         znum += np.where(finite, w * np.where(finite, z[i], 0.0), 0.0)
         zden += np.where(finite, w, 0.0)
-        trans *= 1.0 - a
+        over(out, acc_a, rgba[i], a)  # Eqs. 29-30, the over operator
     with np.errstate(invalid="ignore", divide="ignore"):
         depth = np.where(zden > 1e-12, znum / np.maximum(zden, 1e-300), np.inf)
     return out.astype(np.float32), depth.astype(np.float32)

@@ -18,10 +18,56 @@ import numpy as np
 from ._core import core_module
 from .formats import is_cvr_path, is_raw_path, volume_name
 
-__all__ = ["ImportRequest", "PreparedVolume", "prepare", "summary"]
+__all__ = ["ENCODE_LIMITS", "EncodeLimits", "ImportRequest", "PreparedVolume", "prepare", "summary"]
 
 Progress = Callable[[float, str], None]
 Cancel = Callable[[], bool]
+
+
+@dataclass(frozen=True)
+class EncodeLimits:
+    """The codec's accepted ranges and defaults, as the importer's properties show them.
+
+    Attributes
+    ----------
+    block_min, block_max, block_default : int
+        Subcube edge length n, voxels.
+    psnr_min, psnr_max, psnr_default : float
+        PSNR target, dB (peak = value range).
+    bits_min, bits_max, bits_default : int
+        The paper's c: quantization step = subcube AC range / 2^c.
+    pad_max : int
+        Largest padding Z, voxels (the codec allows 2n + 2 for the largest n).
+    """
+
+    block_min: int
+    block_max: int
+    block_default: int
+    psnr_min: float
+    psnr_max: float
+    psnr_default: float
+    bits_min: int
+    bits_max: int
+    bits_default: int
+    pad_max: int
+
+
+def encode_limits() -> EncodeLimits:
+    """The limits of ``core.codec`` (block bounds and defaults); the PSNR, bits and
+    padding bounds are the ones ``EncodeSettings.resolved()`` enforces, which the codec
+    states there only (tests/test_addon_settings.py checks them against it)."""
+    codec = core_module("codec")
+    blocks = core_module("codec.blocks")  # the block bounds are not exported by core.codec
+    lo, hi = blocks.MIN_BLOCK, blocks.MAX_BLOCK
+    return EncodeLimits(
+        block_min=int(lo), block_max=int(hi), block_default=int(codec.DEFAULT_BLOCK),
+        psnr_min=1.0, psnr_max=140.0, psnr_default=float(codec.DEFAULT_PSNR),
+        bits_min=0, bits_max=24, bits_default=8, pad_max=2 * int(hi) + 2,
+    )  # fmt: skip
+
+
+#: The codec's limits (:func:`encode_limits`), read once.
+ENCODE_LIMITS = encode_limits()
 
 
 @dataclass(frozen=True)
@@ -35,10 +81,10 @@ class ImportRequest:
     """
 
     path: str
-    block: int = 8
+    block: int = ENCODE_LIMITS.block_default
     rate_mode: str = "PSNR"
-    psnr: float = 45.0
-    bits: int = 8
+    psnr: float = ENCODE_LIMITS.psnr_default
+    bits: int = ENCODE_LIMITS.bits_default
     pad: int | None = None
     raw_shape: tuple[int, int, int] | None = None
     raw_dtype: str = "uint8"
@@ -52,7 +98,7 @@ class PreparedVolume:
     name: str
     source_path: str
     data: bytes
-    compressed: Any  # core.codec.volume_codec.CompressedVolume
+    compressed: Any  # core.codec.CompressedVolume
     reencoded: bool
 
     @property
@@ -95,7 +141,7 @@ def _read_volume(req: ImportRequest):
 
 
 def _settings(req: ImportRequest):
-    codec = core_module("codec.volume_codec")
+    codec = core_module("codec")
     errors = core_module("errors")
     if req.rate_mode == "PSNR":
         rate = {"psnr": float(req.psnr)}
@@ -142,7 +188,7 @@ def prepare(
         if progress:
             progress(0.05 + 0.9 * fraction, message)
 
-    cv = core_module("codec.volume_codec").encode(
+    cv = core_module("codec").encode(
         volume, settings, progress=encode_progress, cancel=cancel
     )
     data = cvrfile.to_bytes(cv)

@@ -30,7 +30,7 @@ def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
 
     ``0`` is the volume minimum and ``1`` its maximum; empty subcubes are 0.
     """
-    codec = core_module("codec.volume_codec")
+    codec = core_module("codec")
     errors = core_module("errors")
     means = np.zeros(int(np.prod(cv.grid)), np.float64)
     ids = cv.block_ids

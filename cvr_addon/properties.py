@@ -14,6 +14,7 @@ from bpy.props import (
     StringProperty,
 )
 
+from .layers import quality_items
 from .outputs import DEFAULT_EXR
 
 __all__ = [
@@ -57,11 +58,8 @@ TRANSFER_ITEMS = [
     ("TABLE", "Colour Ramp", "Colour and opacity from a colour ramp (alpha = opacity per voxel)"),
 ]
 
-QUALITY_ITEMS = [
-    ("FAST", "Fast", "One macro-voxel per layer of subcubes: fastest, coarsest occlusion"),
-    ("BALANCED", "Balanced", "Three macro-voxels per layer; may leave a faint halo in air"),
-    ("HIGH", "High", "One macro-voxel per voxel layer, slices at twice the pixel band: no halo"),
-]
+# the core's presets and their descriptions (core.render.pipeline.QUALITY_PRESETS)
+QUALITY_ITEMS = quality_items()
 
 METHOD_ITEMS = [
     ("FOURIER", "Fourier Projection", "Render projections by slicing the 3-D spectrum"),
@@ -218,8 +216,9 @@ class CVRSceneSettings(bpy.types.PropertyGroup):
     resample_magnified: BoolProperty(
         name="Resample Magnified Views",
         description="Where the camera magnifies a volume (pixels narrower than a voxel), "
-        "render it with one-voxel pixels and resample the image (ray casting and the High "
-        "quality; Fast and Balanced Fourier renders handle magnification themselves)",
+        "render it with one-voxel pixels and resample the image (ray casting, the High "
+        "quality and a camera inside or next to the volume; Fast and Balanced Fourier "
+        "renders keep their base plane at the voxels themselves)",
         default=True,
     )
     compositing_mode: EnumProperty(

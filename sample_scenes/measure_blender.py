@@ -155,7 +155,7 @@ def run(args) -> dict:
         work = Path(tmp)
         blender_setup.install_extension(work)
         exr = importlib.import_module(f"{blender_setup.MODULE}.core.image.exr")
-        codec = importlib.import_module(f"{blender_setup.MODULE}.core.codec.volume_codec")
+        codec = importlib.import_module(f"{blender_setup.MODULE}.core.codec")
         storage = importlib.import_module(f"{blender_setup.MODULE}.cvr_addon.storage")
         src = work / "mni_256x256x128.npy"
         make_volume(src)

@@ -513,7 +513,7 @@ def check_import_headsq(s: Session) -> None:
     if not path.is_file():
         raise Skip(f"sample data not found: {path} (set CVR_SHARED_DATA)")
     codec, cvrfile, io_formats = (
-        core("codec.volume_codec"),
+        core("codec"),
         core("format.cvrfile"),
         core("io.formats"),
     )
@@ -564,7 +564,7 @@ def check_save_reload(s: Session) -> None:
     storage, cvrfile, codec = (
         addon("cvr_addon.storage"),
         core("format.cvrfile"),
-        core("codec.volume_codec"),
+        core("codec"),
     )
     blend = s.scratch / "headsq.blend"
     b.ops.wm.save_as_mainfile(filepath=str(blend))
@@ -584,7 +584,7 @@ def check_save_reload(s: Session) -> None:
 @check("install")
 def check_import_cvr_file(s: Session) -> None:
     """A .cvr input is loaded as it is (the stored bytes are the file's), not re-encoded."""
-    codec, cvrfile, volume = core("codec.volume_codec"), core("format.cvrfile"), core("volume")
+    codec, cvrfile, volume = core("codec"), core("format.cvrfile"), core("volume")
     storage = addon("cvr_addon.storage")
     reset()
     vol = volume.as_volume(sphere(), spacing=(2.0, 1.0, 0.5))
@@ -605,7 +605,7 @@ def check_import_raw(s: Session) -> None:
     """Headerless raw with shape, dtype and byte order from the operator."""
     import numpy as np
 
-    codec, cvrfile = core("codec.volume_codec"), core("format.cvrfile")
+    codec, cvrfile = core("codec"), core("format.cvrfile")
     storage = addon("cvr_addon.storage")
     reset()
     arr = (sphere(12) - 300).astype(">i2")
@@ -688,7 +688,7 @@ def check_sidecar(s: Session) -> None:
     b = bpy()
     storage, codec, cvrfile = (
         addon("cvr_addon.storage"),
-        core("codec.volume_codec"),
+        core("codec"),
         core("format.cvrfile"),
     )
     reset()
@@ -946,7 +946,7 @@ def blob_scene(s: Session, kind: str):
     vol = core("volume").as_volume(np.load(path), spacing=BLOB_SPACING)
     cvr_path = s.scratch / "blob.cvr"
     if not cvr_path.exists():
-        codec = core("codec.volume_codec")
+        codec = core("codec")
         core("format.cvrfile").write(
             cvr_path, codec.encode(vol, codec.EncodeSettings(block=4, psnr=55.0))
         )

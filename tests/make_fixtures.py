@@ -16,7 +16,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.format import cvrfile
 from core.volume import as_volume
 

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.errors import CvrInputError
 from core.format import cvrfile
 from core.io import formats as io_formats
@@ -54,7 +54,7 @@ CHILD = textwrap.dedent(
     import sys, time
     import numpy as np
     from core.files import atomic
-    from core.codec import volume_codec as codec
+    from core import codec
     from core.format import cvrfile
     from core.image import exr
     from core.volume import as_volume

@@ -115,7 +115,7 @@ def test_bench_render_quick(tmp_path):
     levers = data["speed"]["levers"]
     assert levers[0]["case"] == "default" and levers[0]["xray_mse_refmax"] is not None
     assert {r["case"] for r in levers} >= {"default", "slabs=1"}
-    assert levers[0]["slabs"] == render.layer_slabs("balanced", 8)  # the default's own
+    assert levers[0]["slabs"] == render.QUALITY_PRESETS["balanced"].slabs_for(8)  # the default
     assert "Pinhole eye inside the volume" in report
 
 

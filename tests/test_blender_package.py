@@ -298,7 +298,7 @@ def test_core_located_beside_the_addon_package(tmp_path):
     spec.loader.exec_module(mod)
     assert mod.core_package_name() == "bl_ext_test.repo.cvr.core"
     with pytest.raises(ModuleNotFoundError, match="bl_ext_test"):
-        mod.core_module("codec.volume_codec")
+        mod.core_module("codec")
 
 
 # ------------------------------------------------------------------------ pure helpers
@@ -374,16 +374,13 @@ def _ball(n: int = 16) -> np.ndarray:
 
 @pytest.fixture
 def pipeline():
-    for name in ("codec", "cvrfile", "io_formats"):
-        if importlib.util.find_spec(f"core.{name}") is None:
-            pytest.skip(f"core.{name} not written yet")
     from cvr_addon import pipeline
 
     return pipeline
 
 
 def test_pipeline_encodes_and_loads(pipeline, tmp_path):
-    from core.codec import volume_codec as codec
+    from core import codec
     from core.format import cvrfile
 
     src = tmp_path / "ball.npy"

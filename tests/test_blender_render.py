@@ -341,8 +341,7 @@ def test_composite_per_pixel_order():
 
 @pytest.fixture(scope="module")
 def small_cv():
-    from core import volume
-    from core.codec import volume_codec as codec
+    from core import codec, volume
 
     idx = np.indices(SHAPE, dtype=np.float32)
     r2 = sum((idx[a] - c) ** 2 for a, c in enumerate((12, 14, 16)))
@@ -473,8 +472,7 @@ def test_output_paths(tmp_path):
 
 
 def test_dc_grid_is_the_mean_of_each_decoded_subcube():
-    from core import volume
-    from core.codec import volume_codec as codec
+    from core import codec, volume
     from cvr_addon import preview_grid
 
     rng = np.random.default_rng(3)

@@ -6,8 +6,8 @@ from conftest import shared_data_path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from core import codec
 from core.codec import entropy, hartley, quantize
-from core.codec import volume_codec as codec
 from core.errors import CvrCancelled, CvrInputError, CvrSettingsError
 from core.volume import as_volume
 

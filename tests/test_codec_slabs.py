@@ -8,9 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core import volume
-from core.codec import bitstream, blocks, entropy, rle
-from core.codec import volume_codec as codec
+from core import codec, volume
+from core.codec import bitstream, blocks, encoder, entropy, rle
 from core.errors import CvrCancelled, CvrInputError
 from core.volume import as_volume
 
@@ -98,7 +97,7 @@ def _same(a, b):
 def test_many_slabs_give_the_same_file(monkeypatch, settings):
     vol = as_volume(blobs((41, 30, 27)))
     one = codec.encode(vol, settings)
-    monkeypatch.setattr(codec, "SLAB_VOXELS", 1)  # one block row per slab
+    monkeypatch.setattr(encoder, "SLAB_VOXELS", 1)  # one block row per slab
     many = codec.encode(vol, settings)
     _same(one, many)
     if one.stats["psnr_db"] is None:  # exact (constant or lossless)
@@ -125,9 +124,9 @@ def test_sampled_step_search_meets_the_target(monkeypatch, overlap):
     vol = as_volume(blobs((48, 40, 40), seed=4))
     s = codec.EncodeSettings(block=4, overlap=overlap, psnr=42.0)
     whole = codec.encode(vol, s)
-    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 100 * (4 + 2 * overlap) ** 3)
-    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 40 * (4 + 2 * overlap) ** 3)
-    monkeypatch.setattr(codec, "SLAB_VOXELS", 4 * 40 * 40 * 3)
+    monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 100 * (4 + 2 * overlap) ** 3)
+    monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 40 * (4 + 2 * overlap) ** 3)
+    monkeypatch.setattr(encoder, "SLAB_VOXELS", 4 * 40 * 40 * 3)
     sampled = codec.encode(vol, s)
     dec = codec.decode(sampled).astype(np.float64)
     vrange = float(vol.data.max() - vol.data.min())
@@ -150,9 +149,9 @@ def test_sampled_path_tables(monkeypatch, token_bytes):
     vol = as_volume(blobs((64, 48, 48), seed=7))
     s = codec.EncodeSettings(block=4, psnr=40.0)
     whole = codec.encode(vol, s)
-    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 100)
-    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 1500 * 64)
-    monkeypatch.setattr(codec, "TOKEN_BYTES", token_bytes)
+    monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 100)
+    monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 1500 * 64)
+    monkeypatch.setattr(encoder, "TOKEN_BYTES", token_bytes)
     sampled = codec.encode(vol, s)
     assert sampled.step_base == whole.step_base
     if token_bytes > 1:
@@ -172,14 +171,14 @@ def test_sampled_misses_are_recalibrated_and_progress_never_goes_back(monkeypatc
     a[16:32, 16:32, 16:32] += rng.normal(0, 40, (16, 16, 16))  # one textured subcube
     vol = as_volume(a)
     s = codec.EncodeSettings(block=16, psnr=45.0)
-    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 100)
-    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 4 * 16**3)
+    monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 100)
+    monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 4 * 16**3)
     passes, seen = [], []
-    real = codec._code_slab
-    monkeypatch.setattr(codec, "_code_slab", lambda *a, **k: passes.append(1) or real(*a, **k))
+    real = encoder._code_slab
+    monkeypatch.setattr(encoder, "_code_slab", lambda *a, **k: passes.append(1) or real(*a, **k))
     cv = codec.encode(vol, s, progress=lambda f, m: seen.append(f))
     assert cv.stats["psnr_db"] >= 45.0
-    assert len(passes) <= 3 * len(codec.blocks.slab_rows(a.shape, 16, codec.SLAB_VOXELS))
+    assert len(passes) <= 3 * len(blocks.slab_rows(a.shape, 16, encoder.SLAB_VOXELS))
     assert seen == sorted(seen) and seen[-1] == 1.0
 
 
@@ -189,8 +188,8 @@ def test_sampled_bits_mode_decodes_the_same(monkeypatch):
     vol = as_volume(blobs((40, 24, 24), seed=5))
     s = codec.EncodeSettings(block=4, bits=6)
     whole = codec.decode(codec.encode(vol, s))
-    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 10 * 64)
-    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 10 * 64)
+    monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 10 * 64)
+    monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 10 * 64)
     np.testing.assert_array_equal(codec.decode(codec.encode(vol, s)), whole)
 
 
@@ -255,11 +254,11 @@ def test_encoding_a_mapped_volume_stays_in_bounded_memory(tmp_path, monkeypatch)
     the volume (the whole-volume encoder held float64 copies of it and of every spectrum:
     over 12 bytes per voxel)."""
     monkeypatch.setattr(volume, "MAP_MIN_VOXELS", 1000)
-    monkeypatch.setattr(codec, "SLAB_VOXELS", 8 * 64 * 64)
-    monkeypatch.setattr(codec, "SEARCH_COEFFICIENTS", 64 * 512)
-    monkeypatch.setattr(codec, "SAMPLE_COEFFICIENTS", 64 * 512)
-    monkeypatch.setattr(codec, "BATCH_VOXELS", 64 * 512)
-    monkeypatch.setattr(codec, "TOKEN_BYTES", 1)  # pack every slab at once (sample's table)
+    monkeypatch.setattr(encoder, "SLAB_VOXELS", 8 * 64 * 64)
+    monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 64 * 512)
+    monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 64 * 512)
+    monkeypatch.setattr(blocks, "BATCH_VOXELS", 64 * 512)
+    monkeypatch.setattr(encoder, "TOKEN_BYTES", 1)  # pack every slab at once (sample's table)
     small, large = _encode_peak(tmp_path, 64), _encode_peak(tmp_path, 512)
     assert large < 1.3 * small, f"peak {small / 1e6:.2f} MB -> {large / 1e6:.2f} MB"
     assert large < 2 * 512 * 64 * 64  # under half a byte per voxel of the large volume
@@ -295,7 +294,7 @@ def test_property_slabs_never_change_the_file(monkeypatch, shape, n, overlap, bi
     vol = as_volume(a.astype(np.float32))
     s = codec.EncodeSettings(block=n, overlap=overlap, bits=bits, psnr=None if bits else 40.0)
     one = codec.encode(vol, s)
-    monkeypatch.setattr(codec, "SLAB_VOXELS", 1)
+    monkeypatch.setattr(encoder, "SLAB_VOXELS", 1)
     many = codec.encode(vol, s)
     monkeypatch.undo()
     _same(one, many)
@@ -309,7 +308,7 @@ def test_property_slabs_never_change_the_file(monkeypatch, shape, n, overlap, bi
 
 def test_constant_and_cancelled_mapped_volumes(tmp_path, monkeypatch):
     monkeypatch.setattr(volume, "MAP_MIN_VOXELS", 10)
-    monkeypatch.setattr(codec, "SLAB_VOXELS", 1)
+    monkeypatch.setattr(encoder, "SLAB_VOXELS", 1)
     path = tmp_path / "c.npy"
     np.save(path, np.full((9, 10, 11), 7, np.uint8))
     cv = codec.encode(as_volume(np.load(path, mmap_mode="r")), codec.EncodeSettings(block=4))

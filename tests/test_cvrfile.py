@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.errors import CvrFormatError, CvrInputError
 from core.format import cvrfile
 from core.volume import as_volume

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom, skewed_view
 
+from core import codec
 from core.codec import blocks, hartley
-from core.codec import volume_codec as codec
 from core.render import fourier_projection, shear_warp
 from core.render.camera import orthographic_view
 from core.volume import as_volume

@@ -52,8 +52,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis_profiles import examples
 
+from core import codec
 from core.codec import entropy
-from core.codec import volume_codec as codec
 from core.codec.huffman import HuffmanTable
 from core.errors import CvrError, CvrFormatError, CvrInputError
 from core.format import cvrfile

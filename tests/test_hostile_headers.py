@@ -19,8 +19,8 @@ import pytest
 from bounded_run import assert_one_line_error, run_cli
 
 import core.render.raycast as rc
+from core import codec
 from core.cli.commands import main
-from core.codec import volume_codec as codec
 from core.errors import CvrError, CvrFormatError, CvrInputError
 from core.format import cvrfile
 from core.render.camera import orthographic_view

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom as phantom
 
+from core import codec
 from core.codec import blocks, hartley, zigzag
-from core.codec import volume_codec as codec
 from core.errors import CvrInputError, CvrSettingsError
 from core.render import fourier_projection, lod, raycast, shear_warp
 from core.render import pipeline as render
@@ -226,10 +226,10 @@ def test_render_uses_coarse_levels_for_xray_and_fast_only():
     a = phantom((48, 48, 48), edge=0.7)
     cv = _encode(a)
     view = _zoomed_out(a, 4.0)
-    assert render.render(cv, view, XRAY).stats["level"] >= 2
-    assert render.render(cv, view, EXP, quality="fast").stats["level"] == 2
+    assert render.render(cv, view, XRAY).stats.level >= 2
+    assert render.render(cv, view, EXP, quality="fast").stats.level == 2
     bal = render.render(cv, view, EXP).stats
-    assert bal["level"] == 1 and bal["spacing"] == pytest.approx(1.0)
+    assert bal.level == 1 and bal.spacing == pytest.approx(1.0)
 
 
 def test_opacity_on_a_voxel_plane_averaged_down_beats_a_pixel_spaced_plane():

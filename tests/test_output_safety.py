@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 from bounded_run import assert_one_line_error, run_cli
 
+from core import codec
 from core.cli.commands import main
-from core.codec import volume_codec as codec
 from core.errors import AtomicWriteError, CvrError, CvrSettingsError
 from core.files import atomic
 from core.files import guards as safe_files
@@ -489,3 +489,22 @@ def test_temporaries_carry_the_writers_pid_and_fit_long_names(tmp_path):
     atomic_write(tmp_path / long_name, lambda f: f.write(b"long"))
     assert (tmp_path / long_name).read_bytes() == b"long" and not orphan.exists()
     assert _hidden_temps(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_full_stdout_is_one_line(work: Path):
+    """``info`` printing to a full disk (/dev/full) reports it once, in one line."""
+    from bounded_run import ROOT
+
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run(
+            [sys.executable, "-m", "core", "info", "good.cvr"],
+            cwd=work,
+            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+            stdout=full,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=60,
+        )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == ["cvr: error: No space left on device"], proc.stderr

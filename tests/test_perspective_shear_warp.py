@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.errors import CvrSettingsError
 from core.render import perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
@@ -46,7 +46,7 @@ def test_xray_matches_perspective_line_integrals(blobs, eye, distance):
     # beyond SPLIT_DEPTH_RATIO views are split into depth zones (core.render.perspective_split)
     ratio = perspective_shear_warp.depth_ratio(pv, SHAPE)
     want = "layers" if ratio <= perspective_split.SPLIT_DEPTH_RATIO else "split"
-    assert res.stats["compositing"] == want
+    assert res.stats.compositing == want
     ref = raycast.line_integrals(dens, pv, step=0.25)
     # every voxel plane lands where the camera sees it: no parallel-ray approximation, so
     # an eye one volume diagonal away is as good as a far one (measured 0.005-0.11)
@@ -81,7 +81,7 @@ def test_opacity_close_to_perspective_ray_casting(blobs, eye, kind):
     ref = raycast.raycast(dens, pv, tf, step=0.25, early_exit=0.0)
     lay = render.render(cv, pv, tf, quality="high")
     sub = render.render(cv, pv, tf, quality="high", compositing="subcubes")
-    assert lay.stats["compositing"] == "layers" and sub.stats["compositing"] == "subcubes"
+    assert lay.stats.compositing == "layers" and sub.stats.compositing == "subcubes"
     e_lay = mse255(lay.rgba[..., 0], ref[..., 0])
     e_sub = mse255(sub.rgba[..., 0], ref[..., 0])
     assert np.isfinite(lay.rgba).all()
@@ -134,9 +134,9 @@ def test_eye_inside_the_volume_is_split_not_refused(blobs):
     tf = TransferFunction("exponential", 1.0)
     for kw in ({}, {"compositing": "layers"}):
         res = render.render(cv, inside, tf, **kw)
-        assert res.stats["compositing"] == "split"
+        assert res.stats.compositing == "split"
         assert np.isfinite(res.rgba).all()
-    assert render.render(cv, inside, tf, compositing="subcubes").stats["compositing"] == "subcubes"
+    assert render.render(cv, inside, tf, compositing="subcubes").stats.compositing == "subcubes"
 
 
 def test_wide_field_of_view_has_no_nan():
@@ -146,7 +146,7 @@ def test_wide_field_of_view_has_no_nan():
     pv = look_at([-3.0, 9.5, 13.5], CENTRE, 64, 64, 6.0, up=(0.0, 1.0, 0.0))  # ~160 degrees
     for tf in (XRAY, TransferFunction("exponential", 2.0), TransferFunction("linear", 0.5)):
         res = render.render(cv, pv, tf)
-        assert res.stats["compositing"] == "split"  # the eye 3 voxels from the volume
+        assert res.stats.compositing == "split"  # the eye 3 voxels from the volume
         assert np.isfinite(res.rgba).all()
         assert np.all((res.rgba[..., 3] >= 0) & (res.rgba[..., 3] <= 1))
         d = res.depth[np.isfinite(res.depth)]
@@ -227,4 +227,4 @@ def test_eye_inside_that_per_subcube_compositing_cannot_place_is_refused_clearly
     with pytest.raises(CvrSettingsError, match=words):
         render.render(cv, pv, tf, compositing="subcubes")
     res = render.render(cv, pv, tf)  # the default splits the view instead
-    assert res.stats["compositing"] == "split" and np.isfinite(res.rgba).all()
+    assert res.stats.compositing == "split" and np.isfinite(res.rgba).all()

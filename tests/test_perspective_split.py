@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.render import perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
 from core.render.perspective import look_at
@@ -180,7 +180,7 @@ def test_eye_inside_matches_ray_casting(blobs, eye, target):
     assert perspective_shear_warp.layer_axis(pv, SHAPE) is None
     ref = raycast.raycast(dens, pv, EXP)
     res = render.render(cv, pv, EXP)
-    assert res.stats["compositing"] == "split"
+    assert res.stats.compositing == "split"
     assert np.isfinite(res.rgba).all()
     # measured 0.02-3.2 on these small, wide-angle views (the near box is the ray caster's
     # own; the zones are layer renders); the 128x256x256 CT at 512^2 gives 0.03-1.9
@@ -201,14 +201,14 @@ def test_eye_inside_qualities_and_opaque_settings(blobs):
     pv = look_at(np.array([21.3, 16.7, 23.2]), np.array([5.0, 30.0, 10.0]), 40, 32, 25.0)
     for q in ("fast", "balanced", "high"):
         res = render.render(cv, pv, EXP, quality=q)
-        assert np.isfinite(res.rgba).all() and res.stats["compositing"] == "split"
+        assert np.isfinite(res.rgba).all() and res.stats.compositing == "split"
     opaque = TransferFunction("exponential", 200.0)
     res = render.render(cv, pv, opaque)
     ref = raycast.raycast(dens, pv, opaque)
     assert mse255(res.rgba[..., 0], ref[..., 0]) < 2.0
     # opaque near the eye: the zones behind serve fewer pixels and project fewer subcubes
-    faint = render.render(cv, pv, TransferFunction("exponential", 0.02)).stats["projected"]
-    assert res.stats["projected"] < 0.5 * faint
+    faint = render.render(cv, pv, TransferFunction("exponential", 0.02)).stats.projected
+    assert res.stats.projected < 0.5 * faint
     colour = np.stack([np.linspace(0, 1, 8), np.linspace(1, 0, 8), np.full(8, 0.5)], axis=1)
     table = TransferFunction("table", 1.0, opacity_table=np.linspace(0, 0.5, 8), color_table=colour)
     out = render.render(cv, pv, table)
@@ -242,7 +242,7 @@ def test_eye_next_to_the_volume_is_split_and_matches_ray_casting(blobs, gap):
     pv = look_at(eye, [19.5, 17.5, 30.0], 40, 40, 20.0)
     assert perspective_shear_warp.depth_ratio(pv, SHAPE) > perspective_split.SPLIT_DEPTH_RATIO
     res = render.render(cv, pv, EXP)
-    assert res.stats["compositing"] == "split"
+    assert res.stats.compositing == "split"
     ref = raycast.raycast(dens, pv, EXP)
     classic = perspective_shear_warp.render_perspective(cv, pv, EXP, margin=3, slabs=3)
     err = mse255(res.rgba[..., 0], ref[..., 0])
@@ -283,7 +283,7 @@ def test_opacity_inside_does_not_depend_on_where_the_face_falls(blobs):
         pv = look_at(np.array([20.0, 18.0, z]), [20.0, 18.0, 60.0], 33, 33, 30.0)
         ref = raycast.raycast(dens, pv, faint)
         res = render.render(cv, pv, faint)
-        assert res.stats["compositing"] == "split"
+        assert res.stats.compositing == "split"
         errs.append(mse255(res.rgba[..., 0], ref[..., 0]))
     assert max(errs) < 1.5, errs
 
@@ -305,7 +305,7 @@ def test_eye_outside_with_a_face_on_the_volume_keeps_the_first_plane(eye_z, targ
     dens = density(cv)
     pv = look_at(np.array([19.5, 17.5, eye_z]), [19.5, 17.5, target_z], 25, 25, 40.0)
     res = render.render(cv, pv, XRAY)
-    assert res.stats["compositing"] == "split"
+    assert res.stats.compositing == "split"
     got = res.rgba[..., 0]
     ref = raycast.line_integrals(dens, pv, step=0.05)
     assert abs(got.sum() / ref.sum() - 1) < 0.005

@@ -1,8 +1,8 @@
 """The pinhole layer projector (core.render.perspective_shear_warp._Projector) and its pieces,
 against independent straightforward forms: the shift phases, the whole projection in the
 old per-plane form, the bilinear kernel's closed form for one voxel, the kernel choice of
-pinhole renders (core.render.pipeline.pinhole_layer_window) and the general overlap-add of
-core.render.layers on the projector's transposed image layout."""
+pinhole renders (core.render.pipeline.QualityPreset.pinhole_window) and the general
+overlap-add of core.render.layers on the projector's transposed image layout."""
 
 from collections import defaultdict
 from types import SimpleNamespace
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom
 
+from core import codec
 from core.codec import blocks
-from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
 from core.render import layers, perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
@@ -310,19 +310,20 @@ def test_kernels_agree_without_shear():
 
 @pytest.mark.parametrize("quality", ["fast", "balanced", "high"])
 def test_pinhole_layer_window_choices(quality):
-    """bilinear with at most BILINEAR_MARGIN (= 2) for fast / balanced classic pinhole
-    views; the tent with the quality's own margin for X-ray, split zones and high."""
-    q_margin = render.LAYER_QUALITIES[quality][0]
+    """bilinear with at most the preset's bilinear_margin (= 2) for fast / balanced classic
+    pinhole views; the tent with the quality's own margin for X-ray, split zones and high."""
+    preset = render.QUALITY_PRESETS[quality]
+    q_margin = preset.layer_margin
     want = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}[quality]
-    kernel, margin = render.pinhole_layer_window(quality, False)
+    kernel, margin = preset.pinhole_window(False)
     assert kernel == want
     if want == "bilinear":
-        assert render.BILINEAR_MARGIN == 2
+        assert preset.bilinear_margin == 2
         assert margin == min(q_margin, 2)
     else:
         assert margin == q_margin
     for xray, split in ((True, False), (False, True), (True, True)):
-        assert render.pinhole_layer_window(quality, xray, split) == ("tent", q_margin)
+        assert preset.pinhole_window(xray, split) == ("tent", q_margin)
 
 
 def test_render_reports_the_pinhole_kernel(blobs):
@@ -337,8 +338,8 @@ def test_render_reports_the_pinhole_kernel(blobs):
         ("fast", XRAY, "tent"),
     ):
         res = render.render(cv, pv, tf, quality=quality)
-        assert res.stats["compositing"] == "layers"
-        assert res.stats["kernel"] == want, (quality, tf.kind)
+        assert res.stats.compositing == "layers"
+        assert res.stats.kernel == want, (quality, tf.kind)
 
 
 def test_xray_forces_the_tent(blobs):
@@ -376,10 +377,10 @@ def test_split_zones_keep_the_tent(monkeypatch):
     for quality in ("balanced", "high"):
         calls.clear()
         res = render.render(cv, pv, EXPONENTIAL, quality=quality)
-        assert res.stats["compositing"] == "split"
+        assert res.stats.compositing == "split"
         assert np.isfinite(res.rgba).all()
         assert calls, "no zone was rendered"
-        assert set(calls) == {("tent", render.LAYER_QUALITIES[quality][0])}
+        assert set(calls) == {("tent", render.QUALITY_PRESETS[quality].layer_margin)}
 
 
 # (direction, measured MSE of balanced against ray casting): bounds 1.3x the measurement
@@ -400,7 +401,7 @@ def test_balanced_pinhole_close_to_ray_casting(blobs, direction):
     pv = _camera(direction)
     ref = raycast.raycast(density(cv), pv, EXPONENTIAL, step=0.25, early_exit=0.0)
     res = render.render(cv, pv, EXPONENTIAL, quality="balanced")
-    assert res.stats["compositing"] == "layers" and res.stats["kernel"] == "bilinear"
+    assert res.stats.compositing == "layers" and res.stats.kernel == "bilinear"
     e = mse255(res.rgba[..., 0], ref[..., 0])
     assert e < 1.3 * BALANCED_MSE[direction], e
 
@@ -539,7 +540,7 @@ def test_split_view_reports_and_checks_its_kernel():
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=4, psnr=80.0))
     pv = look_at(np.array([19.5, 17.5, -6.0]), [19.5, 17.5, 30.0], 40, 40, 20.0)
     res = render.render(cv, pv, TransferFunction("exponential", 1.0))
-    assert res.stats["compositing"] == "split" and res.stats["kernel"] == "tent"
+    assert res.stats.compositing == "split" and res.stats.kernel == "tent"
     with pytest.raises(CvrSettingsError, match="kernel"):
         perspective_split.render_split(
             cv, pv, TransferFunction("exponential", 1.0), radius=4.0, margin=3, slabs=3,

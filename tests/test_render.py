@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from phantoms import blob_phantom as phantom
 
-from core.codec import volume_codec as codec
+from core import codec
 from core.errors import CvrSettingsError
 from core.render import pipeline as render
 from core.render import raycast
@@ -175,7 +175,7 @@ def test_empty_volume_renders_transparent():
     cv = encode(np.zeros((8, 9, 10), np.float32), 4)
     for tf in (XRAY, TransferFunction("exponential", 1.0)):
         out = render.render(cv, orthographic_view((8, 9, 10), (0.2, 0.3, 0.9)), tf)
-        assert not out.rgba.any() and out.stats["projected"] == 0
+        assert not out.rgba.any() and out.stats.projected == 0
 
 
 def test_skips_do_not_change_the_image():
@@ -188,13 +188,13 @@ def test_skips_do_not_change_the_image():
         cv, view, tf, skip_empty=False, skip_offscreen=False, early_termination=False
     )
     fast = render.render(cv, view, tf)
-    assert fast.stats["projected"] < ref.stats["projected"]
+    assert fast.stats.projected < ref.stats.projected
     np.testing.assert_allclose(fast.rgba, ref.rgba, atol=1e-5)
     # off-screen: a window onto a corner of the volume
     small = View(view.pixel_to_index, 12, 10)
     r1 = render.render(cv, small, tf)
     r2 = render.render(cv, small, tf, skip_offscreen=False)
-    assert r1.stats["offscreen"] > 0
+    assert r1.stats.offscreen > 0
     np.testing.assert_allclose(r1.rgba, r2.rgba, atol=1e-6)
 
 
@@ -207,7 +207,7 @@ def test_early_termination_on_an_opaque_volume():
     eps = 1e-3
     on = render.render(cv, view, tf, eps=eps, batch_pixels=4000)
     off = render.render(cv, view, tf, early_termination=False, batch_pixels=4000)
-    assert on.stats["terminated"] > 0
+    assert on.stats.terminated > 0
     assert np.abs(on.rgba - off.rgba).max() <= eps
 
 

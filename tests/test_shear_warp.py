@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from phantoms import skewed_view
 
+from core import codec
 from core.codec import blocks
-from core.codec import volume_codec as codec
 from core.errors import CvrSettingsError
 from core.render import fourier_projection, perspective_shear_warp, raycast, shear_warp
 from core.render import pipeline as render
@@ -71,17 +71,18 @@ def test_min_spacing_floors_the_base_plane_at_the_voxels_not_coarser():
     # pixels coarser than the floor keep their own spacing (level of detail)
     coarse = orthographic_view(shape, d, pixel_size=3.0)
     assert shear_warp.base_frame(coarse, shape, n, min_spacing=1.0).q == 3
-    assert render.LAYER_QUALITIES["balanced"][3] == 1.0
-    assert render.LAYER_QUALITIES["high"][3] == 0.0
+    assert render.QUALITY_PRESETS["balanced"].min_spacing == 1.0
+    assert render.QUALITY_PRESETS["high"].min_spacing == 0.0
 
 
 def test_layer_slabs_per_quality_and_subcube_size():
     """balanced: at least three slabs, none thicker than 2 voxels."""
-    assert [render.layer_slabs("balanced", n) for n in (2, 4, 8, 16, 32, 64)] == [
+    presets = render.QUALITY_PRESETS
+    assert [presets["balanced"].slabs_for(n) for n in (2, 4, 8, 16, 32, 64)] == [
         3, 3, 4, 8, 16, 32,
     ]  # fmt: skip
-    assert [render.layer_slabs("fast", n) for n in (4, 16)] == [1, 1]
-    assert [render.layer_slabs("high", n) for n in (4, 16)] == [4, 16]
+    assert [presets["fast"].slabs_for(n) for n in (4, 16)] == [1, 1]
+    assert [presets["high"].slabs_for(n) for n in (4, 16)] == [4, 16]
 
 
 def test_kernel_and_window_margin_per_quality_and_transfer_function():
@@ -99,7 +100,7 @@ def test_kernel_and_window_margin_per_quality_and_transfer_function():
         ("axis", orthographic_view(a.shape, (0, 0, 1)), exp, "balanced"),
     ):  # fmt: skip
         st = render.render(cv, view, tf, quality=q).stats
-        seen[name] = (st["kernel"], st["margin"])
+        seen[name] = (st.kernel, st.margin)
     assert seen == {
         "balanced": ("bilinear", 2), "fast": ("bilinear", 2), "xray": ("tent", 3),
         "high": ("tent", 4), "axis": ("band", 3),
@@ -163,7 +164,7 @@ def test_volume_outside_the_image_renders_transparent_without_work():
     M = v.pixel_to_index.copy()
     M[:3, 3] += 500 * M[:3, 0]  # look 500 pixels to the side
     out = render.render(cv, View(M, v.width, v.height), TransferFunction("exponential", 1.0))
-    assert not out.rgba.any() and out.stats["projected"] == 0
+    assert not out.rgba.any() and out.stats.projected == 0
 
 
 @pytest.mark.parametrize("kind", ["exponential", "linear"])
@@ -185,7 +186,7 @@ def test_thin_layer_macro_voxels_beat_per_subcube_ones_off_axis(kind, view_dir):
     sub = render.render(cv, view, tf, compositing="subcubes").rgba[..., 0]
     assert err[2] < 0.35 * mse255(sub, ref)
     high = render.render(cv, view, tf, quality="high")
-    assert high.stats["compositing"] == "layers"
+    assert high.stats.compositing == "layers"
     assert mse255(high.rgba[..., 0], ref) < 4.0
 
 
@@ -276,17 +277,17 @@ def test_render_floors_the_base_plane_for_opacity_only():
     cv = encode(a, 4)
     view = orthographic_view(a.shape, (0.3, 0.5, 0.8), pixel_size=0.5)
     tf = TransferFunction("exponential", 1.0)
-    assert render.render(cv, view, tf).stats["spacing"] == 1.0
-    assert render.render(cv, view, tf, quality="fast").stats["spacing"] == 1.0
-    assert render.render(cv, view, tf, quality="high").stats["spacing"] == 0.5
-    assert render.render(cv, view, XRAY).stats["spacing"] == 0.5
+    assert render.render(cv, view, tf).stats.spacing == 1.0
+    assert render.render(cv, view, tf, quality="fast").stats.spacing == 1.0
+    assert render.render(cv, view, tf, quality="high").stats.spacing == 0.5
+    assert render.render(cv, view, XRAY).stats.spacing == 0.5
     pv = framing_camera(a.shape, (0.3, 0.5, 0.8), 2.0, 160)  # pixels far finer than voxels
     fr = perspective_shear_warp.perspective_frame(pv, a.shape)
     far = a.shape[fr.axis] - 0.5 if fr.forward > 0 else -0.5
     sigma_far = (fr.z0 - fr.eye[fr.axis]) / (far - fr.eye[fr.axis])
     assert fr.h < 0.5 * sigma_far  # the pixels alone would give a finer plane
-    np.testing.assert_allclose(render.render(cv, pv, tf).stats["spacing"], sigma_far)
-    assert render.render(cv, pv, XRAY).stats["spacing"] == fr.h
+    np.testing.assert_allclose(render.render(cv, pv, tf).stats.spacing, sigma_far)
+    assert render.render(cv, pv, XRAY).stats.spacing == fr.h
 
 
 def test_magnified_warp_keeps_colour_a_mix_of_its_neighbours():

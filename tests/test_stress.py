@@ -34,8 +34,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis_profiles import examples
 
+from core import codec
 from core.codec import blocks, hartley, quantize
-from core.codec import volume_codec as codec
 from core.errors import CvrInputError, CvrSettingsError
 from core.format import cvrfile
 from core.io import formats as io_formats
@@ -368,7 +368,7 @@ def test_every_view_and_transfer_function_gives_a_valid_image(k):
                 assert ray[..., 3].min() >= 0 and ray[..., 3].max() <= 1
 
 
-@pytest.mark.parametrize("quality", list(render.QUALITIES))
+@pytest.mark.parametrize("quality", list(render.QUALITY_PRESETS))
 def test_extreme_k_and_tables_on_every_quality(quality):
     cv = encoded("noise", 4)
     view = orthographic_view(cv.shape, RANDOM_DIRS[1])
@@ -464,7 +464,7 @@ def unit_vectors(draw):
     block=st.sampled_from([2, 4, 8]),
     view_dir=unit_vectors(),
     tf=st.sampled_from(list(TFS)),
-    quality=st.sampled_from(list(render.QUALITIES)),
+    quality=st.sampled_from(list(render.QUALITY_PRESETS)),
     pixel_size=st.sampled_from([0.5, 1.0, 2.5]),
 )
 def test_property_render_is_valid_and_conserves_mass(
@@ -510,7 +510,7 @@ def test_batch_size_does_not_change_the_image(tf):
 _THREAD_SCRIPT = textwrap.dedent(
     """
     import sys, numpy as np
-    from core.codec import volume_codec as codec
+    from core import codec
     from core.render import raycast
     from core.render import pipeline as render
     from core.render.camera import orthographic_view
@@ -576,7 +576,7 @@ _LIMIT_SCRIPT = textwrap.dedent(
         for line in open("/proc/self/status"):
             if line.startswith("VmSize:"):
                 return int(line.split()[1]) * 1024
-    from core.codec import volume_codec as codec
+    from core import codec
     from core.format import cvrfile
     from core.render import raycast
     from core.render import pipeline as render
@@ -685,7 +685,7 @@ def test_huge_declared_empty_volume_renders_in_bounded_memory():
         _HUGE_EMPTY
         + "v = orthographic_view(cv.shape, (0.3, 0.5, 0.8), size=(64, 48), pixel_size=64)\n"
         + "out = render.render(cv, v, TransferFunction('exponential', 1.0))\n"
-        + "assert not out.rgba.any() and out.stats['projected'] == 0\n",
+        + "assert not out.rgba.any() and out.stats.projected == 0\n",
         budget=512 << 20,
     )
     assert r["ok"], r
@@ -730,6 +730,6 @@ def test_decode_and_render_memory_is_bounded():
     finally:
         tracemalloc.stop()
     # one decode batch's temporaries: about 44 bytes per batch voxel (measured)
-    batch = min(a.size, codec.BATCH_VOXELS) * 48
+    batch = min(a.size, blocks.BATCH_VOXELS) * 48
     assert dec_peak < 4 * a.size + batch + (8 << 20), dec_peak
     assert ren_peak < 64 << 20, ren_peak

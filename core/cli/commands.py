@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -148,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _encode(a) -> int:
-    from ..codec import volume_codec as codec
+    from .. import codec
     from ..files.guards import output_targets, shown
     from ..format import cvrfile
     from ..io import formats as io_formats
@@ -184,7 +185,7 @@ def _encode(a) -> int:
 
 
 def _decode(a) -> int:
-    from ..codec import volume_codec as codec
+    from .. import codec
     from ..files.atomic import atomic_write
     from ..files.guards import output_targets, shown
     from ..format import cvrfile
@@ -276,6 +277,20 @@ def _ignore_sigxfsz() -> tuple | None:
         return None
 
 
+def _drop_unwritable_stdout() -> None:
+    """Point stdout at the null device if it cannot take its pending output, so that the
+    interpreter's own flush at exit does not print a second, multi-line error."""
+    try:
+        sys.stdout.flush()
+    except OSError:
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, sys.stdout.fileno())
+            os.close(null)
+        except (OSError, ValueError):
+            pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit status."""
     from ..files.guards import shown
@@ -283,13 +298,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     saved = _ignore_sigxfsz()
     try:
-        return {"encode": _encode, "decode": _decode, "info": _info, "render": _render}[
+        status = {"encode": _encode, "decode": _decode, "info": _info, "render": _render}[
             args.command
         ](args)
+        sys.stdout.flush()  # a full disk or a closed pipe on stdout is reported here, in one line
+        return status
     except CvrError as e:
         print(f"cvr: error: {shown(str(e))}", file=sys.stderr)  # a name's newline stays escaped
         return 2
     except OSError as e:  # a system error no check turned into a CvrError: still one line
+        _drop_unwritable_stdout()
         name = e.filename if isinstance(e.filename, str | bytes) else str(e.filename)
         where = f"{shown(name)}: " if e.filename is not None else ""
         print(f"cvr: error: {where}{shown(e.strerror or str(e))}", file=sys.stderr)

@@ -28,10 +28,13 @@ __all__ = [
     "slab_rows",
     "assemble",
     "block_origins",
+    "BATCH_VOXELS",
+    "batch_size",
 ]
 
 MIN_BLOCK = 2
 MAX_BLOCK = 64
+BATCH_VOXELS = 1 << 22  # expanded-subcube voxels per FFT batch (32 MiB of float64)
 
 
 def check_block(n: int, overlap: int) -> None:
@@ -163,3 +166,8 @@ def assemble(
     assemble(blocks, full, n, overlap, ids, tmp)
     out[...] = tmp[: shape[0], : shape[1], : shape[2]]
     return out
+
+
+def batch_size(m: int) -> int:
+    """How many stored (m^3) subcubes one batch of :data:`BATCH_VOXELS` voxels holds (>= 1)."""
+    return max(1, BATCH_VOXELS // (m**3))

@@ -21,9 +21,8 @@ only table look-up and bit compaction/expansion".  This module joins
   on where each lane finished, and a pass with any damage is decoded again
   checking every step, to name the row and the damage.  Lanes go in
   passes of ``_LANES_PER_PASS`` (8192) requested rows, so the iteration count
-  is the largest token count of one row per pass (measured at B=32768, L=512:
-  8192-lane passes decode 15-25 % faster than one pass, the temporaries stay
-  in cache).
+  is the largest token count of one row per pass, and the temporaries stay in
+  cache (``benchmarks/bench_entropy.py`` times the decoder).
 
 Stream of one row: for each token, its Huffman code (``lengths[symbol]``
 bits) and then ``s`` extra bits (``core.codec.rle``), MSB first.
@@ -230,7 +229,7 @@ _LUT_CACHE_SIZE = 8
 
 def _decoder_lut(table: HuffmanTable) -> tuple[np.ndarray, int]:
     """The decoder's lookup table over the next ``peek`` stream bits (cached per table:
-    a renderer decodes one file in many batches; building it measured 1-2 ms).
+    a renderer decodes one file in many batches, each of which would rebuild it).
 
     Returns
     -------
@@ -321,7 +320,7 @@ def decode_rows(
         reaches position ``stop`` (the rest of its stream is not read), and the returned
         rows hold zeros from ``stop`` on.  The end-of-stream check then applies only to
         rows that end before ``stop``: damage past the stop goes unnoticed (a full decode,
-        or :func:`core.codec.volume_codec.decode`, still finds it).
+        or :func:`core.codec.decode`, still finds it).
     windows : ndarray of uint64, optional
         ``core.codec.bitstream.payload_windows(words)``, when the caller keeps it (made here,
         when ``words`` is not given, for payloads up to :data:`WINDOWS_MAX_BYTES`;
@@ -343,14 +342,45 @@ def decode_rows(
     """
     buf = _as_payload(payload)
     offsets = _as_bits(bit_offsets, "bit_offsets")
+    length = _row_length(row_length)
+    lut, peek = _decoder_lut(table)
+    n = offsets.size
+    total_bits = 8 * buf.size
+    ends = _stream_ends(offsets, bit_lengths, total_bits)
+    own_words = words is None
+    words = _payload_words(buf, words)
+    limit = _stop_limit(stop, length)
+    windows = _payload_windows(buf, words, windows, own_words, peek)
+    streams = _Streams(words, windows, lut, peek, offsets, ends, total_bits)
+    out = np.zeros((n, length), dtype=np.int32)
+    for first in range(0, n, _LANES_PER_PASS):
+        lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
+        if _decode_lanes_fast(streams, lanes, out, limit):
+            continue
+        # something is wrong with a stream: decode the pass again, checking every step,
+        # for the first damaged row and what is wrong with it
+        out[lanes] = 0
+        _decode_lanes(streams, lanes, out, limit)
+    if limit < length:
+        out[:, limit:] = 0  # the last token of a stopped lane may lie past the stop
+    return out
+
+
+def _row_length(row_length: int) -> int:
+    """``row_length`` as an int in [1, _MAX_ROW_LENGTH); raises CvrInputError."""
     if isinstance(row_length, bool) or not isinstance(row_length, int | np.integer):
         raise CvrInputError(f"row_length must be an int, got {type(row_length).__name__}")
     length = int(row_length)
     if not 1 <= length < _MAX_ROW_LENGTH:
         raise CvrInputError(f"row_length must be in [1, {_MAX_ROW_LENGTH}), got {length}")
-    lut, peek = _decoder_lut(table)
-    n = offsets.size
-    total_bits = 8 * buf.size
+    return length
+
+
+def _stream_ends(
+    offsets: np.ndarray, bit_lengths: np.ndarray | None, total_bits: int
+) -> np.ndarray | None:
+    """End bit of each requested stream (``None`` without ``bit_lengths``), after checking
+    that every stream starts, and with its length ends, inside the payload."""
     ends = None
     if bit_lengths is not None:
         lens = _as_bits(bit_lengths, "bit_lengths")
@@ -368,36 +398,40 @@ def decode_rows(
     outside = np.flatnonzero(offsets > _U64(total_bits))
     if outside.size:
         raise _corrupt("offset lies past the payload end", int(outside[0]), offsets, total_bits)
+    return ends
 
-    own_words = words is None
-    if own_words:
-        words = payload_words(buf)
-    elif words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
+
+def _payload_words(buf: np.ndarray, words: np.ndarray | None) -> np.ndarray:
+    """The caller's :func:`core.codec.bitstream.payload_words` (checked), or made here."""
+    if words is None:
+        return payload_words(buf)
+    if words.dtype != _U64 or words.size != (buf.size + 7) // 8 + 2:
         raise CvrInputError("words must be payload_words(payload)")
+    return words
+
+
+def _stop_limit(stop: int | None, length: int) -> int:
+    """The position at which a lane stops: ``stop`` (a positive int) or the row length."""
     if stop is not None and (
         isinstance(stop, bool) or not isinstance(stop, int | np.integer) or stop < 1
     ):
         raise CvrInputError(f"stop must be a positive int, got {stop!r}")
-    limit = length if stop is None else min(int(stop), length)
+    return length if stop is None else min(int(stop), length)
+
+
+def _payload_windows(
+    buf: np.ndarray, words: np.ndarray, windows: np.ndarray | None, own_words: bool, peek: int
+) -> np.ndarray | None:
+    """The windows the lanes peek through (``None``: peek through ``words``): the caller's
+    (checked), made here for a small payload whose words were made here too, and none when
+    a code and its extra bits may not fit one window."""
     if windows is None and own_words and buf.size <= WINDOWS_MAX_BYTES:
         windows = payload_windows(words)  # (a caller that keeps the words peeks through them)
     elif windows is not None and (windows.dtype != _U64 or windows.size != 4 * (words.size - 1)):
         raise CvrInputError("windows must be payload_windows(payload_words(payload))")
     if peek + 31 > WINDOW16_BITS:  # a code and its extra bits must fit one window
         windows = None
-    streams = _Streams(words, windows, lut, peek, offsets, ends, total_bits)
-    out = np.zeros((n, length), dtype=np.int32)
-    for first in range(0, n, _LANES_PER_PASS):
-        lanes = np.arange(first, min(n, first + _LANES_PER_PASS), dtype=np.int64)
-        if _decode_lanes_fast(streams, lanes, out, limit):
-            continue
-        # something is wrong with a stream: decode the pass again, checking every step,
-        # for the first damaged row and what is wrong with it
-        out[lanes] = 0
-        _decode_lanes(streams, lanes, out, limit)
-    if limit < length:
-        out[:, limit:] = 0  # the last token of a stopped lane may lie past the stop
-    return out
+    return windows
 
 
 def _tokens(
@@ -524,7 +558,7 @@ def _decode_lanes_fast(streams: _Streams, lane: np.ndarray, out: np.ndarray, lim
             else:
                 win = peek_windows(words, np.minimum(bitpos, _U64(total_bits)))
             entry, value, used = _tokens(win, lut, to_peek)
-            # int32 before the scatter: 4.8 against 7.0 us per 2000 writes into int32 rows
+            # int32 before the scatter: a scatter of the rows' own type is the fast one
             value = value.astype(np.int32)
             newbit = bitpos + used
             newpos = pos + (entry >> _U64(32)).view(np.int64)

@@ -19,9 +19,10 @@ Modes
     subcube whose AC coefficients are all zero (constant or empty: zero dynamic
     range) is coded as its DC alone, with no division.
 ``psnr`` (the paper's first future-work item)
-    One global step for every subcube, scaled by :func:`codec` until the decoded
-    volume meets a PSNR target.  A uniform step is the minimum-MSE allocation at
-    high rate; the table ``Q(u, v, w) = Q * T(u, v, w)`` may shape it.
+    One global step for every subcube, searched
+    (:func:`core.codec.rate_control.search_step`) until the decoded volume meets a PSNR
+    target.  A uniform step is the minimum-MSE allocation at high rate; the table
+    ``Q(u, v, w) = Q * T(u, v, w)`` may shape it.
 
 Error bound: with plain rounding (``deadzone = 0``) every coefficient error is
 at most ``Q(u,v,w)/2``; a dead zone ``theta`` widens the zero bin to
@@ -42,6 +43,8 @@ __all__ = [
     "frequency_table",
     "quantize",
     "dequantize",
+    "quantize_rows",
+    "dequantize_rows",
 ]
 
 STEP_CODE_SCALE = 16  # step codes are in 1/16 octave
@@ -110,3 +113,58 @@ def quantize(x: np.ndarray, step: np.ndarray, deadzone: float = 0.0) -> np.ndarr
 def dequantize(q: np.ndarray, step: np.ndarray) -> np.ndarray:
     """Reconstruction ``F = F^Q * Q`` (float64)."""
     return q.astype(np.float64) * step
+
+
+def quantize_rows(
+    spec: np.ndarray,
+    ac_steps: np.ndarray,
+    table: np.ndarray,
+    dc_step: float,
+    deadzone: float,
+    order: np.ndarray,
+) -> np.ndarray:
+    """Eq. 2 for a batch of (B, m, m, m) spectra: the AC coefficients with step
+    ``ac_steps[b] * table`` and dead zone ``deadzone``, the DC plainly rounded with
+    ``dc_step``; int64 (B, m^3) in the zig-zag ``order`` (DC first)."""
+    B = spec.shape[0]
+    flat = spec.reshape(B, int(np.prod(spec.shape[1:])))
+    steps = ac_steps[:, None] * table.reshape(1, -1)
+    q = quantize(flat, steps, deadzone)
+    q[:, 0] = quantize(flat[:, 0], dc_step, 0.0)  # DC: plain rounding, its own step
+    return q[:, order]
+
+
+def dequantize_rows(
+    q_zz: np.ndarray,
+    ac_steps: np.ndarray,
+    table: np.ndarray,
+    dc_step: float,
+    order: np.ndarray,
+    m: int,
+    dtype: type = np.float64,
+    scale: float = 1.0,
+    batch_last: bool = False,
+) -> np.ndarray:
+    """Inverse of :func:`quantize_rows`: (B, m, m, m) spectra of ``dtype``, times ``scale``
+    (folded into the steps: one pass over the coefficients).  With ``batch_last`` the
+    result is a view of (m, m, m, B) memory (the subcube index innermost), which the layer
+    projections transpose to their own axis order by moving whole runs of B."""
+    B = q_zz.shape[0]
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    # Gather whole rows of the rows' own integers, then convert once: a contiguous gather
+    # beats the column scatter ``flat[:, order]``, and one conversion beats widening first.
+    if batch_last:
+        mem = np.take(q_zz.T, inv, axis=0).astype(dtype)  # (m^3, B)
+        flat = mem.T  # the same (B, m^3) coefficients as below, as a view
+    else:
+        flat = mem = np.take(q_zz, inv, axis=1).astype(dtype)
+    dc = flat[:, 0] * (dc_step * scale)
+    if np.all(table == 1.0):  # the flat table (the default): one step per row
+        flat *= (ac_steps * scale).astype(dtype)[:, None]
+    else:
+        flat *= (ac_steps[:, None] * (table.reshape(1, -1) * scale)).astype(dtype, copy=False)
+    flat[:, 0] = dc
+    if batch_last:
+        return mem.reshape(m, m, m, B).transpose(3, 0, 1, 2)
+    return flat.reshape(B, m, m, m)

@@ -55,10 +55,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..codec import quantize
+from ..codec import CompressedVolume, EncodeSettings, quantize, rows_to_spectra
 from ..codec.entropy import EncodedRows, decode_rows
 from ..codec.huffman import HuffmanTable
-from ..codec.volume_codec import CompressedVolume, EncodeSettings, rows_to_spectra
 from ..errors import CvrFormatError, CvrInputError, CvrSettingsError
 from ..files.atomic import atomic_write
 from ..files.guards import loads_json, regular_input, shown

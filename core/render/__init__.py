@@ -2,8 +2,9 @@
 
 Map
 ---
-``pipeline``                ``render(cv, view, tf, ...)``: chooses the path for a view and
-                            runs it; ``render_raycast``: decode + ray cast, the ground truth
+``pipeline``                ``render(cv, view, tf, options)``: chooses the path for a view
+                            (``render_path``) and runs it with a ``QualityPreset``;
+                            ``render_raycast``: decode + ray cast, the ground truth
 ``camera``                  orthographic views: which ray goes through which pixel
 ``perspective``             pinhole views in array-index space
 ``transfer``                opacity and colour transfer functions (Sec. 3.3), table files
@@ -20,16 +21,30 @@ Map
 
 from .camera import View, orthographic_view
 from .perspective import PerspectiveView
-from .pipeline import RenderResult, render, render_raycast
+from .pipeline import (
+    QUALITY_PRESETS,
+    QualityPreset,
+    RenderOptions,
+    RenderResult,
+    RenderStats,
+    render,
+    render_path,
+    render_raycast,
+)
 from .transfer import TransferFunction, load_table
 
 __all__ = [
+    "QUALITY_PRESETS",
     "PerspectiveView",
+    "QualityPreset",
+    "RenderOptions",
     "RenderResult",
+    "RenderStats",
     "TransferFunction",
     "View",
     "load_table",
     "orthographic_view",
     "render",
+    "render_path",
     "render_raycast",
 ]

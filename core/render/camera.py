@@ -217,11 +217,9 @@ def _unit(v: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
     big = float(np.abs(a).max())
     if big == 0.0:
         raise CvrSettingsError(f"{name} must be a non-zero vector, got {a.tolist()}")
-    n = np.linalg.norm(a)
-    if not 1e-150 < n < 1e150:  # the norm of (1e308, 1e308, 1e308) overflows: scale first
+    if not 1e-150 < big < 1e150:  # the norm of (1e308, 1e308, 1e308) overflows: scale first
         a = a / big
-        n = np.linalg.norm(a)
-    return a / n
+    return a / np.linalg.norm(a)
 
 
 def default_up(view_dir: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -298,13 +296,45 @@ def orthographic_view(
         Zero or non-finite ``view_dir``/``up``, ``up`` parallel to the view, bad shape,
         size or pixel size.
     """
+    n = _volume_shape(shape)
+    v = _unit(view_dir, "view_dir")
+    u, right = _image_axes(v, up, view_dir)
+    ps = float(pixel_size)
+    if not (np.isfinite(ps) and ps > 0):
+        raise CvrSettingsError(f"pixel_size must be a positive finite number, got {pixel_size!r}")
+    width, height = _framed_size(n, right, u, ps, size)
+
+    centre = (n - 1) / 2.0
+    centre_t0 = centre - (centre @ v) * v  # volume centre projected onto the t = 0 plane
+    corner = centre_t0 - (width / 2.0) * ps * right + (height / 2.0) * ps * u
+    m = np.eye(4)
+    m[:3, 0] = ps * right
+    m[:3, 1] = -ps * u
+    m[:3, 2] = v
+    m[:3, 3] = corner
+    return View(m, width, height)
+
+
+def _volume_shape(shape: Sequence[int]) -> np.ndarray:
+    """Volume shape ``(n0, n1, n2)`` as int64, shape (3,); raises on anything else."""
     try:
         n = np.array([int(s) for s in shape], dtype=np.int64)
     except (TypeError, ValueError):
         raise CvrSettingsError(f"shape must be 3 positive integers, got {shape!r}") from None
     if n.shape != (3,) or (n < 1).any():
         raise CvrSettingsError(f"shape must be 3 positive integers, got {tuple(shape)!r}")
-    v = _unit(view_dir, "view_dir")
+    return n
+
+
+def _image_axes(
+    v: np.ndarray,
+    up: Sequence[float] | np.ndarray | None,
+    view_dir: Sequence[float] | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unit image-up ``u`` (``up`` orthogonalised against ``v``) and ``right = u x v``.
+
+    Both in index space, shape (3,); ``view_dir`` is the caller's argument, for the message.
+    """
     if up is None:
         u0 = default_up(v)
     else:
@@ -318,10 +348,17 @@ def orthographic_view(
     u /= np.linalg.norm(u)
     right = np.cross(u, v)
     right /= np.linalg.norm(right)
-    ps = float(pixel_size)
-    if not (np.isfinite(ps) and ps > 0):
-        raise CvrSettingsError(f"pixel_size must be a positive finite number, got {pixel_size!r}")
+    return u, right
 
+
+def _framed_size(
+    n: np.ndarray,
+    right: np.ndarray,
+    u: np.ndarray,
+    ps: float,
+    size: tuple[int, int] | None,
+) -> tuple[int, int]:
+    """Image ``(width, height)`` in pixels: ``size`` if given, else the projected voxel box."""
     if size is None:
         half = n / 2.0  # half-extent of the voxel-extent box about its centre
         w_px = 2.0 * float(np.abs(right) @ half) / ps
@@ -337,13 +374,4 @@ def orthographic_view(
             width, height = (int(s) for s in size)
         except (TypeError, ValueError):
             raise CvrSettingsError(f"size must be (width, height), got {size!r}") from None
-
-    centre = (n - 1) / 2.0
-    centre_t0 = centre - (centre @ v) * v  # volume centre projected onto the t = 0 plane
-    corner = centre_t0 - (width / 2.0) * ps * right + (height / 2.0) * ps * u
-    m = np.eye(4)
-    m[:3, 0] = ps * right
-    m[:3, 1] = -ps * u
-    m[:3, 2] = v
-    m[:3, 3] = corner
-    return View(m, width, height)
+    return width, height

@@ -108,12 +108,10 @@ def aggregate(
         Eq. 26 still uses the segment's own ``n``.
     mass_min_len : float
         For ``"exponential"``, the sum is clipped to ``[0, max(n, mass_min_len)]``.  Layer
-        compositing passes :data:`LENS_FLOOR` (rays grazing the support still carry the
-        tent's spread; measured on dense 32^3 blobs, view (0.3, 0.5, 0.8): one-voxel layers
-        1.18 against 1.24 for two-voxel ones with it (`bench_render --part layers`), 1.18
-        against 1.14 without (a one-off patch), so thinner layers stop helping without
-        it); per-subcube compositing keeps 0, its behaviour before the two renderers
-        shared this function.
+        compositing passes :data:`LENS_FLOOR`: rays grazing the support still carry the
+        tent's spread, and with the floor thinner layers keep helping (dense 32^3 blobs,
+        view (0.3, 0.5, 0.8): one-voxel layers 1.18 against 1.24 for two-voxel ones,
+        `bench_render --part layers`).  Per-subcube compositing passes 0.
 
     Returns
     -------
@@ -136,14 +134,33 @@ def aggregate(
     s = np.asarray(sum_d, dtype=np.float32)
     n = np.maximum(np.asarray(path_len, dtype=np.float32), np.float32(0))
     if tf.kind == "xray":
-        s, n = np.broadcast_arrays(s, n)
-        rgb = (np.float32(tf.k) * s)[..., None]
-        if not compact:
-            rgb = np.broadcast_to(rgb, rgb.shape[:-1] + (3,))
-        return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
+        return _aggregate_xray(tf, s, n, compact)
     if s.shape != n.shape:
         s, n = np.broadcast_arrays(s, n)
     den = np.maximum(n, np.float32(min_len))
+    d_avg = _clamped_mean(tf, s, den, min_len)
+    if tf.kind != "exponential":
+        return aggregate_avg(tf, d_avg, n, compact=compact)
+    # the mass cap max(n, mass_min_len) is den when both floors are one (layer compositing)
+    cap = den if mass_min_len is min_len else np.maximum(n, np.float32(mass_min_len))
+    return _aggregate_exponential(tf, s, d_avg, cap, compact)
+
+
+def _aggregate_xray(
+    tf: TransferFunction, s: np.ndarray, n: np.ndarray, compact: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """X-ray segment: ``C_sub = k sum D`` (Eq. 27), ``O_sub = 0``; float32."""
+    s, n = np.broadcast_arrays(s, n)
+    rgb = (np.float32(tf.k) * s)[..., None]
+    if not compact:
+        rgb = np.broadcast_to(rgb, rgb.shape[:-1] + (3,))
+    return rgb.astype(np.float32), np.zeros(s.shape, np.float32)
+
+
+def _clamped_mean(
+    tf: TransferFunction, s: np.ndarray, den: np.ndarray, min_len: float
+) -> np.ndarray:
+    """``D_avg = sum D / den`` clamped to [0, 1], float32 (0 where ``den = 0``)."""
     # clips as maximum then minimum (np.clip's values, without its wrapper's cost per call)
     if tf.kind == "exponential" and np.ndim(min_len) == 0 and min_len > 0:
         # den > 0 wherever it is a number (a NaN length gives NaN here either way)
@@ -154,11 +171,14 @@ def aggregate(
         np.divide(s, den, out=d_avg, where=den > 0)
     np.maximum(d_avg, np.float32(0), out=d_avg)
     np.minimum(d_avg, np.float32(1), out=d_avg)
-    if tf.kind != "exponential":
-        return aggregate_avg(tf, d_avg, n, compact=compact)
+    return d_avg
+
+
+def _aggregate_exponential(
+    tf: TransferFunction, s: np.ndarray, d_avg: np.ndarray, cap: np.ndarray, compact: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exponential segment: ``O_sub = 1 - exp(-k clip(sum D, 0, cap))`` (Eq. 24), Eq. 28 colour."""
     # alpha = -expm1(-k clip(s, 0, cap)), in place
-    # the mass cap max(n, mass_min_len) is den when both floors are one (layer compositing)
-    cap = den if mass_min_len is min_len else np.maximum(n, np.float32(mass_min_len))
     alpha = np.empty(s.shape, np.float32)
     np.maximum(s, np.float32(0), out=alpha)
     np.minimum(alpha, cap, out=alpha)

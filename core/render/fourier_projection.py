@@ -88,9 +88,8 @@ OPERATOR_BYTES = 256 << 20  # cache the view operator when it is at most this la
 #: use 10^3-10^4.
 MAX_SLICE_POINTS = 1 << 20
 #: Stored subcube sizes from which general views use :func:`_slice_planes` rather than the
-#: dense operator.  Measured (one script, 40x36x44 blobs, two oblique views, 1 or 3x
-#: oversampling): setting up a view 0.015-0.42 s -> 0.005-0.04 s at m = 8-10, the cached
-#: product 0.002-0.047 -> 0.003-0.024 s; at m = 6 the dense operator is as fast or faster.
+#: dense operator: the plane form is cheaper to set up and to apply from m = 8 on, while at
+#: m = 6 the dense operator is as fast or faster.
 PLANES_MIN_M = 8
 
 
@@ -209,48 +208,11 @@ def plan_projection(
     m = n + 2 * overlap
     L = view.pixel_to_index[:3, :3]
     linv = np.linalg.inv(L)
-    # The margin is at least two pixels: it holds the band-limited image's ringing
-    # next to the footprint, which would otherwise wrap around the window.
-    size, lo = _window(view, n, max(2, pad))
-    if scheme == "trilinear":
-        # The zero-padded P^3 spectrum is P-periodic in space: the window must be one
-        # period, P x P, and hold the footprint (P = m + Z at least).
-        side = max(size[0], size[1], m + pad)
-        lo = lo - (side - np.array([size[1], size[0]])) / 2.0
-        size = (side, side)
-    S_r, S_c = size
+    size, lo = _plan_window(view, n, m, pad, scheme)
     if kernel not in KERNELS:
         raise CvrSettingsError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    over = (3 if kernel in ("tent", "bilinear") else 1) if oversample is None else int(oversample)
-    if not 1 <= over <= 8:
-        raise CvrSettingsError(f"oversample must be in 1..8, got {oversample!r}")
-    points = over * S_r * (over * S_c // 2 + 1)
-    if points > MAX_SLICE_POINTS:
-        raise CvrSettingsError(
-            f"one subcube's projection window would be {S_r}x{S_c} pixels ({points} slice "
-            f"points, limit {MAX_SLICE_POINTS}): the pixels are far smaller than a voxel, or "
-            "a pinhole eye is inside or next to the volume; move the camera back, render a "
-            "smaller image, use a layer quality (fast, balanced or high, which split such "
-            "views) or the raycast method"
-        )
-    # frequency spacing 1/S cycles per pixel; the tent kernel covers twice the band so that
-    # the image is computed at half-pixel spacing and decimated (the paper's 2x slice)
-    w_r = np.fft.fftfreq(over * S_r) * over  # cycles per pixel
-    w_c = np.fft.rfftfreq(over * S_c) * over
-    k = w_c[None, :, None] * linv[0][None, None, :] + w_r[:, None, None] * linv[1][None, None, :]
-    # Beyond 1/2 cycle per voxel along any axis the DTFT only repeats the voxel lattice's
-    # spectral replicas: keeping them would draw the lattice as dots and lines when pixels are
-    # smaller than voxels.  The band-limited interpolant of the voxels stops there.
-    band = np.all(np.abs(k) <= 0.5 + 1e-9, axis=-1)
-    if kernel == "tent":
-        # The trilinear interpolant of the voxels (what the ray caster integrates) has the
-        # spectrum DTFT(k) * prod_a sinc^2(k_a): its projection has compact support (the
-        # subcube plus one voxel), so per-subcube images do not ring past their footprint.
-        band = np.prod(np.sinc(k) ** 2, axis=-1).astype(np.float32)
-    slab_axis = int(np.argmax(np.abs(view.view_dir)))
-    if kernel == "bilinear":  # the two in-plane axes of the slab axis' voxel planes
-        plane = [x for x in range(3) if x != slab_axis]
-        band = np.prod(np.sinc(k[..., plane]) ** 2, axis=-1).astype(np.float32)
+    over = _checked_oversample(kernel, oversample, size)
+    k, band, slab_axis = _slice_weights(view, linv, size, over, kernel)
     scale = float(np.linalg.norm(L[:, 2]) / abs(np.linalg.det(L)))
     if not (isinstance(slabs, int | np.integer) and 1 <= slabs <= n):
         raise CvrSettingsError(f"slabs must be an integer in 1..n ({n}), got {slabs!r}")
@@ -273,6 +235,67 @@ def plan_projection(
         band=band,
         oversample=over,
     )
+
+
+def _plan_window(
+    view: View, n: int, m: int, pad: int, scheme: str
+) -> tuple[tuple[int, int], np.ndarray]:
+    """Window (rows, cols) of one subcube's image and its start offset (pixels, column/row)."""
+    # The margin is at least two pixels: it holds the band-limited image's ringing
+    # next to the footprint, which would otherwise wrap around the window.
+    size, lo = _window(view, n, max(2, pad))
+    if scheme == "trilinear":
+        # The zero-padded P^3 spectrum is P-periodic in space: the window must be one
+        # period, P x P, and hold the footprint (P = m + Z at least).
+        side = max(size[0], size[1], m + pad)
+        lo = lo - (side - np.array([size[1], size[0]])) / 2.0
+        size = (side, side)
+    return size, lo
+
+
+def _checked_oversample(kernel: str, oversample: int | None, size: tuple[int, int]) -> int:
+    """The oversampling factor (default per kernel), checked against the slice-point limit."""
+    S_r, S_c = size
+    over = (3 if kernel in ("tent", "bilinear") else 1) if oversample is None else int(oversample)
+    if not 1 <= over <= 8:
+        raise CvrSettingsError(f"oversample must be in 1..8, got {oversample!r}")
+    points = over * S_r * (over * S_c // 2 + 1)
+    if points > MAX_SLICE_POINTS:
+        raise CvrSettingsError(
+            f"one subcube's projection window would be {S_r}x{S_c} pixels ({points} slice "
+            f"points, limit {MAX_SLICE_POINTS}): the pixels are far smaller than a voxel, or "
+            "a pinhole eye is inside or next to the volume; move the camera back, render a "
+            "smaller image, use a layer quality (fast, balanced or high, which split such "
+            "views) or the raycast method"
+        )
+    return over
+
+
+def _slice_weights(
+    view: View, linv: np.ndarray, size: tuple[int, int], over: int, kernel: str
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Slice points ``k`` (S_r, S_c//2+1, 3) in cycles per voxel, their kernel weights and
+    the slab axis (the index axis most parallel to the view)."""
+    S_r, S_c = size
+    # frequency spacing 1/S cycles per pixel; the tent kernel covers twice the band so that
+    # the image is computed at half-pixel spacing and decimated (the paper's 2x slice)
+    w_r = np.fft.fftfreq(over * S_r) * over  # cycles per pixel
+    w_c = np.fft.rfftfreq(over * S_c) * over
+    k = w_c[None, :, None] * linv[0][None, None, :] + w_r[:, None, None] * linv[1][None, None, :]
+    # Beyond 1/2 cycle per voxel along any axis the DTFT only repeats the voxel lattice's
+    # spectral replicas: keeping them would draw the lattice as dots and lines when pixels are
+    # smaller than voxels.  The band-limited interpolant of the voxels stops there.
+    band = np.all(np.abs(k) <= 0.5 + 1e-9, axis=-1)
+    if kernel == "tent":
+        # The trilinear interpolant of the voxels (what the ray caster integrates) has the
+        # spectrum DTFT(k) * prod_a sinc^2(k_a): its projection has compact support (the
+        # subcube plus one voxel), so per-subcube images do not ring past their footprint.
+        band = np.prod(np.sinc(k) ** 2, axis=-1).astype(np.float32)
+    slab_axis = int(np.argmax(np.abs(view.view_dir)))
+    if kernel == "bilinear":  # the two in-plane axes of the slab axis' voxel planes
+        plane = [x for x in range(3) if x != slab_axis]
+        band = np.prod(np.sinc(k[..., plane]) ** 2, axis=-1).astype(np.float32)
+    return k, band, slab_axis
 
 
 def _dirichlet(kappa: np.ndarray, m: int, x_ref: int, start: int, count: int) -> np.ndarray:
@@ -819,7 +842,7 @@ def _project_fused_real(
     plan: ProjectionPlan, h: np.ndarray, axes: tuple[int, int, int], phi: np.ndarray
 ) -> np.ndarray:
     """The fused projection of DHT spectra ``h`` (B, m, m, m; fastest from (m, m, m, B)
-    memory, :func:`core.codec.volume_codec.render_spectra`'s ``batch_last``) in real arithmetic with
+    memory, :func:`core.codec.render_spectra`'s ``batch_last``) in real arithmetic with
     the subcubes innermost, so that every step is one matrix product whose columns run over
     the batch; returns a (B, slabs, S_r, S_c) view of (slab, S_r, S_c, B) memory.
 
@@ -829,9 +852,8 @@ def _project_fused_real(
     (x, u_r, re/im, u_c) -> (x, u_r, re/im, w_c) as one real product of the split parts,
     per slab the rows (the row factor and the row inverse DFT of :func:`_project_fused`,
     as a real operator of the re/im parts) -> (y_r, re/im, w_c), and the column inverse
-    DFT -> (y_r, y_c).  The same values as the complex form (4e-7 relative on the
-    256x256x128 CT) for 0.79x its time (417 subcubes of 8^3, 4 slabs, windows 17x19:
-    2.62 against 3.33 ms, a one-off micro-benchmark, medians of 60 interleaved).
+    DFT -> (y_r, y_c).  The same values as the complex form to float32 rounding, in less
+    time: real products over contiguous batch columns instead of complex ones.
     """
     S, T, op = _fused_real_ops(plan)
     a, r, c = axes
@@ -909,13 +931,7 @@ def project_blocks(
         segment, consistent even where band limiting spreads a subcube's mass past its
         geometric footprint (Eq. 26's ``n``).
     """
-    view = plan.view
-    T0 = view.pixel_to_index[:3, 3]
-    own0 = np.asarray(local_origins, dtype=np.float64) + plan.overlap
-    if own_origin_px is None:
-        q = ((own0 - T0) @ plan.linv.T)[:, :2]  # continuous pixel coords (centre at c + 1/2)
-    else:
-        q = np.asarray(own_origin_px, dtype=np.float64)
+    q = _own_origin_pixels(plan, local_origins, own_origin_px)
     starts = window_starts(plan, q)
     # Sample j of a window sits at pixel centre starts + j + 1/2; relative to the own origin:
     phi = starts + 0.5 - q  # (B, 2) columns, rows
@@ -924,16 +940,48 @@ def project_blocks(
         return _project_separable(plan, spectra, axes, voxels, phi), starts
     if voxels:
         raise CvrSettingsError("voxel blocks need a separable view (the base plane)")
+    g = _weighted_slice(plan, spectra)
+    ramp = _phase_ramp(plan, phi)
+    g *= ramp
+    S_r, S_c = plan.size
+    o = plan.oversample
+    img = (o * o) * np.fft.irfft2(g, s=(o * S_r, o * S_c), axes=(2, 3))[:, :, ::o, ::o]
+    img = img.astype(np.float32)
+    if not with_coverage:
+        return img, starts
+    cov = (o * o) * np.fft.irfft2(
+        _indicator_slice(plan)[None] * ramp, s=(o * S_r, o * S_c), axes=(2, 3)
+    )[:, :, ::o, ::o]
+    return img, starts, cov.astype(np.float32)
+
+
+def _own_origin_pixels(
+    plan: ProjectionPlan, local_origins: np.ndarray, own_origin_px: np.ndarray | None
+) -> np.ndarray:
+    """Continuous pixel coordinates (centre at c + 1/2) of each subcube's first own voxel,
+    float64 (B, 2): ``own_origin_px`` if given, else through the plan's affine view."""
+    T0 = plan.view.pixel_to_index[:3, 3]
+    own0 = np.asarray(local_origins, dtype=np.float64) + plan.overlap
+    if own_origin_px is None:
+        return ((own0 - T0) @ plan.linv.T)[:, :2]
+    return np.asarray(own_origin_px, dtype=np.float64)
+
+
+def _weighted_slice(plan: ProjectionPlan, spectra: np.ndarray) -> np.ndarray:
+    """Slice values with the kernel weights applied, complex (B, slabs, S_r, S_c//2+1)."""
     if plan.scheme == "exact" and plan.m >= PLANES_MIN_M:
-        g = _slice_planes(plan, spectra)  # band weights included
-    else:
-        g = (
-            _slice_exact(plan, spectra)
-            if plan.scheme == "exact"
-            else _slice_trilinear(plan, spectra)
-        )
-        if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
-            g *= plan.band
+        return _slice_planes(plan, spectra)  # band weights included
+    g = _slice_exact(plan, spectra) if plan.scheme == "exact" else _slice_trilinear(plan, spectra)
+    if plan.band is not None and (plan.band.dtype != bool or not plan.band.all()):
+        g *= plan.band
+    return g
+
+
+def _phase_ramp(plan: ProjectionPlan, phi: np.ndarray) -> np.ndarray:
+    """Per-subcube phase ``exp(2 pi i w . (phi + proj(shift)))``, complex64 (B, 1, S_r, S_c//2+1).
+
+    ``phi`` (B, 2): the window's first sample relative to the own origin (pixels, column/row).
+    """
     # The slice was taken for the local origin x = 0 of the stored subcube; the exact
     # scheme sums over own voxels x = overlap.., whose origin `own0` is what `phi` uses,
     # so shift the trilinear one (which kept stored coordinates) by the same overlap.
@@ -946,20 +994,10 @@ def project_blocks(
     else:
         # samples relative to the stored origin = relative to the own origin + overlap
         shift = np.full(3, float(plan.overlap))
-    # Phase for the stored-coordinate origin: exp(2 pi i w . (phi + proj(shift))).
     ps = plan.linv[:2] @ shift
     ramp_c = np.exp(2j * np.pi * np.outer(phi[:, 0] + ps[0], w_c)).astype(np.complex64)
     ramp_r = np.exp(2j * np.pi * np.outer(phi[:, 1] + ps[1], w_r)).astype(np.complex64)
-    ramp = ramp_r[:, None, :, None] * ramp_c[:, None, None, :]  # (B, 1, S_r, S_c//2+1)
-    g *= ramp
-    img = (o * o) * np.fft.irfft2(g, s=(o * S_r, o * S_c), axes=(2, 3))[:, :, ::o, ::o]
-    img = img.astype(np.float32)
-    if not with_coverage:
-        return img, starts
-    cov = (o * o) * np.fft.irfft2(
-        _indicator_slice(plan)[None] * ramp, s=(o * S_r, o * S_c), axes=(2, 3)
-    )[:, :, ::o, ::o]
-    return img, starts, cov.astype(np.float32)
+    return ramp_r[:, None, :, None] * ramp_c[:, None, None, :]
 
 
 def _indicator_slice(plan: ProjectionPlan) -> np.ndarray:

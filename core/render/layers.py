@@ -39,10 +39,8 @@ __all__ = ["LayerSetup", "composite_layers", "DECODE_AHEAD_VALUES", "COMPACT_BEL
 #: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
 DECODE_AHEAD_VALUES = 1 << 22
 
-#: Composite only the pixels still open when fewer than this fraction of the layer's box is.
-#: Measured on the 256x256x128 CT at 512^2 (two views, 2 slabs, median of 5 interleaved
-#: runs, a one-off script): compositing 0.195 / 0.182 s never compacting, 0.175 / 0.167 s
-#: at 0.7, 0.185 / 0.175 s always compacting.
+#: Composite only the pixels still open when fewer than this fraction of the layer's box is:
+#: gathering them costs more than it saves while most of the box is open (docs/rendering.md).
 COMPACT_BELOW = 0.7
 
 
@@ -114,7 +112,7 @@ def composite_layers(
     acc_a = np.zeros((H, W), np.float32)
     dnum = np.zeros((H, W), np.float32)
     dw = np.zeros((H, W), np.float32)
-    ids, st = setup.ids, setup.starts
+    ids = setup.ids
     if len(ids) == 0:
         return acc_rgb, acc_a, dnum, dw
     S_r, S_c = setup.windows.size
@@ -124,91 +122,26 @@ def composite_layers(
     ns = 1 if xray else len(setup.windows.slab_ranges())
     per = min(source.max_batch, max(1, batch_pixels // (S_r * S_c * ns)))
     N_a = source.shape[setup.axis]
-    stored = ~source.empty[ids]
-
-    table = [None, -1]  # the frame's open-pixel count table and the layer it was made at
-
-    def still_open(sel: np.ndarray, whole_frame: bool) -> np.ndarray:
-        if len(sel) == 0:
-            return sel
-        # Nothing under these windows is opaque yet (the front layers): every window is open,
-        # without counting each one's pixels.  The box holds every pixel windows_open reads
-        # (it reads the nearest edge pixel for parts of a window outside the frame).  Same
-        # image; on the 256x256x128 CT at 512^2, where opacity saturates early, 0.285 / 0.294
-        # -> 0.277 / 0.289 s (two alternating runs, medians of 5).
-        rows, cols = st[sel, 1], st[sel, 0]
-        r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
-        c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
-        box_a = acc_a[r0 : r1 + 1, c0 : c1 + 1]
-        if box_a.max() < 1.0 - eps:
-            return sel
-        if not whole_frame:  # one layer: a table of its box (each window lies in it once
-            # clipped to the frame)
-            inner = st[sel] - np.array([c0, r0])
-            return sel[composite.windows_open(box_a, inner, (S_r, S_c), 1.0 - eps)]
-        # where subcubes are decoded ahead: one table of the whole frame serves the layer
-        # and the layers ahead (opacity changes only when a layer is composited)
-        if table[1] != li:
-            table[:] = composite.open_count_table(acc_a, 1.0 - eps), li
-        return sel[composite.windows_open(None, st[sel], (S_r, S_c), 1.0 - eps, table[0])]
-
-    # Entropy decoding advances all requested streams together, one token per step, so it
-    # runs once for a group of layers (DECODE_AHEAD_VALUES coefficients at most), for the
-    # subcubes of the group that are still open now: opacity only grows, so a subcube
-    # closed now stays closed when its layer comes.
-    ahead_end, ahead, ahead_pos = 0, None, np.full(len(ids), -1, np.int64)
-    per_group = max(1, DECODE_AHEAD_VALUES // max(1, source.values_per_block))
+    still_open = _OpenWindows(setup.starts, (S_r, S_c), acc_a, eps)
+    ahead = _DecodeAhead(source, ids, order, bounds)
     for li, k in enumerate(ranks):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
         sel = order[bounds[li] : bounds[li + 1]]
         if terminate and li > 0:
-            kept = still_open(sel, li >= ahead_end)
+            kept = still_open(sel, li >= ahead.end, li)
             stats["terminated"] += len(sel) - len(kept)
             sel = kept
         if len(sel) == 0:
             continue
-        if li >= ahead_end:
-            t0 = time.perf_counter()
-            group, count, g = [], 0, li
-            while g < len(ranks) and (g == li or count + bounds[g + 1] - bounds[g] <= per_group):
-                cand = sel if g == li else order[bounds[g] : bounds[g + 1]]
-                if terminate and g > li:
-                    cand = still_open(cand, True)
-                cand = cand[stored[cand]]
-                group.append(cand)
-                count += len(cand)
-                g += 1
-            ahead_end = g
-            group = np.concatenate(group)
-            ahead = source.decode(ids[group])
-            stats["decoded"] = stats.get("decoded", 0) + len(group)
-            ahead_pos[:] = -1
-            ahead_pos[group] = np.arange(len(group))
-            stats["t_decode"] += time.perf_counter() - t0
-        r0 = int(max(0, st[sel, 1].min()))
-        r1 = int(min(H, st[sel, 1].max() + S_r))
-        c0 = int(max(0, st[sel, 0].min()))
-        c1 = int(min(W, st[sel, 0].max() + S_c))
-        if r1 <= r0 or c1 <= c0:  # the whole layer is off the frame (skip_offscreen off)
+        if li >= ahead.end:
+            ahead.decode_group(li, sel, still_open if terminate else None, stats)
+        box = _layer_box(setup.starts, sel, (S_r, S_c), (H, W))
+        if box is None:  # the whole layer is off the frame (skip_offscreen off)
             continue
-        box = (r0, r1, c0, c1)
-        sums = np.zeros((ns, r1 - r0, c1 - c0), np.float32)
-        for s0 in range(0, len(sel), per):
-            part = sel[s0 : s0 + per]
-            t0 = time.perf_counter()
-            pos = np.where(stored[part], ahead_pos[part], -1)
-            spec = source.spectra(ids[part], ahead, pos, setup.batch_last)
-            t1 = time.perf_counter()
-            img, starts = setup.project(part, spec)
-            t_proj = time.perf_counter() - t1
-            _overlap_add(img, starts, box, sums)
-            del spec
-            stats["t_decode"] += t1 - t0
-            stats["t_project"] += t_proj
-            stats["t_composite"] += time.perf_counter() - t1 - t_proj
-            stats["projected"] += len(part)
+        sums = _layer_sums(source, setup, sel, per, ns, box, ahead, stats)
         t2 = time.perf_counter()
+        r0, r1, c0, c1 = box
         if setup.sum_scale is not None:
             sums *= setup.sum_scale[r0:r1, c0:c1]
         if xray:
@@ -222,6 +155,133 @@ def composite_layers(
         if progress is not None:
             progress((li + 1) / len(ranks), "rendering layers")
     return acc_rgb, acc_a, dnum, dw
+
+
+class _OpenWindows:
+    """Early termination: which subcubes' windows (frame starts ``st`` (B, 2: column, row),
+    ``size`` (rows, cols)) still have a pixel of ``acc_a`` below ``1 - eps``."""
+
+    def __init__(
+        self, st: np.ndarray, size: tuple[int, int], acc_a: np.ndarray, eps: float
+    ) -> None:
+        self.st, self.size, self.acc_a, self.eps = st, size, acc_a, eps
+        self.table: list = [None, -1]  # the frame's open-pixel count table, its layer
+
+    def __call__(self, sel: np.ndarray, whole_frame: bool, li: int) -> np.ndarray:
+        """The subcubes of ``sel`` still open while layer ``li`` is next; ``whole_frame``
+        counts on one table of the whole frame (kept while ``li`` is unchanged)."""
+        if len(sel) == 0:
+            return sel
+        st, (S_r, S_c), acc_a, eps = self.st, self.size, self.acc_a, self.eps
+        H, W = acc_a.shape
+        # Nothing under these windows is opaque yet (the front layers): every window is open,
+        # without counting each one's pixels.  The box holds every pixel windows_open reads
+        # (it reads the nearest edge pixel for parts of a window outside the frame).
+        rows, cols = st[sel, 1], st[sel, 0]
+        r0, r1 = (min(max(int(x), 0), H - 1) for x in (rows.min(), rows.max() + S_r - 1))
+        c0, c1 = (min(max(int(x), 0), W - 1) for x in (cols.min(), cols.max() + S_c - 1))
+        box_a = acc_a[r0 : r1 + 1, c0 : c1 + 1]
+        if box_a.max() < 1.0 - eps:
+            return sel
+        if not whole_frame:  # one layer: a table of its box (each window lies in it once
+            # clipped to the frame)
+            inner = st[sel] - np.array([c0, r0])
+            return sel[composite.windows_open(box_a, inner, (S_r, S_c), 1.0 - eps)]
+        # where subcubes are decoded ahead: one table of the whole frame serves the layer
+        # and the layers ahead (opacity changes only when a layer is composited)
+        if self.table[1] != li:
+            self.table[:] = composite.open_count_table(acc_a, 1.0 - eps), li
+        return sel[composite.windows_open(None, st[sel], (S_r, S_c), 1.0 - eps, self.table[0])]
+
+
+class _DecodeAhead:
+    """The subcubes entropy-decoded for a group of layers: ``data`` from
+    :meth:`BlockSource.decode`, ``pos`` (B,) each subcube's place in it (-1: not decoded) and
+    ``end``, the first layer past the group.
+
+    Entropy decoding advances all requested streams together, one token per step, so it
+    runs once for a group of layers (:data:`DECODE_AHEAD_VALUES` coefficients at most), for
+    the subcubes of the group that are still open now: opacity only grows, so a subcube
+    closed now stays closed when its layer comes.
+    """
+
+    def __init__(
+        self, source: BlockSource, ids: np.ndarray, order: np.ndarray, bounds: np.ndarray
+    ) -> None:
+        self.source, self.ids, self.order, self.bounds = source, ids, order, bounds
+        self.stored = ~source.empty[ids]
+        self.end, self.data, self.pos = 0, None, np.full(len(ids), -1, np.int64)
+        self.per_group = max(1, DECODE_AHEAD_VALUES // max(1, source.values_per_block))
+
+    def decode_group(
+        self, li: int, sel: np.ndarray, still_open: _OpenWindows | None, stats: dict
+    ) -> None:
+        """Decode the stored subcubes of layer ``li`` (``sel``) and of the layers after it
+        that fit, dropping those ``still_open`` (None: no early termination) finds closed."""
+        t0 = time.perf_counter()
+        order, bounds = self.order, self.bounds
+        n_layers = len(bounds) - 1
+        group, count, g = [], 0, li
+        while g < n_layers and (g == li or count + bounds[g + 1] - bounds[g] <= self.per_group):
+            cand = sel if g == li else order[bounds[g] : bounds[g + 1]]
+            if still_open is not None and g > li:
+                cand = still_open(cand, True, li)
+            cand = cand[self.stored[cand]]
+            group.append(cand)
+            count += len(cand)
+            g += 1
+        self.end = g
+        group = np.concatenate(group)
+        self.data = self.source.decode(self.ids[group])
+        stats["decoded"] = stats.get("decoded", 0) + len(group)
+        self.pos[:] = -1
+        self.pos[group] = np.arange(len(group))
+        stats["t_decode"] += time.perf_counter() - t0
+
+
+def _layer_box(
+    st: np.ndarray, sel: np.ndarray, size: tuple[int, int], shape: tuple[int, int]
+) -> tuple[int, int, int, int] | None:
+    """Frame box ``(r0, r1, c0, c1)`` holding the windows of ``sel`` (None: off the frame)."""
+    (S_r, S_c), (H, W) = size, shape
+    r0 = int(max(0, st[sel, 1].min()))
+    r1 = int(min(H, st[sel, 1].max() + S_r))
+    c0 = int(max(0, st[sel, 0].min()))
+    c1 = int(min(W, st[sel, 0].max() + S_c))
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return r0, r1, c0, c1
+
+
+def _layer_sums(
+    source: BlockSource,
+    setup: LayerSetup,
+    sel: np.ndarray,
+    per: int,
+    ns: int,
+    box: tuple[int, int, int, int],
+    ahead: _DecodeAhead,
+    stats: dict,
+) -> np.ndarray:
+    """One layer's projection sums over ``box``, float32 (slabs, r1 - r0, c1 - c0): the
+    projections of ``sel``, ``per`` subcubes at a time, added by overlap-add (Eq. 15)."""
+    r0, r1, c0, c1 = box
+    sums = np.zeros((ns, r1 - r0, c1 - c0), np.float32)
+    for s0 in range(0, len(sel), per):
+        part = sel[s0 : s0 + per]
+        t0 = time.perf_counter()
+        pos = np.where(ahead.stored[part], ahead.pos[part], -1)
+        spec = source.spectra(setup.ids[part], ahead.data, pos, setup.batch_last)
+        t1 = time.perf_counter()
+        img, starts = setup.project(part, spec)
+        t_proj = time.perf_counter() - t1
+        _overlap_add(img, starts, box, sums)
+        del spec
+        stats["t_decode"] += t1 - t0
+        stats["t_project"] += t_proj
+        stats["t_composite"] += time.perf_counter() - t1 - t_proj
+        stats["projected"] += len(part)
+    return sums
 
 
 #: ``np.add.at`` has a fast path for flat indices since NumPy 1.25; before, it was many times
@@ -279,11 +339,8 @@ def _window_indices(img, starts, box):
 
 def _add_at(img, starts, box, out) -> None:
     """:func:`_overlap_add` by ``np.add.at`` with flat indices and values contiguous in one
-    order (its fast path).  512 pinhole windows of 23x25, 3 slabs: 1.9 against 4.2 ms for
-    ``bincount``; 270 base-plane windows of 17x19 on a lattice, 4 slabs: 1.4 against 2.3 ms
-    for session 8's tile-by-tile add of windows on a lattice, which it replaces (one-off
-    micro-benchmarks, medians of 9 and 15).  Float32 only (float64 leaves the fast path:
-    18.7 against 0.45 ms)."""
+    order (its fast path, quicker than ``bincount``).  Float32 only: float64 values leave
+    the fast path."""
     r0, r1, c0, c1 = box
     bh, bw = r1 - r0, c1 - c0
     if img.dtype != np.float32:

@@ -3,22 +3,21 @@
 The renderers project subcube spectra (paper Sec. 3.1).  When the pixels of a view are
 several voxels wide, each 8^3 subcube covers only a few pixels, so its projection window is
 mostly margin, and the image holds none of the detail the subcube's fine spectrum carries:
-the work per subcube stays while the useful output shrinks (measured on a 256^3 phantom at
-128^2, 3.6 voxels per pixel: 17,000 subcubes in 13x13-pixel windows, the render slower than
-ray casting).  A *coarse level* ``s`` (a power of two dividing ``n``) instead renders
-*super-blocks*: each is ``s^3`` neighbouring subcubes, every one of them box-filtered to
-``(n/s)^3`` voxels of side ``s`` straight from its DHT coefficients (:func:`box_filter`) and
-assembled into one ``n^3`` block of voxel values, which the separable projection meets with
-plain phases (:func:`core.render.fourier_projection.project_blocks` with ``voxels``).  The layer
-pipeline then runs unchanged on ``s^3`` times fewer blocks of the same size, in the index
-frame of the coarse voxels (:func:`coarse_view`).  A coarse voxel needs little of a
-subcube's spectrum, so interior subcubes are read only up to a zig-zag prefix
-(:data:`PREFIX_RANKS`: the entropy decoder stops there, and one real matrix takes the
-dequantized prefix to the box means); subcubes crossing the volume's faces are read whole, so
-that their noise outside the volume is cropped as
-:func:`core.codec.volume_codec.render_spectra` does.
-Where coarse levels are used (X-ray, ``fast``) and where not (``balanced`` opacity) is
-measured in ``results/render/findings.md`` (session 6).
+the work per subcube stays while the useful output shrinks (a 256^3 phantom at 128^2, 3.6
+voxels per pixel, renders slower than ray casting: ``bench_scaling --part image``).  A
+*coarse level* ``s`` (a power of two dividing ``n``) instead renders *super-blocks*: each is
+``s^3`` neighbouring subcubes, every one of them box-filtered to ``(n/s)^3`` voxels of side
+``s`` straight from its DHT coefficients (:func:`box_filter`) and assembled into one ``n^3``
+block of voxel values, which the separable projection meets with plain phases
+(:func:`core.render.fourier_projection.project_blocks` with ``voxels``).  The layer pipeline
+then runs unchanged on ``s^3`` times fewer blocks of the same size, in the index frame of
+the coarse voxels (:func:`coarse_view`).  A coarse voxel needs little of a subcube's
+spectrum, so interior subcubes are read only up to a zig-zag prefix (:data:`PREFIX_RANKS`:
+the entropy decoder stops there, and one real matrix takes the dequantized prefix to the box
+means); subcubes crossing the volume's faces are read whole, so that their noise outside the
+volume is cropped as :func:`core.codec.render_spectra` does.  Where coarse
+levels are used (X-ray, ``fast``) and where not (``balanced`` opacity), and why, is in
+``docs/rendering.md`` (measured by ``bench_scaling --part zoom``).
 
 A :class:`BlockSource` is what the layer loop (:mod:`core.render.layers`) needs from either: the
 block grid, which blocks are empty, how to entropy-decode a group of blocks and how to turn
@@ -41,7 +40,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
-from ..codec import volume_codec as codec
+from .. import codec
 from ..codec import zigzag
 from ..errors import CvrSettingsError
 from .camera import View
@@ -241,37 +240,62 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     """Super-blocks of level ``s``: ``s^3`` neighbouring subcubes, each box-filtered to
     ``(n/s)^3`` voxels of side ``s`` (:func:`box_filter`), assembled into one ``n^3`` block of
     voxel values without overlap (times ``s``).  Empty where all its subcubes are."""
-    n, ov = cv.settings.block, cv.settings.overlap
+    n = cv.settings.block
     if s < 2 or n % s or s & (s - 1):
         raise CvrSettingsError(f"coarse level must be a power of two >= 2 dividing n={n}, got {s}")
     G = np.asarray(cv.grid)
     Gc = -(-G // s)
-    t = n // s
     emp = np.ones(tuple(Gc * s), bool)
     emp[: G[0], : G[1], : G[2]] = cv.empty.reshape(tuple(G))
     empty = emp.reshape(Gc[0], s, Gc[1], s, Gc[2], s).all(axis=(1, 3, 5)).ravel()
-    delta = np.stack(np.unravel_index(np.arange(s**3), (s, s, s)), axis=-1)  # (s^3, 3)
+    m = cv.m
+    level = _CoarseLevel(
+        cv=cv, s=s, G=G, Gc=Gc,
+        delta=np.stack(np.unravel_index(np.arange(s**3), (s, s, s)), axis=-1),  # (s^3, 3)
+        P=prefix_length(m, cv.settings.zigzag),
+        scale=1.0 / cv.value_range if cv.value_range > 0 else 0.0,
+    )  # fmt: skip
+    return BlockSource(
+        n=n, overlap=0, shape=tuple(int(x) for x in -(-np.asarray(cv.shape) // s)),
+        grid=tuple(int(x) for x in Gc), empty=empty, scale=s,
+        values_per_block=cv.encoded.row_length * s**3,
+        max_batch=max(1, CHILD_VALUES // (s**3 * m**3)), voxels=True, _decode=level.decode,
+        _spectra=level.spectra,
+    )  # fmt: skip
 
-    def children(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+
+@dataclass(frozen=True, eq=False)
+class _CoarseLevel:
+    """Level ``s`` of ``cv``: fine grid ``G`` and super-block grid ``Gc`` (3,), each child's
+    offset ``delta`` (s^3, 3) in its super-block, the zig-zag prefix ``P`` read from interior
+    subcubes and ``scale`` (1 / value range) taking dequantized values to density."""
+
+    cv: codec.CompressedVolume
+    s: int
+    G: np.ndarray
+    Gc: np.ndarray
+    delta: np.ndarray
+    P: int
+    scale: float
+
+    def children(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Stored fine subcubes of super-blocks ``ids``: (K,) fine ids, (K,) the index of
         their super-block in ``ids`` (ascending) and (K,) their offset in it (0..s^3-1)."""
-        J = np.stack(np.unravel_index(ids, tuple(Gc)), axis=-1)  # (B, 3)
-        g = J[:, None, :] * s + delta[None]  # (B, s^3, 3)
+        G, s = self.G, self.s
+        J = np.stack(np.unravel_index(ids, tuple(self.Gc)), axis=-1)  # (B, 3)
+        g = J[:, None, :] * s + self.delta[None]  # (B, s^3, 3)
         inside = np.all(g < G, axis=-1)
         fine = np.where(inside, np.ravel_multi_index(tuple(np.minimum(g, G - 1).T), tuple(G)).T, 0)
-        keep = inside & ~cv.empty[fine]
+        keep = inside & ~self.cv.empty[fine]
         sup, off = np.nonzero(keep)
         return fine[sup, off], sup, off
 
-    m = cv.m
-    P = prefix_length(m, cv.settings.zigzag)
-    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
-
-    def decode(ids):
+    def decode(self, ids: np.ndarray) -> tuple:
         """Interior subcubes: their zig-zag prefix only; subcubes crossing the volume's
-        faces: whole rows, so that :func:`core.codec.volume_codec.crop_to_volume` can cut
+        faces: whole rows, so that :func:`core.codec.crop_to_volume` can cut
         their noise outside the volume."""
-        fine, sup, off = children(ids)
+        cv, m, P = self.cv, self.cv.m, self.P
+        fine, sup, off = self.children(ids)
         starts = np.searchsorted(sup, np.arange(len(ids) + 1))
         edge = codec.edge_subcubes(cv, fine)
         if P >= m**3:
@@ -283,7 +307,14 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
         outer = codec.entropy_rows(cv, fine[edge])
         return inner, outer, edge, slot, fine, off, starts
 
-    def spectra(ids, decoded, pos, batch_last):  # voxel blocks: always (B, n, n, n)
+    def spectra(
+        self, ids: np.ndarray, decoded: tuple, pos: np.ndarray, batch_last: bool
+    ) -> np.ndarray:
+        """Voxel blocks of super-blocks ``ids`` (always (B, n, n, n), float32, times ``s``);
+        ``pos`` is each one's place in ``decoded`` (-1: empty, left zero)."""
+        cv, s = self.cv, self.s
+        n, ov, m = cv.settings.block, cv.settings.overlap, cv.m
+        t = n // s
         inner, outer, edge, slot, fine, off, starts = decoded
         B = len(ids)
         out = np.zeros((B, n, n, n), np.float32)
@@ -298,24 +329,16 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
             tiles = np.empty((len(k), t, t, t), np.float32)
             e = edge[k]
             if np.any(~e):
-                vals = codec.prefix_coefficients(cv, inner[slot[k[~e]]], P, scale)
-                B_ = _prefix_box(m, ov, n, s, cv.settings.zigzag, P)
+                vals = codec.prefix_coefficients(cv, inner[slot[k[~e]]], self.P, self.scale)
+                B_ = _prefix_box(m, ov, n, s, cv.settings.zigzag, self.P)
                 tiles[~e] = (vals @ B_).reshape(-1, t, t, t)
             if np.any(e):
                 spec = codec.render_spectra(
                     cv, fine[k[e]], rows=outer[slot[k[e]]], dtype=np.float32
                 )
                 tiles[e] = box_filter(spec, ov, n, s)
-            d = delta[off[k]]  # the child's place in its super-block, in tiles
+            d = self.delta[off[k]]  # the child's place in its super-block, in tiles
             tiled = out.reshape(B, s, t, s, t, s, t).transpose(0, 1, 3, 5, 2, 4, 6)
             tiled[owner, d[:, 0], d[:, 1], d[:, 2]] = tiles  # writes through into `out`
         out *= np.float32(s)
         return out
-
-    return BlockSource(
-        n=n, overlap=0, shape=tuple(int(x) for x in -(-np.asarray(cv.shape) // s)),
-        grid=tuple(int(x) for x in Gc), empty=empty, scale=s,
-        values_per_block=cv.encoded.row_length * s**3,
-        max_batch=max(1, CHILD_VALUES // (s**3 * m**3)), voxels=True, _decode=decode,
-        _spectra=spectra,
-    )  # fmt: skip

@@ -46,8 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import codec
 from ..codec import blocks
-from ..codec import volume_codec as codec
 from ..errors import CvrSettingsError
 from . import composite, layers, lod
 from .fourier_projection import (
@@ -164,6 +164,61 @@ def perspective_frame(
     plane sampled coarser than ``max_spacing`` of its own voxels).
     """
     e = np.asarray(view.eye, np.float64)
+    planes = _layer_planes(view, shape, e, axis, z_range)
+    if planes is None:
+        return None
+    a, z0, far, forward = planes
+    b, c = (x for x in range(3) if x != a)
+    fr = PerspectiveFrame(e, a, b, c, z0, 1.0, np.zeros(2), (1, 1), forward)
+    # the volume's footprint: its voxel extent along a and support [-1, N] across
+    box_lo = np.array([-1.0, -1.0, -1.0])
+    box_hi = np.asarray(shape, np.float64).copy()
+    box_lo[a], box_hi[a] = min(z0, far), max(z0, far)
+    corners = np.array(np.meshgrid(*zip(box_lo, box_hi, strict=True), indexing="ij"))
+    vol = fr.to_plane(corners.reshape(3, -1).T)
+    v_lo, v_hi = vol.min(axis=0), vol.max(axis=0)
+    hit = _PlaneHits(e, view.pixel_to_ray, a, b, c, z0)
+    centre = (np.asarray(shape, np.float64) - 1) / 2.0
+    smin = _pixel_extent(view, hit, corners, centre, v_lo, v_hi, pixel_mask)
+    if smin is None:
+        return None  # no output pixel's ray meets the volume
+    sigma_far = (z0 - e[a]) / (far - e[a])  # base-plane length of one far-face voxel
+    h_free = max(spacing_factor * smin, min_spacing * sigma_far, 1.0 / MAX_Q_PER_VOXEL)
+    capped = h_free > max_spacing * sigma_far
+    h = max(min(h_free, max_spacing * sigma_far), 1.0 / MAX_Q_PER_VOXEL)
+    bounds = _served_footprint(view, hit, v_lo, v_hi, pixel_mask)
+    if bounds is None:
+        return None
+    lo0, hi0 = bounds
+    # Put a base pixel centre where the ray of the output pixel nearest the volume's
+    # centre meets the plane: near the axis the warp then samples base pixel centres.
+    ctr = view.project(centre[None])[0]
+    x_ref = np.clip(np.floor(ctr[0]) + 0.5, 0.5, view.width - 0.5)
+    y_ref = np.clip(np.floor(ctr[1]) + 0.5, 0.5, view.height - 0.5)
+    p_ref, ok_ref = hit(np.array([x_ref]), np.array([y_ref]))
+    p_snap = p_ref[0] if ok_ref[0] else None
+    fit = _fit_perspective_base(lo0, hi0, p_snap, h, h_free, margin, capped)
+    if fit is None:
+        return None
+    lo, W, H, h = fit
+    capped = capped and h < h_free
+    if W * H > MAX_BASE_PIXELS:
+        raise CvrSettingsError(
+            f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
+            "use a coarser output pixel or render in tiles"
+        )
+    return PerspectiveFrame(e, a, b, c, z0, h, lo, (H, W), forward, capped)
+
+
+def _layer_planes(
+    view: PerspectiveView,
+    shape: tuple[int, int, int],
+    e: np.ndarray,
+    axis: int | None,
+    z_range: tuple[float, float] | None,
+) -> tuple[int, float, float, int] | None:
+    """Layer axis ``a``, base plane ``z0``, far plane (index coordinates along ``a``) and
+    ``forward`` (+1 when the rays run towards +a); None when no layer axis exists."""
     if axis is None:
         a = layer_axis(view, shape)
         if a is None:
@@ -177,19 +232,45 @@ def perspective_frame(
         forward = 1 if far > z0 else -1
         if not (z0 - e[a]) * forward > 0:
             raise CvrSettingsError("the eye must lie on the near side of the base plane")
-    b, c = (x for x in range(3) if x != a)
-    fr = PerspectiveFrame(e, a, b, c, z0, 1.0, np.zeros(2), (1, 1), forward)
-    # the volume's footprint: its voxel extent along a and support [-1, N] across
-    box_lo = np.array([-1.0, -1.0, -1.0])
-    box_hi = np.asarray(shape, np.float64).copy()
-    box_lo[a], box_hi[a] = min(z0, far), max(z0, far)
-    corners = np.array(np.meshgrid(*zip(box_lo, box_hi, strict=True), indexing="ij"))
-    vol = fr.to_plane(corners.reshape(3, -1).T)
-    v_lo, v_hi = vol.min(axis=0), vol.max(axis=0)
+    return a, z0, far, forward
+
+
+@dataclass(frozen=True, eq=False)
+class _PlaneHits:
+    """Where the rays of output pixel points meet the base plane ``i_a = z0``."""
+
+    e: np.ndarray  # eye, index space (3,)
+    K: np.ndarray  # pixel -> ray direction (3, 3)
+    a: int
+    b: int
+    c: int
+    z0: float
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Plane points (c, b), shape x.shape + (2,), and whether the ray meets it in front."""
+        e, a, b, c = self.e, self.a, self.b, self.c
+        d = np.stack([x, y, np.ones_like(x)], -1) @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (self.z0 - e[a]) / d[..., a]
+        ok = s > 0
+        pt = e[[c, b]] + d[..., [c, b]] * s[..., None]
+        return pt, ok
+
+
+def _pixel_extent(
+    view: PerspectiveView,
+    hit: _PlaneHits,
+    corners: np.ndarray,
+    centre: np.ndarray,
+    v_lo: np.ndarray,
+    v_hi: np.ndarray,
+    pixel_mask: np.ndarray | None,
+) -> float | None:
+    """Smallest extent (plane voxels) of an output pixel on the base plane over sample pixels
+    whose rays meet the volume's footprint ``[v_lo, v_hi]``; None if none does."""
     # output pixels' rays on the plane, for the spacing: a 17 x 17 grid of sample pixels, the
     # pixel nearest the volume's centre and those of its box corners (a volume small in the
     # image may fall between grid points)
-    K = view.pixel_to_ray
     if pixel_mask is None:
         gx = np.linspace(0.5, view.width - 0.5, 17)
         gy = np.linspace(0.5, view.height - 0.5, 17)
@@ -198,21 +279,11 @@ def perspective_frame(
         mr, mc = np.nonzero(pixel_mask)  # volume (and the volume's own pixels, added
         X, Y = mc + 0.5, mr + 0.5  # next) set the spacing and whether the plane is needed
     with np.errstate(divide="ignore", invalid="ignore"):
-        centre = (np.asarray(shape, np.float64) - 1) / 2.0
         pts = view.project(np.vstack([centre, corners.reshape(3, -1).T]))
     pts = pts[np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)]
     X = np.r_[X, np.clip(np.floor(pts[:, 0]) + 0.5, 0.5, view.width - 0.5)]
     Y = np.r_[Y, np.clip(np.floor(pts[:, 1]) + 0.5, 0.5, view.height - 0.5)]
     eps = 0.5
-
-    def hit(x, y):
-        d = np.stack([x, y, np.ones_like(x)], -1) @ K.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (z0 - e[a]) / d[..., a]
-        ok = s > 0
-        pt = e[[c, b]] + d[..., [c, b]] * s[..., None]
-        return pt, ok
-
     p0, ok0 = hit(X, Y)
     inside = ok0 & np.all((p0 >= v_lo) & (p0 <= v_hi), axis=-1)
     if pixel_mask is not None and np.count_nonzero(inside) > 1024:
@@ -223,19 +294,27 @@ def perspective_frame(
     py, oky = hit(X, Y + eps)
     inside &= okx & oky
     if not inside.any():
-        return None  # no output pixel's ray meets the volume
+        return None
     J = np.stack([(px - p0) / eps, (py - p0) / eps], axis=-1)[inside]  # (N, 2, 2)
-    smin = float(np.linalg.svd(J, compute_uv=False).min())
-    sigma_far = (z0 - e[a]) / (far - e[a])  # base-plane length of one far-face voxel
-    h_free = max(spacing_factor * smin, min_spacing * sigma_far, 1.0 / MAX_Q_PER_VOXEL)
-    capped = h_free > max_spacing * sigma_far
-    h = max(min(h_free, max_spacing * sigma_far), 1.0 / MAX_Q_PER_VOXEL)
+    return float(np.linalg.svd(J, compute_uv=False).min())
+
+
+def _served_footprint(
+    view: PerspectiveView,
+    hit: _PlaneHits,
+    v_lo: np.ndarray,
+    v_hi: np.ndarray,
+    pixel_mask: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The volume's footprint on the plane cut to the served pixels' (c, b); None if no
+    served pixel's ray meets the plane."""
     # the image's footprint, when every corner ray meets the plane in front of the eye
     cx = np.array([0.0, view.width, 0.0, view.width])
     cy = np.array([0.0, 0.0, view.height, view.height])
     pc, okc = hit(cx, cy)
     lo0, hi0 = v_lo.copy(), v_hi.copy()
     if pixel_mask is not None:  # the served pixels' footprints: their corners' rays
+        mr, mc = np.nonzero(pixel_mask)
         pm = [hit(mc + dx, mr + dy) for dx in (0.0, 1.0) for dy in (0.0, 1.0)]
         okm = np.all([ok for _, ok in pm], axis=0)
         if not okm.any():
@@ -246,30 +325,31 @@ def perspective_frame(
     elif okc.all():
         lo0 = np.maximum(lo0, pc.min(axis=0))
         hi0 = np.minimum(hi0, pc.max(axis=0))
-    # Put a base pixel centre where the ray of the output pixel nearest the volume's
-    # centre meets the plane: near the axis the warp then samples base pixel centres.
-    ctr = view.project(centre[None])[0]
-    x_ref = np.clip(np.floor(ctr[0]) + 0.5, 0.5, view.width - 0.5)
-    y_ref = np.clip(np.floor(ctr[1]) + 0.5, 0.5, view.height - 0.5)
-    p_ref, ok_ref = hit(np.array([x_ref]), np.array([y_ref]))
+    return lo0, hi0
+
+
+def _fit_perspective_base(
+    lo0: np.ndarray,
+    hi0: np.ndarray,
+    p_ref: np.ndarray | None,
+    h: float,
+    h_free: float,
+    margin: int,
+    capped: bool,
+) -> tuple[np.ndarray, int, int, float] | None:
+    """First corner ``lo`` (c, b), width, height and final spacing ``h`` of the base image
+    (a base pixel centre on ``p_ref`` when given); None when the footprint is empty."""
     while True:
         lo, hi = lo0 - margin * h, hi0 + margin * h
         if np.any(hi <= lo):
             return None
-        if ok_ref[0]:
-            lo = p_ref[0] - h * (np.ceil((p_ref[0] - lo) / h - 0.5) + 0.5)
+        if p_ref is not None:
+            lo = p_ref - h * (np.ceil((p_ref - lo) / h - 0.5) + 0.5)
         W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
         # as core.render.shear_warp.base_frame: a capped plane stays within CAPPED_BASE_PIXELS
         if not capped or W * H <= CAPPED_BASE_PIXELS or h >= h_free:
-            break
+            return lo, W, H, h
         h = min(h_free, h * max(1.05, np.sqrt(W * H / CAPPED_BASE_PIXELS)))
-    capped = capped and h < h_free
-    if W * H > MAX_BASE_PIXELS:
-        raise CvrSettingsError(
-            f"the base-plane image would be {W}x{H} pixels (limit {MAX_BASE_PIXELS}); "
-            "use a coarser output pixel or render in tiles"
-        )
-    return PerspectiveFrame(e, a, b, c, z0, h, lo, (H, W), forward, capped)
 
 
 @dataclass
@@ -299,10 +379,7 @@ WINDOW_REACH = {"tent": 1.5, "bilinear": 1.0}
 
 # The bilinear rows go by layer row (_Projector._rows_by_group: one small product per row
 # and slab) when the rows hold at least this many subcubes on average, else subcube by
-# subcube (one product per plane for the whole batch).  A 64x256x256 volume, n = 8, a
-# layer of 32 rows with k subcubes each, 4 slabs, 512^2 (one-off script, medians of 7):
-# grouped / per subcube 1.22x the time at k = 1, 0.76-0.77x at k = 2-4, 0.55-0.72x at
-# k = 6-32.
+# subcube (one product per plane for the whole batch): a row of one subcube is cheaper alone.
 ROW_GROUP_MIN = 2
 
 
@@ -556,6 +633,14 @@ def _empty_image(H: int, W: int, C: int) -> tuple[np.ndarray, np.ndarray, np.nda
     return np.zeros((H, W, C), np.float32), z, np.full_like(z, np.inf)
 
 
+def _sees_nothing(
+    view: PerspectiveView, tf: TransferFunction, stats: dict, **update: object
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Record ``update`` in ``stats`` and return the empty image of ``view``."""
+    stats.update(update)
+    return _empty_image(view.height, view.width, 1 if tf.is_grey else 3)
+
+
 def render_perspective(
     cv: codec.CompressedVolume,
     view: PerspectiveView,
@@ -587,13 +672,12 @@ def render_perspective(
     the distance from the eye, ``inf`` where nothing is seen), or ``None`` when the eye is
     inside the volume along every axis.  ``axis``, ``z_range`` (half-integer plane
     coordinates ``(near, far)`` along ``axis``, index space) and ``pixel_mask`` (bool (H, W))
-    render only those planes for the masked pixels (the others are left empty; see
-    :func:`perspective_frame` and :mod:`core.render.perspective_split`); ``first_plane_half``
-    counts the plane next to the near end at half weight and starts the rays there (its
-    other half belongs to what lies in front, :mod:`core.render.perspective_split`).  ``kernel``
-    (:data:`KERNELS`): ``tent`` integrates the trilinear interpolant along each subcube's
-    central ray, ``bilinear`` samples each voxel plane's bilinear interpolant where the rays
-    cross it (classic shear-warp's sampling, module docstring item 2); X-ray keeps the tent.
+    render only those planes for the masked pixels, the others left empty
+    (:func:`perspective_frame`); ``first_plane_half`` counts the plane next to the near end
+    at half weight and starts the rays there (its other half belongs to what lies in front,
+    :mod:`core.render.perspective_split`).  ``kernel`` (:data:`KERNELS`, module docstring
+    item 2): ``tent`` integrates the trilinear interpolant along each subcube's central ray,
+    ``bilinear`` samples each voxel plane's bilinear interpolant; X-ray keeps the tent.
     """
     check_kernel(kernel)
     n = cv.settings.block
@@ -604,8 +688,6 @@ def render_perspective(
     a = layer_axis(view, cv.shape) if axis is None else int(axis)
     if a is None:
         return None
-    H, W = view.height, view.width
-    C = 1 if tf.is_grey else 3
     frame = perspective_frame(
         view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
         max_spacing=max_spacing, axis=axis, z_range=z_range, pixel_mask=pixel_mask,
@@ -613,9 +695,94 @@ def render_perspective(
     kernel = "tent" if xray else kernel
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a, kernel=kernel)
     if frame is None:
-        stats.update(window=[0, 0], base=[0, 0], spacing=None)
-        return _empty_image(H, W, C)
+        return _sees_nothing(view, tf, stats, window=[0, 0], base=[0, 0], spacing=None)
     t0 = time.perf_counter()
+    ids, own = _layer_subcubes(cv, frame, skip_empty, z_range)
+    proj_args = (slabs, margin, oversample, z_range, first_plane_half, kernel)
+    ids, own, proj = _visible_subcubes(frame, cv, ids, own, proj_args, skip_offscreen, stats)
+    if proj is None:  # nothing stored (in these planes) or every subcube off the plane
+        return _sees_nothing(
+            view, tf, stats, window=[0, 0], base=list(frame.shape), spacing=frame.h
+        )
+    setup = _perspective_setup(frame, proj, ids, own, cv, xray, z_range, first_plane_half)
+    stats.update(window=list(proj.size), base=list(frame.shape), spacing=frame.h)
+    stats["t_project"] += time.perf_counter() - t0
+    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
+        lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,
+        batch_pixels=batch_pixels, stats=stats, progress=progress, cancel=cancel,
+    )  # fmt: skip
+    t2 = time.perf_counter()
+    out = _warp_perspective(view, frame, tf, (acc_rgb, acc_a, dnum, dw), setup.step_len, pixel_mask)
+    stats["t_composite"] += time.perf_counter() - t2
+    return out
+
+
+def _visible_subcubes(
+    frame: PerspectiveFrame,
+    cv: codec.CompressedVolume,
+    ids: np.ndarray,
+    own: np.ndarray,
+    proj_args: tuple,
+    skip_offscreen: bool,
+    stats: dict,
+) -> tuple[np.ndarray, np.ndarray, _Projector | None]:
+    """``ids``, ``own`` without the subcubes off the plane (with ``skip_offscreen``) and the
+    :class:`_Projector` of the rest (``proj_args``: its arguments after ``own``); None if
+    none is left."""
+    if len(ids) == 0:
+        return ids, own, None
+    proj = _Projector(frame, cv, own, *proj_args)
+    if skip_offscreen:
+        keep = _on_plane(proj, frame.shape, stats)
+        ids, own = ids[keep], own[keep]
+        proj = _Projector(frame, cv, own, *proj_args) if len(ids) else None
+    return ids, own, proj
+
+
+def _on_plane(proj: _Projector, shape: tuple[int, int], stats: dict) -> np.ndarray:
+    """Indices of the subcubes whose window meets the base plane (rows, cols) ``shape``;
+    counts the others in ``stats["offscreen"]``."""
+    Hb, Wb = shape
+    st = proj.starts
+    S_r, S_c = proj.size
+    on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
+    stats["offscreen"] = int(np.count_nonzero(~on))
+    return np.flatnonzero(on)
+
+
+def _perspective_setup(
+    frame: PerspectiveFrame,
+    proj: _Projector,
+    ids: np.ndarray,
+    own: np.ndarray,
+    cv: codec.CompressedVolume,
+    xray: bool,
+    z_range: tuple[float, float] | None,
+    first_plane_half: bool,
+) -> layers.LayerSetup:
+    """The layer loop's :class:`~core.render.layers.LayerSetup` on the perspective base plane."""
+    a, n = frame.axis, cv.settings.block
+    rank = (own[:, a] // n).astype(np.int64) * frame.forward
+    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)
+    t_range = None if z_range is None else _t_range(frame, z_range, first_plane_half)
+    return layers.LayerSetup(
+        ids=ids, own=own, starts=proj.starts, rank=rank, shape=frame.shape,
+        windows=proj.windows(), project=proj, lo_t=None if xray else lo_t,
+        hi_t=None if xray else hi_t, o_a=float(frame.eye[a]),
+        inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len, axis=a, sum_scale=factor,
+        t_range=t_range, batch_last=True,  # _plane_spectra_rows
+    )  # fmt: skip
+
+
+def _layer_subcubes(
+    cv: codec.CompressedVolume,
+    frame: PerspectiveFrame,
+    skip_empty: bool,
+    z_range: tuple[float, float] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Subcube ids (B,) and own origins (B, 3; index space, float64) by layer, row, column,
+    only those with an own plane inside ``z_range`` when given."""
+    n, a = cv.settings.block, frame.axis
     ids = np.arange(cv.empty.size) if not skip_empty else np.asarray(cv.block_ids)
     own = blocks.block_origins(cv.grid, n, ids).astype(np.float64)
     # by layer, then row, then column: each layer's rows are runs (_Projector._rows_by_group)
@@ -625,41 +792,27 @@ def render_perspective(
         z_lo, z_hi = sorted(z_range)
         keep = (own[:, a] + n - 1 > z_lo) & (own[:, a] < z_hi)
         ids, own = ids[keep], own[keep]
-    if len(ids) == 0:  # nothing stored (in these planes)
-        stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
-        return _empty_image(H, W, C)
-    proj = _Projector(frame, cv, own, slabs, margin, oversample, z_range, first_plane_half, kernel)
-    Hb, Wb = frame.shape
-    st = proj.starts
-    S_r, S_c = proj.size
-    if skip_offscreen and len(ids):
-        on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
-        stats["offscreen"] = int(np.count_nonzero(~on))
-        keep = np.flatnonzero(on)
-        ids, own = ids[keep], own[keep]
-        if len(ids) == 0:  # every subcube off the plane
-            stats.update(window=[0, 0], base=list(frame.shape), spacing=frame.h)
-            return _empty_image(H, W, C)
-        proj = _Projector(
-            frame, cv, own, slabs, margin, oversample, z_range, first_plane_half, kernel
-        )
-        st = proj.starts
-    rank = (own[:, a] // n).astype(np.int64) * frame.forward
-    lo_t, hi_t, step_len, factor = _base_rays(frame, cv.shape)
-    t_range = None if z_range is None else _t_range(frame, z_range, first_plane_half)
-    stats.update(window=list(proj.size), base=[Hb, Wb], spacing=frame.h)
-    stats["t_project"] += time.perf_counter() - t0
-    setup = layers.LayerSetup(
-        ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=proj.windows(),
-        project=proj, lo_t=None if xray else lo_t, hi_t=None if xray else hi_t,
-        o_a=float(frame.eye[a]), inv_da=1.0 / (frame.z0 - frame.eye[a]), step_len=step_len,
-        axis=a, sum_scale=factor, t_range=t_range, batch_last=True,  # _plane_spectra_rows
-    )  # fmt: skip
-    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,
-        batch_pixels=batch_pixels, stats=stats, progress=progress, cancel=cancel,
-    )  # fmt: skip
-    t2 = time.perf_counter()
+    return ids, own
+
+
+def _warp_perspective(
+    view: PerspectiveView,
+    frame: PerspectiveFrame,
+    tf: TransferFunction,
+    acc: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    step_len: np.ndarray,
+    pixel_mask: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resample the base-plane accumulators ``acc`` (rgb, alpha, depth numerator and weight
+    of :func:`core.render.layers.composite_layers`) to the output pixels: ``(rgb (H, W, C),
+    alpha, depth)``, ``k`` applied for X-ray; pixels outside ``pixel_mask`` are left empty."""
+    acc_rgb, acc_a, dnum, dw = acc
+    xray = tf.kind == "xray"
+    base_depth = None
+    if not xray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            base_depth = composite.mean_depth(dnum, dw, np.nan) * step_len
+    a = frame.axis
     # each output pixel's ray meets the base plane at one point (a projective map)
     d = view.ray_directions()
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -669,13 +822,11 @@ def render_perspective(
         ok = s > 0 if pixel_mask is None else (s > 0) & pixel_mask  # others: not sampled
         u = np.where(ok, (pc - frame.lo[0]) / frame.h, np.nan)
         v = np.where(ok, (pr - frame.lo[1]) / frame.h, np.nan)
-        base_depth = None if xray else composite.mean_depth(dnum, dw, np.nan) * step_len
     rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped)
     if pixel_mask is not None:
         rgb[~pixel_mask] = 0.0
         alpha[~pixel_mask] = 0.0
         depth[~pixel_mask] = np.inf
-    stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb = rgb * np.float32(tf.k)
     return rgb, alpha, depth

@@ -9,7 +9,7 @@ splits the view instead:
 1. **Near box.**  ``N`` is a box around the eye whose faces are the nearest depth-slab
    boundaries at least ``radius`` voxels away (:func:`near_box`; a face with fewer than
    :data:`ABSORB_PLANES` voxel planes beyond it moves out to the volume's support).  Only
-   the subcubes that meet it are decoded (:func:`core.codec.volume_codec.decode_box`), and it is ray
+   the subcubes that meet it are decoded (:func:`core.codec.decode_box`), and it is ray
    cast from the eye to where each ray leaves it (:func:`core.render.raycast.march` with
    ``s_max``): the ground truth's own sampler, where one voxel covers many pixels.  Rays
    that go on into a zone are cast half a voxel further, to the first voxel plane beyond
@@ -40,7 +40,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..codec import volume_codec as codec
+from .. import codec
 from ..errors import CvrSettingsError
 from . import composite, raycast
 from .perspective import PerspectiveView
@@ -170,63 +170,16 @@ def render_split(
     if not radius >= 1.0:
         raise CvrSettingsError(f"the near box's radius must be at least 1 voxel, got {radius}")
     xray = tf.kind == "xray"
-    H, W = view.height, view.width
-    C = 1 if tf.is_grey else 3
     e = np.asarray(view.eye, np.float64)
     shape = tuple(int(s) for s in cv.shape)
     last = np.asarray(shape, np.float64) - 0.5  # the last voxel plane's far side
     lo, hi = near_box(e, shape, radius, cv.settings.block, 1 if xray else int(slabs))
     t0 = time.perf_counter()
     d = view.ray_directions()  # (H, W, 3), not normalised
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_face = np.where(d > 0, (hi - e) / d, np.where(d < 0, (lo - e) / d, np.inf))
-    exit_axis = np.argmin(t_face, axis=-1)
-    t_exit = np.take_along_axis(t_face, exit_axis[..., None], axis=-1)[..., 0]
-    # 2. the faces with voxel planes beyond them, the pixels that leave through each, and
-    # where their near segment stops: at the first plane beyond the face (item 1)
-    t_stop = np.maximum(t_exit, 0.0)
-    meets = bool(np.all(hi > -0.5) and np.all(lo < last))  # the box overlaps the voxels
-    faces = []
-    for a in range(3):
-        for side, face, end in ((1, hi[a], last[a]), (-1, lo[a], -0.5)):
-            start = max(face, -0.5) if side > 0 else min(face, last[a])  # in the volume
-            if (end - start) * side <= 0:
-                continue  # nothing beyond this face
-            mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
-            if not mask.any():
-                continue
-            # the face lies among the voxels and the box is ray cast: the half-weight plane
-            seam = meets and start == face
-            if seam:
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    t_plane = (face + 0.5 * side - e[a]) / d[..., a]
-                t_stop = np.where(mask, t_plane, t_stop)
-            zones = _zones(e[a], start, end, ZONE_RATIO, cv.settings.block)
-            faces.append((a, mask, zones, seam))
-    # 1. the near box: decode its voxels and ray cast every pixel to its stop.  Past a face
-    # the rays run on half a voxel, and sideways by up to half a voxel times (box
-    # half-width / radius); one more voxel for the interpolant
-    pad = 1 + int(np.ceil(0.5 * (radius + cv.settings.block + 1) / radius))
-    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - pad
-    v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + pad + 1
-    v_lo, v_hi = np.maximum(v_lo, 0), np.minimum(v_hi, shape)
-    rgb = np.zeros((H, W, C), np.float32)
-    alpha = np.zeros((H, W), np.float32)
-    dnum = np.zeros((H, W), np.float32)  # light-weighted depth sums (composite.mean_depth)
-    dw = np.zeros((H, W), np.float32)
-    near_voxels = 0
-    if meets and np.all(v_hi > v_lo):
-        dens = codec.decode_box(cv, v_lo, v_hi)
-        near_voxels = int(dens.size)
-        sub = PerspectiveView(e - v_lo, view.pixel_to_ray, W, H)
-        s_max = (t_stop * np.linalg.norm(d, axis=-1)).astype(np.float32)
-        if xray:
-            rgb[..., 0] = raycast.line_integrals(dens, sub, s_max=s_max) * np.float32(tf.k)
-        else:
-            rgb, alpha, n_d = raycast.march(dens, sub, tf, 1.0, eps, s_max=s_max, depth=True)
-            seen = np.isfinite(n_d)
-            dnum[seen] = alpha[seen] * n_d[seen]
-            dw[seen] = alpha[seen]
+    faces, t_stop, meets = _exit_faces(e, d, lo, hi, last, cv.settings.block)
+    rgb, alpha, dnum, dw, near_voxels = _render_near_box(
+        cv, view, tf, e, d, (lo, hi), t_stop, radius, eps, meets
+    )
     stats["t_near"] = stats.get("t_near", 0.0) + time.perf_counter() - t0
     stats["near_voxels"] = near_voxels
     # 3. the zones beyond each face
@@ -252,14 +205,7 @@ def render_split(
             zones_run += 1
             for k in _SUMMED_STATS:
                 stats[k] = stats.get(k, 0) + sub_stats[k]
-            if xray:
-                rgb += z_rgb
-            else:
-                wgt = (np.float32(1) - alpha) * z_a  # the light the zone adds, for its depth
-                seen = np.isfinite(z_d) & (wgt > 0)
-                dnum[seen] += wgt[seen] * z_d[seen]
-                dw[seen] += wgt[seen]
-                composite.composite_front_to_back(rgb, alpha, z_rgb, z_a)  # Eqs. 29-30
+            _add_zone(rgb, alpha, dnum, dw, z_rgb, z_a, z_d, xray)
             if progress is not None:
                 progress(done / total, "rendering zones")
     stats.update(
@@ -267,3 +213,105 @@ def render_split(
         kernel="tent" if xray else kernel,
     )  # fmt: skip
     return rgb, alpha, composite.mean_depth(dnum, dw).astype(np.float32)
+
+
+def _exit_faces(
+    e: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, last: np.ndarray, n: int
+) -> tuple[list, np.ndarray, bool]:
+    """Item 2 of the module docstring: per face with voxel planes beyond it ``(axis, pixel
+    mask (H, W), zones, seam)``; each ray's stop ``t_stop`` (H, W, ray units) for the near
+    box; whether the box ``[lo, hi]`` overlaps the voxels.  ``d`` (H, W, 3): ray directions."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_face = np.where(d > 0, (hi - e) / d, np.where(d < 0, (lo - e) / d, np.inf))
+    exit_axis = np.argmin(t_face, axis=-1)
+    t_exit = np.take_along_axis(t_face, exit_axis[..., None], axis=-1)[..., 0]
+    # 2. the faces with voxel planes beyond them, the pixels that leave through each, and
+    # where their near segment stops: at the first plane beyond the face (item 1)
+    t_stop = np.maximum(t_exit, 0.0)
+    meets = bool(np.all(hi > -0.5) and np.all(lo < last))  # the box overlaps the voxels
+    faces = []
+    for a in range(3):
+        for side, face, end in ((1, hi[a], last[a]), (-1, lo[a], -0.5)):
+            start = max(face, -0.5) if side > 0 else min(face, last[a])  # in the volume
+            if (end - start) * side <= 0:
+                continue  # nothing beyond this face
+            mask = (exit_axis == a) & (np.sign(d[..., a]) == side) & np.isfinite(t_exit)
+            if not mask.any():
+                continue
+            # the face lies among the voxels and the box is ray cast: the half-weight plane
+            seam = meets and start == face
+            if seam:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t_plane = (face + 0.5 * side - e[a]) / d[..., a]
+                t_stop = np.where(mask, t_plane, t_stop)
+            zones = _zones(e[a], start, end, ZONE_RATIO, n)
+            faces.append((a, mask, zones, seam))
+    return faces, t_stop, meets
+
+
+def _render_near_box(
+    cv: codec.CompressedVolume,
+    view: PerspectiveView,
+    tf: TransferFunction,
+    e: np.ndarray,
+    d: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    t_stop: np.ndarray,
+    radius: float,
+    eps: float,
+    meets: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Item 1: decode the near box's voxels and ray cast every pixel to ``t_stop``; returns
+    ``rgb (H, W, C)``, ``alpha``, the depth sums ``dnum``, ``dw`` (float32) and the voxel
+    count decoded."""
+    lo, hi = box
+    xray = tf.kind == "xray"
+    H, W = view.height, view.width
+    C = 1 if tf.is_grey else 3
+    shape = tuple(int(s) for s in cv.shape)
+    last = np.asarray(shape, np.float64) - 0.5
+    # Past a face the rays run on half a voxel, and sideways by up to half a voxel times (box
+    # half-width / radius); one more voxel for the interpolant
+    pad = 1 + int(np.ceil(0.5 * (radius + cv.settings.block + 1) / radius))
+    v_lo = np.floor(np.maximum(lo, -0.5)).astype(np.int64) - pad
+    v_hi = np.ceil(np.minimum(hi, last)).astype(np.int64) + pad + 1
+    v_lo, v_hi = np.maximum(v_lo, 0), np.minimum(v_hi, shape)
+    rgb = np.zeros((H, W, C), np.float32)
+    alpha = np.zeros((H, W), np.float32)
+    dnum = np.zeros((H, W), np.float32)  # light-weighted depth sums (composite.mean_depth)
+    dw = np.zeros((H, W), np.float32)
+    near_voxels = 0
+    if meets and np.all(v_hi > v_lo):
+        dens = codec.decode_box(cv, v_lo, v_hi)
+        near_voxels = int(dens.size)
+        sub = PerspectiveView(e - v_lo, view.pixel_to_ray, W, H)
+        s_max = (t_stop * np.linalg.norm(d, axis=-1)).astype(np.float32)
+        if xray:
+            rgb[..., 0] = raycast.line_integrals(dens, sub, s_max=s_max) * np.float32(tf.k)
+        else:
+            rgb, alpha, n_d = raycast.march(dens, sub, tf, 1.0, eps, s_max=s_max, depth=True)
+            seen = np.isfinite(n_d)
+            dnum[seen] = alpha[seen] * n_d[seen]
+            dw[seen] = alpha[seen]
+    return rgb, alpha, dnum, dw, near_voxels
+
+
+def _add_zone(
+    rgb: np.ndarray,
+    alpha: np.ndarray,
+    dnum: np.ndarray,
+    dw: np.ndarray,
+    z_rgb: np.ndarray,
+    z_a: np.ndarray,
+    z_d: np.ndarray,
+    xray: bool,
+) -> None:
+    """Composite one zone's image behind the image so far (Eqs. 29-30), in place; X-ray adds."""
+    if xray:
+        rgb += z_rgb
+        return
+    wgt = (np.float32(1) - alpha) * z_a  # the light the zone adds, for its depth
+    seen = np.isfinite(z_d) & (wgt > 0)
+    dnum[seen] += wgt[seen] * z_d[seen]
+    dw[seen] += wgt[seen]
+    composite.composite_front_to_back(rgb, alpha, z_rgb, z_a)  # Eqs. 29-30

@@ -12,7 +12,12 @@ Orthographic views are composited by layers on a base plane and warped to the im
 (:mod:`core.render.perspective_shear_warp`), or, for an eye inside or next to the volume, split
 into a near box ray cast from the few subcubes decoded around the eye and depth zones of
 layers beyond it (:mod:`core.render.perspective_split`); quality ``paper`` composites per subcube
-and per pixel, as below.
+and per pixel, as below.  :func:`render_path` names the path a view takes.
+
+Settings: :class:`QualityPreset` (one row of :data:`QUALITY_PRESETS` per quality; the
+rationale of each number and the benchmark that measures it are in docs/rendering.md)
+and :class:`RenderOptions` (the preset plus the switches below), validated in
+:meth:`RenderOptions.resolved`.  What a render did is reported in :class:`RenderStats`.
 
 Work the image does not need is skipped, each switch measurable on its own:
 
@@ -27,8 +32,8 @@ Work the image does not need is skipped, each switch measurable on its own:
   so coarse pixels cost fewer frequencies (always on; see fourier_projection), and
   orthographic layer renders whose base plane is coarse enough project super-blocks of
   box-filtered subcubes instead (:mod:`core.render.lod`: X-ray and ``fast``; opacity renders keep
-  their base plane at most ``LAYER_MAX_SPACING`` voxels apart and the warp averages it
-  down to the pixels).
+  their base plane at most :attr:`QualityPreset.max_spacing` voxels apart and the warp
+  averages it down to the pixels).
 
 Memory: one batch of subcube spectra, projections and fragments plus the image;
 never the decompressed volume.
@@ -38,12 +43,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 
+from .. import codec
 from ..codec import blocks
-from ..codec import volume_codec as codec
 from ..errors import CvrCancelled, CvrSettingsError
 from . import composite, fourier_projection, perspective_shear_warp, perspective_split, shear_warp
 from .camera import View, is_axis_aligned
@@ -53,194 +59,351 @@ from .perspective_split import SPLIT_DEPTH_RATIO
 from .placement import Placement
 from .transfer import TransferFunction
 
-__all__ = ["QUALITIES", "RenderResult", "render", "render_raycast"]
+__all__ = [
+    "QUALITY_PRESETS",
+    "QualityPreset",
+    "RenderOptions",
+    "RenderResult",
+    "RenderStats",
+    "near_radius",
+    "render",
+    "render_path",
+    "render_raycast",
+]
 
-QUALITIES = {
-    # name: (projection scheme, window margin in pixels, depth slabs per subcube, kernel)
-    # "auto" kernel: the trilinear interpolant's spectrum ("tent") unless the view is
-    # axis-aligned with pixels no smaller than voxels, where the voxel band is exact.
-    "paper": ("trilinear", None, 1, "band"),
-    "fast": ("exact", 2, 1, "auto"),
-    "balanced": ("exact", 3, 2, "auto"),
-    "high": ("exact", 6, 4, "auto"),
-}
-
-# Orthographic views (except "paper") use layer compositing on the base plane
-# (core.render.shear_warp; pinhole cameras: core.render.perspective_shear_warp): name -> (window
-# margin px, depth slabs per layer (None: one per voxel), base spacing / output pixel, smallest base
-# spacing in voxels).  Measured on a 256x256x128 CT at 512^2 (0.62-0.69 voxel per pixel), n = 8,
-# exponential, view (0.3,0.5,0.81), MSE (0..255) against ray casting / time (decode + ray cast 1.51
-# s), base spacing at the pixel: 1 slab 2.14 / 0.37 s, 2: 1.19 / 0.49 s, 4: 0.50 / 0.65 s, 8: 0.30 /
-# 1.19 s (`bench_render --part speed`, "Layer compositing levers", before balanced took 3 slabs).
-# Three slabs keep the dense CT head (93x64x64, 1 voxel per pixel) below the paper's Table 4 figure
-# at n = 8: MSE 8.37 / 12.6 (2 slabs) -> 3.68 / 5.64 (3) -> 1.65 / 2.44 (4) on <0.48 0.1 0.95> /
-# (0.3,0.5,0.81), at 46-50 / 52-55 / 52-54 ms (ray cast 63-69 ms); on the large CT 3 slabs cost
-# 0.48-0.52 s against 0.42-0.47 s for 2 (MSE 0.78 / 0.07) -- a one-off interleaved script calling
-# shear_warp.render_layers, medians of 5 and 3 runs.  At this zoom the margin is set by the
-# 1.5-voxel floor in core.render.shear_warp (4 px), so margins 2 and 3 give the same image. A base
-# plane no finer than the voxels (smallest spacing 1, the classic shear-warp plane; the warp's cubic
-# interpolation brings it to finer pixels) trades accuracy for speed on the large CT (`--part
-# speed`, levers "pixel spacing" against "default"): 3 slabs 0.64 -> 0.41 s and 0.47 -> 0.31 s at
-# MSE 0.78 -> 1.21 and 0.07 -> 0.93 on (0.3,0.5,0.81) / <0.48 0.1 0.95> (the near-axis view, whose
-# ray-cast image carries the most detail beyond the voxel band, loses 13x, still far below the
-# paper's 7.07); 1 slab 0.41-0.43 -> 0.30-0.35 s at 2.14 / 0.17 -> 2.08 / 0.63.  With the floor,
-# more slabs no longer help the near-axis view (1 / 3 / 8 slabs: 0.63 / 0.93 / 1.19); 3 slabs stay
-# for the dense CT head at voxel-sized pixels, where the floor does not act.  Pinhole cameras floor
-# the far face's voxels (one-off script, same CT, eyes 2.1 and 3 diagonals, 3 slabs, medians of 3):
-# at 512^2 (spacing 0.62-0.67 -> 0.70-0.77) 0.93-0.97 -> 0.77-0.81 s at MSE 0.41 / 0.47 -> 0.64 /
-# 0.54 (decode + ray cast 1.07-1.25 s); magnified at 1536^2 (spacing 0.25, the quarter-voxel cap, ->
-# 0.70-0.77) 4.2-4.6 -> 1.2 s at MSE 0.17 / 0.47 -> 0.80 / 0.55 (decode + ray cast 4.9-5.7 s).  It
-# is off for X-ray (11-15 % faster for X-ray MSE 0.0002 / 0.0014 -> 0.0011 / 0.0133, a one-off
-# script).  ``high`` keeps the pixel's spacing.
-LAYER_QUALITIES = {
-    "fast": (2, 1, 1.0, 1.0),
-    "balanced": (3, 3, 1.0, 1.0),  # 3 slabs at least, see LAYER_SLAB_VOXELS (4 at n = 8)
-    # a base plane finer than the output pixels (factor < 1) tracks point-sampled hard edges
-    # more closely (hard-edged ball, X-ray: 2.76 -> 0.24 at 0.5) but does not keep sums
-    # reliably: a hot voxel's X-ray sum is off by 22 % on one of two views at 0.75 (within
-    # 1.4 % at 1.0 and 0.5; `bench_render --part layers`), not understood yet, so no preset
-    # uses it
-    "high": (4, None, 1.0, 0.0),
-}
-
-# Balanced keeps its depth slabs at most 2 voxels thick (3 at n <= 4, 4 at n = 8, 8 at
-# n = 16, 16 at n = 32; sessions 5-6: 8/3 voxels, 3 at n = 8): the macro-voxel colour of a
-# thick slab is what departs from voxel compositing on hard edges.  Session 5, 8/3 voxels:
-# Table 4 on the CT head (93x64x64, one voxel per pixel, exponential / linear), 3 slabs ->
-# 6 and 12: n = 16 37.7 / 41.4, 13.2 / 14.1 and 24.3 / 26.1 -> 11.4 / 13.7,
-# 3.6 / 4.0 and 5.6 / 6.1 on <0.5 0 1>, <0.48 0.1 0.95> and (0.3,0.5,0.81) (the paper: 16.8-
-# 19.4); n = 32 134.6 / 142.4, 57.2 / 59.6, 54.5 / 55.6 -> 11.3 / 13.5, 3.5 / 3.9, 5.8 / 6.1
-# (the paper: 25.8-28.3), for 0-5 % more time there; on the 256x256x128 CT at 512^2 n = 16
-# takes 14 % longer (0.316 -> 0.359 s and 0.291 -> 0.339 s, MSE 1.42 -> 1.30 and 0.73 ->
-# 0.94), medians of 5 interleaved, a one-off script calling shear_warp.render_layers.
-# Session 7, 2 voxels (`python -m benchmarks.bench_render`, `bench_scaling --part zoom`,
-# one run each): Table 4 n = 8 1.65-4.61, at or below the paper at every n; MNI T1 zoomed
-# out to 2 / 4.5 / 9 voxels per pixel 49 / 41 / 34 -> 22.4 / 19.4 / 17.9 against the 4x4
-# supersampled ray caster; the smooth 256x256x128 CT at 512^2 0.35 / 0.32 s at MSE 1.28 /
-# 1.02, where the levers' 3 slabs gave 0.35 / 0.28 s at 1.21 / 0.93 in the same run.
-LAYER_SLAB_VOXELS = {"fast": None, "balanced": 2.0, "high": None}  # None: no bound
-
-# Opacity renders keep the base plane at most this many voxels apart, however coarse the
-# output pixels, and the warp averages it down to them.
-LAYER_MAX_SPACING = {"fast": 2.0, "balanced": 1.0, "high": 1.0}
-
-# Orthographic layer renders use coarse super-blocks (core.render.lod) of level s once the base
-# spacing is at least s * ratio voxels; 0: never.
-LAYER_LOD_RATIO = {"fast": 1.0, "balanced": 2.0, "high": 0.0}
+#: Names :func:`render_path` returns, one per rendering path.
+RENDER_PATHS = ("layers", "pinhole-layers", "split", "subcubes")
+COMPOSITING = ("auto", "layers", "subcubes")
 
 
-def layer_slabs(quality: str, n: int) -> int:
-    """Depth slabs per layer of subcubes for a layer-compositing ``quality`` and subcube size
-    ``n``: ``LAYER_QUALITIES``' count (None: one per voxel layer), raised until no slab is
-    thicker than ``LAYER_SLAB_VOXELS`` (``fast`` one, ``balanced`` at least three and none
-    thicker than 2 voxels, ``high`` one per voxel layer)."""
-    slabs = LAYER_QUALITIES[quality][1]
-    if slabs is None:
-        return int(n)
-    thickest = LAYER_SLAB_VOXELS[quality]
-    if thickest is None:
-        return int(slabs)
-    return max(int(slabs), int(np.ceil(n / thickest - 1e-9)))
+@dataclass(frozen=True)
+class QualityPreset:
+    """One quality level: every number the renderer takes from the quality.
 
+    Per-subcube compositing (``paper``, or ``compositing="subcubes"``) reads the
+    ``subcube_*`` fields and ``scheme``; the layer paths (:mod:`core.render.shear_warp`,
+    :mod:`core.render.perspective_shear_warp`, :mod:`core.render.perspective_split`) read
+    the others.  docs/rendering.md gives the reason for each value and the benchmark part
+    that measures it.
 
-# Slice band of the layer paths (orthographic and pinhole): the slice spans this many times
-# the pixel grid's band and the image is decimated.  At 1 the tent spectrum is cut at the
-# band and rings: air pixels next to dense subcubes, empty in ray casting, get faint light
-# (a stepped halo when composited over a scene).  CT head (93x64x64), exponential k = 2,
-# three orthographic views at about 1 voxel per pixel (one-off script): pixels lit where
-# ray casting is empty 318-606 at 1, 0-13 at 2; MSE with 8 slabs 1.57-2.63 -> 0.92-1.40,
-# X-ray 0.10-0.58 -> 0.10-0.52.  On the 256x256x128 CT at 512^2 (3 slabs) it costs 2.0-2.2x
-# (0.50-0.56 -> 1.01-1.24 s), so only ``high`` uses it.  Pinhole cameras on 24x20x28 blobs
-# (four eyes at 1, 2 and 16 volume diagonals): X-ray of the near-axis eye 1.75-2.2 ->
-# 0.02-0.04 at 2.
-LAYER_OVERSAMPLE = {"fast": 1, "balanced": 1, "high": 2}
-
-# Slice kernel of orthographic layer renders on oblique views (core.render.fourier_projection;
-# axis-aligned views take the voxel band).  ``bilinear`` (each voxel plane resampled
-# bilinearly where the rays cross it, classic shear-warp's sampling) is separable, which
-# lets the projection skip the row spectrum.  MSE against ray casting, ``tent`` ->
-# ``bilinear`` (one-off scripts; margins as before): the 256x256x128 CT at 512^2 1.28 / 1.02
-# -> 0.96 / 1.01, the CT head (n = 8, exponential) 1.65 / 2.44 -> 1.65 / 2.09 and n = 4
-# 1.80 / 1.66 -> 1.81 / 1.41, X-ray 0.58 / 0.128 -> 0.58 / 0.124; dense 32^3 blobs with 4
-# slabs 1.24 / 3.79 -> 1.28 / 3.69, but with one slab per voxel 1.18 / 2.12 -> 1.44 / 3.85,
-# so ``high`` (one slab per voxel) keeps the tent, as does X-ray (Table 3 measures the
-# tent's exact line integrals of the trilinear interpolant).  Pinhole cameras take the same
-# kernels, except in the zones of split views (pinhole_layer_window).
-LAYER_KERNEL = {"fast": "bilinear", "balanced": "bilinear", "high": "tent"}
-
-# Window margin (base pixels) of orthographic opacity renders with the bilinear kernel, at
-# most (the quality's own margin is the other bound): its projection reaches one voxel past
-# the subcube, so one pixel more holds the ringing (core.render.shear_warp.WINDOW_REACH).  Windows
-# 19x21 -> 17x19 on the 256x256x128 CT at 512^2, 0.85x the time, MSE 0.96 / 1.01 -> 0.81 /
-# 0.67; Table 4 on the CT head (n = 4..32, exponential and linear) within 0.96-1.09x, the
-# most n = 4 on <0.48 0.1 0.95>, 1.80 -> 1.96 (one-off scripts).  X-ray keeps the
-# quality's margin (its CT head MSE rose 0.58 -> 0.65 with it); pinhole cameras:
-# pinhole_layer_window.
-BILINEAR_MARGIN = 2
-
-
-def pinhole_layer_window(quality: str, xray: bool, split: bool = False) -> tuple[str, int]:
-    """``(kernel, window margin)`` of a pinhole layer render at ``quality``
-    (:mod:`core.render.perspective_shear_warp`): :data:`LAYER_KERNEL` and :data:`BILINEAR_MARGIN`
-    as for orthographic views, except that X-ray and the depth zones of a split view
-    (``split``, :mod:`core.render.perspective_split`) keep the tent and the quality's margin.
-
-    Measured against perspective ray casting, ``tent`` -> ``bilinear``, the same code
-    (session 9, a one-off script calling :func:`render` with each kernel, medians of 5
-    interleaved runs): the 256x256x128 CT at 512^2, ``bench_render``'s two framing cameras,
-    MSE 0.748 / 0.512 -> 0.581 / 0.385 at 0.71x / 0.77x the time (the bilinear rows take
-    the grouped path, :meth:`core.render.perspective_shear_warp._Projector._rows_by_group`, and
-    the windows shrink from 25x27 to 23x25 on the first); dense blobs are mixed: 24x20x28
-    (n = 4, four eyes 2 diagonals away, ``tests/test_perspective_shear_warp``'s) 2.86 /
-    2.15 / 0.99 / 0.29 -> 2.94 / 2.41 / 0.72 / 0.35, 40x36x44 (eyes on the z axis, 60
-    voxels in front, 90 / 37 degrees wide, and an oblique one) 0.310 / 0.154 / 0.262 ->
-    0.303 / 0.138 / 0.276.  ``high`` keeps the tent for hard-edged data.  The zones of a
-    split view lost with it: the 40x36x44 blobs, the eye 6 / 20 voxels in front of a face,
-    0.81 / 1.09 -> 1.08 / 1.13 (rays up to 45 degrees off the zone axis), so they keep the
-    tent.  The margin binds only where the kernel's floor in the projector, ``ceil(reach
-    sigma / h) + 1`` base pixels (``WINDOW_REACH``), is below it: on those CT cameras both
-    margins give the same windows, and the smaller one trims the base plane by 2 pixels a
-    side.
+    Attributes
+    ----------
+    name : str
+        Key in :data:`QUALITY_PRESETS` (``stats`` and file attributes carry it).
+    description : str
+        One line saying what the preset does (the add-on's tooltip).
+    scheme : {"trilinear", "exact"}
+        Per-subcube slice evaluation: the paper's trilinear frequency-domain
+        interpolation, or the exact slice (:mod:`core.render.fourier_projection`).
+    subcube_margin : int or None
+        Per-subcube window margin, output pixels; None: the codec's padding Z.
+    subcube_slabs : int
+        Depth slabs per subcube (per-subcube compositing; X-ray takes one, and no slab
+        is thinner than 2 voxels).
+    subcube_kernel : {"band", "auto"}
+        Per-subcube slice kernel; ``auto``: the voxel band on axis-aligned views, the
+        trilinear interpolant's spectrum (``tent``) on the others.
+    layers : bool
+        Whether ``compositing="auto"`` takes the layer paths (else per subcube).
+    layer_margin : int
+        Window margin of the layer paths, base-plane pixels (the projector raises it to
+        its kernel's reach).
+    layer_slabs : int or None
+        Depth slabs per layer of subcubes, at least; None: one per voxel layer.
+    slab_voxels : float or None
+        Thickest depth slab of a layer, voxels (raises ``layer_slabs``); None: no bound.
+    spacing_factor : float
+        Base-plane spacing per output pixel (1: the pixel's own spacing).
+    min_spacing : float
+        Smallest base-plane spacing of opacity renders, voxels (pinhole: voxels of the
+        far face); 0: none.  X-ray renders take none.
+    max_spacing : float
+        Largest base-plane spacing of opacity renders, voxels; the warp averages the
+        base plane down to coarser pixels.  X-ray renders take none.
+    lod_ratio : float
+        Orthographic layer renders project super-blocks of level ``s`` once the base
+        spacing is at least ``s * lod_ratio`` voxels (:mod:`core.render.lod`); 0: never.
+    oversample : int
+        Slice band of the layer paths in multiples of the pixel grid's band (the image
+        is decimated by as much).
+    kernel : {"bilinear", "tent"}
+        Slice kernel of layer renders on oblique views (axis-aligned views take the
+        voxel band); X-ray and the zones of a split view take ``tent``.
+    bilinear_margin : int
+        Largest window margin with the ``bilinear`` kernel, base-plane pixels (its
+        projection reaches one voxel past the subcube).
     """
-    return _layer_window(quality, keep_tent=xray or split)
+
+    name: str
+    description: str
+    scheme: str
+    subcube_margin: int | None
+    subcube_slabs: int
+    subcube_kernel: str
+    layers: bool = True
+    layer_margin: int = 3
+    layer_slabs: int | None = 1
+    slab_voxels: float | None = None
+    spacing_factor: float = 1.0
+    min_spacing: float = 0.0
+    max_spacing: float = 1.0
+    lod_ratio: float = 0.0
+    oversample: int = 1
+    kernel: str = "tent"
+    bilinear_margin: int = 2
+
+    def check(self) -> QualityPreset:
+        """Refuse values no path can use (``CvrSettingsError``); returns ``self``."""
+        if self.scheme not in fourier_projection.SCHEMES:
+            raise CvrSettingsError(f"preset scheme must be one of {fourier_projection.SCHEMES}")
+        if self.subcube_kernel not in ("band", "auto") or self.kernel not in ("bilinear", "tent"):
+            raise CvrSettingsError(
+                "preset kernels: subcube 'band'/'auto', layers 'bilinear'/'tent'"
+            )
+        if self.subcube_slabs < 1 or (self.layer_slabs is not None and self.layer_slabs < 1):
+            raise CvrSettingsError("preset slab counts must be at least 1")
+        if not (self.spacing_factor > 0 and 0 <= self.min_spacing <= self.max_spacing):
+            raise CvrSettingsError("preset spacings: factor > 0, 0 <= min_spacing <= max_spacing")
+        if self.oversample < 1 or self.lod_ratio < 0 or self.bilinear_margin < 0:
+            raise CvrSettingsError("preset oversample >= 1, lod_ratio >= 0, bilinear_margin >= 0")
+        return self
+
+    def slabs_for(self, n: int) -> int:
+        """Depth slabs per layer of subcubes of size ``n``: ``layer_slabs`` (None: one per
+        voxel layer), raised until no slab is thicker than ``slab_voxels``."""
+        if self.layer_slabs is None:
+            return int(n)
+        if self.slab_voxels is None:
+            return int(self.layer_slabs)
+        return max(int(self.layer_slabs), int(np.ceil(n / self.slab_voxels - 1e-9)))
+
+    def ortho_window(self, xray: bool) -> tuple[str, int]:
+        """``(oblique kernel, window margin)`` of an orthographic layer render; X-ray keeps
+        the tent and ``layer_margin``."""
+        return self._window(keep_tent=xray)
+
+    def pinhole_window(self, xray: bool, split: bool = False) -> tuple[str, int]:
+        """``(kernel, window margin)`` of a pinhole layer render
+        (:mod:`core.render.perspective_shear_warp`); X-ray and the depth zones of a split
+        view (``split``, :mod:`core.render.perspective_split`) keep the tent and
+        ``layer_margin``."""
+        return self._window(keep_tent=xray or split)
+
+    def _window(self, keep_tent: bool) -> tuple[str, int]:
+        """``kernel`` with ``layer_margin`` (at most ``bilinear_margin`` for the bilinear
+        kernel), or the tent with ``layer_margin``."""
+        kernel = "tent" if keep_tent else self.kernel
+        margin = self.layer_margin
+        if kernel == "bilinear":
+            margin = min(margin, self.bilinear_margin)
+        return kernel, margin
 
 
-def ortho_layer_window(quality: str, xray: bool) -> tuple[str, int]:
-    """``(oblique kernel, window margin)`` of an orthographic layer render at ``quality``
-    (:data:`LAYER_KERNEL`, :data:`BILINEAR_MARGIN`); X-ray keeps the tent and the quality's
-    margin."""
-    return _layer_window(quality, keep_tent=xray)
+QUALITY_PRESETS: dict[str, QualityPreset] = {
+    p.name: p
+    for p in (
+        QualityPreset(
+            "paper",
+            "The paper's scheme: trilinear frequency-domain slices, one macro-voxel per "
+            "subcube, composited per pixel",
+            scheme="trilinear", subcube_margin=None, subcube_slabs=1, subcube_kernel="band",
+            layers=False,
+        ),
+        QualityPreset(
+            "fast",
+            "Layers of subcubes, one macro-voxel each; base plane at the voxels, bilinear "
+            "slices, coarse super-blocks when zoomed out: fastest",
+            scheme="exact", subcube_margin=2, subcube_slabs=1, subcube_kernel="auto",
+            layer_margin=2, layer_slabs=1, slab_voxels=None, spacing_factor=1.0,
+            min_spacing=1.0, max_spacing=2.0, lod_ratio=1.0, oversample=1, kernel="bilinear",
+        ),
+        QualityPreset(
+            "balanced",
+            "Layers of subcubes, at least three macro-voxels each and none over 2 voxels "
+            "deep; base plane at the voxels, bilinear slices",
+            scheme="exact", subcube_margin=3, subcube_slabs=2, subcube_kernel="auto",
+            layer_margin=3, layer_slabs=3, slab_voxels=2.0, spacing_factor=1.0,
+            min_spacing=1.0, max_spacing=1.0, lod_ratio=2.0, oversample=1, kernel="bilinear",
+        ),
+        QualityPreset(
+            "high",
+            "One macro-voxel per voxel layer; base plane at the pixels, tent slices at "
+            "twice the pixel band (no halo in air): slowest",
+            scheme="exact", subcube_margin=6, subcube_slabs=4, subcube_kernel="auto",
+            layer_margin=4, layer_slabs=None, slab_voxels=None, spacing_factor=1.0,
+            min_spacing=0.0, max_spacing=1.0, lod_ratio=0.0, oversample=2, kernel="tent",
+        ),
+    )
+}  # fmt: skip
 
-
-def _layer_window(quality: str, keep_tent: bool) -> tuple[str, int]:
-    """The quality's kernel and margin (:data:`LAYER_KERNEL`; the bilinear kernel's margin
-    at most :data:`BILINEAR_MARGIN`), or the tent with the quality's margin."""
-    margin = LAYER_QUALITIES[quality][0]
-    kernel = "tent" if keep_tent else LAYER_KERNEL[quality]
-    if kernel == "bilinear":
-        margin = min(margin, BILINEAR_MARGIN)
-    return kernel, margin
-
-
-# Half-width (voxels) of the near box a pinhole eye inside the volume is ray cast in
-# (core.render.perspective_split): NEAR_RADIUS_BLOCKS subcubes, at least NEAR_RADIUS_MIN voxels.
-# The two eyes of `bench_render --part inside` (n = 8, balanced; a one-off script setting
-# NEAR_RADIUS_BLOCKS, medians of 3): 1 / 2 / 3 subcubes 1.09 / 0.69 / 0.64 s at MSE 1.06 /
-# 0.56 / 0.08 and 1.06 / 0.83 / 0.98 s at 0.036 / 0.013 / 0.009.
+# the near box a pinhole eye inside the volume is ray cast in spans this many subcubes a side
 NEAR_RADIUS_BLOCKS = 2
+# and at least this many voxels, so small subcubes still cover the eye's neighbourhood
 NEAR_RADIUS_MIN = 8
 
 
 def near_radius(n: int) -> float:
-    """Near-box half-width in voxels for subcubes of size ``n``."""
+    """Near-box half-width in voxels for subcubes of size ``n``
+    (:mod:`core.render.perspective_split`)."""
     return float(max(NEAR_RADIUS_MIN, NEAR_RADIUS_BLOCKS * int(n)))
 
 
-# window pixels per batch: 2^20 measured 1.26-1.58x faster than 2^22 (cache-sized batches)
-# with peak memory 184-191 MiB instead of ~500, and lets early termination act sooner
+# window pixels per batch: cache-sized batches are faster than larger ones and let early
+# termination act sooner (`bench_render --part skips`, the batch-size row)
 FRAGMENT_BUDGET = 1 << 20
 # Larger images are refused up front: 134 M pixels need ~5 GiB of accumulators; tile them.
 MAX_PIXELS = 1 << 27
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Everything :func:`render` takes besides the data, view and transfer function.
+
+    Attributes
+    ----------
+    quality : str or QualityPreset
+        A key of :data:`QUALITY_PRESETS` or a preset of one's own
+        (``dataclasses.replace(QUALITY_PRESETS["balanced"], ...)``); :meth:`resolved`
+        turns a name into its preset.
+    skip_empty, skip_offscreen, early_termination : bool
+        The skips of the module docstring (on by default).
+    eps : float
+        Early termination threshold, opacity in (0, 1): a subcube is skipped where the
+        accumulated opacity of its whole window exceeds ``1 - eps``.
+    batch_pixels : int
+        Window pixels per batch (the memory bound), at least 1.
+    compositing : {"auto", "layers", "subcubes"}
+        ``layers``: macro-voxels are the rays' segments through layers of subcubes,
+        composited on a base plane and warped (see :func:`render_path`).  ``subcubes``:
+        the paper's per-subcube macro-voxels composited per pixel (Eqs. 29-30 over each
+        ray's subcubes).  ``auto``: what the preset says (:attr:`QualityPreset.layers`).
+    """
+
+    quality: str | QualityPreset = "balanced"
+    skip_empty: bool = True
+    skip_offscreen: bool = True
+    early_termination: bool = True
+    eps: float = 1e-3
+    batch_pixels: int = FRAGMENT_BUDGET
+    compositing: str = "auto"
+
+    def resolved(self) -> RenderOptions:
+        """Validate (``CvrSettingsError``) and return the options with ``quality`` a
+        :class:`QualityPreset`."""
+        q = self.quality
+        if isinstance(q, QualityPreset):
+            preset = q.check()
+        elif isinstance(q, str) and q in QUALITY_PRESETS:
+            preset = QUALITY_PRESETS[q]
+        else:
+            raise CvrSettingsError(f"quality must be one of {tuple(QUALITY_PRESETS)}, got {q!r}")
+        if not 0 < self.eps < 1:
+            raise CvrSettingsError(f"eps must be in (0, 1), got {self.eps}")
+        if not (isinstance(self.batch_pixels, int | np.integer) and self.batch_pixels >= 1):
+            raise CvrSettingsError(
+                f"batch_pixels must be a positive integer, got {self.batch_pixels!r}"
+            )
+        if self.compositing not in COMPOSITING:
+            raise CvrSettingsError(
+                f"compositing must be 'auto', 'layers' or 'subcubes', got {self.compositing!r}"
+            )
+        if self.compositing == "layers" and not preset.layers:
+            raise CvrSettingsError(
+                f"quality {preset.name!r} composites per subcube, as the paper does"
+            )
+        return replace(self, quality=preset)
+
+    @property
+    def preset(self) -> QualityPreset:
+        """The quality's preset (validated by :meth:`resolved`, not here)."""
+        q = self.quality
+        return q if isinstance(q, QualityPreset) else QUALITY_PRESETS[q]
+
+
+@dataclass
+class RenderStats:
+    """What a render did: subcube counts per skip, stage timings and the path's geometry.
+
+    Counts are subcubes; times are seconds of wall clock.  Fields a path does not report
+    stay None (and :meth:`to_dict` leaves them out).
+
+    Attributes
+    ----------
+    subcubes, empty : int
+        Subcubes of the grid, and those the codec flagged empty.
+    offscreen, terminated, projected : int
+        Subcubes dropped off the image, dropped behind opaque pixels (early termination),
+        and projected.
+    decoded : int or None
+        Subcubes entropy-decoded on the layer paths (shared by super-blocks).
+    t_decode, t_project, t_composite, seconds : float
+        Decoding, projection and compositing (+ warp) time, and the whole render.
+    compositing : str or None
+        ``subcubes``, ``layers`` or ``split`` (None: the ray caster).
+    scheme, kernel : str or None
+        Slice evaluation and kernel (:mod:`core.render.fourier_projection`).
+    window : list of 2 int or None
+        Projection window (rows, columns), pixels of the output (subcubes) or base plane.
+    plans : int or None
+        Projection plans (window shapes) used.
+    margin : int or None
+        Window margin of the layer path, base-plane pixels.
+    level : int or None
+        Level of detail of orthographic layer renders (1: the stored subcubes).
+    base : list of 2 int or None
+        Base-plane size (rows, columns) of the layer paths.
+    spacing : float or None
+        Base-plane spacing, voxels (pinhole: at the base plane).
+    q : int or None
+        Base-plane pixels per (super-)block of orthographic layer renders.
+    layer_axis : int or None
+        Array axis the layers of a pinhole render are stacked along.
+    near_radius, near_voxels, t_near, zones : float, int, float, int or None
+        Split views: near-box half-width (voxels), voxels decoded for it, its ray-cast
+        time (s), and depth zones rendered.
+    extra : dict
+        Anything else a path reported, by its key.
+    """
+
+    subcubes: int = 0
+    empty: int = 0
+    offscreen: int = 0
+    terminated: int = 0
+    projected: int = 0
+    decoded: int | None = None
+    t_decode: float = 0.0
+    t_project: float = 0.0
+    t_composite: float = 0.0
+    seconds: float = 0.0
+    compositing: str | None = None
+    scheme: str | None = None
+    kernel: str | None = None
+    window: list[int] | None = None
+    plans: int | None = None
+    margin: int | None = None
+    level: int | None = None
+    base: list[int] | None = None
+    spacing: float | None = None
+    q: int | None = None
+    layer_axis: int | None = None
+    near_radius: float | None = None
+    near_voxels: int | None = None
+    t_near: float | None = None
+    zones: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RenderStats:
+        """The stats of a path's dict (the render modules fill one in place)."""
+        names = {f.name for f in fields(cls)} - {"extra"}
+        known = {k: v for k, v in d.items() if k in names}
+        return cls(**known, extra={k: v for k, v in d.items() if k not in names})
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the reported fields (None left out) for JSON and EXR attributes."""
+        out = {k: v for k, v in asdict(self).items() if k != "extra" and v is not None}
+        out.update(self.extra)
+        return out
 
 
 @dataclass
@@ -254,13 +417,13 @@ class RenderResult:
     depth : ndarray, float32, (H, W)
         Opacity-weighted mean ray parameter ``t`` (units of the view's ``M[:3, 2]``)
         where the volume is seen; ``inf`` where the pixel is empty.
-    stats : dict
+    stats : RenderStats
         Timings (seconds) and subcube counts for each skip.
     """
 
     rgba: np.ndarray
     depth: np.ndarray
-    stats: dict = field(default_factory=dict)
+    stats: RenderStats = field(default_factory=RenderStats)
 
 
 def _path_lengths(
@@ -314,7 +477,7 @@ def _composite_batch(
     """
     # Eqs. 24, 26, 28 from each fragment's sum and path length (fringe guard: LENS_FLOOR)
     rgb, a = composite.aggregate(tf, sums, lens, compact=tf.is_grey, min_len=LENS_FLOOR)
-    # fragments arrive sorted by pixel, then front to back (see render())
+    # fragments arrive sorted by pixel, then front to back (_batch_fragments)
     # Eqs. 29-30 per pixel: transmittance before each fragment = prod (1 - O) of those in front,
     # computed as a segmented exclusive cumulative sum of log(1 - O).
     logt = np.log(np.maximum(1.0 - a.astype(np.float64), 1e-300))
@@ -335,20 +498,53 @@ def _composite_batch(
     return out_rgb, out_a, dnum, dw
 
 
+def _resolve(options: RenderOptions | None, kwargs: dict[str, Any]) -> RenderOptions:
+    """``options`` with the keyword arguments applied over it, resolved."""
+    if options is None:
+        options = RenderOptions(**kwargs)
+    elif kwargs:
+        options = replace(options, **kwargs)
+    return options.resolved()
+
+
+def render_path(
+    shape_or_cv: codec.CompressedVolume | tuple[int, int, int],
+    view: View | PerspectiveView,
+    tf: TransferFunction | None = None,
+    options: RenderOptions | None = None,
+) -> str:
+    """The path :func:`render` takes for this volume (or its shape, array-index order) and
+    view: one of :data:`RENDER_PATHS`.
+
+    ``layers``: orthographic layers on a base plane (:mod:`core.render.shear_warp`);
+    ``pinhole-layers``: a pinhole camera whose volume's far face is at most
+    ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its near face
+    (:mod:`core.render.perspective_shear_warp`); ``split``: an eye inside or next to the
+    volume, a near box ray cast and depth zones of layers (:mod:`core.render.perspective_split`);
+    ``subcubes``: per-subcube compositing.  ``tf`` does not change the path (X-ray takes
+    the same ones); it is accepted so callers state the render they mean.
+    """
+    opts = (options or RenderOptions()).resolved()
+    c = opts.compositing
+    if not (c == "layers" or (c == "auto" and opts.preset.layers)):
+        return "subcubes"
+    if isinstance(view, View):
+        return "layers"
+    shape = tuple(int(s) for s in getattr(shape_or_cv, "shape", shape_or_cv))
+    if perspective_shear_warp.depth_ratio(view, shape) <= SPLIT_DEPTH_RATIO:
+        return "pinhole-layers"
+    return "split"
+
+
 def render(
     cv: codec.CompressedVolume,
     view: View | PerspectiveView,
     tf: TransferFunction,
+    options: RenderOptions | None = None,
     *,
-    quality: str = "balanced",
-    skip_empty: bool = True,
-    skip_offscreen: bool = True,
-    early_termination: bool = True,
-    eps: float = 1e-3,
-    batch_pixels: int = FRAGMENT_BUDGET,
-    compositing: str = "auto",
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
+    **kwargs: Any,
 ) -> RenderResult:
     """Render straight from the compressed subcube spectra (the ``fourier`` method).
 
@@ -359,40 +555,24 @@ def render(
         Orthographic (exact case) or pinhole view in array-index space.
     tf : TransferFunction
         ``xray`` (Eqs. 17/27), ``exponential`` (Eq. 24), ``linear`` or ``table`` (Eqs. 26, 28).
-    quality : {"paper", "fast", "balanced", "high"}
-        ``paper`` is the paper's trilinear frequency-domain interpolation with per-subcube
-        compositing; the others evaluate the slice exactly, with growing window margins,
-        depth slabs and (layer compositing) finer base planes: LAYER_QUALITIES and
-        :func:`layer_slabs` for layer compositing, QUALITIES for per-subcube compositing.
-    skip_empty, skip_offscreen, early_termination : bool
-        The skips of the module docstring (on by default).
-    eps : float
-        Early termination threshold: a subcube is skipped where the accumulated
-        opacity of its whole window exceeds ``1 - eps``.
-    batch_pixels : int
-        Window pixels per batch (memory bound).
-    compositing : {"auto", "layers", "subcubes"}
-        ``layers``: macro-voxels are the rays' segments through layers of subcubes,
-        composited on a base plane and warped (:mod:`core.render.shear_warp`, orthographic;
-        :mod:`core.render.perspective_shear_warp`, pinhole cameras whose volume's far face is at
-        most ``perspective_split.SPLIT_DEPTH_RATIO`` times as far as its near face; an eye inside
-        or next to the volume: :mod:`core.render.perspective_split`, a near box ray cast from the
-        decoded subcubes around the eye and depth zones of layers beyond it).
-        ``subcubes``: the paper's per-subcube macro-voxels composited per pixel (Eqs. 29-30
-        over each ray's subcubes).  ``auto``: ``layers`` except for quality ``paper``,
-        which follows the paper.
+    options : RenderOptions, optional
+        Quality preset and skips (defaults: :class:`RenderOptions`).
+    progress, cancel : callables, optional
+        ``progress(fraction, message)`` as batches finish; ``cancel()`` true stops the
+        render with ``CvrCancelled``.
+    **kwargs
+        Fields of :class:`RenderOptions` (``quality="fast"``, ``eps=...``), applied over
+        ``options``.
 
     Returns
     -------
     RenderResult
         ``depth`` is the ray parameter ``t`` for orthographic views and the distance from
-        the eye (index-space length) for perspective views.
+        the eye (index-space length) for perspective views; ``stats`` a
+        :class:`RenderStats`.
     """
     t_start = time.perf_counter()
-    if quality not in QUALITIES:
-        raise CvrSettingsError(f"quality must be one of {tuple(QUALITIES)}, got {quality!r}")
-    if not 0 < eps < 1:
-        raise CvrSettingsError(f"eps must be in (0, 1), got {eps}")
+    opts = _resolve(options, kwargs)
     if not isinstance(view, View | PerspectiveView):
         raise CvrSettingsError(f"view must be a View or PerspectiveView, got {type(view).__name__}")
     if view.width * view.height > MAX_PIXELS:
@@ -400,168 +580,205 @@ def render(
             f"image of {view.width}x{view.height} pixels exceeds the limit of {MAX_PIXELS} "
             "pixels (about 40 bytes per pixel of accumulators); render it in tiles"
         )
-    if compositing not in ("auto", "layers", "subcubes"):
-        raise CvrSettingsError(
-            f"compositing must be 'auto', 'layers' or 'subcubes', got {compositing!r}"
-        )
-    if compositing == "layers" and quality == "paper":
-        raise CvrSettingsError("quality 'paper' composites per subcube, as the paper does")
-    layered = compositing == "layers" or (compositing == "auto" and quality in LAYER_QUALITIES)
-    out = None
-    if layered:
-        margin, _, factor, min_spacing = LAYER_QUALITIES[quality]
-        slabs = layer_slabs(quality, cv.settings.block)
-        stats = _new_stats(cv)
-        common = dict(
-            margin=margin, slabs=slabs, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
-            early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
-            progress=progress, cancel=cancel, stats=stats,
-        )  # fmt: skip
-        max_spacing = LAYER_MAX_SPACING[quality]
-        if tf.kind == "xray":
-            min_spacing = 0.0  # the floor's 11-15 % are not worth X-ray's exact sums
-            max_spacing = np.inf  # sums are linear: averaging them is exact
-        if isinstance(view, View):
-            kernel, common["margin"] = ortho_layer_window(quality, tf.kind == "xray")
-            out = shear_warp.render_layers(
-                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
-                max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality],
-                oblique_kernel=kernel, lod_ratio=LAYER_LOD_RATIO[quality],
-                **common,
-            )  # fmt: skip
-        elif perspective_shear_warp.depth_ratio(view, cv.shape) <= SPLIT_DEPTH_RATIO:
-            kernel, common["margin"] = pinhole_layer_window(quality, tf.kind == "xray")
-            out = perspective_shear_warp.render_perspective(
-                cv, view, tf, spacing_factor=factor, min_spacing=min_spacing,
-                max_spacing=max_spacing, oversample=LAYER_OVERSAMPLE[quality], kernel=kernel,
-                **common,
-            )  # fmt: skip
-        else:  # the eye inside or next to the volume: a near box ray cast, zones of layers
-            kernel, common["margin"] = pinhole_layer_window(quality, tf.kind == "xray", True)
-            out = perspective_split.render_split(
-                cv, view, tf, radius=near_radius(cv.settings.block), spacing_factor=factor,
-                min_spacing=min_spacing, max_spacing=max_spacing,
-                oversample=LAYER_OVERSAMPLE[quality], kernel=kernel, **common,
-            )  # fmt: skip
-    if out is not None:
-        rgb, alpha, depth = out
+    path = render_path(cv, view, tf, opts)
+    stats = _new_stats(cv)
+    if path == "subcubes":
+        rgba, depth = _render_subcubes(cv, view, tf, opts, stats, progress, cancel)
+    else:
+        rgb, alpha, depth = _render_layers(cv, view, tf, opts, path, stats, progress, cancel)
         if tf.kind == "xray":
             alpha = composite.xray_alpha(rgb[..., 0], 1.0)
         rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
-        stats["seconds"] = time.perf_counter() - t_start
-        return RenderResult(rgba=rgba, depth=depth, stats=stats)
-    scheme, margin, slabs, kernel = QUALITIES[quality]
-    n, ov = cv.settings.block, cv.settings.overlap
-    pad = cv.settings.pad if margin is None else margin
-    # Depth slabs only matter where occlusion does; X-ray sums need one slab.
-    # Slabs thinner than 2 voxels measured worse (n = 4: 4 slabs 29.5 vs 2 slabs 13.0 MSE).
-    slabs = 1 if tf.kind == "xray" else min(slabs, max(1, n // 2))
+    stats["seconds"] = time.perf_counter() - t_start
+    return RenderResult(rgba=rgba, depth=depth, stats=RenderStats.from_dict(stats))
+
+
+def _render_layers(
+    cv: codec.CompressedVolume,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    opts: RenderOptions,
+    path: str,
+    stats: dict,
+    progress: Callable[[float, str], None] | None,
+    cancel: Callable[[], bool] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rgb, alpha, depth)`` of a layer path (:func:`render_path`) with the preset's
+    numbers; ``stats`` is filled in place."""
+    p = opts.preset
+    xray = tf.kind == "xray"
+    common = dict(
+        slabs=p.slabs_for(cv.settings.block), skip_empty=opts.skip_empty,
+        skip_offscreen=opts.skip_offscreen, early_termination=opts.early_termination,
+        eps=opts.eps, batch_pixels=opts.batch_pixels, progress=progress, cancel=cancel,
+        stats=stats, spacing_factor=p.spacing_factor, min_spacing=p.min_spacing,
+        max_spacing=p.max_spacing, oversample=p.oversample,
+    )  # fmt: skip
+    if xray:  # sums are linear: averaging them is exact, and a floor buys no accuracy
+        common.update(min_spacing=0.0, max_spacing=np.inf)
+    if path == "layers":
+        kernel, margin = p.ortho_window(xray)
+        return shear_warp.render_layers(
+            cv, view, tf, margin=margin, oblique_kernel=kernel, lod_ratio=p.lod_ratio, **common
+        )
+    if path == "pinhole-layers":
+        kernel, margin = p.pinhole_window(xray)
+        return perspective_shear_warp.render_perspective(
+            cv, view, tf, margin=margin, kernel=kernel, **common
+        )
+    kernel, margin = p.pinhole_window(xray, split=True)
+    return perspective_split.render_split(
+        cv, view, tf, radius=near_radius(cv.settings.block), margin=margin, kernel=kernel,
+        **common,
+    )  # fmt: skip
+
+
+@dataclass
+class _Accumulators:
+    """Per-pixel sums of the per-subcube path (flat, ``H * W`` pixels): premultiplied
+    colour (C channels), opacity, and the light-weighted depth numerator and weight."""
+
+    rgb: np.ndarray
+    a: np.ndarray
+    dnum: np.ndarray
+    dw: np.ndarray
+
+    @classmethod
+    def zeros(cls, npix: int, channels: int) -> _Accumulators:
+        return cls(
+            np.zeros((npix, channels), np.float64), np.zeros(npix, np.float64),
+            np.zeros(npix), np.zeros(npix),
+        )  # fmt: skip
+
+
+def _render_subcubes(
+    cv: codec.CompressedVolume,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    opts: RenderOptions,
+    stats: dict,
+    progress: Callable[[float, str], None] | None,
+    cancel: Callable[[], bool] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(rgba, depth)`` by per-subcube compositing (paper Fig. 2): batches of subcubes in
+    front-to-back order, each decoded, projected and composited behind the image so far."""
+    p = opts.preset
+    n = cv.settings.block
+    pad = cv.settings.pad if p.subcube_margin is None else p.subcube_margin
+    # depth slabs only matter where occlusion does, and none thinner than 2 voxels
+    slabs = 1 if tf.kind == "xray" else min(p.subcube_slabs, max(1, n // 2))
+    kernel = p.subcube_kernel
     if kernel == "auto":
         kernel = "band" if is_axis_aligned(view) else "tent"
-    geo = Placement(view, cv, scheme, pad, slabs, kernel)
+    geo = Placement(view, cv, p.scheme, pad, slabs, kernel)
     H, W = view.height, view.width
-    npix = H * W
     C = 1 if tf.is_grey else 3
-    acc_rgb = np.zeros((npix, C), np.float64)
-    acc_a = np.zeros(npix, np.float64)
-    dnum = np.zeros(npix)
-    dw = np.zeros(npix)
     any_plan = next(iter(geo.plans.values()))
-    stats = _new_stats(cv)
     stats.update(
-        {
-            "scheme": scheme,
-            "window": list(any_plan.size),
-            "plans": len(geo.plans),
-            "compositing": "subcubes",
-        }
+        scheme=p.scheme, window=list(any_plan.size), plans=len(geo.plans), compositing="subcubes"
     )
-    ids = np.arange(cv.empty.size) if not skip_empty else cv.block_ids
-    if skip_offscreen and len(ids):
-        st, sz = geo.starts(ids)
-        on = (st[:, 0] < W) & (st[:, 0] + sz[:, 1] > 0) & (st[:, 1] < H) & (st[:, 1] + sz[:, 0] > 0)
-        if geo.persp:  # behind the eye
-            centres = blocks.block_origins(cv.grid, n, ids) + (n - 1) / 2.0
-            on &= ((centres - view.eye) @ np.linalg.inv(view.pixel_to_ray).T)[:, 2] > 0
-        stats["offscreen"] = int(np.count_nonzero(~on))
-        ids = ids[on]
-    ids = geo.order(ids)
+    ids = _visible_ids(geo, opts, stats)
     # work per subcube: its (oversampled) window for every depth slab
     per_block = int(np.prod(any_plan.size)) * any_plan.oversample**2 * max(1, slabs)
-    per = max(1, batch_pixels // per_block)
-    vol_lo = np.full(3, -0.5)
-    vol_hi = np.asarray(cv.shape, dtype=np.float64) - 0.5
-    opaque = tf.kind != "xray"
+    per = max(1, opts.batch_pixels // per_block)
+    acc = _Accumulators.zeros(H * W, C)
     for s in range(0, len(ids), per):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
         b = ids[s : s + per]
-        if early_termination and opaque and s > 0:
-            b = _drop_occluded(geo, b, acc_a.reshape(H, W), eps, stats)
+        if opts.early_termination and tf.kind != "xray" and s > 0:
+            b = _drop_occluded(geo, b, acc.a.reshape(H, W), opts.eps, stats)
             if len(b) == 0:
                 continue
-        t0 = time.perf_counter()
-        spec = codec.render_spectra(cv, b)
-        t1 = time.perf_counter()
-        keys = geo.keys(b)
-        q = geo.own_origin_px(b, keys)
-        frags = []
-        for key in np.unique(keys):
-            sel = np.flatnonzero(keys == key)
-            plan = geo.plans[int(key)]
-            local = blocks.block_origins(cv.grid, n, b[sel]) - ov
-            img, st, cov = fourier_projection.project_blocks(
-                plan, spec[sel], local, with_coverage=True, own_origin_px=q[sel]
-            )
-            frags.append((sel, img, st, cov, plan))
-        del spec
-        t2 = time.perf_counter()
-        parts = []
-        for sel, img, st, cov, size in frags:
-            parts.append(_fragments(geo, tf, b[sel], sel, img, st, cov, size, W, H, vol_lo, vol_hi))
-        rank, pix, sums, lens, mids = (np.concatenate([p[i] for p in parts]) for i in range(5))
-        if tf.kind != "xray" and rank.size:
-            # one sort by (pixel, front-to-back rank): the keys are unique, so no stable sort
-            key = pix.astype(np.int64) * (int(rank.max()) + 1) + rank
-            order = np.argsort(key)
-            rank, pix, sums, lens, mids = (
-                rank[order],
-                pix[order],
-                sums[order],
-                lens[order],
-                mids[order],
-            )
-        if tf.kind == "xray":
-            acc_rgb[:, 0] += np.bincount(pix, weights=sums, minlength=npix)
-        else:
-            brgb, ba, bdn, bdw = _composite_batch(tf, pix, sums, lens, mids, npix)
-            # The batch lies behind everything composited so far (visibility order).
-            tr = 1.0 - acc_a
-            acc_rgb += tr[:, None] * brgb
-            dnum += tr * bdn
-            dw += tr * bdw
-            acc_a += tr * ba
-        stats["projected"] += len(b)
-        stats["t_decode"] += t1 - t0
-        stats["t_project"] += t2 - t1
-        stats["t_composite"] += time.perf_counter() - t2
+        _render_batch(geo, tf, b, acc, stats)
         if progress is not None:
             progress(min(1.0, (s + len(b)) / max(1, len(ids))), "rendering subcubes")
-
     if tf.kind == "xray":
-        acc_rgb *= tf.k
-        alpha = composite.xray_alpha(acc_rgb[:, 0], 1.0)
-    else:
-        alpha = acc_a
-    rgba = composite.finish_rgba(
-        tf, acc_rgb.astype(np.float32).reshape(H, W, C), alpha.astype(np.float32).reshape(H, W)
-    )
-    if tf.kind == "xray":
+        acc.rgb *= tf.k
+        alpha = composite.xray_alpha(acc.rgb[:, 0], 1.0)
         depth = np.full((H, W), np.inf, np.float32)
     else:
-        depth = composite.mean_depth(dnum, dw).reshape(H, W).astype(np.float32)
-    stats["seconds"] = time.perf_counter() - t_start
-    return RenderResult(rgba=rgba, depth=depth, stats=stats)
+        alpha = acc.a
+        depth = composite.mean_depth(acc.dnum, acc.dw).reshape(H, W).astype(np.float32)
+    rgba = composite.finish_rgba(
+        tf, acc.rgb.astype(np.float32).reshape(H, W, C), alpha.astype(np.float32).reshape(H, W)
+    )
+    return rgba, depth
+
+
+def _visible_ids(geo: Placement, opts: RenderOptions, stats: dict) -> np.ndarray:
+    """The subcubes to render, front to back: the stored ones (all with ``skip_empty``
+    off) less those whose window misses the image or that lie behind the eye."""
+    cv, view = geo.cv, geo.view
+    ids = np.arange(cv.empty.size) if not opts.skip_empty else cv.block_ids
+    if opts.skip_offscreen and len(ids):
+        W, H = view.width, view.height
+        st, sz = geo.starts(ids)
+        on = (st[:, 0] < W) & (st[:, 0] + sz[:, 1] > 0) & (st[:, 1] < H) & (st[:, 1] + sz[:, 0] > 0)
+        if geo.persp:  # behind the eye
+            centres = blocks.block_origins(cv.grid, geo.n, ids) + (geo.n - 1) / 2.0
+            on &= ((centres - view.eye) @ np.linalg.inv(view.pixel_to_ray).T)[:, 2] > 0
+        stats["offscreen"] = int(np.count_nonzero(~on))
+        ids = ids[on]
+    return geo.order(ids)
+
+
+def _render_batch(
+    geo: Placement, tf: TransferFunction, b: np.ndarray, acc: _Accumulators, stats: dict
+) -> None:
+    """Decode, project and composite one batch of subcubes ``b`` (front to back) behind
+    everything in ``acc`` (Eqs. 29-30; X-ray: the plain sum of Eq. 17), in place."""
+    cv, view = geo.cv, geo.view
+    H, W = view.height, view.width
+    t0 = time.perf_counter()
+    spec = codec.render_spectra(cv, b)
+    t1 = time.perf_counter()
+    keys = geo.keys(b)
+    q = geo.own_origin_px(b, keys)
+    frags = []
+    for key in np.unique(keys):
+        sel = np.flatnonzero(keys == key)
+        plan = geo.plans[int(key)]
+        local = blocks.block_origins(cv.grid, geo.n, b[sel]) - cv.settings.overlap
+        img, st, cov = fourier_projection.project_blocks(
+            plan, spec[sel], local, with_coverage=True, own_origin_px=q[sel]
+        )
+        frags.append((sel, img, st, cov, plan))
+    del spec
+    t2 = time.perf_counter()
+    rank, pix, sums, lens, mids = _batch_fragments(geo, tf, b, frags, W, H)
+    if tf.kind == "xray":
+        acc.rgb[:, 0] += np.bincount(pix, weights=sums, minlength=H * W)
+    else:
+        brgb, ba, bdn, bdw = _composite_batch(tf, pix, sums, lens, mids, H * W)
+        # the batch lies behind everything composited so far (visibility order)
+        tr = 1.0 - acc.a
+        acc.dnum += tr * bdn
+        acc.dw += tr * bdw
+        composite.composite_front_to_back(acc.rgb, acc.a, brgb, ba)
+    stats["projected"] += len(b)
+    stats["t_decode"] += t1 - t0
+    stats["t_project"] += t2 - t1
+    stats["t_composite"] += time.perf_counter() - t2
+
+
+def _batch_fragments(
+    geo: Placement, tf: TransferFunction, b: np.ndarray, frags: list, W: int, H: int
+) -> tuple[np.ndarray, ...]:
+    """(rank, pixel, sum D, path length, depth) of a batch's projected windows, sorted by
+    pixel and then front to back (opacity renders; X-ray sums need no order)."""
+    vol_lo = np.full(3, -0.5)
+    vol_hi = np.asarray(geo.cv.shape, dtype=np.float64) - 0.5
+    parts = []
+    for sel, img, st, cov, plan in frags:
+        parts.append(_fragments(geo, tf, b[sel], sel, img, st, cov, plan, W, H, vol_lo, vol_hi))
+    rank, pix, sums, lens, mids = (np.concatenate([p[i] for p in parts]) for i in range(5))
+    if tf.kind != "xray" and rank.size:
+        # one sort by (pixel, front-to-back rank): the keys are unique, so no stable sort
+        key = pix.astype(np.int64) * (int(rank.max()) + 1) + rank
+        order = np.argsort(key)
+        rank, pix, sums, lens, mids = (x[order] for x in (rank, pix, sums, lens, mids))
+    return rank, pix, sums, lens, mids
 
 
 def _new_stats(cv: codec.CompressedVolume) -> dict:
@@ -678,5 +895,5 @@ def render_raycast(
     return RenderResult(
         rgba=rgba,
         depth=np.full(rgba.shape[:2], np.inf, np.float32),
-        stats={"t_decode": t1 - t0, "seconds": time.perf_counter() - t0},
+        stats=RenderStats(t_decode=t1 - t0, seconds=time.perf_counter() - t0),
     )

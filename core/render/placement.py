@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import codec
 from ..codec import blocks
-from ..codec import volume_codec as codec
 from ..errors import CvrSettingsError
 from . import fourier_projection
 from .camera import View

@@ -20,12 +20,9 @@ segments are the macro-voxels, after the shear-warp factorization of viewing
    one macro-voxel: its projection sum is the sum of the layer's subcube projections
    (Eq. 15 is linear), and its path length ``n`` of Eqs. 26/28 is the exact index-space
    length of the ray inside the layer (the voxels' extent ``[-1/2, N - 1/2]`` along
-   ``a``) and the interpolation support ``[-1, N]`` across it.  Measured choice: along
-   ``a`` the voxel extent makes axis-aligned views equal the per-subcube model (a 24^3
-   phantom: MSE 0.58 against 30.8 with the support); across, the support is 9.5x and
-   350x closer on a CT that touches the volume's faces (512^2, n = 8: 1.18 / 0.07 against
-   11.2 / 24.2 with the voxel extent; both alternatives were one-off variants of this
-   module).  Unlike the paper's
+   ``a``) and the interpolation support ``[-1, N]`` across it: along ``a`` the voxel
+   extent makes axis-aligned views equal the per-subcube model, and across it the support
+   keeps the rays that graze a CT touching the volume's faces.  Unlike the paper's
    per-subcube macro-voxels, every ray's segments tile it by position along ``a``: no
    sliver segments at subcube corners, and the partition of the ray does not depend on
    which subcube owns which voxel.
@@ -57,8 +54,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import codec
 from ..codec import blocks
-from ..codec import volume_codec as codec
 from ..errors import CvrSettingsError
 from . import composite, fourier_projection, layers, lod
 from .camera import View, is_axis_aligned
@@ -161,46 +158,14 @@ def base_frame(
     d = M[:3, 2]
     a = int(np.argmax(np.abs(d)))
     b, c = (x for x in range(3) if x != a)
-    # Output pixel steps projected along d onto the base plane (voxels, axes b and c).
-    J = np.array(
-        [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
-    ).T  # columns: one output pixel right / down, rows: base c, b
-    smin = float(np.linalg.svd(J, compute_uv=False).min())
-    h_free = max(spacing_factor * smin, min_spacing)
-    capped = h_free > max_spacing
-    h_target = max(min(h_free, max_spacing), 1.0 / MAX_Q_PER_VOXEL)
-    q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
-    q_free = int(np.clip(np.ceil(n / max(h_free, 1.0 / MAX_Q_PER_VOXEL) - 1e-9), 1, q))
-
-    def to_plane(p: np.ndarray) -> np.ndarray:  # index points -> (c, b) on plane i_a = 0
-        p = np.asarray(p, np.float64)
-        s = p[..., a] / d[a]
-        return np.stack([p[..., c] - s * d[c], p[..., b] - s * d[b]], axis=-1)
-
-    lo_v = np.full(3, -1.0)
-    hi_v = np.asarray(shape, np.float64)
-    corners = np.array(np.meshgrid(*zip(lo_v, hi_v, strict=True), indexing="ij")).reshape(3, -1).T
-    vol = to_plane(corners)
-    img_c = np.array([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]], float)
-    out_pts = img_c[:, 0, None] * M[:3, 0] + img_c[:, 1, None] * M[:3, 1] + M[:3, 3]
-    out = to_plane(out_pts)
-    lo0 = np.maximum(vol.min(axis=0), out.min(axis=0))
-    hi0 = np.minimum(vol.max(axis=0), out.max(axis=0))
-    p00 = to_plane(0.5 * M[:3, 0] + 0.5 * M[:3, 1] + M[:3, 3])
-    while True:
-        h = n / q
-        lo, hi = lo0 - margin * h, hi0 + margin * h
-        if np.any(hi <= lo):
-            return None
-        # Put the first output pixel centre on a base pixel centre: with h equal to the output
-        # pixel (axis-aligned views) the warp then samples the base image without interpolation.
-        lo = p00 - h * (np.ceil((p00 - lo) / h - 0.5) + 0.5)
-        W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
-        # A plane the cap made finer than the pixels stays within CAPPED_BASE_PIXELS: a large
-        # volume far away is averaged on a coarser plane rather than one of its voxels.
-        if not capped or W * H <= CAPPED_BASE_PIXELS or q <= q_free:
-            break
-        q -= 1
+    axes = (a, b, c)
+    q, q_free, capped = _base_q(M, axes, n, spacing_factor, min_spacing, max_spacing)
+    lo0, hi0, p00 = _base_footprint(view, shape, axes)
+    fit = _fit_base(lo0, hi0, p00, n, q, q_free, margin, capped)
+    if fit is None:
+        return None
+    lo, W, H, q = fit
+    h = n / q
     capped = capped and q > q_free
     if W * H > MAX_BASE_PIXELS:
         raise CvrSettingsError(
@@ -221,6 +186,87 @@ def base_frame(
     return BaseFrame(
         view=bview, axis=a, rows_axis=b, cols_axis=c, q=q, spacing=h, warp=A, capped=capped
     )
+
+
+def _base_q(
+    M: np.ndarray,
+    axes: tuple[int, int, int],
+    n: int,
+    spacing_factor: float,
+    min_spacing: float,
+    max_spacing: float,
+) -> tuple[int, int, bool]:
+    """Base pixels per subcube ``q`` (spacing ``h = n / q`` voxels), the ``q_free`` the
+    spacing would have without ``max_spacing``, and whether that cap applies."""
+    a, b, c = axes
+    d = M[:3, 2]
+    # Output pixel steps projected along d onto the base plane (voxels, axes b and c).
+    J = np.array(
+        [[M[c, k] - M[a, k] / d[a] * d[c], M[b, k] - M[a, k] / d[a] * d[b]] for k in (0, 1)]
+    ).T  # columns: one output pixel right / down, rows: base c, b
+    smin = float(np.linalg.svd(J, compute_uv=False).min())
+    h_free = max(spacing_factor * smin, min_spacing)
+    capped = h_free > max_spacing
+    h_target = max(min(h_free, max_spacing), 1.0 / MAX_Q_PER_VOXEL)
+    q = int(np.clip(np.ceil(n / h_target - 1e-9), 1, MAX_Q_PER_VOXEL * n))
+    q_free = int(np.clip(np.ceil(n / max(h_free, 1.0 / MAX_Q_PER_VOXEL) - 1e-9), 1, q))
+    return q, q_free, capped
+
+
+def _to_plane(p: np.ndarray, d: np.ndarray, axes: tuple[int, int, int]) -> np.ndarray:
+    """Index points (..., 3) -> ``(c, b)`` (..., 2): their projection along ``d`` on ``i_a = 0``."""
+    a, b, c = axes
+    p = np.asarray(p, np.float64)
+    s = p[..., a] / d[a]
+    return np.stack([p[..., c] - s * d[c], p[..., b] - s * d[b]], axis=-1)
+
+
+def _base_footprint(
+    view: View, shape: tuple[int, int, int], axes: tuple[int, int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """On the base plane ``(c, b)`` (voxels): the low and high corners of the intersection of
+    the support ``[-1, N]`` with the output image, and the first output pixel centre."""
+    M = view.pixel_to_index
+    d = M[:3, 2]
+    lo_v = np.full(3, -1.0)
+    hi_v = np.asarray(shape, np.float64)
+    corners = np.array(np.meshgrid(*zip(lo_v, hi_v, strict=True), indexing="ij")).reshape(3, -1).T
+    vol = _to_plane(corners, d, axes)
+    img_c = np.array([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]], float)
+    out_pts = img_c[:, 0, None] * M[:3, 0] + img_c[:, 1, None] * M[:3, 1] + M[:3, 3]
+    out = _to_plane(out_pts, d, axes)
+    lo0 = np.maximum(vol.min(axis=0), out.min(axis=0))
+    hi0 = np.minimum(vol.max(axis=0), out.max(axis=0))
+    p00 = _to_plane(0.5 * M[:3, 0] + 0.5 * M[:3, 1] + M[:3, 3], d, axes)
+    return lo0, hi0, p00
+
+
+def _fit_base(
+    lo0: np.ndarray,
+    hi0: np.ndarray,
+    p00: np.ndarray,
+    n: int,
+    q: int,
+    q_free: int,
+    margin: int,
+    capped: bool,
+) -> tuple[np.ndarray, int, int, int] | None:
+    """The base image's first corner ``lo`` (c, b; voxels), its width, height and the final
+    ``q``; None when the footprint is empty."""
+    while True:
+        h = n / q
+        lo, hi = lo0 - margin * h, hi0 + margin * h
+        if np.any(hi <= lo):
+            return None
+        # Put the first output pixel centre on a base pixel centre: with h equal to the output
+        # pixel (axis-aligned views) the warp then samples the base image without interpolation.
+        lo = p00 - h * (np.ceil((p00 - lo) / h - 0.5) + 0.5)
+        W, H = (int(np.ceil((hi[i] - lo[i]) / h)) for i in range(2))
+        # A plane the cap made finer than the pixels stays within CAPPED_BASE_PIXELS: a large
+        # volume far away is averaged on a coarser plane rather than one of its voxels.
+        if not capped or W * H <= CAPPED_BASE_PIXELS or q <= q_free:
+            return lo, W, H, q
+        q -= 1
 
 
 def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
@@ -251,13 +297,9 @@ def _support_t(frame: BaseFrame, shape) -> tuple[np.ndarray, np.ndarray]:
 #: How far (voxels) past a subcube's projected voxel centres its window reaches, before
 #: the one pixel more that holds the band-limited image's ringing: the ``bilinear``
 #: kernel's projection has compact support one voxel past them, the ``tent``'s up to two
-#: (the plane's bilinear spread and its smear along the shear); 1.5 voxels were enough
-#: there.  Opacity with ``bilinear`` takes the tight window (19x21 -> 17x19 base pixels on
-#: the 256x256x128 CT at 512^2): MSE against ray casting 0.96 / 1.01 -> 0.81 / 0.67 there,
-#: the CT head (n = 8, one voxel per pixel, exponential) 1.65 / 2.09 -> 1.70 / 2.02, dense
-#: blobs (4 slabs) 1.28 / 3.69 -> 1.27 / 3.70, at 0.85x the time (a one-off script, medians
-#: of 7 interleaved).  X-ray keeps 1.5 voxels: its MSE on the CT head rose 0.58 -> 0.65 with
-#: the tight window.
+#: (the plane's bilinear spread and its smear along the shear); 1.5 voxels are enough
+#: there.  Opacity with ``bilinear`` takes the tight window, smaller and no less accurate;
+#: X-ray keeps 1.5 voxels, its sums being exact (docs/rendering.md, "Window").
 WINDOW_REACH = {"bilinear": 1.0, "tent": 1.5, "band": 1.5, "xray": 1.5}
 
 
@@ -316,21 +358,8 @@ def render_layers(
     stats["compositing"] = "layers"
     xray = tf.kind == "xray"
     slabs = 1 if xray else min(slabs, n)
-    frame = base_frame(
-        view, cv.shape, n, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
-        max_spacing=max_spacing,
-    )  # fmt: skip
-    source, level = lod.stored_blocks(cv), 1
-    if frame is not None:
-        level = lod.choose_level(frame.spacing, n, lod_ratio, max_level)
-    if level > 1:
-        # the same render in the index frame of the coarse voxels (side `level`)
-        source = lod.coarse_blocks(cv, level)
-        view = lod.coarse_view(view, level)
-        frame = base_frame(
-            view, source.shape, n, spacing_factor, margin=max(2, margin) + 1,
-            min_spacing=min_spacing / level, max_spacing=max_spacing / level,
-        )  # fmt: skip
+    spacing = _Spacing(spacing_factor, max(2, margin) + 1, min_spacing, max_spacing)
+    source, view, frame, level = _level_and_frame(cv, view, spacing, lod_ratio, max_level)
     stats["level"] = level
     if level > 1 and not xray:
         slabs = lod.coarse_slabs(slabs, n, level)
@@ -338,16 +367,8 @@ def render_layers(
         z = np.zeros((Hout, Wout), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
-    ov = source.overlap
-    if oblique_kernel not in fourier_projection.KERNELS:
-        raise CvrSettingsError(
-            f"oblique_kernel must be one of {fourier_projection.KERNELS}, got {oblique_kernel!r}"
-        )
-    if kernel == "auto":
-        kernel = "band" if is_axis_aligned(view) else oblique_kernel
-    margin = max(2, margin, int(np.ceil(_reach(kernel, xray) / frame.spacing)) + 1)
-    plan = fourier_projection.plan_projection(
-        frame.view, n, ov, "exact", margin, slabs, kernel, oversample=oversample
+    plan, kernel, margin = _layer_plan(
+        frame, view, n, source.overlap, margin, slabs, kernel, oblique_kernel, oversample, xray
     )
     Hb, Wb = frame.shape
     S_r, S_c = plan.size
@@ -355,32 +376,8 @@ def render_layers(
         window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing * level, q=frame.q, plans=1,
         scheme="exact", kernel=kernel, margin=margin,
     )  # fmt: skip
-    a = frame.axis
-    ids = np.arange(source.empty.size) if not skip_empty else source.block_ids
-    own = blocks.block_origins(source.grid, n, ids).astype(np.float64)
-    T0 = frame.view.pixel_to_index[:3, 3]
-    q_px = ((own - T0) @ plan.linv.T)[:, :2]
-    st = fourier_projection.window_starts(plan, q_px)
-    if skip_offscreen and len(ids):
-        on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
-        stats["offscreen"] = int(np.count_nonzero(~on))
-        ids, own, st = ids[on], own[on], st[on]
-    d = frame.view.pixel_to_index[:3, 2]
-    # layers front to back: rank = grid index along a, negated when the view runs towards -a
-    rank = (own[:, a] // n).astype(np.int64) * (1 if d[a] > 0 else -1)
-    lo_t = hi_t = None
-    if not xray:
-        lo_t, hi_t = _support_t(frame, source.shape)
-
-    def project(part: np.ndarray, spec: np.ndarray):
-        return fourier_projection.project_blocks(plan, spec, own[part] - ov, voxels=source.voxels)
-
-    setup = layers.LayerSetup(
-        ids=ids, own=own, starts=st, rank=rank, shape=(Hb, Wb), windows=plan, project=project,
-        lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a],
-        step_len=float(np.linalg.norm(d)) * level,  # path lengths in fine voxels
-        axis=a, batch_last=not source.voxels and fourier_projection.fused_layers(plan),
-    )  # fmt: skip
+    ids, own, st = _placed_subcubes(source, frame, plan, skip_empty, skip_offscreen, stats)
+    setup = _base_setup(frame, plan, source, ids, own, st, xray, level)
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         source, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
         stats=stats, progress=progress, cancel=cancel,
@@ -391,6 +388,122 @@ def render_layers(
     if xray:
         rgb *= np.float32(tf.k)
     return rgb, alpha, depth
+
+
+def _layer_plan(
+    frame: BaseFrame,
+    view: View,
+    n: int,
+    ov: int,
+    margin: int,
+    slabs: int,
+    kernel: str,
+    oblique_kernel: str,
+    oversample: int,
+    xray: bool,
+) -> tuple[fourier_projection.ProjectionPlan, str, int]:
+    """The projection plan on the base plane, the kernel it uses (``"auto"`` resolved) and
+    its window margin (base pixels)."""
+    if oblique_kernel not in fourier_projection.KERNELS:
+        raise CvrSettingsError(
+            f"oblique_kernel must be one of {fourier_projection.KERNELS}, got {oblique_kernel!r}"
+        )
+    if kernel == "auto":
+        kernel = "band" if is_axis_aligned(view) else oblique_kernel
+    margin = max(2, margin, int(np.ceil(_reach(kernel, xray) / frame.spacing)) + 1)
+    plan = fourier_projection.plan_projection(
+        frame.view, n, ov, "exact", margin, slabs, kernel, oversample=oversample
+    )
+    return plan, kernel, margin
+
+
+def _base_setup(
+    frame: BaseFrame,
+    plan: fourier_projection.ProjectionPlan,
+    source: lod.BlockSource,
+    ids: np.ndarray,
+    own: np.ndarray,
+    st: np.ndarray,
+    xray: bool,
+    level: int,
+) -> layers.LayerSetup:
+    """The layer loop's :class:`~core.render.layers.LayerSetup` on the base plane."""
+    n, ov, a = source.n, source.overlap, frame.axis
+    d = frame.view.pixel_to_index[:3, 2]
+    # layers front to back: rank = grid index along a, negated when the view runs towards -a
+    rank = (own[:, a] // n).astype(np.int64) * (1 if d[a] > 0 else -1)
+    lo_t = hi_t = None
+    if not xray:
+        lo_t, hi_t = _support_t(frame, source.shape)
+
+    def project(part: np.ndarray, spec: np.ndarray):
+        return fourier_projection.project_blocks(plan, spec, own[part] - ov, voxels=source.voxels)
+
+    return layers.LayerSetup(
+        ids=ids, own=own, starts=st, rank=rank, shape=frame.shape, windows=plan, project=project,
+        lo_t=lo_t, hi_t=hi_t, o_a=0.0, inv_da=1.0 / d[a],
+        step_len=float(np.linalg.norm(d)) * level,  # path lengths in fine voxels
+        axis=a, batch_last=not source.voxels and fourier_projection.fused_layers(plan),
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Spacing:
+    """The :func:`base_frame` arguments that fix the base plane's spacing and margin."""
+
+    factor: float
+    margin: int
+    min_spacing: float
+    max_spacing: float
+
+
+def _level_and_frame(
+    cv: codec.CompressedVolume, view: View, spacing: _Spacing, lod_ratio: float, max_level: int
+) -> tuple[lod.BlockSource, View, BaseFrame | None, int]:
+    """The blocks to project (stored subcubes or a coarse level's super-blocks), the view and
+    base frame in their index frame (None: the image misses the volume) and the level."""
+    n = cv.settings.block
+    frame = base_frame(
+        view, cv.shape, n, spacing.factor, margin=spacing.margin,
+        min_spacing=spacing.min_spacing, max_spacing=spacing.max_spacing,
+    )  # fmt: skip
+    source, level = lod.stored_blocks(cv), 1
+    if frame is not None:
+        level = lod.choose_level(frame.spacing, n, lod_ratio, max_level)
+    if level > 1:
+        # the same render in the index frame of the coarse voxels (side `level`)
+        source = lod.coarse_blocks(cv, level)
+        view = lod.coarse_view(view, level)
+        frame = base_frame(
+            view, source.shape, n, spacing.factor, margin=spacing.margin,
+            min_spacing=spacing.min_spacing / level, max_spacing=spacing.max_spacing / level,
+        )  # fmt: skip
+    return source, view, frame, level
+
+
+def _placed_subcubes(
+    source: lod.BlockSource,
+    frame: BaseFrame,
+    plan: fourier_projection.ProjectionPlan,
+    skip_empty: bool,
+    skip_offscreen: bool,
+    stats: dict,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block ids (B,), own origins (B, 3; index space, float64) and window starts on the base
+    plane (B, 2: column, row) of the blocks to render, those off the plane dropped."""
+    n = source.n
+    Hb, Wb = frame.shape
+    S_r, S_c = plan.size
+    ids = np.arange(source.empty.size) if not skip_empty else source.block_ids
+    own = blocks.block_origins(source.grid, n, ids).astype(np.float64)
+    T0 = frame.view.pixel_to_index[:3, 3]
+    q_px = ((own - T0) @ plan.linv.T)[:, :2]
+    st = fourier_projection.window_starts(plan, q_px)
+    if skip_offscreen and len(ids):
+        on = (st[:, 0] < Wb) & (st[:, 0] + S_c > 0) & (st[:, 1] < Hb) & (st[:, 1] + S_r > 0)
+        stats["offscreen"] = int(np.count_nonzero(~on))
+        ids, own, st = ids[on], own[on], st[on]
+    return ids, own, st
 
 
 def _keys_weights(f: np.ndarray) -> list[np.ndarray]:

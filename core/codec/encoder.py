@@ -1,0 +1,530 @@
+"""The encoder (paper Sec. 2, Fig. 1a): a volume to a :class:`CompressedVolume`.
+
+Pipeline per subcube (all subcubes batched through each stage):
+
+1. subtract the volume minimum, so background is 0 and zero padding means "empty";
+2. split into n^3 subcubes (optionally the paper's (n+2)^3 overlap) -- :mod:`core.codec.blocks`;
+3. 3-D DHT, Eq. 12 -- :mod:`core.codec.hartley`;
+4. quantize, Eqs. 2-4 or a PSNR target -- :mod:`core.codec.quantize`,
+   :mod:`core.codec.rate_control`;
+5. 3-D zig-zag order -- :mod:`core.codec.zigzag`;
+6. run-length + canonical Huffman coding, one stream per subcube -- :mod:`core.codec.entropy`.
+
+The encoder reads the volume in slabs of whole subcube rows along axis 0
+(``SLAB_VOXELS``), so a memory-mapped volume larger than memory (see
+:class:`core.volume.Volume`) is compressed in bounded memory: up to
+``SEARCH_COEFFICIENTS`` stored coefficients the PSNR step search sees every spectrum;
+above it a fixed random sample (searched once more against the measured error when the
+first coding pass misses), and every slab is then transformed, coded and checked on its
+own.  The PSNR reached is always measured exactly, on what :func:`core.codec.decode`
+returns.  The Huffman table is the optimal one for all tokens while they fit
+``TOKEN_BYTES``, else the sample's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import CvrSettingsError
+from ..volume import Volume
+from . import blocks, hartley, quantize, rate_control, zigzag
+from .entropy import encode_token_parts, join_encoded
+from .huffman import HuffmanTable
+from .model import CompressedVolume, add_offset, wide_range
+from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
+from .settings import Cancel, EncodeSettings, Progress, check_cancel
+from .spectra import rows_to_spectra
+
+__all__ = ["encode"]
+
+DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2^16
+# The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
+# voxels (a memory-mapped volume larger than memory is read once per pass, never whole) ...
+SLAB_VOXELS = 1 << 22
+# ... and keeps the spectra of every non-empty subcube for the step search and the coding
+# pass while they hold at most this many coefficients (256 MiB of float64).  Above it the
+# search runs on a fixed random sample of SAMPLE_COEFFICIENTS and the coding pass
+# transforms and codes slab by slab.
+SEARCH_COEFFICIENTS = 1 << 25
+SAMPLE_COEFFICIENTS = 1 << 22
+# A sampled volume keeps its run-length tokens (6 bytes each) for one optimal Huffman
+# table while they take at most this much; beyond it, slabs are packed with the table of
+# the sample's tokens as they are coded (slightly larger payloads).
+TOKEN_BYTES = 1 << 28
+# A sampled volume's first coding pass may land this far above the target (about 2.7 step
+# codes); below the target or further above, the step is searched once more on the sample
+# against the measured error, at the cost of a second coding pass.
+SAMPLE_TOLERANCE_DB = 1.0
+
+
+def _monotone(progress: Progress) -> Progress:
+    """``progress`` that never goes back (a retried coding pass reports its slabs again)."""
+    done = [0.0]
+
+    def report(fraction: float, message: str) -> None:
+        done[0] = max(done[0], float(fraction))
+        progress(done[0], message)
+
+    return report
+
+
+def _value_range(data: np.ndarray, cancel: Cancel | None = None) -> tuple[float, float]:
+    """Minimum and maximum of the volume, read one slab of ``SLAB_VOXELS`` at a time."""
+    per = max(1, SLAB_VOXELS // max(1, int(data.shape[1]) * int(data.shape[2])))
+    lo, hi = np.inf, -np.inf
+    for i in range(0, data.shape[0], per):
+        check_cancel(cancel)
+        part = data[i : i + per]
+        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+    return lo, hi
+
+
+def _slab_ids(rows: tuple[int, int], grid: tuple[int, int, int], local: np.ndarray) -> np.ndarray:
+    """Flat block ids of the slab's blocks numbered ``local`` (C order within the slab)."""
+    return rows[0] * grid[1] * grid[2] + np.asarray(local, dtype=np.int64)
+
+
+def _in_slab(ids: np.ndarray, rows: tuple[int, int], grid: tuple[int, int, int]) -> slice:
+    """The run of sorted ``ids`` lying in block rows ``rows``."""
+    per_row = grid[1] * grid[2]
+    lo, hi = np.searchsorted(ids, [rows[0] * per_row, rows[1] * per_row])
+    return slice(int(lo), int(hi))
+
+
+def _nonzero_blocks(
+    data: np.ndarray,
+    vmin: float,
+    n: int,
+    overlap: int,
+    slabs: list,
+    cancel: Cancel | None,
+    dtype: type = np.float32,
+) -> np.ndarray:
+    """Flat ids of blocks whose (expanded) region holds a voxel other than ``vmin``."""
+    grid = blocks.block_grid(data.shape, n)
+    out = []
+    for rows in slabs:
+        check_cancel(cancel)
+        win = blocks.slab_windows(data, n, overlap, rows, vmin, dtype)
+        live = (win != 0).any(axis=(3, 4, 5)).reshape(-1)
+        out.append(_slab_ids(rows, grid, np.flatnonzero(live)))
+    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class _Scan:
+    """What the first passes over a volume find: its value range, the subcube grid and
+    slabs, the non-empty subcubes ``ids`` (sorted), and the ``sample`` of them whose
+    spectra the step search sees (all of them when ``whole``)."""
+
+    shape: tuple[int, ...]
+    vmin: float
+    vmax: float
+    grid: tuple[int, int, int]
+    slabs: list
+    ids: np.ndarray
+    sample: np.ndarray
+    whole: bool
+
+    @property
+    def vrange(self) -> float:
+        """The value range (Python floats: a float32 range of +-3.4e38 does not overflow)."""
+        return self.vmax - self.vmin
+
+    @property
+    def wide(self) -> bool:
+        """Whether the value offset is added in float64 (:func:`wide_range`)."""
+        return wide_range(self.vmin, self.vmax)
+
+    @property
+    def sample_voxels(self) -> float:
+        """The voxel count the sample stands for (empty subcubes have no error)."""
+        return float(np.prod(self.shape)) * len(self.sample) / max(1, len(self.ids))
+
+
+def _scan(
+    data: np.ndarray, s: EncodeSettings, cancel: Cancel | None, progress: Progress | None
+) -> _Scan:
+    """Value range, empty subcubes and the step search's sample of a volume."""
+    n, ov = s.block, s.overlap
+    m = n + 2 * ov
+    vmin, vmax = _value_range(data, cancel)
+    wide = wide_range(vmin, vmax)
+    slabs = blocks.slab_rows(data.shape, n, SLAB_VOXELS)
+    if progress:
+        progress(0.0, "finding empty subcubes")
+    ids = (
+        _nonzero_blocks(data, vmin, n, ov, slabs, cancel, np.float64 if wide else np.float32)
+        if vmax - vmin > 0
+        else np.zeros(0, dtype=np.int64)
+    )
+    # Every non-empty subcube's spectrum while they fit the search budget (the usual case);
+    # above it a fixed random sample for the step search, and the coding pass transforms
+    # each slab again.
+    whole = len(ids) * m**3 <= SEARCH_COEFFICIENTS
+    if whole:
+        sample = ids
+    else:
+        pick = np.random.default_rng(0).choice(
+            len(ids), max(1, min(len(ids), SAMPLE_COEFFICIENTS // m**3)), replace=False
+        )
+        sample = ids[np.sort(pick)]
+    grid = blocks.block_grid(data.shape, n)
+    return _Scan(tuple(data.shape), vmin, vmax, grid, slabs, ids, sample, whole)
+
+
+def _slab_spectra(
+    data: np.ndarray, vmin: float, n: int, overlap: int, rows: tuple[int, int], ids: np.ndarray
+) -> np.ndarray:
+    """DHT (Eq. 12) of subcubes ``ids`` (all inside the slab ``rows``), float64 (B, m, m, m)."""
+    grid = blocks.block_grid(data.shape, n)
+    m = n + 2 * overlap
+    win = blocks.slab_windows(data, n, overlap, rows, vmin).reshape(-1, m, m, m)
+    local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    out = np.empty((len(ids), m, m, m), dtype=np.float64)
+    per = blocks.batch_size(m)
+    for i in range(0, len(ids), per):
+        out[i : i + per] = hartley.dht3(win[local[i : i + per]])
+    return out
+
+
+def _spectra(
+    data: np.ndarray,
+    s: EncodeSettings,
+    scan: _Scan,
+    cancel: Cancel | None,
+    progress: Progress | None,
+    frac: tuple[float, float],
+) -> np.ndarray:
+    """DHT (Eq. 12) of the sampled subcubes, float64 (B, m, m, m), slab by slab."""
+    n, ov = s.block, s.overlap
+    m = n + 2 * ov
+    ids = scan.sample
+    out = np.empty((len(ids), m, m, m), dtype=np.float64)
+    for rows in scan.slabs:
+        check_cancel(cancel)
+        sl = _in_slab(ids, rows, scan.grid)
+        if sl.stop > sl.start:
+            out[sl] = _slab_spectra(data, scan.vmin, n, ov, rows, ids[sl])
+        if progress is not None:
+            progress(
+                frac[0] + (frac[1] - frac[0]) * sl.stop / max(1, len(ids)),
+                "transforming subcubes",
+            )
+    return out
+
+
+def _coded_rows(
+    spec: np.ndarray,
+    base: int,
+    dc_step: float,
+    table: np.ndarray,
+    order: np.ndarray,
+    s: EncodeSettings,
+) -> np.ndarray:
+    """Integer rows ``[step_delta, dc_q, ac_q...]`` (int64, (B, m^3 + 1)) of spectra: one
+    step code ``base`` in PSNR mode, each subcube's own Eq. 4 code in bits mode."""
+    if s.mode == "bits":
+        R = quantize.ac_range(spec)
+        codes = np.where(R > 0, rate_control.bits_codes(R, s.bits), base).astype(np.int64)
+    else:
+        codes = np.full(len(spec), base, dtype=np.int64)
+    q = quantize.quantize_rows(
+        spec, quantize.step_from_code(codes), table, dc_step, s.deadzone, order
+    )
+    return np.concatenate([(codes - base)[:, None], q], axis=1)
+
+
+def _sample_table(spec: np.ndarray, base: int, dc_step: float, s: EncodeSettings) -> HuffmanTable:
+    """The Huffman code for a volume coded slab by slab: token frequencies of the sampled
+    subcubes, weighted 4096 to 1 against every valid symbol, so that any row of any slab
+    can be coded while symbols the sample never saw take the long codes."""
+    m = s.block + 2 * s.overlap
+    table = quantize.frequency_table(m, s.freq_weight)
+    order = zigzag.coefficient_order(m, s.zigzag)
+    freqs = np.bincount(
+        tokenize_rows(_coded_rows(spec, base, dc_step, table, order, s)).symbols,
+        minlength=NUM_SYMBOLS,
+    )
+    return HuffmanTable.from_frequencies(4096 * freqs + valid_symbol_mask())
+
+
+def _first_step(
+    spec: np.ndarray,
+    s: EncodeSettings,
+    scan: _Scan,
+    cancel: Cancel | None,
+    progress: Progress | None,
+) -> tuple[int, float]:
+    """Step code and DC step of the first coding pass: in bits mode the median of the
+    subcubes' Eq. 4 codes (they are stored against it) and a DC step of the value range
+    over ``2^DC_BITS_REFERENCE``; in PSNR mode the step search on the sample."""
+    m = s.block + 2 * s.overlap
+    if s.mode == "bits":
+        R = quantize.ac_range(spec)
+        base = int(np.median(rate_control.bits_codes(R, s.bits)[R > 0])) if np.any(R > 0) else 0
+        ref_step = scan.vrange * 2.0**-DC_BITS_REFERENCE
+        dc_step = (
+            float(quantize.step_from_code(quantize.code_for_step(ref_step)))
+            if scan.vrange > 0
+            else 1.0
+        )
+        return base, dc_step
+    table = quantize.frequency_table(m, s.freq_weight)
+    order = zigzag.coefficient_order(m, s.zigzag)
+    return rate_control.search_step(
+        spec, s, table, order, scan.sample, scan.grid, scan.shape, scan.vrange, cancel,
+        progress, nvox=scan.sample_voxels,
+    )  # fmt: skip
+
+
+def _code_slab(
+    data: np.ndarray,
+    vmin: float,
+    rows: tuple[int, int],
+    ids: np.ndarray,
+    spec: np.ndarray | None,
+    base: int,
+    dc_step: float,
+    s: EncodeSettings,
+    huff: HuffmanTable | None,
+    wide: bool = False,
+) -> tuple[list, np.ndarray, float, float]:
+    """Quantize and code the non-empty subcubes ``ids`` of one slab, batch by batch.
+
+    ``spec`` holds their spectra, or None to transform them here from the slab's voxels.
+    Returns the coded parts (run-length tokens, or rows packed with ``huff``), the ids of
+    the subcubes stored, and the summed squared and the largest voxel error over the
+    slab's true voxels of what :func:`core.codec.decode` returns (float32, with the value
+    offset: its rounding can matter when the offset dwarfs the range; ``wide``: the offset
+    added in float64, as decoding does for a :func:`wide_range`).
+    """
+    n, ov = s.block, s.overlap
+    m = n + 2 * ov
+    grid = blocks.block_grid(data.shape, n)
+    order = zigzag.coefficient_order(m, s.zigzag)
+    table = quantize.frequency_table(m, s.freq_weight)
+    z0, z1 = rows[0] * n, min(rows[1] * n, data.shape[0])
+    slab_shape = (z1 - z0, int(data.shape[1]), int(data.shape[2]))
+    out = np.full(slab_shape, vmin, np.float32) if wide else np.zeros(slab_shape, np.float32)
+    local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    win = None
+    if spec is None and len(ids):
+        win = blocks.slab_windows(data, n, ov, rows, vmin).reshape(-1, m, m, m)
+    parts, stored = [], []
+    per = blocks.batch_size(m)
+    for i in range(0, len(ids), per):
+        sp = spec[i : i + per] if spec is not None else hartley.dht3(win[local[i : i + per]])
+        q_rows = _coded_rows(sp, base, dc_step, table, order, s)
+        keep = np.any(q_rows != 0, axis=1)
+        q_rows = q_rows[keep]
+        stored.append(ids[i : i + per][keep])
+        tokens = tokenize_rows(q_rows)
+        parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
+        vox = hartley.idht3(rows_to_spectra(q_rows, base, dc_step, s))
+        if wide:
+            add_offset(vox, vmin)
+        blocks.assemble(vox, slab_shape, n, ov, local[i : i + per][keep], out)
+    if vmin != 0 and not wide:
+        out += np.float32(vmin)
+    err = out.astype(np.float64)
+    del out
+    err -= data[z0:z1]
+    sq, mx = float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
+    ids_out = np.concatenate(stored) if stored else np.zeros(0, dtype=np.int64)
+    return parts, ids_out, sq, mx
+
+
+@dataclass
+class _Pass:
+    """One coding pass over every slab: the coded parts (run-length tokens, or rows packed
+    with ``huff`` when a sampled volume had too many tokens to keep), the ids of the
+    subcubes stored, and the summed squared and the largest voxel error."""
+
+    parts: list
+    huff: HuffmanTable | None
+    stored_ids: list[np.ndarray]
+    sq_err: float
+    max_err: float
+
+
+def _coding_pass(
+    data: np.ndarray,
+    spec: np.ndarray,
+    s: EncodeSettings,
+    scan: _Scan,
+    base: int,
+    dc_step: float,
+    cancel: Cancel | None,
+    progress: Progress | None,
+) -> _Pass:
+    """Quantize and code every slab with step code ``base`` and DC step ``dc_step``."""
+    m = s.block + 2 * s.overlap
+    ps = _Pass(parts=[], huff=None, stored_ids=[], sq_err=0.0, max_err=0.0)
+    token_bytes = 0  # run-length tokens are kept while they fit
+    for rows in scan.slabs:
+        check_cancel(cancel)
+        sl = _in_slab(scan.ids, rows, scan.grid)
+        coded = _code_slab(
+            data, scan.vmin, rows, scan.ids[sl], spec[sl] if scan.whole else None, base,
+            dc_step, s, ps.huff, scan.wide,
+        )  # fmt: skip
+        ps.parts += coded[0]
+        if ps.huff is None:
+            token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in coded[0])
+            if not scan.whole and token_bytes > TOKEN_BYTES:
+                # too many to keep: these and the rest are coded with the sample's table
+                ps.huff = _sample_table(spec, base, dc_step, s)
+                ps.parts = [encode_token_parts([t], m**3 + 1, ps.huff) for t in ps.parts]
+        ps.stored_ids.append(coded[1])
+        ps.sq_err += coded[2]
+        ps.max_err = max(ps.max_err, coded[3])
+        if progress is not None and not scan.whole:
+            progress(0.8 + 0.18 * sl.stop / max(1, len(scan.ids)), "quantizing and coding")
+    return ps
+
+
+def _psnr_db(mse: float, vrange: float) -> float:
+    """PSNR in dB of a per-voxel MSE with the value range as peak (inf when exact)."""
+    if mse == 0:
+        return float("inf")
+    return 10 * np.log10(vrange**2 / mse) if vrange > 0 else float("inf")
+
+
+def _recalibrated_base(
+    spec: np.ndarray,
+    s: EncodeSettings,
+    scan: _Scan,
+    base: int,
+    mse: float,
+    target_mse: float,
+    cancel: Cancel | None,
+) -> int:
+    """The step code searched again on the sample for the target scaled by how far the
+    sample misjudged the whole volume's MSE (``base`` when either MSE is zero)."""
+    m = s.block + 2 * s.overlap
+    table = quantize.frequency_table(m, s.freq_weight)
+    order = zigzag.coefficient_order(m, s.zigzag)
+    est = rate_control.exact_mse(
+        spec, base, s, table, order, scan.sample, scan.grid, scan.shape, scan.sample_voxels
+    )
+    if not (est > 0 and mse > 0):
+        return base
+    new_base, _ = rate_control.search_step(
+        spec, s, table, order, scan.sample, scan.grid, scan.shape, scan.vrange, cancel,
+        None, nvox=scan.sample_voxels, target_mse=target_mse * est / mse,
+    )  # fmt: skip
+    return new_base
+
+
+def _code_to_target(
+    data: np.ndarray,
+    spec: np.ndarray,
+    s: EncodeSettings,
+    scan: _Scan,
+    base: int,
+    dc_step: float,
+    cancel: Cancel | None,
+    progress: Progress | None,
+) -> tuple[_Pass, int, float, float, float]:
+    """Coding passes until the measured PSNR meets the target (one pass in bits mode, or
+    when the spectra are whole; a sampled volume is searched again once, then each miss
+    lowers the step).  Returns the pass, its step code and DC step, its MSE and PSNR."""
+    vrange = scan.vrange
+    target = s.psnr if s.mode == "psnr" and vrange > 0 else None
+    target_mse = vrange**2 / 10.0 ** (target / 10.0) if target is not None else 0.0
+    nvox = float(np.prod(data.shape))
+    calibrated = scan.whole
+    for attempt in range(49):
+        ps = _coding_pass(data, spec, s, scan, base, dc_step, cancel, progress)
+        mse = ps.sq_err / nvox
+        p = _psnr_db(mse, vrange)
+        if target is None or (p >= target and (calibrated or p - target <= SAMPLE_TOLERANCE_DB)):
+            break
+        if attempt == 48:
+            raise CvrSettingsError(
+                f"cannot reach {target} dB: float32 output precision limits this volume "
+                f"(value offset {scan.vmin:g}, range {vrange:g}) to about {p:.1f} dB"
+            )
+        if not calibrated:
+            # The sample misjudged the whole volume's error (by more than the tolerance,
+            # either way): search once more; after that, misses only lower the step.
+            calibrated = True
+            new_base = _recalibrated_base(spec, s, scan, base, mse, target_mse, cancel)
+            if new_base != base:
+                base = new_base
+                dc_step = float(quantize.step_from_code(base))
+                continue
+            if p >= target:
+                break
+        # MSE grows as the step squared: 8 codes (half an octave) per doubling of the MSE
+        drop = 1 if scan.whole else max(1, int(np.ceil(8 * np.log2(mse / target_mse))))
+        base -= drop
+        dc_step = float(quantize.step_from_code(base))
+    return ps, base, dc_step, mse, p
+
+
+def encode(
+    volume: Volume,
+    settings: EncodeSettings | None = None,
+    progress: Progress | None = None,
+    cancel: Cancel | None = None,
+) -> CompressedVolume:
+    """Compress a volume (Sec. 2, Fig. 1a).
+
+    Parameters
+    ----------
+    volume : Volume
+        float32 data in array-index order with its geometry.
+    settings : EncodeSettings, optional
+        Codec settings (default: 8^3 subcubes, 45 dB PSNR target).
+    progress : callable(fraction, message), optional
+        Called as work advances (fraction in [0, 1]).
+    cancel : callable() -> bool, optional
+        Polled between batches; when it returns True, :class:`CvrCancelled` is raised.
+
+    Returns
+    -------
+    CompressedVolume
+    """
+    t0 = time.perf_counter()
+    s = (settings or EncodeSettings()).resolved()
+    m = s.block + 2 * s.overlap
+    if progress is not None:
+        progress = _monotone(progress)
+    scan = _scan(volume.data, s, cancel, progress)
+    spec = _spectra(volume.data, s, scan, cancel, progress, (0.02, 0.5))
+    base, dc_step = _first_step(spec, s, scan, cancel, progress)
+    check_cancel(cancel)
+    if progress:
+        progress(0.8, "entropy coding")
+    ps, base, dc_step, mse, p = _code_to_target(
+        volume.data, spec, s, scan, base, dc_step, cancel, progress
+    )
+    del spec
+    nblocks = int(np.prod(scan.grid))
+    empty = np.ones(nblocks, dtype=bool)
+    empty[np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)] = False
+    # the optimal table of all the tokens, unless a sampled volume had too many to keep
+    enc = join_encoded(ps.parts) if ps.huff is not None else encode_token_parts(ps.parts, m**3 + 1)
+    stats = {
+        "psnr_db": p if np.isfinite(p) else None,
+        "max_abs_error": ps.max_err,
+        "rmse": float(np.sqrt(mse)),
+        "raw_bytes": int(volume.nbytes_source),
+        "payload_bytes": int(enc.payload.nbytes),
+        "n_subcubes": nblocks,
+        "n_empty": int(np.count_nonzero(empty)),
+        "encode_seconds": time.perf_counter() - t0,
+    }
+    if progress:
+        progress(1.0, "done")
+    return CompressedVolume(
+        shape=volume.shape, spacing=volume.spacing, origin=volume.origin,
+        source_dtype=volume.source_dtype, source=volume.source, value_min=scan.vmin,
+        value_max=scan.vmax, settings=s, grid=scan.grid, empty=empty, step_base=int(base),
+        dc_step=float(dc_step), encoded=enc, stats=stats,
+    )  # fmt: skip

@@ -1,0 +1,96 @@
+"""What an encode call is given: :class:`EncodeSettings` (the codec's parameters, their
+defaults and their validation) and the progress and cancel callbacks."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..errors import CvrCancelled, CvrSettingsError
+from . import blocks, zigzag
+
+__all__ = ["EncodeSettings", "DEFAULT_BLOCK", "DEFAULT_PSNR", "Progress", "Cancel", "check_cancel"]
+
+DEFAULT_BLOCK = 8
+DEFAULT_PSNR = 45.0
+
+#: ``progress(fraction, message)``, fraction in [0, 1], called as work advances.
+Progress = Callable[[float, str], None]
+#: ``cancel()``, polled between batches; True stops the work with :class:`CvrCancelled`.
+Cancel = Callable[[], bool]
+
+
+def check_cancel(cancel: Cancel | None) -> None:
+    """Raise :class:`CvrCancelled` when ``cancel`` is given and returns True."""
+    if cancel is not None and cancel():
+        raise CvrCancelled("encoding cancelled; nothing was written")
+
+
+@dataclass(frozen=True)
+class EncodeSettings:
+    """Codec parameters.
+
+    Attributes
+    ----------
+    block : int
+        Subcube size n (2..64).
+    overlap : int
+        0 (default) or 1 (the paper's (n+2)^3 expanded subcubes).
+    pad : int or None
+        Zero-padding width Z the renderer applies (default n//2); does not change the stored bits.
+    bits : int or None
+        The paper's c (Eq. 4): one step per subcube, R_i / 2^c.  Excludes ``psnr``.
+    psnr : float or None
+        Target PSNR in dB (peak = value range): one global step searched so the
+        decoded volume meets it.  Default mode (45 dB) when neither is given.
+    freq_weight : float
+        Weight of the frequency-dependent table (0 = flat, the paper's choice).
+    deadzone : float or None
+        Dead-zone width theta in [0, 0.5); default 0 for ``bits`` (the paper's rounding), 0.1
+        for ``psnr`` (smaller files than 0 or 0.2 at 40-50 dB: the dead-zone levers of
+        benchmarks/bench_codec.py).
+    zigzag : str
+        "ranked" (default: paper traversal over signed-frequency ranks) or "paper".
+    """
+
+    block: int = DEFAULT_BLOCK
+    overlap: int = 0
+    pad: int | None = None
+    bits: int | None = None
+    psnr: float | None = None
+    freq_weight: float = 0.0
+    deadzone: float | None = None
+    zigzag: str = "ranked"
+
+    def resolved(self) -> EncodeSettings:
+        """Validate and fill the defaults (mode, pad, dead zone); raises CvrSettingsError."""
+        blocks.check_block(self.block, self.overlap)
+        if self.bits is not None and self.psnr is not None:
+            raise CvrSettingsError("give either bits (the paper's c) or a PSNR target, not both")
+        s = self
+        if s.bits is None and s.psnr is None:
+            s = replace(s, psnr=DEFAULT_PSNR)
+        if s.bits is not None and not (isinstance(s.bits, int | np.integer) and 0 <= s.bits <= 24):
+            raise CvrSettingsError(f"bits (c) must be an integer in 0..24, got {s.bits!r}")
+        if s.psnr is not None and not (np.isfinite(s.psnr) and 1.0 <= s.psnr <= 140.0):
+            raise CvrSettingsError(f"PSNR target must be in 1..140 dB, got {s.psnr!r}")
+        pad = s.block // 2 if s.pad is None else s.pad
+        if not (isinstance(pad, int | np.integer) and 0 <= pad <= 2 * s.block + 2):
+            raise CvrSettingsError(f"padding Z must be an integer in 0..2n+2, got {pad!r}")
+        dz = (0.0 if s.bits is not None else 0.1) if s.deadzone is None else float(s.deadzone)
+        if not 0.0 <= dz < 0.5:
+            raise CvrSettingsError(f"dead zone must be in [0, 0.5), got {dz}")
+        if s.zigzag not in zigzag.ZIGZAG_MODES:
+            raise CvrSettingsError(f"zig-zag mode must be one of {zigzag.ZIGZAG_MODES}")
+        if not (np.isfinite(s.freq_weight) and 0 <= s.freq_weight <= 1e3):
+            raise CvrSettingsError(
+                f"frequency table weight must be in 0..1000, got {s.freq_weight}"
+            )
+        return replace(s, pad=int(pad), deadzone=dz, block=int(s.block))
+
+    @property
+    def mode(self) -> str:
+        """``"bits"`` (the paper's Eq. 4 reference scheme) or ``"psnr"`` (a PSNR target)."""
+        return "bits" if self.bits is not None else "psnr"

@@ -1,0 +1,206 @@
+"""Reading coefficients out of a :class:`CompressedVolume`: entropy-decoded rows, their
+dequantized DHT spectra (Eq. 12), and what the renderers project (cropped to the volume,
+scaled to normalised density); see docs/rendering.md.
+
+What is stored is the transform of the subcube itself, not of the zero-padded subcube of
+Fig. 3: the padded spectrum is an exact linear function (trigonometric interpolation) of
+the unpadded one, so the renderer applies the padding ``Z`` at render time.  The DFT of
+Eq. 1 follows exactly from the DHT with one flip per block
+(:func:`core.codec.hartley.dht_to_dft`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import CvrFormatError, CvrSettingsError
+from . import blocks, hartley, quantize, zigzag
+from .entropy import decode_rows
+from .model import CompressedVolume
+from .settings import EncodeSettings
+
+__all__ = [
+    "entropy_rows",
+    "spectra_from_rows",
+    "decode_spectra",
+    "rows_to_spectra",
+    "prefix_coefficients",
+    "edge_subcubes",
+    "crop_to_volume",
+    "render_spectra",
+]
+
+
+def entropy_rows(
+    cv: CompressedVolume, ids: np.ndarray | None = None, stop: int | None = None
+) -> np.ndarray:
+    """Entropy-decoded integer rows ``[step_delta, dc_q, ac_q...]`` of stored subcubes,
+    int32 (B, row_length); ``ids`` must be non-empty subcubes (default: all stored ones).
+    With ``stop``, only the first ``stop`` row entries are decoded (the rest are zero): the
+    zig-zag prefix a coarse level of detail needs (:mod:`core.render.lod`).
+
+    The decoder advances every requested stream one token per step, so its cost per call
+    is set by the longest stream: decode many subcubes per call (thousands), not a few.
+    """
+    stored = cv.block_ids
+    if ids is None:
+        rows_idx = np.arange(len(stored))
+    else:
+        ids = np.asarray(ids, dtype=np.int64)
+        rows_idx = np.searchsorted(stored, ids)
+        if np.any(rows_idx >= len(stored)) or np.any(
+            stored[np.minimum(rows_idx, len(stored) - 1)] != ids
+        ):
+            raise CvrSettingsError(
+                "entropy_rows: some requested subcubes are empty or out of range"
+            )
+    if len(rows_idx) == 0:
+        return np.zeros((0, cv.encoded.row_length), dtype=np.int32)
+    offs = cv.bit_offsets[rows_idx]
+    lens = np.asarray(cv.encoded.bit_lengths, dtype=np.uint64)[rows_idx]
+    return decode_rows(
+        cv.encoded.payload,
+        offs,
+        cv.encoded.table,
+        cv.encoded.row_length,
+        lens,
+        words=cv.payload_words,
+        stop=stop,
+        windows=cv.payload_windows,
+    )
+
+
+def spectra_from_rows(
+    cv: CompressedVolume,
+    rows: np.ndarray,
+    dtype: type = np.float64,
+    scale: float = 1.0,
+    batch_last: bool = False,
+) -> np.ndarray:
+    """Dequantized DHT spectra (Eq. 12 coefficients, (B, m, m, m) of ``dtype``, times
+    ``scale``; ``batch_last``: a view of (m, m, m, B) memory) of rows from
+    :func:`entropy_rows`."""
+    if len(rows) == 0:
+        return np.zeros((0, cv.m, cv.m, cv.m), dtype=dtype)
+    return rows_to_spectra(
+        np.asarray(rows), cv.step_base, cv.dc_step, cv.settings, dtype, scale, batch_last
+    )
+
+
+def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.ndarray:
+    """Dequantized DHT spectra (Eq. 12 coefficients) of stored subcubes, (B, m, m, m) float64.
+
+    ``ids`` are subcube numbers that must be non-empty (default: all stored ones).
+    Only their streams are entropy-decoded (each stream is addressable on its own).
+    """
+    return spectra_from_rows(cv, entropy_rows(cv, ids))
+
+
+def rows_to_spectra(
+    rows: np.ndarray,
+    step_base: int,
+    dc_step: float,
+    settings: EncodeSettings,
+    dtype: type = np.float64,
+    scale: float = 1.0,
+    batch_last: bool = False,
+) -> np.ndarray:
+    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
+    (times ``scale``; ``batch_last``: a view of (m, m, m, B) memory,
+    :func:`core.codec.quantize.dequantize_rows`)."""
+    m = settings.block + 2 * settings.overlap
+    steps = _row_steps(step_base, rows)
+    order = zigzag.coefficient_order(m, settings.zigzag)
+    table = quantize.frequency_table(m, settings.freq_weight)
+    return quantize.dequantize_rows(
+        rows[:, 1:], steps, table, dc_step, order, m, dtype, scale, batch_last=batch_last
+    )
+
+
+def _row_steps(step_base: int, rows: np.ndarray) -> np.ndarray:
+    """Each row's AC quantization step from its step code (row column 0), float64."""
+    codes = step_base + rows[:, 0].astype(np.int64)
+    if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
+        raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
+    return quantize.step_from_code(codes)
+
+
+def prefix_coefficients(
+    cv: CompressedVolume, rows: np.ndarray, count: int, scale: float = 1.0
+) -> np.ndarray:
+    """The first ``count`` dequantized coefficients of each row in zig-zag order (DC
+    first), float32 (B, count), times ``scale``: what :func:`rows_to_spectra` puts at those
+    zig-zag positions, without scattering whole spectra."""
+    m = cv.m
+    steps = _row_steps(cv.step_base, rows) * scale
+    order = zigzag.coefficient_order(m, cv.settings.zigzag)[:count]
+    table = quantize.frequency_table(m, cv.settings.freq_weight).reshape(-1)[order]
+    out = rows[:, 1 : 1 + count].astype(np.float32)
+    out *= (steps[:, None] * table[None, :]).astype(np.float32)
+    out[:, 0] = rows[:, 1] * np.float32(cv.dc_step * scale)
+    return out
+
+
+def edge_subcubes(cv: CompressedVolume, ids: np.ndarray) -> np.ndarray:
+    """Which subcubes ``ids`` have stored voxels outside the volume (bool (B,)): the ones
+    :func:`crop_to_volume` crops."""
+    lo = blocks.block_origins(cv.grid, cv.settings.block, ids) - cv.settings.overlap
+    return np.any(lo + cv.m > np.asarray(cv.shape), axis=1) | np.any(lo < 0, axis=1)
+
+
+def crop_to_volume(cv: CompressedVolume, ids: np.ndarray, spectra: np.ndarray) -> np.ndarray:
+    """Zero the part of edge subcubes that lies outside the volume, in place; returns ``spectra``.
+
+    Quantization noise of a subcube reaches every voxel of its stored block, including the
+    zero padding past the volume's far edges.  :func:`core.codec.decode` crops that away; a
+    renderer that projects the spectra would integrate it.  For the (few) subcubes crossing
+    an edge this projects the spectrum back onto the voxels inside the volume (inverse DHT,
+    mask, DHT), so rendering sees exactly what decoding gives.
+    """
+    n, ov = cv.settings.block, cv.settings.overlap
+    m = cv.m
+    lo = blocks.block_origins(cv.grid, n, ids) - ov  # stored local origin
+    edge = edge_subcubes(cv, ids)
+    if not edge.any():
+        return spectra
+    sel = np.flatnonzero(edge)
+    r = np.arange(m)
+    pos = lo[sel][:, :, None] + r[None, None, :]  # (E, 3, m) global index per local index
+    ok = (pos >= 0) & (pos < np.asarray(cv.shape)[None, :, None])
+    mask = ok[:, 0, :, None, None] & ok[:, 1, None, :, None] & ok[:, 2, None, None, :]
+    vox = hartley.idht3(spectra[sel])
+    spectra[sel] = hartley.dht3(np.where(mask, vox, 0.0))
+    return spectra
+
+
+def render_spectra(
+    cv: CompressedVolume,
+    ids: np.ndarray,
+    rows: np.ndarray | None = None,
+    dtype: type = np.float64,
+    batch_last: bool = False,
+) -> np.ndarray:
+    """What the renderers project: spectra of any subcubes ``ids`` (empty ones are zero),
+    cropped to the volume (:func:`crop_to_volume`) and scaled to normalised density
+    (divided by the value range), (B, m, m, m) of ``dtype``.  Only the stored ones are
+    decoded; ``rows``, when given, are their entropy-decoded rows (:func:`entropy_rows` of
+    the stored subcubes among ``ids``, in order), decoded earlier in a larger batch.
+    ``batch_last``: when no subcube is empty, a view of (m, m, m, B) memory (the layer
+    projections' layout, :func:`core.codec.quantize.dequantize_rows`); the values are the
+    same either way.
+    """
+    ids = np.asarray(ids, dtype=np.int64)
+    have = ~cv.empty[ids]
+    # normalised density, folded into the steps; a constant volume (range 0) projects zeros
+    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
+    if have.all() and len(ids):  # no empty subcube among them: no zero-filled copy
+        if rows is None:
+            rows = entropy_rows(cv, ids)
+        return crop_to_volume(cv, ids, spectra_from_rows(cv, rows, dtype, scale, batch_last))
+    spec = np.zeros((len(ids), cv.m, cv.m, cv.m), dtype=dtype)
+    if np.any(have):
+        if rows is None:
+            rows = entropy_rows(cv, ids[have])
+        deq = spectra_from_rows(cv, rows, dtype, scale)
+        spec[have] = crop_to_volume(cv, ids[have], deq)
+    return spec
