@@ -85,6 +85,7 @@ from core.codec import blocks
 from core.render import fourier_projection, perspective_split, raycast
 from core.render import pipeline as render_mod
 from core.render.camera import orthographic_view
+from core.render.layers import LayerSettings
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
@@ -833,10 +834,13 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     slabs = bal.slabs_for(8)  # what render() passes at n = 8
     kernel, margin = bal.ortho_window(False)
     x_kernel, x_margin = bal.ortho_window(True)
+    default = LayerSettings(
+        margin=margin, slabs=slabs, spacing_factor=factor, min_spacing=min_sp, kernel=kernel
+    )
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
     # the tent kernel (the one X-ray and `high` use) with the quality's own margin
     cases["tent kernel"] = {
-        "oblique_kernel": "tent",
+        "kernel": "tent",
         "margin": bal.layer_margin,
     }
     for sl in sorted({1, 3, 4, 8} - {slabs}):
@@ -857,16 +861,15 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
 
         def call(kw, v=v, t=tf):
             st = collections.defaultdict(float)
-            args = {"margin": margin, "slabs": slabs, "spacing_factor": factor}
-            args = args | {"min_spacing": min_sp, "oblique_kernel": kernel} | kw
-            rgb, _, _ = shear_warp.render_layers(cv, v, t, stats=st, **args)
+            settings = dataclasses.replace(default, **kw)
+            rgb, _, _ = shear_warp.render_layers(cv, v, t, settings, stats=st)
             return rgb[..., 0], st
 
         fns = {"ray cast": lambda v=v: render_mod.render_raycast(cv, v, tf)}
         fns.update({c: (lambda kw=kw: call(kw)) for c, kw in cases.items()})
         tm = interleaved(fns, reps, warmup=0 if quick else 1)
         x_ref = raycast.line_integrals(density(cv), v)
-        x_img, _ = call({"oblique_kernel": x_kernel, "margin": x_margin}, t=xray)
+        x_img, _ = call({"kernel": x_kernel, "margin": x_margin}, t=xray)
         for c, kw in cases.items():
             img, st = call(kw)
             rows.append(
@@ -1005,9 +1008,7 @@ def layers(quick: bool) -> dict:
             ref = raycast.raycast(density(cv), v, tf)[..., 0]
             row = {"tf": kind, "view": str(d)}
             for sl in (2, 4, 8):
-                rgb, _, _ = shear_warp.render_layers(
-                    cv, v, tf, margin=3, slabs=sl, spacing_factor=1.0
-                )
+                rgb, _, _ = shear_warp.render_layers(cv, v, tf, LayerSettings(margin=3, slabs=sl))
                 row[f"layers {sl} slabs"] = rel(rgb[..., 0], ref)
             img = render_mod.render(cv, v, tf, compositing="subcubes").rgba[..., 0]
             row["subcubes (balanced)"] = rel(img, ref)
@@ -1025,11 +1026,13 @@ def layers(quick: bool) -> dict:
     cvh = codec.encode(as_volume(hot), codec.EncodeSettings(block=8, psnr=60.0))
     mass = float(density(cvh).astype(np.float64).sum())
     for f in (1.0, 0.75, 0.5):
-        rgb, _, _ = shear_warp.render_layers(cvb, v, xray, margin=3, slabs=1, spacing_factor=f)
+        settings = LayerSettings(margin=3, slabs=1, spacing_factor=f)
+        rgb, _, _ = shear_warp.render_layers(cvb, v, xray, settings)
         out["spacing"].append({"spacing": f, "hard ball X-ray": rel(rgb[..., 0], ref)})
         for d in ((-0.51, -0.84, -0.16), (0.35, 0.93, 0.09)):
             vh = orthographic_view(hot.shape, d, pixel_size=1.0, size=(48, 48))
-            rgb, _, _ = shear_warp.render_layers(cvh, vh, xray, margin=4, slabs=1, spacing_factor=f)
+            settings = LayerSettings(margin=4, slabs=1, spacing_factor=f)
+            rgb, _, _ = shear_warp.render_layers(cvh, vh, xray, settings)
             got = float(rgb[..., 0].astype(np.float64).sum())
             out["hot_voxel"].append({"spacing": f, "view": str(d), "sum / mass": got / mass})
         log(f"layers spacing {f}: hard ball {out['spacing'][-1]['hard ball X-ray']:.3f}")
@@ -1993,30 +1996,31 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
     from core.render import perspective_shear_warp as psw
 
     tf = TransferFunction("exponential", 1.0)
+    m = PRESETS["balanced"]
+    # what render() gives each path at n = 8, the one base plane capped at one voxel
+    split = m.layer_settings(8, "split", False)
+    one_plane = dataclasses.replace(m.layer_settings(8, "pinhole-layers", False), max_spacing=1.0)
+    radius = render_mod.near_radius(8)
+
+    def split_render(pv):
+        return perspective_split.render_split(cv, pv, tf, split, radius=radius, stats={})
+
     rows = []
     c = (np.asarray(shape, float) - 1) / 2
     for gap in NEXT_TO_GAPS[:2] if quick else NEXT_TO_GAPS:
         g = max(2.0, gap * shape[2] / 256)  # outside the support [-1, N]
         pv = look_at(np.array([c[0], c[1], -g]), np.array([c[0], c[1], c[2]]), side, side,
                      400.0 * side / 512)  # fmt: skip
-        m = PRESETS["balanced"]
-        base = dict(slabs=m.slabs_for(8), spacing_factor=m.spacing_factor,
-                    min_spacing=m.min_spacing, max_spacing=1.0)  # fmt: skip
-        k1, m1 = m.pinhole_window(False)  # a classic view's
-        k2, m2 = m.pinhole_window(False, split=True)
-        one_plane = dict(base, kernel=k1, margin=m1)
-        split = dict(base, kernel=k2, margin=m2, radius=render_mod.near_radius(8), stats={})
-        split["max_spacing"] = m.max_spacing
         fns = {
             "raycast": lambda pv=pv: render_mod.render_raycast(cv, pv, tf),
-            "split": lambda pv=pv, kw=split: perspective_split.render_split(cv, pv, tf, **kw),
-            "one base plane": lambda pv=pv, kw=one_plane: psw.render_perspective(cv, pv, tf, **kw),
+            "split": lambda pv=pv: split_render(pv),
+            "one base plane": lambda pv=pv: psw.render_perspective(cv, pv, tf, one_plane),
         }
         tm = interleaved(fns, reps, warmup=0 if quick else 1)
         ref = render_mod.render_raycast(cv, pv, tf).rgba[..., 0]
         imgs = {
-            "split": perspective_split.render_split(cv, pv, tf, **split)[0][..., 0],
-            "one base plane": psw.render_perspective(cv, pv, tf, **one_plane)[0][..., 0],
+            "split": split_render(pv)[0][..., 0],
+            "one base plane": psw.render_perspective(cv, pv, tf, one_plane)[0][..., 0],
         }
         default = render_mod.render(cv, pv, tf).stats.compositing
         for case, img in imgs.items():

@@ -12,6 +12,7 @@ from core.errors import CvrInputError, CvrSettingsError
 from core.render import fourier_projection, lod, raycast, shear_warp
 from core.render import pipeline as render
 from core.render.camera import orthographic_view
+from core.render.layers import LayerSettings
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, mse255
@@ -210,11 +211,12 @@ def test_coarse_xray_keeps_the_mass_and_the_antialiased_image(view_dir):
         ref = raycast.supersampled(dens, view, XRAY)[..., 0]
         err = {}
         for level in levels:
+            settings = LayerSettings(
+                margin=3, slabs=1, lod_ratio=2.0 if level > 1 else 0.0, max_level=level
+            )
             rgb, _, _ = shear_warp.render_layers(
-                cv, view, XRAY, margin=3, slabs=1, spacing_factor=1.0,
-                lod_ratio=2.0 if level > 1 else 0.0, max_level=level,
-                stats=(st := defaultdict(float)),
-            )  # fmt: skip
+                cv, view, XRAY, settings, stats=(st := defaultdict(float))
+            )
             assert st["level"] == level
             mass = rgb.sum() * ps * ps / dens.sum()
             assert abs(mass - 1) < 0.02, (level, mass)
@@ -244,10 +246,10 @@ def test_opacity_on_a_voxel_plane_averaged_down_beats_a_pixel_spaced_plane():
     ref = raycast.supersampled(dens, view, EXP)
     err = {}
     for name, cap in (("pixel", np.inf), ("voxel", 1.0)):
+        settings = LayerSettings(margin=3, slabs=3, min_spacing=1.0, max_spacing=cap)
         rgb, al, _ = shear_warp.render_layers(
-            cv, view, EXP, margin=3, slabs=3, spacing_factor=1.0, min_spacing=1.0,
-            max_spacing=cap, stats=(st := defaultdict(float)),
-        )  # fmt: skip
+            cv, view, EXP, settings, stats=(st := defaultdict(float))
+        )
         assert st["spacing"] == (pytest.approx(1.0) if cap == 1.0 else 4.0)
         err[name] = mse255(rgb[..., 0], ref[..., 0])
     assert err["voxel"] < 0.5 * err["pixel"], err
@@ -304,9 +306,8 @@ def test_far_pinhole_camera_caps_the_plane_and_averages_down():
     err = {}
     for name, cap in (("pixel", np.inf), ("voxel", 1.0)):
         st = defaultdict(float)
-        rgb, al, depth = perspective_shear_warp.render_perspective(
-            cv, pv, EXP, margin=3, slabs=3, min_spacing=1.0, max_spacing=cap, stats=st
-        )
+        settings = LayerSettings(margin=3, slabs=3, min_spacing=1.0, max_spacing=cap)
+        rgb, al, depth = perspective_shear_warp.render_perspective(cv, pv, EXP, settings, stats=st)
         assert np.isfinite(rgb).all() and np.isfinite(depth[al > 0.01]).all()
         err[name] = mse255(rgb[..., 0], ref[..., 0])
     assert err["voxel"] < 0.7 * err["pixel"], err
@@ -332,11 +333,13 @@ def test_coarse_opacity_keeps_the_light_of_fine_voxels(tf):
     ref = raycast.supersampled(dens, view, tf)[..., 0]
     out = {}
     for level in (1, 2):
-        rgb, _, _ = shear_warp.render_layers(
-            cv, view, tf, margin=3, slabs=3, spacing_factor=1.0, min_spacing=1.0,
-            max_spacing=2.0, lod_ratio=1.0 if level > 1 else 0.0, max_level=level,
-            stats=(st := defaultdict(float)),
+        settings = LayerSettings(
+            margin=3, slabs=3, min_spacing=1.0, max_spacing=2.0,
+            lod_ratio=1.0 if level > 1 else 0.0, max_level=level,
         )  # fmt: skip
+        rgb, _, _ = shear_warp.render_layers(
+            cv, view, tf, settings, stats=(st := defaultdict(float))
+        )
         assert st["level"] == level
         out[level] = (mse255(rgb[..., 0], ref), float(rgb[..., 0].sum() / ref.sum()))
     assert 0.85 < out[2][1] < 1.1, out

@@ -9,6 +9,7 @@ from phantoms import blob_phantom
 from core import codec
 from core.render import perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
+from core.render.layers import LayerSettings
 from core.render.perspective import look_at
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
@@ -139,10 +140,10 @@ def test_plane_ranges_of_a_layer_render_add_up(blobs):
     complementary pixel masks, add up to the whole render."""
     cv, _ = blobs
     pv = look_at([19.5, 17.5, -30.0], [19.5, 17.5, 22.0], 32, 28, 40.0)
-    kw = dict(margin=4, slabs=1, stats=None)
-    whole, _, _ = perspective_shear_warp.render_perspective(cv, pv, XRAY, **kw)
+    settings = LayerSettings(margin=4, slabs=1)
+    whole, _, _ = perspective_shear_warp.render_perspective(cv, pv, XRAY, settings)
     parts = [
-        perspective_shear_warp.render_perspective(cv, pv, XRAY, axis=2, z_range=r, **kw)[0]
+        perspective_shear_warp.render_perspective(cv, pv, XRAY, settings, axis=2, z_range=r)[0]
         for r in ((-0.5, 17.5), (17.5, 43.5))
     ]
     assert parts[0].sum() > 0.2 * whole.sum() and parts[1].sum() > 0.2 * whole.sum()
@@ -155,7 +156,7 @@ def test_plane_ranges_of_a_layer_render_add_up(blobs):
     mask[:, :13] = True
     halves = [
         perspective_shear_warp.render_perspective(
-            cv, pv, XRAY, axis=2, z_range=(-0.5, 43.5), pixel_mask=m, **kw
+            cv, pv, XRAY, settings, axis=2, z_range=(-0.5, 43.5), pixel_mask=m
         )[0]
         for m in (mask, ~mask)
     ]
@@ -244,7 +245,8 @@ def test_eye_next_to_the_volume_is_split_and_matches_ray_casting(blobs, gap):
     res = render.render(cv, pv, EXP)
     assert res.stats.compositing == "split"
     ref = raycast.raycast(dens, pv, EXP)
-    classic = perspective_shear_warp.render_perspective(cv, pv, EXP, margin=3, slabs=3)
+    settings = LayerSettings(margin=3, slabs=3)
+    classic = perspective_shear_warp.render_perspective(cv, pv, EXP, settings)
     err = mse255(res.rgba[..., 0], ref[..., 0])
     assert err < 2.0
     assert err < 1.2 * mse255(classic[0][..., 0], ref[..., 0]) + 0.1

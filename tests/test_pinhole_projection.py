@@ -17,6 +17,7 @@ from core.errors import CvrSettingsError
 from core.render import layers, perspective_shear_warp, perspective_split, raycast
 from core.render import pipeline as render
 from core.render.fourier_projection import _dirichlet, dft_from_dht, plane_idft
+from core.render.layers import LayerSettings
 from core.render.perspective import look_at
 from core.render.perspective_shear_warp import (
     PerspectiveFrame,
@@ -352,7 +353,7 @@ def test_xray_forces_the_tent(blobs):
         for kernel in ("tent", "bilinear"):
             stats = defaultdict(float)
             out[tf.kind, kernel] = perspective_shear_warp.render_perspective(
-                cv, pv, tf, margin=3, slabs=3, kernel=kernel, stats=stats
+                cv, pv, tf, LayerSettings(margin=3, slabs=3, kernel=kernel), stats=stats
             )[0]
             assert stats["kernel"] == ("tent" if tf.kind == "xray" else kernel)
     np.testing.assert_array_equal(out["xray", "bilinear"], out["xray", "tent"])
@@ -369,9 +370,9 @@ def test_split_zones_keep_the_tent(monkeypatch):
     calls = []
     real = perspective_split.render_perspective
 
-    def spy(*args, **kw):
-        calls.append((kw["kernel"], kw["margin"]))
-        return real(*args, **kw)
+    def spy(cv, view, tf, settings, **kw):
+        calls.append((settings.kernel, settings.margin))
+        return real(cv, view, tf, settings, **kw)
 
     monkeypatch.setattr(perspective_split, "render_perspective", spy)
     for quality in ("balanced", "high"):
@@ -416,7 +417,8 @@ def test_invalid_kernel_is_refused(blobs):
     for bad in ("band", "Tent", "", None):
         for tf in (EXPONENTIAL, XRAY):  # X-ray forces the tent, but not past a bad name
             with pytest.raises(CvrSettingsError):
-                perspective_shear_warp.render_perspective(cv, pv, tf, margin=3, slabs=3, kernel=bad)
+                settings = LayerSettings(margin=3, slabs=3, kernel=bad)
+                perspective_shear_warp.render_perspective(cv, pv, tf, settings)
         frame = perspective_frame(pv, cv.shape)
         own = blocks.block_origins(cv.grid, N, np.asarray(cv.block_ids)).astype(np.float64)
         with pytest.raises(CvrSettingsError):
@@ -543,8 +545,8 @@ def test_split_view_reports_and_checks_its_kernel():
     assert res.stats.compositing == "split" and res.stats.kernel == "tent"
     with pytest.raises(CvrSettingsError, match="kernel"):
         perspective_split.render_split(
-            cv, pv, TransferFunction("exponential", 1.0), radius=4.0, margin=3, slabs=3,
-            stats={}, kernel="cubic",
+            cv, pv, TransferFunction("exponential", 1.0),
+            LayerSettings(margin=3, slabs=3, kernel="cubic"), radius=4.0, stats={},
         )  # fmt: skip
 
 

@@ -9,6 +9,7 @@ from core.errors import CvrSettingsError
 from core.render import pipeline as render
 from core.render import raycast
 from core.render.camera import View, orthographic_view
+from core.render.layers import LayerSettings
 from core.render.perspective import PerspectiveView
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
@@ -77,7 +78,8 @@ def test_hard_edges_match_trilinear_ray_sums():
     assert mse255(render.render(cv, view, XRAY).rgba[..., 0], ref) < 3.0
     from core.render import shear_warp
 
-    rgb, *_ = shear_warp.render_layers(cv, view, XRAY, margin=3, slabs=1, spacing_factor=0.5)
+    settings = LayerSettings(margin=3, slabs=1, spacing_factor=0.5)
+    rgb, *_ = shear_warp.render_layers(cv, view, XRAY, settings)
     assert mse255(rgb[..., 0], ref) < 0.5
     from core.render import fourier_projection
 

@@ -10,6 +10,7 @@ from core.errors import CvrSettingsError
 from core.render import fourier_projection, perspective_shear_warp, raycast, shear_warp
 from core.render import pipeline as render
 from core.render.camera import View, orthographic_view
+from core.render.layers import LayerSettings
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.test_render import XRAY, density, encode, mse255, phantom
@@ -111,9 +112,9 @@ def test_render_passes_the_balanced_slabs_on(monkeypatch):
     seen = []
     real = shear_warp.render_layers
 
-    def spy(*args, **kw):
-        seen.append(kw["slabs"])
-        return real(*args, **kw)
+    def spy(cv, view, tf, settings, **kw):
+        seen.append(settings.slabs)
+        return real(cv, view, tf, settings, **kw)
 
     monkeypatch.setattr(shear_warp, "render_layers", spy)
     a = np.zeros((32, 32, 32), np.float32)
@@ -140,9 +141,8 @@ def test_voxel_spaced_base_plane_on_fine_pixels_is_as_good_as_voxel_sized_pixels
         err = {}
         for name, view, floor in (("floor", fine, 1.0), ("unit", unit, 0.0)):
             ref = raycast.raycast(density(cv), view, tf)[..., 0]
-            rgb, _, _ = shear_warp.render_layers(
-                cv, view, tf, margin=3, slabs=3, spacing_factor=1.0, min_spacing=floor
-            )
+            settings = LayerSettings(margin=3, slabs=3, min_spacing=floor)
+            rgb, _, _ = shear_warp.render_layers(cv, view, tf, settings)
             err[name] = mse255(rgb[..., 0], ref)
             if tf.kind == "xray":
                 ps = view.pixel_to_index[:3, 0] @ view.pixel_to_index[:3, 0]
@@ -180,7 +180,7 @@ def test_thin_layer_macro_voxels_beat_per_subcube_ones_off_axis(kind, view_dir):
     ref = raycast.raycast(density(cv), view, tf)[..., 0]
     err = []
     for slabs in (2, 4, 8):
-        rgb, *_ = shear_warp.render_layers(cv, view, tf, margin=3, slabs=slabs, spacing_factor=1)
+        rgb, *_ = shear_warp.render_layers(cv, view, tf, LayerSettings(margin=3, slabs=slabs))
         err.append(mse255(rgb[..., 0], ref))
     assert err[2] < err[1] < err[0]
     sub = render.render(cv, view, tf, compositing="subcubes").rgba[..., 0]

@@ -34,7 +34,13 @@ from .composite import LENS_FLOOR
 from .lod import BlockSource
 from .transfer import TransferFunction
 
-__all__ = ["LayerSetup", "composite_layers", "DECODE_AHEAD_VALUES", "COMPACT_BELOW"]
+__all__ = [
+    "LayerSettings",
+    "LayerSetup",
+    "composite_layers",
+    "DECODE_AHEAD_VALUES",
+    "COMPACT_BELOW",
+]
 
 #: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
 DECODE_AHEAD_VALUES = 1 << 22
@@ -42,6 +48,64 @@ DECODE_AHEAD_VALUES = 1 << 22
 #: Composite only the pixels still open when fewer than this fraction of the layer's box is:
 #: gathering them costs more than it saves while most of the box is open (docs/rendering.md).
 COMPACT_BELOW = 0.7
+
+
+@dataclass(frozen=True)
+class LayerSettings:
+    """The numbers every layer path takes (:func:`core.render.shear_warp.render_layers`,
+    :func:`core.render.perspective_shear_warp.render_perspective`,
+    :func:`core.render.perspective_split.render_split`); a path ignores the fields it has no
+    use for.  :meth:`core.render.pipeline.QualityPreset.layer_settings` builds them from a
+    quality preset and the render options.
+
+    Attributes
+    ----------
+    margin : int
+        Window margin, base-plane pixels (raised to the kernel's reach).
+    slabs : int
+        Depth slabs per layer of subcubes, at most the subcube size (X-ray takes one).
+    spacing_factor : float
+        Base-plane spacing per output pixel (1: the pixel's own spacing).
+    min_spacing : float
+        Smallest base-plane spacing, voxels (pinhole: voxels of the far face); 0: none.
+    max_spacing : float
+        Largest base-plane spacing, voxels (the warp averages the plane down); inf: none.
+    oversample : int
+        Slice band in multiples of the pixel grid's band (the image is decimated by as much).
+    kernel : {"bilinear", "tent"}
+        Slice kernel of oblique views (orthographic axis-aligned views take the voxel
+        band; X-ray takes the tent).
+    lod_ratio : float
+        Orthographic only: super-blocks of level ``s`` are projected once the base spacing
+        is at least ``s * lod_ratio`` voxels (:mod:`core.render.lod`); 0: never.
+    max_level : int
+        Orthographic only: the coarsest super-block level ``lod_ratio`` may pick.
+    skip_empty : bool
+        Skip the subcubes the codec stored as empty.
+    skip_offscreen : bool
+        Skip the subcubes whose window misses the base plane.
+    early_termination : bool
+        Skip the subcubes whose window is already opaque (above ``1 - eps``).
+    eps : float
+        Early termination threshold, opacity in (0, 1).
+    batch_pixels : int
+        Window pixels projected per batch (the memory bound), at least 1.
+    """
+
+    margin: int
+    slabs: int
+    spacing_factor: float = 1.0
+    min_spacing: float = 0.0
+    max_spacing: float = np.inf
+    oversample: int = 1
+    kernel: str = "tent"
+    lod_ratio: float = 0.0
+    max_level: int = 8
+    skip_empty: bool = True
+    skip_offscreen: bool = True
+    early_termination: bool = True
+    eps: float = 1e-3
+    batch_pixels: int = 1 << 20
 
 
 @dataclass

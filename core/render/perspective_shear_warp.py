@@ -645,18 +645,8 @@ def render_perspective(
     cv: codec.CompressedVolume,
     view: PerspectiveView,
     tf: TransferFunction,
+    settings: layers.LayerSettings,
     *,
-    margin: int,
-    slabs: int,
-    spacing_factor: float = 1.0,
-    min_spacing: float = 0.0,
-    max_spacing: float = np.inf,
-    oversample: int = 1,
-    skip_empty: bool = True,
-    skip_offscreen: bool = True,
-    early_termination: bool = True,
-    eps: float = 1e-3,
-    batch_pixels: int = 1 << 20,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict | None = None,
@@ -664,7 +654,6 @@ def render_perspective(
     z_range: tuple[float, float] | None = None,
     pixel_mask: np.ndarray | None = None,
     first_plane_half: bool = False,
-    kernel: str = "tent",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Render a pinhole view by perspective shear-warp (module docstring).
 
@@ -675,31 +664,34 @@ def render_perspective(
     render only those planes for the masked pixels, the others left empty
     (:func:`perspective_frame`); ``first_plane_half`` counts the plane next to the near end
     at half weight and starts the rays there (its other half belongs to what lies in front,
-    :mod:`core.render.perspective_split`).  ``kernel`` (:data:`KERNELS`, module docstring
-    item 2): ``tent`` integrates the trilinear interpolant along each subcube's central ray,
-    ``bilinear`` samples each voxel plane's bilinear interpolant; X-ray keeps the tent.
+    :mod:`core.render.perspective_split`).  ``settings.kernel`` (:data:`KERNELS`, module
+    docstring item 2): ``tent`` integrates the trilinear interpolant along each subcube's
+    central ray, ``bilinear`` samples each voxel plane's bilinear interpolant; X-ray keeps
+    the tent.  ``settings.lod_ratio`` and ``max_level`` are not used.
     """
-    check_kernel(kernel)
+    s = settings
+    check_kernel(s.kernel)
     n = cv.settings.block
     if stats is None:
         stats = defaultdict(float)
     xray = tf.kind == "xray"
-    slabs = 1 if xray else min(slabs, n)
+    slabs = 1 if xray else min(s.slabs, n)
     a = layer_axis(view, cv.shape) if axis is None else int(axis)
     if a is None:
         return None
     frame = perspective_frame(
-        view, cv.shape, spacing_factor, margin=max(2, margin) + 1, min_spacing=min_spacing,
-        max_spacing=max_spacing, axis=axis, z_range=z_range, pixel_mask=pixel_mask,
+        view, cv.shape, s.spacing_factor, margin=max(2, s.margin) + 1,
+        min_spacing=s.min_spacing, max_spacing=s.max_spacing, axis=axis, z_range=z_range,
+        pixel_mask=pixel_mask,
     )  # fmt: skip
-    kernel = "tent" if xray else kernel
+    kernel = "tent" if xray else s.kernel
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a, kernel=kernel)
     if frame is None:
         return _sees_nothing(view, tf, stats, window=[0, 0], base=[0, 0], spacing=None)
     t0 = time.perf_counter()
-    ids, own = _layer_subcubes(cv, frame, skip_empty, z_range)
-    proj_args = (slabs, margin, oversample, z_range, first_plane_half, kernel)
-    ids, own, proj = _visible_subcubes(frame, cv, ids, own, proj_args, skip_offscreen, stats)
+    ids, own = _layer_subcubes(cv, frame, s.skip_empty, z_range)
+    proj_args = (slabs, s.margin, s.oversample, z_range, first_plane_half, kernel)
+    ids, own, proj = _visible_subcubes(frame, cv, ids, own, proj_args, s.skip_offscreen, stats)
     if proj is None:  # nothing stored (in these planes) or every subcube off the plane
         return _sees_nothing(
             view, tf, stats, window=[0, 0], base=list(frame.shape), spacing=frame.h
@@ -708,8 +700,8 @@ def render_perspective(
     stats.update(window=list(proj.size), base=list(frame.shape), spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        lod.stored_blocks(cv), tf, setup, terminate=early_termination, eps=eps,
-        batch_pixels=batch_pixels, stats=stats, progress=progress, cancel=cancel,
+        lod.stored_blocks(cv), tf, setup, terminate=s.early_termination, eps=s.eps,
+        batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
     )  # fmt: skip
     t2 = time.perf_counter()
     out = _warp_perspective(view, frame, tf, (acc_rgb, acc_a, dnum, dw), setup.step_len, pixel_mask)

@@ -37,12 +37,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
 from .. import codec
 from ..errors import CvrSettingsError
 from . import composite, raycast
+from .layers import LayerSettings
 from .perspective import PerspectiveView
 from .perspective_shear_warp import check_kernel, render_perspective
 from .transfer import TransferFunction
@@ -140,40 +142,33 @@ def render_split(
     cv: codec.CompressedVolume,
     view: PerspectiveView,
     tf: TransferFunction,
+    settings: LayerSettings,
     *,
     radius: float,
-    margin: int,
-    slabs: int,
-    spacing_factor: float = 1.0,
-    min_spacing: float = 0.0,
-    max_spacing: float = np.inf,
-    oversample: int = 1,
-    skip_empty: bool = True,
-    skip_offscreen: bool = True,
-    early_termination: bool = True,
-    eps: float = 1e-3,
-    batch_pixels: int = 1 << 20,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
-    stats: dict,
-    kernel: str = "tent",
+    stats: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render a pinhole view of any eye position by the split of the module docstring.
 
     Returns ``(rgb (H, W, C), alpha (H, W), depth (H, W))`` like
     :func:`core.render.perspective_shear_warp.render_perspective` (premultiplied colour, ``k``
     applied for X-ray; depth the distance from the eye, ``inf`` where nothing is seen).
-    ``radius`` is the near box's half-width in voxels; the other settings are those of the
-    layer renders of the zones.
+    ``radius`` is the near box's half-width in voxels; ``settings`` are those of the layer
+    renders of the zones (their base spacing at least :data:`ZONE_MIN_SPACING`), whose
+    ``slabs``, ``eps`` and ``early_termination`` the near box also follows.
     """
-    check_kernel(kernel)
+    check_kernel(settings.kernel)
     if not radius >= 1.0:
         raise CvrSettingsError(f"the near box's radius must be at least 1 voxel, got {radius}")
+    if stats is None:
+        stats = {}
     xray = tf.kind == "xray"
+    eps = settings.eps
     e = np.asarray(view.eye, np.float64)
     shape = tuple(int(s) for s in cv.shape)
     last = np.asarray(shape, np.float64) - 0.5  # the last voxel plane's far side
-    lo, hi = near_box(e, shape, radius, cv.settings.block, 1 if xray else int(slabs))
+    lo, hi = near_box(e, shape, radius, cv.settings.block, 1 if xray else int(settings.slabs))
     t0 = time.perf_counter()
     d = view.ray_directions()  # (H, W, 3), not normalised
     faces, t_stop, meets = _exit_faces(e, d, lo, hi, last, cv.settings.block)
@@ -185,22 +180,22 @@ def render_split(
     # 3. the zones beyond each face
     total = max(1, sum(len(z) for _, _, z, _ in faces))
     done = 0
-    zone_spacing = max(min_spacing, ZONE_MIN_SPACING)
+    zone_spacing = max(settings.min_spacing, ZONE_MIN_SPACING)
+    zone_settings = replace(
+        settings, min_spacing=zone_spacing, max_spacing=max(settings.max_spacing, zone_spacing)
+    )
     zones_run = 0
     for a, mask, zones, seam in faces:
         for zi, z_range in enumerate(zones):
-            served = mask if xray or not early_termination else mask & (alpha < 1.0 - eps)
+            opaque_skip = not xray and settings.early_termination
+            served = mask & (alpha < 1.0 - eps) if opaque_skip else mask
             done += 1
             if not served.any():
                 continue
             sub_stats = dict.fromkeys(_SUMMED_STATS, 0)
             z_rgb, z_a, z_d = render_perspective(
-                cv, view, tf, margin=margin, slabs=slabs, spacing_factor=spacing_factor,
-                min_spacing=zone_spacing, max_spacing=max(max_spacing, zone_spacing),
-                oversample=oversample, skip_empty=skip_empty, skip_offscreen=skip_offscreen,
-                early_termination=early_termination, eps=eps, batch_pixels=batch_pixels,
-                cancel=cancel, stats=sub_stats, axis=a, z_range=z_range, pixel_mask=served,
-                first_plane_half=seam and zi == 0, kernel=kernel,
+                cv, view, tf, zone_settings, cancel=cancel, stats=sub_stats, axis=a,
+                z_range=z_range, pixel_mask=served, first_plane_half=seam and zi == 0,
             )  # fmt: skip
             zones_run += 1
             for k in _SUMMED_STATS:
@@ -210,7 +205,7 @@ def render_split(
                 progress(done / total, "rendering zones")
     stats.update(
         compositing="split", near_radius=float(radius), zones=zones_run,
-        kernel="tent" if xray else kernel,
+        kernel="tent" if xray else settings.kernel,
     )  # fmt: skip
     return rgb, alpha, composite.mean_depth(dnum, dw).astype(np.float32)
 

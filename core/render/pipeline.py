@@ -54,6 +54,7 @@ from ..errors import CvrCancelled, CvrSettingsError
 from . import composite, fourier_projection, perspective_shear_warp, perspective_split, shear_warp
 from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
+from .layers import LayerSettings
 from .perspective import PerspectiveView
 from .perspective_split import SPLIT_DEPTH_RATIO
 from .placement import Placement
@@ -188,6 +189,30 @@ class QualityPreset:
         view (``split``, :mod:`core.render.perspective_split`) keep the tent and
         ``layer_margin``."""
         return self._window(keep_tent=xray or split)
+
+    def layer_settings(
+        self, n: int, path: str, xray: bool, options: RenderOptions | None = None
+    ) -> LayerSettings:
+        """The :class:`~core.render.layers.LayerSettings` :func:`render` gives the layer
+        path ``path`` (:func:`render_path`) for subcubes of size ``n``: this preset's
+        numbers, the path's kernel and margin (:meth:`ortho_window`, :meth:`pinhole_window`)
+        and the skips, ``eps`` and ``batch_pixels`` of ``options`` (default
+        :class:`RenderOptions`)."""
+        opts = RenderOptions() if options is None else options
+        if path == "layers":
+            kernel, margin = self.ortho_window(xray)
+        else:
+            kernel, margin = self.pinhole_window(xray, split=path == "split")
+        min_spacing, max_spacing = self.min_spacing, self.max_spacing
+        if xray:  # sums are linear: averaging them is exact, and a floor buys no accuracy
+            min_spacing, max_spacing = 0.0, np.inf
+        return LayerSettings(
+            margin=margin, slabs=self.slabs_for(n), spacing_factor=self.spacing_factor,
+            min_spacing=min_spacing, max_spacing=max_spacing, oversample=self.oversample,
+            kernel=kernel, lod_ratio=self.lod_ratio, skip_empty=opts.skip_empty,
+            skip_offscreen=opts.skip_offscreen, early_termination=opts.early_termination,
+            eps=opts.eps, batch_pixels=opts.batch_pixels,
+        )  # fmt: skip
 
     def _window(self, keep_tent: bool) -> tuple[str, int]:
         """``kernel`` with ``layer_margin`` (at most ``bilinear_margin`` for the bilinear
@@ -604,32 +629,20 @@ def _render_layers(
     cancel: Callable[[], bool] | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(rgb, alpha, depth)`` of a layer path (:func:`render_path`) with the preset's
-    numbers; ``stats`` is filled in place."""
-    p = opts.preset
-    xray = tf.kind == "xray"
-    common = dict(
-        slabs=p.slabs_for(cv.settings.block), skip_empty=opts.skip_empty,
-        skip_offscreen=opts.skip_offscreen, early_termination=opts.early_termination,
-        eps=opts.eps, batch_pixels=opts.batch_pixels, progress=progress, cancel=cancel,
-        stats=stats, spacing_factor=p.spacing_factor, min_spacing=p.min_spacing,
-        max_spacing=p.max_spacing, oversample=p.oversample,
-    )  # fmt: skip
-    if xray:  # sums are linear: averaging them is exact, and a floor buys no accuracy
-        common.update(min_spacing=0.0, max_spacing=np.inf)
+    numbers (:meth:`QualityPreset.layer_settings`); ``stats`` is filled in place."""
+    n = cv.settings.block
+    settings = opts.preset.layer_settings(n, path, tf.kind == "xray", opts)
     if path == "layers":
-        kernel, margin = p.ortho_window(xray)
         return shear_warp.render_layers(
-            cv, view, tf, margin=margin, oblique_kernel=kernel, lod_ratio=p.lod_ratio, **common
+            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats
         )
     if path == "pinhole-layers":
-        kernel, margin = p.pinhole_window(xray)
         return perspective_shear_warp.render_perspective(
-            cv, view, tf, margin=margin, kernel=kernel, **common
+            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats
         )
-    kernel, margin = p.pinhole_window(xray, split=True)
     return perspective_split.render_split(
-        cv, view, tf, radius=near_radius(cv.settings.block), margin=margin, kernel=kernel,
-        **common,
+        cv, view, tf, settings, radius=near_radius(n), progress=progress, cancel=cancel,
+        stats=stats,
     )  # fmt: skip
 
 

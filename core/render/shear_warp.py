@@ -312,35 +312,21 @@ def render_layers(
     cv: codec.CompressedVolume,
     view: View,
     tf: TransferFunction,
+    settings: layers.LayerSettings,
     *,
-    margin: int,
-    slabs: int,
-    spacing_factor: float,
-    min_spacing: float = 0.0,
-    max_spacing: float = np.inf,
-    kernel: str = "auto",
-    oblique_kernel: str = "tent",
-    oversample: int = 1,
-    skip_empty: bool = True,
-    skip_offscreen: bool = True,
-    early_termination: bool = True,
-    eps: float = 1e-3,
-    batch_pixels: int = 1 << 20,
-    lod_ratio: float = 0.0,
-    max_level: int = 8,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render an orthographic view by layer compositing on the base plane (module docstring).
 
-    ``kernel`` weights the slices (:mod:`core.render.fourier_projection`); ``"auto"``: the voxel
-    band on axis-aligned views, ``oblique_kernel`` on the others.
+    The slices take the voxel band on axis-aligned views and ``settings.kernel`` on the
+    others (:mod:`core.render.fourier_projection`).
 
-    ``lod_ratio > 0`` renders coarse super-blocks (:mod:`core.render.lod`) of the largest level
-    ``s <= max_level`` with ``s * lod_ratio`` at most the base spacing (voxels); 0: never.
-    ``stats["level"]`` is that level; ``stats["spacing"]`` stays in fine voxels, while
-    ``q`` and ``window`` count base pixels per super-block and per window.
+    ``settings.lod_ratio > 0`` renders coarse super-blocks (:mod:`core.render.lod`) of the
+    largest level ``s <= settings.max_level`` with ``s * lod_ratio`` at most the base spacing
+    (voxels); 0: never.  ``stats["level"]`` is that level; ``stats["spacing"]`` stays in fine
+    voxels, while ``q`` and ``window`` count base pixels per super-block and per window.
 
     Returns ``(rgb, alpha, depth)`` on the output grid: premultiplied colour (H, W, C) with
     C = 1 for grey transfer functions, opacity (H, W), depth (H, W; ray parameter ``t`` of
@@ -350,6 +336,7 @@ def render_layers(
     ``t_decode``, ``t_project``, ``t_composite``; a ``defaultdict(float)`` will do) plus the
     base plane's size, spacing and ``q``.
     """
+    s = settings
     n = cv.settings.block
     Hout, Wout = view.height, view.width
     C = 1 if tf.is_grey else 3
@@ -357,9 +344,9 @@ def render_layers(
         stats = defaultdict(float)
     stats["compositing"] = "layers"
     xray = tf.kind == "xray"
-    slabs = 1 if xray else min(slabs, n)
-    spacing = _Spacing(spacing_factor, max(2, margin) + 1, min_spacing, max_spacing)
-    source, view, frame, level = _level_and_frame(cv, view, spacing, lod_ratio, max_level)
+    slabs = 1 if xray else min(s.slabs, n)
+    spacing = _Spacing(s.spacing_factor, max(2, s.margin) + 1, s.min_spacing, s.max_spacing)
+    source, view, frame, level = _level_and_frame(cv, view, spacing, s.lod_ratio, s.max_level)
     stats["level"] = level
     if level > 1 and not xray:
         slabs = lod.coarse_slabs(slabs, n, level)
@@ -368,7 +355,7 @@ def render_layers(
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
     plan, kernel, margin = _layer_plan(
-        frame, view, n, source.overlap, margin, slabs, kernel, oblique_kernel, oversample, xray
+        frame, view, n, source.overlap, s.margin, slabs, s.kernel, s.oversample, xray
     )
     Hb, Wb = frame.shape
     S_r, S_c = plan.size
@@ -376,11 +363,11 @@ def render_layers(
         window=[S_r, S_c], base=[Hb, Wb], spacing=frame.spacing * level, q=frame.q, plans=1,
         scheme="exact", kernel=kernel, margin=margin,
     )  # fmt: skip
-    ids, own, st = _placed_subcubes(source, frame, plan, skip_empty, skip_offscreen, stats)
+    ids, own, st = _placed_subcubes(source, frame, plan, s.skip_empty, s.skip_offscreen, stats)
     setup = _base_setup(frame, plan, source, ids, own, st, xray, level)
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        source, tf, setup, terminate=early_termination, eps=eps, batch_pixels=batch_pixels,
-        stats=stats, progress=progress, cancel=cancel,
+        source, tf, setup, terminate=s.early_termination, eps=s.eps,
+        batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
     )  # fmt: skip
     t2 = time.perf_counter()
     rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray)
@@ -397,19 +384,18 @@ def _layer_plan(
     ov: int,
     margin: int,
     slabs: int,
-    kernel: str,
     oblique_kernel: str,
     oversample: int,
     xray: bool,
 ) -> tuple[fourier_projection.ProjectionPlan, str, int]:
-    """The projection plan on the base plane, the kernel it uses (``"auto"`` resolved) and
-    its window margin (base pixels)."""
+    """The projection plan on the base plane, the kernel it uses (the voxel band on
+    axis-aligned views, ``oblique_kernel`` on the others) and its window margin (base
+    pixels)."""
     if oblique_kernel not in fourier_projection.KERNELS:
         raise CvrSettingsError(
-            f"oblique_kernel must be one of {fourier_projection.KERNELS}, got {oblique_kernel!r}"
+            f"kernel must be one of {fourier_projection.KERNELS}, got {oblique_kernel!r}"
         )
-    if kernel == "auto":
-        kernel = "band" if is_axis_aligned(view) else oblique_kernel
+    kernel = "band" if is_axis_aligned(view) else oblique_kernel
     margin = max(2, margin, int(np.ceil(_reach(kernel, xray) / frame.spacing)) + 1)
     plan = fourier_projection.plan_projection(
         frame.view, n, ov, "exact", margin, slabs, kernel, oversample=oversample
