@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core.errors import CvrSettingsError
-from core.render.camera import View, default_up, orthographic_view
+from core.render.camera import View, default_up, fit_pixel_size, orthographic_view
 
 SHAPE = (6, 5, 4)
 AXES = [np.eye(3)[a] * s for a in range(3) for s in (1.0, -1.0)]
@@ -217,3 +217,30 @@ def test_orthographic_view_errors(kwargs):
 def test_index_to_pixel_shape_error():
     with pytest.raises(CvrSettingsError):
         orthographic_view(SHAPE, (0, 0, 1)).index_to_pixel(np.zeros((4, 2)))
+
+
+def _box_in_pixels(view: View, shape) -> np.ndarray:
+    """The voxel-extent box's 8 corners in pixel-edge coordinates (0..W, 0..H)."""
+    corners = np.array(np.meshgrid(*[(-0.5, n - 0.5) for n in shape], indexing="ij"))
+    crt = view.index_to_pixel(corners.reshape(3, -1).T)
+    return crt[:, :2] + 0.5
+
+
+@pytest.mark.parametrize("size", [(64, 48), (48, 64), (512, 512), (7, 300)])
+@pytest.mark.parametrize("view_dir", [(1, 0, 0), (0.3, 0.5, 0.81), (-0.6, 0.2, 0.7)])
+def test_fit_pixel_size_frames_the_whole_volume(size, view_dir):
+    """With a size and no pixel size the volume fills the image along its tighter side."""
+    shape = (128, 40, 90)
+    ps = fit_pixel_size(shape, view_dir, size)
+    view = orthographic_view(shape, view_dir, size=size, pixel_size=ps)
+    xy = _box_in_pixels(view, shape)
+    w, h = size
+    assert xy[:, 0].min() >= -1e-6 and xy[:, 0].max() <= w + 1e-6
+    assert xy[:, 1].min() >= -1e-6 and xy[:, 1].max() <= h + 1e-6
+    span = max(np.ptp(xy[:, 0]) / w, np.ptp(xy[:, 1]) / h)
+    assert span == pytest.approx(1.0, abs=1e-6)  # touches both edges of one side
+
+
+def test_fit_pixel_size_refuses_a_bad_size():
+    with pytest.raises(CvrSettingsError, match="size"):
+        fit_pixel_size((8, 8, 8), (1, 0, 0), (0, 10))

@@ -262,3 +262,29 @@ def test_cli_render_fourier_raycast_and_supersampled(tmp_path, capsys):
     capsys.readouterr()
     assert main(["render", str(cvr), "-o", str(tmp_path / "x.exr"), "--supersample", "2"]) != 0
     assert "--method raycast only" in capsys.readouterr().err
+
+
+def test_cli_size_alone_frames_the_whole_volume(tmp_path):
+    """``render --size W,H`` without ``--pixel-size`` fits the volume to the image; with
+    neither, one voxel per pixel; with both, exactly what was asked."""
+    from core.cli.commands import main
+    from core.image import exr
+    from core.render.camera import fit_pixel_size
+
+    g = np.mgrid[0:16, 0:12, 0:20].astype(np.float32)
+    a = np.where(((g - g.mean(axis=(1, 2, 3))[:, None, None, None]) ** 2).sum(0) < 30, 200, 0)
+    src, cvr = tmp_path / "a.npy", tmp_path / "a.cvr"
+    np.save(src, a.astype(np.float32))
+    assert main(["encode", str(src), "-o", str(cvr), "--block", "4"]) == 0
+    cases = {
+        "fit": (["--size", "200,100"], fit_pixel_size(a.shape, (0.3, 0.5, 0.8), (200, 100))),
+        "voxel": ([], 1.0),
+        "both": (["--size", "200,100", "--pixel-size", "0.5"], 0.5),
+    }
+    for name, (extra, ps) in cases.items():
+        out = tmp_path / f"{name}.exr"
+        assert main(["render", str(cvr), "-o", str(out), "--view-dir", "0.3,0.5,0.8", *extra]) == 0
+        _, attrs = exr.read_exr(out)
+        m = np.asarray(attrs["cvr.pixel_to_index"], dtype=np.float64).reshape(4, 4)
+        assert np.linalg.norm(m[:3, 0]) == pytest.approx(ps, rel=1e-9), name
+    assert cases["fit"][1] > 0.1  # the 16x12x20 volume is fitted, not shown at 1 voxel/pixel

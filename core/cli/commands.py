@@ -125,7 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--view-dir", type=_triple(float), default=(1.0, 0.0, 0.0))
     r.add_argument("--up", type=_triple(float), default=None)
     r.add_argument("--size", type=_pair, default=None, help="W,H in pixels")
-    r.add_argument("--pixel-size", type=float, default=1.0, help="pixel size in voxels")
+    r.add_argument(
+        "--pixel-size",
+        type=float,
+        default=None,
+        help="pixel size in voxels (default 1; with --size alone the volume is fitted to it)",
+    )
     r.add_argument(
         "--tf", choices=("xray", "exponential", "linear", "table"), default="exponential"
     )

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import CvrSettingsError
 from ..format import cvrfile
-from ..render.camera import orthographic_view
+from ..render.camera import fit_pixel_size, orthographic_view
 from ..render.pipeline import render, render_raycast
 from ..render.transfer import TransferFunction, load_table
 
@@ -40,13 +40,17 @@ def render_file(
     view_dir=(1.0, 0.0, 0.0),
     up=None,
     size=None,
-    pixel_size: float = 1.0,
+    pixel_size: float | None = None,
     tf: TransferFunction | None = None,
     method: str = "fourier",
     quality: str = "balanced",
     samples: int = 1,
 ):
     """Open a .cvr, frame the default orthographic view and render it.
+
+    Framing: ``pixel_size`` voxels per pixel (default 1) with an image just large enough
+    for the volume; with ``size`` and no ``pixel_size``, the whole volume fitted into an
+    image of that size (:func:`core.render.camera.fit_pixel_size`).
 
     Returns ``(result, view, cv, seconds)`` where ``seconds`` is the wall time from
     opening the file to the finished image in memory (entropy decoding included for
@@ -58,6 +62,8 @@ def render_file(
     t0 = time.perf_counter()
     cv = cvrfile.read(path)
     tf = tf or TransferFunction("exponential", 1.0)
+    if pixel_size is None:
+        pixel_size = 1.0 if size is None else fit_pixel_size(cv.shape, view_dir, size, up=up)
     view = orthographic_view(cv.shape, view_dir, up=up, size=size, pixel_size=pixel_size)
     if method == "fourier":
         res = render(cv, view, tf, quality=quality)

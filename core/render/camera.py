@@ -33,7 +33,13 @@ import numpy as np
 
 from ..errors import CvrSettingsError
 
-__all__ = ["View", "orthographic_view", "default_up", "is_axis_aligned"]
+__all__ = [
+    "View",
+    "default_up",
+    "fit_pixel_size",
+    "is_axis_aligned",
+    "orthographic_view",
+]
 
 #: Largest image side accepted (pixels); guards against absurd sizes from a typo.
 MAX_IMAGE_SIDE = 1 << 16
@@ -313,6 +319,30 @@ def orthographic_view(
     m[:3, 2] = v
     m[:3, 3] = corner
     return View(m, width, height)
+
+
+def fit_pixel_size(
+    shape: Sequence[int],
+    view_dir: Sequence[float] | np.ndarray,
+    size: tuple[int, int],
+    up: Sequence[float] | np.ndarray | None = None,
+) -> float:
+    """The pixel side (voxels) at which an image of ``size`` = ``(width, height)`` pixels
+    holds the whole volume, seen along ``view_dir``: the smallest pixel for which
+    :func:`orthographic_view`'s projected voxel-extent box ``[-0.5, n - 0.5]`` fits in both
+    directions (so the volume fills the image along its tighter side)."""
+    n = _volume_shape(shape)
+    v = _unit(view_dir, "view_dir")
+    u, right = _image_axes(v, up, view_dir)
+    try:
+        width, height = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise CvrSettingsError(f"size must be (width, height), got {size!r}") from None
+    if width < 1 or height < 1:
+        raise CvrSettingsError(f"size must be positive, got {width}x{height}")
+    half = n / 2.0
+    extent = max(2.0 * float(np.abs(right) @ half) / width, 2.0 * float(np.abs(u) @ half) / height)
+    return extent * (1.0 + 1e-9)  # a hair larger, so rounding never crops the box
 
 
 def _volume_shape(shape: Sequence[int]) -> np.ndarray:
