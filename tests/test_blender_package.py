@@ -100,6 +100,7 @@ def test_license_is_gpl3():
     assert "END OF TERMS AND CONDITIONS" in text and len(text) > 30000
 
 
+@pytest.mark.blender  # matches with Blender's own extension tool, shipped in bpy
 def test_exclude_patterns_keep_only_the_package():
     """The manifest's patterns, applied by Blender's own matcher, drop every development path."""
     matcher = _blender_ext_module().PathPatternMatch(_manifest()["build"]["paths_exclude_pattern"])
@@ -140,6 +141,7 @@ def test_staged_folder_validates(tmp_path):
     assert "Success" in out
 
 
+@pytest.mark.blender  # builds with Blender's own extension tool, shipped in bpy
 def test_build_command_default_output():
     """``python -m cvr_addon.build`` writes dist/cvr-<version>.zip and validates it."""
     try:
@@ -172,6 +174,7 @@ def test_build_reports_missing_tool(tmp_path, monkeypatch):
         addon_build.validate(tmp_path, tool)
 
 
+@pytest.mark.blender  # builds with Blender's own extension tool, shipped in bpy
 def test_zip_contents(package_zip):
     with zipfile.ZipFile(package_zip) as z:
         names = set(z.namelist())
@@ -225,6 +228,7 @@ def test_zip_contents(package_zip):
             assert len(match) == 1, (platform, py, match)
 
 
+@pytest.mark.blender  # builds with Blender's own extension tool, shipped in bpy
 def test_zip_validates(package_zip):
     assert "Success" in addon_build.validate(package_zip)
 
