@@ -53,16 +53,15 @@ class EncodeLimits:
 
 
 def encode_limits() -> EncodeLimits:
-    """The limits of ``core.codec`` (block bounds and defaults); the PSNR, bits and
-    padding bounds are the ones ``EncodeSettings.resolved()`` enforces, which the codec
-    states there only (tests/test_addon_settings.py checks them against it)."""
+    """The limits and defaults ``core.codec`` states (``EncodeSettings.resolved()`` enforces
+    the same constants)."""
     codec = core_module("codec")
-    blocks = core_module("codec.blocks")  # the block bounds are not exported by core.codec
-    lo, hi = blocks.MIN_BLOCK, blocks.MAX_BLOCK
+    (b_lo, b_hi), (p_lo, p_hi) = codec.BITS_RANGE, codec.PSNR_RANGE
     return EncodeLimits(
-        block_min=int(lo), block_max=int(hi), block_default=int(codec.DEFAULT_BLOCK),
-        psnr_min=1.0, psnr_max=140.0, psnr_default=float(codec.DEFAULT_PSNR),
-        bits_min=0, bits_max=24, bits_default=8, pad_max=2 * int(hi) + 2,
+        block_min=int(codec.MIN_BLOCK), block_max=int(codec.MAX_BLOCK),
+        block_default=int(codec.DEFAULT_BLOCK), psnr_min=float(p_lo), psnr_max=float(p_hi),
+        psnr_default=float(codec.DEFAULT_PSNR), bits_min=int(b_lo), bits_max=int(b_hi),
+        bits_default=8, pad_max=int(codec.max_pad(codec.MAX_BLOCK)),  # c: the dialog's start
     )  # fmt: skip
 
 

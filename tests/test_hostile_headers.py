@@ -422,3 +422,16 @@ def test_ray_caster_memory_stays_within_the_stated_budget(kind):
     assert img.nbytes == rc.BYTES_PER_PIXEL * view.width * view.height
     padded = 8 * (d.shape[0] + 2) * (d.shape[1] + 2) * (d.shape[2] + 1)
     assert peak - img.nbytes <= rc.SCRATCH_BYTES + padded, (peak - img.nbytes) / 2**20
+
+
+def test_brackets_inside_strings_do_not_count_as_nesting():
+    """The depth bound counts only structure: brackets in strings (escaped quotes too) don't."""
+    from core.files.guards import JSON_MAX_DEPTH, loads_json
+
+    deep_text = "[" * 100 + "{" * 100
+    text = '{"a": "' + deep_text + '", "b\\\\": "\\"[[["}'
+    assert loads_json(text)["a"] == deep_text
+    ok = "[" * JSON_MAX_DEPTH + "]" * JSON_MAX_DEPTH
+    assert loads_json(ok) is not None
+    with pytest.raises(CvrFormatError, match="nested deeper"):
+        loads_json('["\\"", ' + "[" * JSON_MAX_DEPTH + "]" * JSON_MAX_DEPTH + "]")

@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _encode(a) -> int:
     from .. import codec
-    from ..files.guards import output_targets, shown
+    from ..files.guards import output_targets
     from ..format import cvrfile
     from ..io import formats as io_formats
 
@@ -192,7 +192,7 @@ def _encode(a) -> int:
 def _decode(a) -> int:
     from .. import codec
     from ..files.atomic import atomic_write
-    from ..files.guards import output_targets, shown
+    from ..files.guards import output_targets
     from ..format import cvrfile
 
     out = Path(a.output)
@@ -207,7 +207,6 @@ def _decode(a) -> int:
 
 
 def _info(a) -> int:
-    from ..files.guards import shown
     from ..format import cvrfile
 
     checked = cvrfile.verify(a.input)  # every CRC, streamed: damage fails before any output
@@ -298,7 +297,6 @@ def _drop_unwritable_stdout() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit status."""
-    from ..files.guards import shown
 
     args = build_parser().parse_args(argv)
     saved = _ignore_sigxfsz()

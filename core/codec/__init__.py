@@ -18,11 +18,12 @@ Map, in the order data passes through on encoding
 ``decoder``       ``decode`` and ``decode_box``: voxels back (Fig. 1b)
 """
 
+from .blocks import MAX_BLOCK, MIN_BLOCK
 from .decoder import MAX_DECODE_VOXELS, decode, decode_box
 from .encoder import encode
 from .model import CompressedVolume
 from .rate_control import psnr
-from .settings import DEFAULT_BLOCK, DEFAULT_PSNR, EncodeSettings
+from .settings import BITS_RANGE, DEFAULT_BLOCK, DEFAULT_PSNR, PSNR_RANGE, EncodeSettings, max_pad
 from .spectra import (
     crop_to_volume,
     decode_spectra,
@@ -39,6 +40,11 @@ __all__ = [
     "EncodeSettings",
     "DEFAULT_BLOCK",
     "DEFAULT_PSNR",
+    "BITS_RANGE",
+    "PSNR_RANGE",
+    "MIN_BLOCK",
+    "MAX_BLOCK",
+    "max_pad",
     "MAX_DECODE_VOXELS",
     "encode",
     "decode",

@@ -11,10 +11,29 @@ import numpy as np
 from ..errors import CvrCancelled, CvrSettingsError
 from . import blocks, zigzag
 
-__all__ = ["EncodeSettings", "DEFAULT_BLOCK", "DEFAULT_PSNR", "Progress", "Cancel", "check_cancel"]
+__all__ = [
+    "BITS_RANGE",
+    "Cancel",
+    "DEFAULT_BLOCK",
+    "DEFAULT_PSNR",
+    "EncodeSettings",
+    "PSNR_RANGE",
+    "Progress",
+    "check_cancel",
+    "max_pad",
+]
 
 DEFAULT_BLOCK = 8
 DEFAULT_PSNR = 45.0
+#: The paper's c (Eq. 4) accepted, inclusive.
+BITS_RANGE = (0, 24)
+#: PSNR targets accepted, dB, inclusive.
+PSNR_RANGE = (1.0, 140.0)
+
+
+def max_pad(block: int) -> int:
+    """Largest render padding Z (voxels) for subcubes of size ``block``."""
+    return 2 * int(block) + 2
 
 #: ``progress(fraction, message)``, fraction in [0, 1], called as work advances.
 Progress = Callable[[float, str], None]
@@ -72,12 +91,15 @@ class EncodeSettings:
         s = self
         if s.bits is None and s.psnr is None:
             s = replace(s, psnr=DEFAULT_PSNR)
-        if s.bits is not None and not (isinstance(s.bits, int | np.integer) and 0 <= s.bits <= 24):
-            raise CvrSettingsError(f"bits (c) must be an integer in 0..24, got {s.bits!r}")
-        if s.psnr is not None and not (np.isfinite(s.psnr) and 1.0 <= s.psnr <= 140.0):
-            raise CvrSettingsError(f"PSNR target must be in 1..140 dB, got {s.psnr!r}")
+        (b_lo, b_hi), (p_lo, p_hi) = BITS_RANGE, PSNR_RANGE
+        if s.bits is not None and not (
+            isinstance(s.bits, int | np.integer) and b_lo <= s.bits <= b_hi
+        ):
+            raise CvrSettingsError(f"bits (c) must be an integer in {b_lo}..{b_hi}, got {s.bits!r}")
+        if s.psnr is not None and not (np.isfinite(s.psnr) and p_lo <= s.psnr <= p_hi):
+            raise CvrSettingsError(f"PSNR target must be in {p_lo:g}..{p_hi:g} dB, got {s.psnr!r}")
         pad = s.block // 2 if s.pad is None else s.pad
-        if not (isinstance(pad, int | np.integer) and 0 <= pad <= 2 * s.block + 2):
+        if not (isinstance(pad, int | np.integer) and 0 <= pad <= max_pad(s.block)):
             raise CvrSettingsError(f"padding Z must be an integer in 0..2n+2, got {pad!r}")
         dz = (0.0 if s.bits is not None else 0.1) if s.deadzone is None else float(s.deadzone)
         if not 0.0 <= dz < 0.5:

@@ -151,8 +151,11 @@ def _remove_stale_temps(folder: str, stem: str) -> None:
         entries = os.scandir(folder)
     except OSError:
         return
+    prefix = f".{stem}."
     with entries:
-        for entry in entries:
+        for entry in entries:  # a folder of many frames: a prefix test before the pattern
+            if not entry.name.startswith(prefix):
+                continue
             m = pattern.fullmatch(entry.name)
             if m is None:
                 continue

@@ -28,9 +28,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 from collections.abc import Iterable
 from typing import Any, BinaryIO
+
+import numpy as np
 
 from ..errors import CvrFormatError, CvrInputError, CvrSettingsError
 
@@ -238,29 +241,20 @@ def _bounded_int(text: str) -> int:
     return int(text)
 
 
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_OPEN_CLOSE = np.zeros(256, np.int8)
+_OPEN_CLOSE[[ord("["), ord("{")]] = 1
+_OPEN_CLOSE[[ord("]"), ord("}")]] = -1
+
+
 def _depth(text: str) -> int:
-    """Deepest nesting of ``[``/``{`` outside strings, in one pass over the text."""
-    depth = deepest = 0
-    in_str = escaped = False
-    for ch in text:  # a linear scan of a header bounded by the caller's size check
-        if in_str:
-            if escaped:
-                escaped = False
-            elif ch == "\\":
-                escaped = True
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = True
-        elif ch in "[{":
-            depth += 1
-            if depth > deepest:
-                deepest = depth
-                if deepest > JSON_MAX_DEPTH:
-                    return deepest
-        elif ch in "]}":
-            depth -= 1
-    return deepest
+    """Deepest nesting of ``[``/``{`` outside strings (the strings blanked by one regex,
+    then a running sum of +1 per opening and -1 per closing bracket)."""
+    bare = _JSON_STRING.sub('""', text).encode("utf-8", "surrogatepass")
+    if not bare:
+        return 0
+    steps = _OPEN_CLOSE[np.frombuffer(bare, np.uint8)]
+    return max(0, int(np.cumsum(steps, dtype=np.int64).max()))
 
 
 def loads_json(text: str | bytes, what: str = "JSON"):
