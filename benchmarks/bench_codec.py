@@ -3,7 +3,7 @@
 Run from the repository root::
 
     python -m benchmarks.bench_codec                 # everything -> results/codec/
-    python -m benchmarks.bench_codec --part rd       # one part (merged into the existing JSON)
+    python -m benchmarks.bench_codec --part peers    # one part (merged into the existing JSON)
     python -m benchmarks.bench_codec --quick         # tiny smoke run -> results/tmp/codec-quick/
 
 Parts
@@ -23,17 +23,22 @@ Parts
     target) and against a trivial codec (one global uniform quantizer, step bisected
     to the target, then zlib -9 of the int16/int32 codes).  Curves 30..60 dB.
 ``levers``
-    One setting changed at a time from the defaults at 40 and 50 dB: overlap 0/1,
-    dead zone 0/0.1 (the default in PSNR mode)/0.2/0.3, frequency-table weight 0/0.5/1/2,
-    zig-zag ranked/paper.
+    One setting changed at a time from the defaults (the DCT, format version 2) at 40 and
+    50 dB: overlap 1 (which takes the DHT), dead zone 0/0.1/0.2/0.3 (0.15 is the default),
+    frequency-table weight 0.5/1/2, zig-zag ranked (the DCT's default is the paper's
+    order), and the paper's DHT (format version 1) in place of the DCT.
+``peers``
+    CVR v2 (DCT) and v1 (DHT) at n = 8 against zfp, SZ3 (``pysz``, absolute error bound)
+    and the trivial codec on every shared volume, bisected and interpolated to exactly
+    40 and 50 dB; curves 30..60 dB.
 ``throughput``
-    Encode and decode MB/s (raw source bytes per second) on a 256^3 smooth
-    synthetic uint8 volume, n = 4, 8, 16 at the default PSNR target, median of 3
-    runs after one warm-up.
+    Encode and decode MB/s (raw source bytes per second) of a 512^3 uint8 CT (bonsai
+    resampled) at 40 dB, n = 8: v2 on one thread and on every core, v1 on every core;
+    interleaved medians of 3 after one warm-up.
 
 Outputs in ``--out``: ``report.md``, ``codec_results.json`` (all raw numbers) and
-PNG plots (when matplotlib is installed).  zfp and the trivial codec are
-benchmark-only comparisons; zfpy is optional (its columns are then empty).
+PNG plots (when matplotlib is installed).  zfp, SZ3 and the trivial codec are
+benchmark-only comparisons; zfpy and pysz are optional (their columns are then empty).
 """
 
 from __future__ import annotations
@@ -45,7 +50,6 @@ import struct
 import sys
 import time
 import zlib
-from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -64,7 +68,6 @@ from benchmarks.common import (  # noqa: E402
     machine_info,
     machine_md,
     md_table,
-    median_time,
     read_json,
     results_dir,
     shared_data_root,
@@ -79,10 +82,14 @@ try:  # benchmark-only comparison
     import zfpy
 except ImportError:  # pragma: no cover - depends on the environment
     zfpy = None
+try:  # benchmark-only comparison: SZ3
+    import pysz
+except ImportError:  # pragma: no cover - depends on the environment
+    pysz = None
 
-VOLUMES = ["neghip", "ironprot", "headsq_ct", "nucleon", "mni152_t1"]
+VOLUMES = ["neghip", "ironprot", "headsq_ct", "nucleon", "mni152_t1", "bonsai"]
 TABLE2_VOLUMES = ["neghip", "headsq_ct"]
-PARTS = ["table2", "rd", "levers", "throughput"]
+PARTS = ["table2", "rd", "levers", "peers", "throughput"]
 #: the dead zone PSNR-mode encodes use when none is given (the levers' baseline)
 _DEFAULT_DZ = codec.EncodeSettings(psnr=40.0).resolved().deadzone
 JSON_NAME = "codec_results.json"
@@ -412,7 +419,8 @@ LEVERS = [
     ("freq_weight", "w=0.5", {"freq_weight": 0.5}),
     ("freq_weight", "w=1", {"freq_weight": 1.0}),
     ("freq_weight", "w=2", {"freq_weight": 2.0}),
-    ("zigzag", "zigzag=paper", {"zigzag": "paper"}),
+    ("zigzag", "zigzag=ranked", {"zigzag": "ranked"}),
+    ("transform", "DHT (v1)", {"transform": "dht"}),
 ]
 
 
@@ -444,45 +452,189 @@ def part_levers(vols: dict, quick: bool) -> dict:
     return out
 
 
-def part_throughput(quick: bool) -> dict:
-    size = 32 if quick else 256
-    repeat, warmup = (1, 0) if quick else (3, 1)
-    arr = synthetic_smooth(size)
-    vol = as_volume(arr)
-    out = {
-        "shape": [size] * 3,
-        "raw_bytes": arr.nbytes,
-        "repeat": repeat,
-        "warmup": warmup,
-        "rows": [],
+# ----------------------------------------------------------------- SZ3 (benchmark only)
+
+
+def sz3_point(ref: np.ndarray, bound: float) -> dict:
+    """SZ3 (``pysz``) with an absolute error bound on the float32 copy of ``ref``."""
+    f32 = np.ascontiguousarray(ref, dtype=np.float32)
+    conf = pysz.szConfig(f32.shape)
+    conf.errorBoundMode = pysz.szErrorBoundMode.ABS
+    conf.absErrorBound = float(bound)
+    blob, _ = pysz.sz.compress(f32, conf)
+    rec, _ = pysz.sz.decompress(blob, np.float32, f32.shape)
+    return {
+        "bound": float(bound),
+        "bytes": int(blob.nbytes),
+        "ratio": ref.nbytes / blob.nbytes,
+        "bpv": 8.0 * blob.nbytes / ref.size,
+        "psnr": psnr(ref, rec),
     }
+
+
+def sz3_at(ref: np.ndarray, target: float, iters: int = 20) -> dict:
+    """SZ3 bisected (log of the absolute bound) to land just above ``target`` dB, and its
+    log-rate interpolation to exactly ``target`` between the last points above and below."""
+    span = max(float(ref.max()) - float(ref.min()), 1e-30)
+    lo, hi = math.log(span * 1e-7), math.log(span)  # lo passes, hi fails
+    above, below = sz3_point(ref, math.exp(lo)), sz3_point(ref, math.exp(hi))
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        pt = sz3_point(ref, math.exp(mid))
+        if pt["psnr"] >= target:
+            lo, above = mid, pt
+        else:
+            hi, below = mid, pt
+    bpv = interp_rate(target, above, below)
+    return {
+        "above": above,
+        "below": below,
+        "interp_bpv": bpv,
+        "interp_ratio": 8.0 * ref.itemsize / bpv,
+    }
+
+
+def _exact(points: dict, target: float) -> float | None:
+    """Bits/voxel at exactly ``target`` from points keyed by their PSNR target."""
+    return cvr_exact_bpv(points, target)
+
+
+PEER_CODECS = ("CVR v2 (DCT)", "CVR v1 (DHT)", "zfp", "SZ3", "trivial")
+_PEER_SETTINGS = {"CVR v2 (DCT)": "dct", "CVR v1 (DHT)": "dht"}
+
+
+def _peer_volume(arr: np.ndarray, targets: list, curve: list, iters: int) -> dict:
+    """Every codec of :data:`PEER_CODECS` on one volume: its curve and the exact-target
+    bits/voxel (CVR: PSNR mode at each curve target, log-rate interpolated between the
+    point for the target and the best point below it; the others: bisection, then the same
+    interpolation)."""
+    vol = as_volume(arr)
+    e = {"shape": list(arr.shape), "dtype": str(arr.dtype), "raw_bytes": arr.nbytes}
+    pts = sorted(set(curve) | set(targets))
+    for label, tr in _PEER_SETTINGS.items():
+        e[label] = {
+            str(t): cvr_point(arr, codec.EncodeSettings(psnr=t, transform=tr), vol) for t in pts
+        }
+    e["trivial"] = {str(t): trivial_at(arr, t, iters=iters + 16) for t in pts}
+    e["zfp"] = {str(t): zfp_at(arr, t, iters) for t in pts} if zfpy is not None else {}
+    e["SZ3"] = {str(t): sz3_at(arr, t, iters) for t in pts} if pysz is not None else {}
+    e["at"] = {}
+    for t in targets:
+        row = {}
+        for label in _PEER_SETTINGS:
+            row[label] = _exact(e[label], t)
+        row["trivial"] = e["trivial"][str(t)]["bpv"]
+        for label in ("zfp", "SZ3"):
+            row[label] = e[label][str(t)]["interp_bpv"] if e[label] else None
+        e["at"][str(t)] = row
+    return e
+
+
+def part_peers(vols: dict, quick: bool) -> dict:
+    """CVR v2 and v1 against zfp, SZ3 and the trivial codec on every volume (n = 8)."""
+    targets = [40.0] if quick else [40.0, 50.0]
+    curve = [35.0, 40.0] if quick else [30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0]
+    out = {"targets": targets, "curve": curve, "codecs": list(PEER_CODECS), "volumes": {}}
+    out["sz3"] = _version("pysz") if pysz is not None else None
+    out["zfp"] = _version("zfpy") if zfpy is not None else None
+    for name, arr in vols.items():
+        print(f"[bench_codec] peers: {name}", flush=True)
+        out["volumes"][name] = _peer_volume(arr, targets, curve, 8 if quick else 20)
+    return out
+
+
+def _version(dist: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:  # pragma: no cover - depends on the environment
+        return None
+
+
+def peers_summary(res: dict, t: float) -> dict:
+    """Per volume at ``t`` dB: each codec's bits/voxel and CVR v2's ratio over each (other
+    codec's bits / v2's bits: above 1 means v2 is smaller); geometric means over volumes."""
+    per, ratios = {}, {c: [] for c in PEER_CODECS[1:]}
+    for name, e in res["volumes"].items():
+        at = e["at"].get(str(t))
+        if not at or not at.get("CVR v2 (DCT)"):
+            continue
+        v2 = at["CVR v2 (DCT)"]
+        row = {"bpv": at, "v2_over": {}}
+        for c in PEER_CODECS[1:]:
+            r = at[c] / v2 if at.get(c) else None
+            row["v2_over"][c] = r
+            ratios[c].append(r)
+        per[name] = row
+    return {"per_volume": per, "geomean": {c: geomean(v) for c, v in ratios.items()}}
+
+
+def throughput_volume(quick: bool) -> tuple[str, np.ndarray]:
+    """The throughput volume: bonsai resampled trilinearly to 512^3 uint8 (a real CT at
+    the issue's size), else the synthetic smooth volume; 32^3 in quick mode."""
+    size = 32 if quick else 512
+    src = load_shared("bonsai")
+    if src is None:
+        return f"synthetic {size}^3", synthetic_smooth(size)
+    from scipy import ndimage
+
+    zoom = [size / s for s in src.shape]
+    big = ndimage.zoom(src.astype(np.float32), zoom, order=1, prefilter=False)
+    return f"bonsai resampled to {size}^3", np.clip(np.rint(big), 0, 255).astype(np.uint8)
+
+
+THROUGHPUT_CASES = (  # (label, transform, threads); None threads = every core
+    ("v2 (DCT), 1 thread", "dct", 1),
+    ("v2 (DCT), all cores", "dct", None),
+    ("v1 (DHT), all cores", "dht", None),
+)
+
+
+def _interleaved(fns: dict, repeat: int) -> dict:
+    """Wall seconds of each function, interleaved round by round: {label: [times]}."""
+    times = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return times
+
+
+def part_throughput(quick: bool) -> dict:
+    """Encode and decode MB/s of raw uint8 at 40 dB, n = 8, per :data:`THROUGHPUT_CASES`."""
+    import statistics
+
+    label, arr = throughput_volume(quick)
+    vol = as_volume(arr)
+    repeat = 1 if quick else 3
+    out = {"volume": label, "shape": list(arr.shape), "raw_bytes": arr.nbytes, "psnr": 40.0}
+    out.update(repeat=repeat, cores=os.cpu_count(), rows=[])
     out["loadavg_start"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    default = codec.EncodeSettings().resolved()
-    for n in [4, 8, 16]:
-        s = codec.EncodeSettings(block=n)
-        cv = codec.encode(vol, s)  # this first encode is the warm-up of the encode timing
-        t_enc, all_enc = median_time(lambda s=s: codec.encode(vol, s), repeat, 0)
-        blob = cvrfile.to_bytes(cv)
-        t_dec, all_dec = median_time(lambda cv=cv: codec.decode(cv), repeat, warmup)
-        t_file, all_file = median_time(
-            lambda blob=blob: codec.decode(cvrfile.from_bytes(blob)), repeat, warmup
-        )
+    settings = {tr: codec.EncodeSettings(psnr=40.0, transform=tr) for tr in ("dct", "dht")}
+    cvs = {tr: codec.encode(vol, s) for tr, s in settings.items()}  # warm-up, and the files
+    blobs = {tr: cvrfile.to_bytes(cv) for tr, cv in cvs.items()}
+    enc, dec = {}, {}
+    for case, tr, th in THROUGHPUT_CASES:
+        enc[case] = lambda tr=tr, th=th: codec.encode(vol, settings[tr], threads=th)
+        dec[case] = lambda tr=tr, th=th: codec.decode(cvrfile.from_bytes(blobs[tr]), threads=th)
+    t_enc, t_dec = _interleaved(enc, repeat), _interleaved(dec, repeat)
+    for case, tr, th in THROUGHPUT_CASES:
+        me, md = statistics.median(t_enc[case]), statistics.median(t_dec[case])
         out["rows"].append(
             {
-                "n": n,
-                "default": n == default.block,
-                "settings": asdict(s.resolved()),
-                "psnr": cv.stats["psnr_db"],
-                "ratio": arr.nbytes / len(blob),
-                "encode_s": t_enc,
-                "decode_s": t_dec,
-                "file_decode_s": t_file,
-                "encode_runs": all_enc,
-                "decode_runs": all_dec,
-                "file_decode_runs": all_file,
-                "encode_MBps": arr.nbytes / t_enc / 1e6,
-                "decode_MBps": arr.nbytes / t_dec / 1e6,
-                "file_decode_MBps": arr.nbytes / t_file / 1e6,
+                "case": case,
+                "transform": tr,
+                "threads": th or os.cpu_count(),
+                "psnr": cvs[tr].stats["psnr_db"],
+                "ratio": arr.nbytes / len(blobs[tr]),
+                "encode_s": me,
+                "decode_s": md,
+                "encode_runs": t_enc[case],
+                "decode_runs": t_dec[case],
+                "encode_MBps": arr.nbytes / me / 1e6,
+                "decode_MBps": arr.nbytes / md / 1e6,
             }
         )
     out["loadavg_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -1098,54 +1250,127 @@ def report_levers(res: dict) -> str:
     return "\n".join(L)
 
 
-def report_throughput(res: dict) -> str:
-    L = ["## 4. Throughput", ""]
+def plot_peers(res: dict, out: Path) -> list[str]:
+    """Bits/voxel against PSNR, every codec of the peers part, one panel per volume."""
+    plt = _plt()
+    if plt is None or not res.get("volumes"):
+        return []
+    names = list(res["volumes"])
+    cols = 3
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.2 * rows), squeeze=False)
+    style = {"CVR v2 (DCT)": "-o", "CVR v1 (DHT)": "--o", "zfp": "-s", "SZ3": "-D"}
+    for ax, name in zip(axes.ravel(), names, strict=False):
+        e = res["volumes"][name]
+        for i, c in enumerate(PEER_CODECS):
+            if not e.get(c):
+                continue
+            pts = [p.get("above", p) for p in e[c].values()]
+            pts = sorted((p for p in pts if _finite(p["psnr"])), key=lambda p: p["psnr"])
+            ax.plot(
+                [p["psnr"] for p in pts],
+                [p["bpv"] for p in pts],
+                style.get(c, "-^"),
+                ms=3,
+                color=f"C{i}",
+                label=c,
+            )
+        ax.set_yscale("log")
+        ax.set_xlabel("PSNR (dB, peak = value range)")
+        ax.set_ylabel("bits / voxel")
+        ax.set_title(f"{name} {tuple(e['shape'])} {e['dtype']}")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(names) :]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fn = "peers_bits_vs_psnr.png"
+    fig.savefig(out / fn, dpi=110)
+    plt.close(fig)
+    return [fn]
+
+
+def report_peers(res: dict) -> str:
+    """Section: CVR v2 against v1, zfp, SZ3 and the trivial codec, per volume."""
+    L = ["## 4. CVR v2 against other codecs", ""]
     L.append(
-        f"Synthetic smooth uint8 volume {tuple(res['shape'])} ({res['raw_bytes'] / 1e6:.1f} MB "
-        "raw), PSNR mode at the default 45 dB. MB/s = raw source bytes (1 byte/voxel, so also "
-        f"Mvoxel/s) per second; median of {res['repeat']} run(s) after {res['warmup']} warm-up. "
-        "Encode includes the step search and the verification decode that fills the stats; "
-        '"decode" is `core.codec.decode(cv)`, "file decode" is '
-        "`decode(from_bytes(blob))` (checksums + parse + decode)."
+        "Bits per voxel of the file (native bytes x 8 / voxels) at exactly the target PSNR "
+        "(peak = the volume's value range), n = 8. CVR: PSNR mode (`--psnr T`) at each curve "
+        "target, interpolated in log-rate between the point encoded for T and the best point "
+        "below it; zfp (`zfpy` fixed accuracy) and SZ3 (`pysz`, absolute error bound, on the "
+        "float32 copy) bisected to just above T and interpolated the same way; trivial: one "
+        "uniform quantizer + zlib -9. 'x' columns: the other codec's bits over CVR v2's "
+        f"(above 1: v2 is smaller). SZ3 {res.get('sz3') or 'not installed'}, zfp "
+        f"{res.get('zfp') or 'not installed'}. Plot: `peers_bits_vs_psnr.png`."
     )
     L.append("")
-    hdr = [
-        "n",
-        "PSNR dB",
-        "ratio",
-        "encode s",
-        "encode MB/s",
-        "decode s",
-        "decode MB/s",
-        "file decode MB/s",
-        "encode runs s",
-        "decode runs s",
-    ]
-    rows = []
-    for r in res["rows"]:
-        rows.append(
-            [
-                f"{r['n']}{' (default)' if r['default'] else ''}",
-                r["psnr"],
-                r["ratio"],
-                r["encode_s"],
-                r["encode_MBps"],
-                r["decode_s"],
-                r["decode_MBps"],
-                r["file_decode_MBps"],
-                ", ".join(f"{x:.2f}" for x in r["encode_runs"]),
-                ", ".join(f"{x:.2f}" for x in r["decode_runs"]),
-            ]
+    others = PEER_CODECS[1:]
+    for t in res["targets"]:
+        summ = peers_summary(res, t)
+        L.append(f"### {t:g} dB")
+        L.append("")
+        hdr = ["volume", *(f"{c} bpv" for c in PEER_CODECS), *(f"x {c}" for c in others)]
+        rows = []
+        for name, r in summ["per_volume"].items():
+            e = res["volumes"][name]
+            rows.append(
+                [
+                    f"{name} {'x'.join(map(str, e['shape']))} {e['dtype']}",
+                    *(r["bpv"].get(c) for c in PEER_CODECS),
+                    *(r["v2_over"].get(c) for c in others),
+                ]
+            )
+        g = summ["geomean"]
+        rows.append(["**geometric mean**", *([""] * len(PEER_CODECS)), *(g[c] for c in others)])
+        L.append(md_table(hdr, rows, digits=3))
+        L.append("")
+        worst = (
+            {
+                c: min((r["v2_over"][c] or math.inf) for r in summ["per_volume"].values())
+                for c in others
+            }
+            if summ["per_volume"]
+            else {}
         )
+        if worst:
+            L.append(
+                "Smallest per-volume advantage of v2: "
+                + ", ".join(f"{fmt(v, 3)}x {c}" for c, v in worst.items())
+                + "."
+            )
+            L.append("")
+    return "\n".join(L)
+
+
+def report_throughput(res: dict) -> str:
+    L = ["## 5. Throughput", ""]
+    L.append(
+        f"{res['volume']} ({'x'.join(map(str, res['shape']))} uint8, "
+        f"{res['raw_bytes'] / 1e6:.0f} MB raw), `--psnr {res['psnr']:g}`, n = 8, on "
+        f"{res['cores']} cores. MB/s = raw source bytes (1 byte/voxel) per second of wall time; "
+        f"medians of {res['repeat']} interleaved runs after one warm-up. Encode includes the "
+        "step search and the stats; decode is `decode(from_bytes(blob))` (checksums, parse, "
+        "entropy decoding, inverse transform)."
+    )
+    L.append("")
+    hdr = ["case", "PSNR dB", "ratio", "encode s", "encode MB/s", "decode s", "decode MB/s"]
+    rows = [
+        [
+            r["case"],
+            r["psnr"],
+            r["ratio"],
+            r["encode_s"],
+            r["encode_MBps"],
+            r["decode_s"],
+            r["decode_MBps"],
+        ]
+        for r in res["rows"]
+    ]
     L.append(md_table(hdr, rows))
     L.append("")
     la, lb = res.get("loadavg_start"), res.get("loadavg_end")
     if la and lb:
-        L.append(
-            f"Load average (1 min) on this {os.cpu_count()}-core machine: {la[0]:.1f} at the "
-            f"start, {lb[0]:.1f} at the end; other work ran alongside, so these rates are lower "
-            "bounds of what an idle machine gives."
-        )
+        L.append(f"Load average (1 min): {la[0]:.1f} at the start, {lb[0]:.1f} at the end.")
         L.append("")
     return "\n".join(L)
 
@@ -1195,15 +1420,21 @@ def headline(data: dict) -> list[str]:
             + ", ".join(cells)
             + "."
         )
+    pe = data.get("peers")
+    if pe and pe.get("volumes"):
+        for t in pe["targets"]:
+            g = peers_summary(pe, t)["geomean"]
+            L.append(
+                f"- {t:g} dB, n = 8, geometric mean over the volumes of (other codec's bits / "
+                "CVR v2's bits): " + ", ".join(f"{fmt(g[c])}x {c}" for c in PEER_CODECS[1:]) + "."
+            )
     tp = data.get("throughput")
-    if tp:
+    if tp and "rows" in tp and tp["rows"] and "case" in tp["rows"][0]:
         cells = [
-            f"n={r['n']}: encode {r['encode_MBps']:.1f} MB/s, decode {r['decode_MBps']:.1f} MB/s"
+            f"{r['case']}: encode {r['encode_MBps']:.0f} MB/s, decode {r['decode_MBps']:.0f} MB/s"
             for r in tp["rows"]
         ]
-        L.append(
-            f"- Throughput on {'x'.join(map(str, tp['shape']))} uint8: " + "; ".join(cells) + "."
-        )
+        L.append(f"- Throughput on {tp['volume']}: " + "; ".join(cells) + ".")
     L.append("")
     return L
 
@@ -1245,6 +1476,7 @@ def write_report(out: Path, data: dict) -> Path:
         "table2": report_table2,
         "rd": report_rd,
         "levers": report_levers,
+        "peers": report_peers,
         "throughput": report_throughput,
     }
     for part in PARTS:
@@ -1256,6 +1488,8 @@ def write_report(out: Path, data: dict) -> Path:
 
 
 # ============================================================================ main
+
+PLOTS = {"table2": plot_table2, "rd": plot_rd, "levers": plot_levers, "peers": plot_peers}
 
 
 def _normalize(x):
@@ -1289,7 +1523,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path = out / JSON_NAME
     if args.report_only:
         data = read_json(json_path)
-        for part, plot in (("table2", plot_table2), ("rd", plot_rd), ("levers", plot_levers)):
+        for part, plot in PLOTS.items():
             if part in data:
                 plot(data[part], out)
         print(f"[bench_codec] wrote {write_report(out, data)}")
@@ -1314,6 +1548,8 @@ def main(argv: list[str] | None = None) -> int:
             res = part_rd(vols, args.quick)
         elif part == "levers":
             res = part_levers(vols, args.quick)
+        elif part == "peers":
+            res = part_peers(vols, args.quick)
         else:
             res = part_throughput(args.quick)
         res["_run"] = {
@@ -1323,7 +1559,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         data[part] = _normalize(res)
         write_json(json_path, data)
-        plot = {"table2": plot_table2, "rd": plot_rd, "levers": plot_levers}.get(part)
+        plot = PLOTS.get(part)
         if plot is not None:
             plot(data[part], out)
         print(f"[bench_codec] {part} done in {res['_run']['seconds']:.1f} s", flush=True)

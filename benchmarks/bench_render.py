@@ -3,7 +3,7 @@
 Run from the repository root::
 
     PYTHONPATH=. .venv/bin/python -m benchmarks.bench_render [--quick]
-        [--part table3|table4|analysis|speed|skips|layers|peers|inside|all]
+        [--part table3|table4|analysis|speed|skips|layers|fvr|inside|threads|peers|all]
         [--out results/render] [--report-only]
 
 Parts (their tables: ``results/render/report.md``; the design notes they measure:
@@ -31,9 +31,19 @@ Parts (their tables: ``results/render/report.md``; the design notes they measure
     peak memory (tracemalloc) against the raw volume size.
 ``skips``
     On/off speed-ups of ``skip_empty``, ``skip_offscreen`` and ``early_termination``.
-``peers``
+``fvr``
     X-ray time against error: CVR, whole-volume Fourier volume rendering
     (:mod:`tests.fvr`) and the spatial line integrals, in one run.
+``threads``
+    Wall and CPU seconds of ``render`` at 1 and 2 (and more, where the machine has them)
+    worker threads on bonsai at 512^2, interleaved, and the largest image difference.
+``peers``
+    Against VTK's CPU ray caster (``vtkFixedPointVolumeRayCastMapper``, offscreen) on
+    bonsai and mni152_t1 at 0.5/1/2/4 voxels per pixel and 512^2, orthographic and pinhole:
+    time, CPU seconds, peak memory and MSE against a supersampled ray cast of the original
+    volume, for VTK, CVR fast/balanced/high, decode + ray casting and the ray caster
+    alone.  Writes its own ``peers.md``, ``peers.json`` and ``peers.png`` (see
+    :func:`peers`).
 ``layers``
     The measurements behind layer compositing's settings (:mod:`core.render.shear_warp`), on small
     synthetic volumes: layer thickness against per-subcube macro-voxels (dense blobs),
@@ -59,6 +69,7 @@ import collections
 import contextlib
 import dataclasses
 import json
+import os
 import sys
 import time
 import tracemalloc
@@ -84,8 +95,9 @@ from core import codec
 from core.codec import blocks
 from core.render import fourier_projection, perspective_split, raycast
 from core.render import pipeline as render_mod
-from core.render.camera import orthographic_view
+from core.render.camera import View, orthographic_view
 from core.render.layers import LayerSettings
+from core.render.perspective import PerspectiveView
 from core.render.transfer import TransferFunction
 from core.volume import as_volume
 from tests.macrovoxel_reference import composite_segments, macrovoxel_render, segment_table
@@ -1286,11 +1298,13 @@ def report(res: dict, cmd: str, plots: list[str], quick: bool) -> str:
         (res.get("analysis"), _md_analysis),
         (sp, _md_speed),
         (res.get("inside"), lambda ins: _md_inside(ins, res.get("inside_run"))),
-        (res.get("peers"), _md_peers),
+        (res.get("fvr") or _stored_fvr(res), _md_fvr),
+        (res.get("peers"), _md_peers_pointer),
         (sp.get("perspective"), _md_perspective),
         (sp.get("levers"), lambda lv: _md_levers(lv, res)),
         (res.get("layers"), _md_layers),
         (res.get("skips"), _md_skips),
+        (res.get("threads"), _md_threads),
     ]
     for data, writer in sections:
         if data:
@@ -1694,7 +1708,19 @@ def _md_next_to(next_to: list) -> list[str]:
     ]
 
 
-def _md_peers(pe: dict) -> list[str]:
+def _stored_fvr(res: dict) -> dict | None:
+    """The FVR comparison of a results file written when it was the ``peers`` part."""
+    old = res.get("peers")
+    return old if old and "fvr_bytes" in old else None
+
+
+def _md_peers_pointer(pe: dict) -> list[str]:
+    if "fvr_bytes" in pe:
+        return []
+    return ["## Against VTK", "", "See [peers.md](peers.md) (`--part peers`).", ""]
+
+
+def _md_fvr(pe: dict) -> list[str]:
     payload = (
         f" and the {pe['compressed_bytes'] / 2**20:.1f} MiB CVR payload"
         if pe.get("compressed_bytes")
@@ -1858,10 +1884,10 @@ def _md_skips(sk: dict) -> list[str]:
     ]
 
 
-# --------------------------------------------------------------------------- peers
+# --------------------------------------------------------------------------- fvr
 
 
-def peers(quick: bool) -> dict:
+def fvr(quick: bool) -> dict:
     """X-ray time against error next to the classic frequency-domain peer: CVR (from the
     compressed data), whole-volume Fourier volume rendering (:mod:`tests.fvr`, one
     3-D FFT precomputed, one slice per view) with and without precompensation, and the
@@ -1918,7 +1944,7 @@ def peers(quick: bool) -> dict:
                     "times": tm[name][1],
                 }
             )
-            log(f"peers {view_name} {name}: {tm[name][0]:.3f} s MSE {rows[-1]['mse_refmax']:.4f}")
+            log(f"fvr {view_name} {name}: {tm[name][0]:.3f} s MSE {rows[-1]['mse_refmax']:.4f}")
     return {
         "rows": rows,
         "shape": list(shape),
@@ -2040,6 +2066,588 @@ def _next_to(cv, shape, side: int, reps: int, quick: bool) -> list:
     return rows
 
 
+# --------------------------------------------------------------------------- threads
+
+
+def threads_part(quick: bool) -> dict:
+    """Wall and CPU seconds of ``render`` at each thread count up to the machine's cores
+    (at least 1 and 2), interleaved, on bonsai at 512^2 (quick: a 64^3 crop at 128^2),
+    orthographic and pinhole, three qualities; and the largest difference between the
+    images of different counts (they should agree within float32 rounding: 0)."""
+    arr = crop_cube(load("bonsai"), 64) if quick else load("bonsai")
+    side, reps = (128, 1) if quick else (512, 5)
+    cv = encode(arr, 8)
+    tf = TransferFunction("exponential", 1.0)
+    counts = sorted({1, 2, *(c for c in (4, 8) if c <= (os.cpu_count() or 1))})
+    rows = []
+    for camera, view in _peer_views(cv.shape, side).items():
+        for q in ("fast", "balanced") if quick else ("fast", "balanced", "high"):
+            fns = {
+                t: (lambda t=t, v=view, q=q: render_mod.render(cv, v, tf, quality=q, threads=t))
+                for t in counts
+            }
+            tm = interleaved_cpu(fns, reps, warmup=0 if quick else 1)
+            imgs = {t: fns[t]().rgba for t in counts}
+            diff = max(float(np.abs(imgs[t] - imgs[1]).max()) for t in counts)
+            for t in counts:
+                rows.append(
+                    {
+                        "camera": camera,
+                        "quality": q,
+                        "threads": t,
+                        "wall": tm[t][0],
+                        "cpu": tm[t][1],
+                        "speedup": tm[1][0] / tm[t][0],
+                        "max_diff": diff,
+                    }
+                )
+                log(
+                    f"threads {camera} {q} x{t}: wall {tm[t][0]:.3f} s cpu {tm[t][1]:.3f} s "
+                    f"(x{tm[1][0] / tm[t][0]:.2f}), image difference {diff:.1e}"
+                )
+    return {"rows": rows, "image": [side, side], "shape": list(arr.shape), "reps": reps}
+
+
+def interleaved_cpu(fns: dict, reps: int, warmup: int = 1) -> dict:
+    """:func:`interleaved` with processor time: ``{name: (median wall s, median CPU s of
+    the whole process, [wall times], [CPU times])}``."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
+    for _ in range(max(1, reps)):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (float(np.median(wall[k])), float(np.median(cpu[k])), wall[k], cpu[k]) for k in fns}
+
+
+def _md_threads(th: dict) -> list[str]:
+    rows = [
+        [
+            r["camera"],
+            r["quality"],
+            str(r["threads"]),
+            _f(r["wall"], 3),
+            _f(r["cpu"], 3),
+            _f(r["speedup"]),
+            f"{r['max_diff']:.1e}",
+        ]
+        for r in th["rows"]
+    ]
+    return [
+        "## Worker threads",
+        "",
+        f"bonsai {tuple(th['shape'])}, n = 8, exponential k = 1, {th['image'][0]}x"
+        f"{th['image'][1]}; interleaved runs, medians of {th['reps']}; CPU: the process's "
+        "processor time, all threads. Speed-up: wall time at one thread over this one.",
+        "",
+        md_table(
+            [
+                "camera",
+                "quality",
+                "threads",
+                "wall s",
+                "CPU s",
+                "speed-up",
+                "max |image - 1 thread|",
+            ],
+            rows,
+        ),
+        "",
+    ]
+
+
+# --------------------------------------------------------------------------- peers (VTK)
+
+#: The peers part: volumes, view direction (index space), voxels per pixel of the framed
+#: orthographic views, the side of the 512^2 views and the reference's rays and step.
+PEER_VOLUMES = ("bonsai", "mni152_t1")
+PEER_DIR = (0.3, 0.5, 0.81)
+PEER_FRAMINGS = (0.5, 1.0, 2.0, 4.0)
+PEER_SIDE = 512
+PEER_REPS = 5
+PEER_REF_SAMPLES = 4
+PEER_REF_STEP = 0.25
+PEER_QUALITIES = ("fast", "balanced", "high")
+#: Transfer functions: exponential at every framing, linear at the 512^2 views.
+PEER_TFS = ("exponential", "linear")
+
+
+def _peer_views(shape, side: int) -> dict:
+    """The two ``side`` x ``side`` views of the peers part: orthographic (the volume fitted,
+    ``camera.fit_pixel_size``) and a pinhole camera two diagonals away."""
+    from core.render.camera import fit_pixel_size
+
+    ps = fit_pixel_size(shape, PEER_DIR, (side, side))
+    return {
+        "orthographic": orthographic_view(shape, PEER_DIR, size=(side, side), pixel_size=ps),
+        "pinhole": framing_camera(shape, PEER_DIR, 2.0, side),
+    }
+
+
+def _peer_cases(shape, quick: bool) -> list[tuple[str, str, object, tuple[str, ...]]]:
+    """``(case, camera, view, transfer functions)`` of one volume."""
+    side = 96 if quick else PEER_SIDE
+    cases = [(f"{side}x{side}", cam, v, PEER_TFS) for cam, v in _peer_views(shape, side).items()]
+    for ps in (2.0,) if quick else PEER_FRAMINGS:
+        v = orthographic_view(shape, PEER_DIR, pixel_size=ps * (4 if quick else 1))
+        cases.append((f"{ps:g} voxel/px", "orthographic", v, PEER_TFS[:1]))
+    return cases
+
+
+class _VtkPeer:
+    """VTK's ``vtkFixedPointVolumeRayCastMapper`` on one volume, offscreen, with CVR's
+    emission-absorption model: scalar opacity per unit distance (1 voxel) ``O(D)`` of the
+    transfer function and grey colour ``C(D) = D`` at the original values (``D`` the
+    normalised density), sample distance 1 voxel, one ray per pixel, default threads.
+
+    The volume is padded by one voxel of the minimum value on every side, as the ray
+    caster's trilinear support reaches past the outer voxels (``[-1, N]``).  Index axes
+    ``(i0, i1, i2)`` are VTK's ``(z, y, x)``; views map to VTK cameras by
+    :meth:`set_view`."""
+
+    def __init__(self, arr: np.ndarray, vmin: float, vrange: float) -> None:
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+        import vtk
+        from vtk.util import numpy_support
+
+        self.vtk = vtk
+        pad = np.pad(np.asarray(arr, np.float32), 1, constant_values=float(vmin))
+        img = vtk.vtkImageData()
+        img.SetDimensions(pad.shape[2], pad.shape[1], pad.shape[0])
+        img.SetOrigin(-1.0, -1.0, -1.0)
+        img.SetSpacing(1.0, 1.0, 1.0)
+        img.GetPointData().SetScalars(numpy_support.numpy_to_vtk(pad.ravel(), deep=True))
+        self.mapper = vtk.vtkFixedPointVolumeRayCastMapper()
+        self.mapper.SetInputData(img)
+        self.mapper.SetSampleDistance(1.0)
+        self.mapper.SetImageSampleDistance(1.0)
+        self.mapper.AutoAdjustSampleDistancesOff()
+        self.threads = self.mapper.GetNumberOfThreads()
+        self.prop = vtk.vtkVolumeProperty()
+        self.prop.SetInterpolationTypeToLinear()
+        self.prop.ShadeOff()
+        self.prop.SetScalarOpacityUnitDistance(1.0)
+        self.volume = vtk.vtkVolume()
+        self.volume.SetMapper(self.mapper)
+        self.volume.SetProperty(self.prop)
+        self.ren = vtk.vtkRenderer()
+        self.ren.SetBackground(0.0, 0.0, 0.0)
+        self.ren.AddVolume(self.volume)
+        self.win = vtk.vtkRenderWindow()
+        self.win.SetOffScreenRendering(1)
+        self.win.AddRenderer(self.ren)
+        self.vmin, self.vrange = float(vmin), float(vrange)
+        self.diag = float(np.linalg.norm(arr.shape))
+        self.window_class = self.win.GetClassName()
+
+    def set_tf(self, tf: TransferFunction, points: int = 257) -> None:
+        """Opacity and colour as piecewise-linear functions of the original value."""
+        vtk = self.vtk
+        d = np.linspace(0.0, 1.0, points, dtype=np.float32)
+        op = tf.opacity(d)
+        otf, ctf = vtk.vtkPiecewiseFunction(), vtk.vtkColorTransferFunction()
+        for di, oi in zip(d, np.asarray(op, np.float64), strict=True):
+            v = self.vmin + float(di) * self.vrange
+            otf.AddPoint(v, float(oi))
+            ctf.AddRGBPoint(v, float(di), float(di), float(di))
+        self.prop.SetScalarOpacity(otf)
+        self.prop.SetColor(ctf)
+
+    def set_view(self, view) -> None:
+        """A VTK camera that sees what ``view`` sees (orthographic or pinhole), and the
+        window at the view's size."""
+        cam = self.ren.GetActiveCamera()
+        W, H = view.width, view.height
+        xyz = lambda p: (float(p[2]), float(p[1]), float(p[0]))  # noqa: E731 - index -> VTK
+        if isinstance(view, PerspectiveView):
+            K = view.pixel_to_ray
+            fwd = K @ np.array([W / 2.0, H / 2.0, 1.0])
+            down = K[:, 1] / np.linalg.norm(K[:, 1])
+            focal = np.linalg.norm(fwd) / np.linalg.norm(K[:, 1])  # pixels
+            cam.ParallelProjectionOff()
+            cam.SetPosition(*xyz(view.eye))
+            cam.SetFocalPoint(*xyz(view.eye + fwd))
+            # look_at's image right is forward x up in the (left-handed) index frame: in
+            # VTK's right-handed frame that is a mirror image, which a camera whose up is
+            # the image's down (and rows read bottom first) reproduces
+            cam.SetViewUp(*xyz(down))
+            cam.SetViewAngle(float(np.degrees(2 * np.arctan(H / 2.0 / focal))))
+            self.top_first = False
+        else:
+            M = view.pixel_to_index
+            centre = M[:3] @ np.array([W / 2.0, H / 2.0, 0.0, 1.0])
+            d = M[:3, 2] / np.linalg.norm(M[:3, 2])
+            ps = float(np.linalg.norm(M[:3, 1]))
+            far = 4.0 * self.diag
+            cam.ParallelProjectionOn()
+            cam.SetPosition(*xyz(centre - far * d))
+            cam.SetFocalPoint(*xyz(centre))
+            cam.SetViewUp(*xyz(-M[:3, 1] / ps))
+            cam.SetParallelScale(H * ps / 2.0)
+            self.top_first = True
+        self.ren.ResetCameraClippingRange()
+        self.win.SetSize(W, H)
+
+    def render(self) -> None:
+        self.win.Render()
+
+    def image(self) -> np.ndarray:
+        """The last render's colour, float (H, W, 3) in [0, 1], rows as the view's."""
+        vtk = self.vtk
+        from vtk.util import numpy_support
+
+        grab = vtk.vtkWindowToImageFilter()
+        grab.SetInput(self.win)
+        grab.SetInputBufferTypeToRGB()
+        grab.ReadFrontBufferOff()
+        grab.Update()
+        out = grab.GetOutput()
+        w, h, _ = out.GetDimensions()
+        rgb = numpy_support.vtk_to_numpy(out.GetPointData().GetScalars()).reshape(h, w, 3)
+        return (rgb[::-1] if self.top_first else rgb).astype(np.float64) / 255.0
+
+
+def _peak_rss(fn) -> float:
+    """Peak resident memory of the process above its level before ``fn()`` (bytes), read
+    from ``/proc/self/statm`` every 2 ms by a sampling thread (VTK's allocations included,
+    which ``tracemalloc`` does not see); nan where /proc is not available."""
+    import threading
+
+    page = os.sysconf("SC_PAGE_SIZE")
+
+    def rss() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * page
+
+    try:
+        base = rss()
+    except OSError:
+        fn()
+        return float("nan")
+    peak, stop = [base], threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak[0] = max(peak[0], rss())
+            stop.wait(0.002)
+
+    t = threading.Thread(target=sample, daemon=True)
+    t.start()
+    try:
+        fn()
+    finally:
+        stop.set()
+        t.join()
+    return float(max(peak[0], rss()) - base)
+
+
+def _peer_reference(name: str, case: str, tfk: str, dens: np.ndarray, view, tf) -> np.ndarray:
+    """The supersampled ray cast of the original volume (``PEER_REF_SAMPLES``^2 rays per
+    pixel, step ``PEER_REF_STEP``), cached under results/tmp/ by volume, case, transfer
+    function and view matrix (it takes minutes)."""
+    tmp = results_dir(ROOT / "results" / "tmp")
+    key = f"{name}_{case}_{tfk}_{PEER_REF_SAMPLES}x{PEER_REF_STEP:g}".replace(" ", "_")
+    path = tmp / f"peers_ref_{key.replace('/', '_')}.npz"
+    M = view.pixel_to_index if isinstance(view, View) else view.pixel_to_ray
+    if path.is_file():
+        with np.load(path) as z:
+            if (
+                z["M"].shape == M.shape
+                and np.allclose(z["M"], M)
+                and z["img"].shape[:2] == (view.height, view.width)
+            ):
+                return z["img"]
+    t0 = time.perf_counter()
+    img = raycast.supersampled(dens, view, tf, PEER_REF_SAMPLES, step=PEER_REF_STEP)
+    np.savez(path, img=img, M=M)
+    log(f"peers reference {name} {case} {tfk}: {time.perf_counter() - t0:.0f} s")
+    return img
+
+
+def _peer_renderers(cv, dens_dec: np.ndarray, vtk_peer: _VtkPeer, view, tf) -> dict:
+    """The timed callables of one case, each returning its image (H, W, channel 0)."""
+    fns = {"VTK": vtk_peer.render}
+    for q in PEER_QUALITIES:
+        fns[f"CVR {q}"] = lambda q=q: render_mod.render(cv, view, tf, quality=q)
+    fns["decode + ray cast"] = lambda: render_mod.render_raycast(cv, view, tf)
+    fns["ray cast"] = lambda: raycast.raycast(dens_dec, view, tf)
+    return fns
+
+
+def _peer_images(fns: dict, vtk_peer: _VtkPeer) -> dict:
+    """Grey images (channel 0, premultiplied, [0, 1]) of every renderer of one case."""
+    imgs = {}
+    for k, fn in fns.items():
+        if k == "VTK":
+            fn()
+            imgs[k] = vtk_peer.image()[..., 0]
+        elif k == "decode + ray cast":
+            continue
+        else:
+            out = fn()
+            imgs[k] = (out if isinstance(out, np.ndarray) else out.rgba)[..., 0]
+    imgs["decode + ray cast"] = imgs["ray cast"]  # the same ray caster on the same decode
+    return imgs
+
+
+def _framing_offset(a: np.ndarray, b: np.ndarray) -> list[float]:
+    """Column and row offset (pixels) between the intensity centroids of two images."""
+    out = []
+    for img in (a, b):
+        w = np.asarray(img, np.float64)
+        r, c = np.indices(w.shape)
+        tot = max(w.sum(), 1e-30)
+        out.append(((w * c).sum() / tot, (w * r).sum() / tot))
+    return [float(out[0][0] - out[1][0]), float(out[0][1] - out[1][1])]
+
+
+def _peer_case(name, arr, cv, dens_dec, vtk_peer, case, camera, view, tfk, reps, quick) -> list:
+    """Rows of one volume, view and transfer function: every renderer's time, CPU, peak
+    memory (512^2 views) and MSE against the reference."""
+    tf = TransferFunction(tfk, 1.0)
+    dens = (
+        (np.asarray(arr, np.float32) - np.float32(cv.value_min)) / np.float32(cv.value_range)
+    ).astype(np.float32)
+    ref = _peer_reference(name, case, tfk + ("_quick" if quick else ""), dens, view, tf)[..., 0]
+    vtk_peer.set_tf(tf)
+    vtk_peer.set_view(view)
+    fns = _peer_renderers(cv, dens_dec, vtk_peer, view, tf)
+    tm = interleaved_cpu(fns, reps, warmup=1)
+    imgs = _peer_images(fns, vtk_peer)
+    with_mem = "x" in case and not quick
+    rows = []
+    for k in fns:
+        row = {
+            "volume": name,
+            "case": case,
+            "camera": camera,
+            "tf": tfk,
+            "image": [view.width, view.height],
+            "renderer": k,
+            "t": tm[k][0],
+            "cpu": tm[k][1],
+            "t_vtk": tm["VTK"][0],
+            "ratio_vtk": tm[k][0] / tm["VTK"][0],
+            "mse": mse255(imgs[k], ref),
+            "times": tm[k][2],
+            "peak_bytes": _peak_rss(fns[k]) if with_mem else None,
+        }
+        if k == "VTK":
+            row["mse_vs_cvr"] = mse255(imgs[k], imgs["CVR balanced"])
+            row["mse_vs_raycast"] = mse255(imgs[k], imgs["ray cast"])
+            row["framing_offset_px"] = _framing_offset(imgs[k], imgs["CVR balanced"])
+        rows.append(row)
+        log(
+            f"peers {name} {case} {camera} {tfk} {k}: {row['t']:.3f} s "
+            f"({row['ratio_vtk']:.2f}x VTK) cpu {row['cpu']:.3f} s MSE {row['mse']:.2f}"
+        )
+    return rows
+
+
+def peers(quick: bool) -> dict:
+    """CVR against VTK's CPU ray caster (module docstring, ``peers``): per volume and case
+    (the 512^2 orthographic and pinhole views, and orthographic views framed at
+    ``PEER_FRAMINGS`` voxels per pixel along ``PEER_DIR``), every renderer's median wall
+    time of ``PEER_REPS`` interleaved runs after one warm-up, its median CPU seconds (the
+    process's, all threads), its peak resident memory above the process's level (512^2
+    views) and its MSE (0..255) against ``PEER_REF_SAMPLES``^2 rays per pixel at step
+    ``PEER_REF_STEP`` through the original volume.  Quick: 48^3 crops at 96^2 and one
+    framing, one timed run."""
+    try:
+        import vtk
+    except ImportError:
+        log("peers: VTK is not installed (pip install vtk): part skipped")
+        return {"skipped": "VTK is not installed (pip install vtk)"}
+    reps = 1 if quick else PEER_REPS
+    rows, volumes = [], {}
+    for name in PEER_VOLUMES:
+        arr = crop_cube(load(name), 48) if quick else load(name)
+        cv = encode(arr, 8)
+        dens_dec = density(cv)
+        vtk_peer = _VtkPeer(arr, cv.value_min, cv.value_range)
+        volumes[name] = {
+            "shape": list(arr.shape),
+            "compressed_bytes": _cv_bytes(cv),
+            "vtk_threads": vtk_peer.threads,
+            "vtk_window": vtk_peer.window_class,
+        }
+        for case, camera, view, tfs in _peer_cases(arr.shape, quick):
+            for tfk in tfs:
+                rows += _peer_case(
+                    name, arr, cv, dens_dec, vtk_peer, case, camera, view, tfk, reps, quick
+                )
+    return {
+        "rows": rows,
+        "volumes": volumes,
+        "reps": reps,
+        "vtk": vtk.vtkVersion.GetVTKVersion(),
+        "ref": [PEER_REF_SAMPLES, PEER_REF_STEP],
+        "threads": render_mod.RenderOptions().resolved().threads,
+    }
+
+
+def peers_report(res: dict, cmd: str, plot: str | None) -> str:
+    """``peers.md``: the command, the machine, the goals and one table per volume."""
+    pe = res["peers"]
+    if "skipped" in pe:
+        return f"# CVR against VTK's CPU ray caster\n\nCommand: `{cmd}`\n\n{pe['skipped']}.\n"
+    L = [
+        f"# CVR against VTK's CPU ray caster{' (quick mode)' if res.get('quick') else ''}",
+        "",
+        "Command (writes this file, `peers.json` and `peers.png`):",
+        "",
+        f"    {cmd}",
+        "",
+        f"Run {res['date']}, {res['seconds']:.0f} s; git revision in `peers.json`. VTK "
+        f"{pe['vtk']} `vtkFixedPointVolumeRayCastMapper`, offscreen "
+        f"({next(iter(pe['volumes'].values()))['vtk_window']}, Mesa software GL), its "
+        f"default {next(iter(pe['volumes'].values()))['vtk_threads']} threads, sample "
+        "distance 1 voxel, one ray per pixel, scalar opacity unit distance 1 voxel, "
+        "opacity `O(D)` and grey colour `C(D) = D` of CVR's transfer function (k = 1) at "
+        "257 points, trilinear interpolation, no shading; its volume is padded by one "
+        "voxel of the minimum value (the ray caster's trilinear support). CVR: "
+        f"`EncodeSettings(block=8, psnr={PSNR})`, {pe['threads']} worker threads. 'decode + "
+        "ray cast': `render_raycast` (decode, then CVR's NumPy ray caster at step 1); 'ray "
+        "cast': the ray caster alone on the decoded volume.",
+        "",
+        f"Times: medians of {pe['reps']} interleaved runs after one warm-up, in one run; "
+        "'x VTK' is the ratio of the medians. CPU: the process's processor time (all "
+        "threads) per render, median. Peak: resident memory above the process's level "
+        "while rendering (sampled every 2 ms; 512x512 views only). MSE: the grey channel "
+        "(premultiplied, 0..255 scale) against "
+        f"{pe['ref'][0]}x{pe['ref'][0]} rays per pixel at step {pe['ref'][1]} voxel through "
+        "the original volume (compression error included); VTK's 8-bit framebuffer adds "
+        "about 0.08 of rounding.",
+        "",
+        "Goals (the issue): CVR's default (`balanced`) at most 1.0x VTK's time, `fast` at "
+        "most 0.5x, MSE at most 7.07 exponential / 9.13 linear.",
+        "",
+        "Machine:",
+        "",
+        machine_md(res["machine"]),
+        "",
+    ]
+    for name, vol in pe["volumes"].items():
+        L += _md_peers_volume(name, vol, [r for r in pe["rows"] if r["volume"] == name])
+    L += _md_peers_vtk(pe["rows"])
+    if plot:
+        L += [f"![{plot}]({plot})", ""]
+    return "\n".join(L)
+
+
+def _md_peers_volume(name: str, vol: dict, rows: list) -> list[str]:
+    out = []
+    for r in rows:
+        peak = r.get("peak_bytes")
+        out.append(
+            [
+                r["case"],
+                r["camera"],
+                r["tf"],
+                f"{r['image'][0]}x{r['image'][1]}",
+                r["renderer"],
+                _f(r["t"], 3),
+                _f(r["ratio_vtk"]),
+                _f(r["cpu"], 3),
+                "" if peak is None else f"{peak / 2**20:.0f}",
+                _f(r["mse"]),
+            ]
+        )
+    head = [
+        "case",
+        "camera",
+        "tf",
+        "image",
+        "renderer",
+        "time s",
+        "x VTK",
+        "CPU s",
+        "peak MiB",
+        "MSE",
+    ]
+    return [f"## {name} {tuple(vol['shape'])}", "", md_table(head, out), ""]
+
+
+def _md_peers_vtk(rows: list) -> list[str]:
+    """How close VTK's image is to CVR's and to the ray caster's, and their framing."""
+    out = []
+    for r in rows:
+        if r["renderer"] != "VTK":
+            continue
+        dx, dy = r["framing_offset_px"]
+        out.append(
+            [
+                r["volume"],
+                r["case"],
+                r["camera"],
+                r["tf"],
+                _f(r["mse_vs_cvr"]),
+                _f(r["mse_vs_raycast"]),
+                f"{dx:+.2f}, {dy:+.2f}",
+            ]
+        )
+    head = [
+        "volume",
+        "case",
+        "camera",
+        "tf",
+        "MSE VTK-CVR balanced",
+        "MSE VTK-ray cast",
+        "centroid offset VTK-CVR (col, row px)",
+    ]
+    return ["## VTK against CVR", "", md_table(head, out), ""]
+
+
+def _plot_peers(res: dict, out: Path, suffix: str) -> str | None:
+    """``peers.png``: time against MSE of every renderer, one panel per volume."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    pe = res["peers"]
+    if "skipped" in pe:
+        return None
+    names = list(pe["volumes"])
+    fig, axes = plt.subplots(1, len(names), figsize=(6.0 * len(names), 4.8), squeeze=False)
+    renderers = list(dict.fromkeys(r["renderer"] for r in pe["rows"]))
+    marks = dict(zip(renderers, "*osD^vx", strict=False))
+    for ax, name in zip(axes[0], names, strict=True):
+        for k in renderers:
+            rs = [r for r in pe["rows"] if r["volume"] == name and r["renderer"] == k]
+            ax.scatter(
+                [r["t"] for r in rs],
+                [max(r["mse"], 1e-3) for r in rs],
+                label=k,
+                marker=marks[k],
+                alpha=0.8,
+            )
+        for goal, lab in ((7.07, "7.07"), (9.13, "9.13")):
+            ax.axhline(goal, color="grey", lw=0.6, ls=":")
+            ax.text(ax.get_xlim()[0], goal, f" MSE {lab}", fontsize=7, va="bottom")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("render time (s, median)")
+        ax.set_ylabel("MSE against the supersampled reference (0..255)")
+        ax.set_title(f"{name}: every case (framings, 512^2, pinhole, tf)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(
+        f"CVR against VTK {pe['vtk']} fixed-point ray caster; {res['command']}", fontsize=7
+    )
+    fig.tight_layout()
+    name = f"peers{suffix}.png"
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
 PARTS = {
     "table3": table3,
     "table4": table4,
@@ -2047,8 +2655,10 @@ PARTS = {
     "speed": speed,
     "skips": skips,
     "layers": layers,
-    "peers": peers,
+    "fvr": fvr,
     "inside": inside,
+    "threads": threads_part,
+    "peers": peers,
 }
 
 
@@ -2065,6 +2675,10 @@ def main(argv: list[str] | None = None) -> int:
     suffix = "_quick" if args.quick else ""
     tag = "" if args.part == "all" else f"_{args.part}"
     if args.report_only:
+        if args.part == "peers":
+            res = json.loads((out / f"peers{suffix}.json").read_text())
+            _write_peers(res, out, suffix, res.get("command", "?"), write_json_too=False)
+            return 0
         res = json.loads((out / f"results{tag}{suffix}.json").read_text())
         plots = _plots(res, out, tag + suffix)
         (out / f"report{tag}{suffix}.md").write_text(
@@ -2083,15 +2697,30 @@ def main(argv: list[str] | None = None) -> int:
         if args.part in (name, "all"):
             res[name] = fn(args.quick)
     res["seconds"] = time.perf_counter() - t0
-    cmd = "PYTHONPATH=. .venv/bin/python -m benchmarks.bench_render" + "".join(
+    cmd = ".venv/bin/python -m benchmarks render" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:])
     )
     res["command"] = cmd
+    if "peers" in res:  # its own files: peers.md, peers.json, peers.png
+        _write_peers(res, out, suffix, cmd)
+        if args.part == "peers":
+            return 0
     write_json(out / f"results{tag}{suffix}.json", res)
     plots = _plots(res, out, tag + suffix)
     (out / f"report{tag}{suffix}.md").write_text(report(res, cmd, plots, args.quick))
     log(f"wrote {out}/report{tag}{suffix}.md in {res['seconds']:.1f} s")
     return 0
+
+
+def _write_peers(res: dict, out: Path, suffix: str, cmd: str, write_json_too: bool = True) -> None:
+    """``peers{suffix}.json``, ``.md`` and ``.png`` of a run holding the peers part."""
+    keep = {k: res[k] for k in ("machine", "git", "date", "quick", "seconds", "peers")}
+    keep["command"] = cmd
+    if write_json_too:
+        write_json(out / f"peers{suffix}.json", keep)
+    plot = _plot_peers(keep, out, suffix)
+    (out / f"peers{suffix}.md").write_text(peers_report(keep, cmd, plot))
+    log(f"wrote {out}/peers{suffix}.md")
 
 
 if __name__ == "__main__":

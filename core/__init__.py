@@ -13,13 +13,15 @@ Map
 ``errors``   ``CvrError`` and its subclasses: one per kind of problem a user can fix
 ``files``    atomic writes (``files.atomic``) and the guards every read and write passes
              (``files.guards``: regular files only, bounded sizes, bounded JSON)
-``io``       volume file readers (npy, raw, NRRD, NIfTI, MRC, TIFF) -> ``Volume``
+``io``       volume file readers (npy, raw, NRRD, NIfTI, MRC, TIFF, VTK, Zarr, HDF5)
+             -> ``Volume``
 ``codec``    the subcube transform codec: transform, quantization, zig-zag, run-length and
              Huffman coding; ``codec.encode`` and ``codec.decode`` do whole volumes
 ``format``   the ``.cvr`` container (``format.cvrfile``)
 ``render``   rendering straight from the coefficients: cameras, Fourier projection,
              compositing, shear-warp and perspective paths, the reference ray caster
-``image``    OpenEXR and PNG output
+``image``    OpenEXR (the OpenEXR package, or pure NumPy inside Blender) and PNG output
+``workers``  the worker-thread count (``threads=``, ``CVR_THREADS``) and the shared pool
 ``cli``      ``python -m core encode|decode|info|render``
 """
 

@@ -4,7 +4,8 @@ Steps:
 
 1. assemble a staging folder: ``blender_manifest.toml``, ``LICENSE``, a root
    ``__init__.py`` that delegates ``register``/``unregister`` to ``.cvr_addon``,
-   and copies of the ``core`` and ``cvr_addon`` packages (no caches);
+   copies of the ``core`` and ``cvr_addon`` packages (no caches) and the wheels the
+   manifest lists (no other file of ``wheels/``);
 2. run Blender's extension tool (``blender_ext.py build``) on it, which applies
    the manifest's ``[build] paths_exclude_pattern`` (it leaves out this file);
 3. run ``blender_ext.py validate`` on the zip.
@@ -32,6 +33,7 @@ __all__ = [
     "ROOT_INIT",
     "BuildError",
     "manifest_version",
+    "manifest_wheels",
     "find_blender_ext",
     "stage",
     "build",
@@ -116,9 +118,18 @@ def stage(dest: Path, root: Path = REPO_ROOT) -> Path:
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.pyo", ".*")
     for pkg in PACKAGES:
         shutil.copytree(root / pkg, dest / pkg, ignore=ignore)
-    if (root / "wheels").is_dir():  # pure-Python readers, listed in the manifest
-        shutil.copytree(root / "wheels", dest / "wheels", ignore=ignore)
+    for wheel in manifest_wheels(root):  # only the wheels the manifest lists
+        target = dest / wheel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(root / wheel, target)
     return dest
+
+
+def manifest_wheels(root: Path = REPO_ROOT) -> list[str]:
+    """The ``wheels`` of ``blender_manifest.toml``, as paths relative to ``root``."""
+    with open(root / "blender_manifest.toml", "rb") as f:
+        listed = tomllib.load(f).get("wheels", [])
+    return [str(w).removeprefix("./") for w in listed]
 
 
 def _run_tool(tool: Path, args: list[str]) -> str:

@@ -13,9 +13,11 @@ Blender 5.x composites through ``scene.compositing_node_group`` (a
 ``scene.node_tree`` with ``scene.use_nodes`` and a Composite node.  The output
 node is the tree's own if it has one, and the new link replaces what fed it.
 
-The layer is kept current by the render_pre handler (:mod:`cvr_addon.handlers`)
-for every volume with *Render with Scene* on, which this operator turns on for the
-visible volumes (option ``render_with_scene``).
+The layer is kept current by the render handlers (:mod:`cvr_addon.handlers`) for
+every volume with *Render with Scene* on, which this operator turns on for the
+visible volumes (option ``render_with_scene``), together with the scene's *Layer
+Follows Scene* (volumes imported later render with the scene too, and a render that
+shows no volume gets an empty layer).
 """
 
 from __future__ import annotations
@@ -237,6 +239,8 @@ class CVR_OT_setup_compositing(bpy.types.Operator):
                 if obj.cvr.is_cvr and obj.visible_get(view_layer=context.view_layer):
                     obj.cvr.render_with_scene = True
                     flagged += 1
+            # Every scene render now keeps the layer in step with the volumes it shows.
+            scene.cvr.layer_with_scene = True
             # Handlers change data during the render: keep the interface from racing them.
             scene.render.use_lock_interface = True
         what = "Alpha Over" if self.mode == "ALPHA_OVER" else "Z Combine"

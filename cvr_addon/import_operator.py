@@ -19,7 +19,14 @@ from bpy_extras.io_utils import ImportHelper
 
 from . import pipeline, storage
 from ._core import core_module
-from .formats import file_handler_extensions, filter_glob, is_cvr_path, is_raw_path
+from .formats import (
+    UNIT_ITEMS,
+    file_handler_extensions,
+    filter_glob,
+    is_cvr_path,
+    is_raw_path,
+    unit_scale,
+)
 from .properties import STORAGE_ITEMS
 from .volume_object import create_volume_object, remove_volume_object
 
@@ -106,7 +113,20 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
     raw_endian: EnumProperty(
         name="Byte Order", description="Headerless files: byte order", items=ENDIAN_ITEMS
     )
+    raw_offset: IntProperty(
+        name="Header Bytes",
+        description="Headerless files: bytes to skip before the first voxel (a foreign header)",
+        default=0,
+        min=0,
+    )
     storage: EnumProperty(name="Storage", items=STORAGE_ITEMS, default="EMBEDDED")
+    unit: EnumProperty(
+        name="Spacing Unit",
+        description="What one unit of the file's voxel spacing is in the scene (the "
+        "object's scale; the scene's Unit Scale is taken into account)",
+        items=UNIT_ITEMS,
+        default="AUTO",
+    )
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
@@ -126,6 +146,8 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         col.prop(self, "raw_shape")
         col.prop(self, "raw_dtype")
         col.prop(self, "raw_endian")
+        col.prop(self, "raw_offset")
+        layout.prop(self, "unit")
         layout.prop(self, "storage")
 
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
@@ -152,6 +174,7 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
             raw_shape=tuple(self.raw_shape),
             raw_dtype=self.raw_dtype,
             raw_endian=self.raw_endian,
+            raw_offset=self.raw_offset,
         )
 
     def execute(self, context: bpy.types.Context) -> set[str]:
@@ -173,7 +196,8 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
                 sidecar = ""
                 if self.storage == "SIDECAR":
                     sidecar = self._sidecar_for(prepared, written)
-                obj = create_volume_object(context, prepared, self.storage, sidecar)
+                scale = unit_scale(self.unit, path, context.scene.unit_settings.scale_length)
+                obj = create_volume_object(context, prepared, self.storage, sidecar, scale)
                 created.append((obj, obj.data))
                 lines.append(pipeline.summary(prepared))
         except (errors.CvrError, OSError, MemoryError, ImportError) as e:

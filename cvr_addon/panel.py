@@ -52,6 +52,7 @@ def draw_layer(layout: bpy.types.UILayout, scene: bpy.types.Scene, settings: boo
         col.prop(sc, "write_png")
         col.prop(sc, "resample_magnified")
         col.prop(sc, "compositing_mode")
+        col.prop(sc, "layer_with_scene")
     row = layout.row(align=True)
     op = row.operator("cvr.render", text="Render", icon="RENDER_STILL")
     op.filepath = sc.output_path
@@ -62,7 +63,7 @@ def draw_layer(layout: bpy.types.UILayout, scene: bpy.types.Scene, settings: boo
         layout.label(text="The scene has no camera", icon="ERROR")
     if sc.last_error:
         box = layout.box()
-        box.label(text="Last render with the scene failed:", icon="ERROR")
+        box.label(text="Last render with the scene:", icon="ERROR")
         box.label(text=sc.last_error)
 
 
@@ -112,7 +113,10 @@ class CVR_PT_compressed_volume(bpy.types.Panel):
         info.label(text="Spacing: {:.4g} x {:.4g} x {:.4g}".format(*s.spacing))
         info.label(text=f"Block: {s.block}")
         ratio = s.raw_bytes / s.compressed_bytes if s.compressed_bytes else 0.0
-        info.label(text=f"Size on disk: {format_bytes(s.compressed_bytes)}")
+        if s.storage == "SIDECAR":
+            info.label(text=f"Size on disk: {format_bytes(s.compressed_bytes)}")
+        else:  # the bytes are inside the .blend file, not a file of their own
+            info.label(text=f"Compressed: {format_bytes(s.compressed_bytes)} inside the .blend")
         info.label(text=f"Original: {format_bytes(s.raw_bytes)} (ratio {ratio:.1f}:1)")
         info.label(text=f"PSNR: {s.psnr:.1f} dB" if s.psnr > 0 else "PSNR: lossless")
         row = box.row()

@@ -76,7 +76,8 @@ class ImportRequest:
     ``rate_mode`` is ``"PSNR"`` (reach ``psnr`` dB) or ``"BITS"`` (the paper's
     ``c``: one step per subcube of R/2^bits).  ``pad`` None means the codec's
     default (half the block).  ``raw_*`` are used for headerless files only;
-    ``raw_shape`` is in array order (slowest axis first).
+    ``raw_shape`` is in array order (slowest axis first); ``raw_offset`` is the number
+    of header bytes before the voxels.
     """
 
     path: str
@@ -88,6 +89,7 @@ class ImportRequest:
     raw_shape: tuple[int, int, int] | None = None
     raw_dtype: str = "uint8"
     raw_endian: str = "little"
+    raw_offset: int = 0
 
 
 @dataclass(frozen=True)
@@ -127,16 +129,37 @@ class PreparedVolume:
         return int(np.prod(self.shape, dtype=np.int64)) * itemsize
 
 
+#: The core's names of the raw-file settings and the import dialog's labels for them.
+RAW_FIELD_LABELS = (
+    ("raw_shape", "Raw Shape"),
+    ("raw_dtype", "Raw Type"),
+    ("raw_endian", "Byte Order"),
+    ("raw_offset", "Header Bytes"),
+)
+
+
+def dialog_message(message: str) -> str:
+    """A core message about a raw file with its setting names as the import dialog
+    labels them (``raw_offset`` -> ``Header Bytes``)."""
+    for name, label in RAW_FIELD_LABELS:
+        message = message.replace(name, label)
+    return message
+
+
 def _read_volume(req: ImportRequest):
     io_formats = core_module("io.formats")
-    if is_raw_path(req.path):
+    if not is_raw_path(req.path):
+        return io_formats.read(req.path)
+    try:
         return io_formats.read(
             req.path,
             raw_shape=req.raw_shape,
             raw_dtype=req.raw_dtype,
             raw_endian=req.raw_endian,
+            raw_offset=int(req.raw_offset),
         )
-    return io_formats.read(req.path)
+    except core_module("errors").CvrError as e:
+        raise type(e)(dialog_message(str(e))) from None
 
 
 def _settings(req: ImportRequest):
@@ -187,9 +210,7 @@ def prepare(
         if progress:
             progress(0.05 + 0.9 * fraction, message)
 
-    cv = core_module("codec").encode(
-        volume, settings, progress=encode_progress, cancel=cancel
-    )
+    cv = core_module("codec").encode(volume, settings, progress=encode_progress, cancel=cancel)
     data = cvrfile.to_bytes(cv)
     if progress:
         progress(1.0, "done")

@@ -21,7 +21,7 @@ from ._core import core_module
 
 __all__ = ["BATCH", "dc_grid", "vdb_array", "preview_transform", "cell_centres_local"]
 
-#: Subcubes whose spectra are decoded at a time (bounds the memory of decode_spectra).
+#: Subcubes whose spectra are decoded at a time (bounds the memory of render_spectra).
 BATCH = 4096
 
 
@@ -38,9 +38,9 @@ def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
         if cancel is not None and cancel():
             raise errors.CvrCancelled("preview cancelled")
         b = ids[i : i + BATCH]
-        means[b] = codec.decode_spectra(cv, b)[:, 0, 0, 0]
-    scale = 1.0 / cv.value_range if cv.value_range > 0 else 0.0
-    return np.clip(means * scale, 0.0, 1.0).astype(np.float32).reshape(tuple(cv.grid))
+        # the DHT's H(0) is the subcube's mean; cropped to the volume as the renderer sees it
+        means[b] = codec.render_spectra(cv, b)[:, 0, 0, 0]
+    return np.clip(means, 0.0, 1.0).astype(np.float32).reshape(tuple(cv.grid))
 
 
 def vdb_array(grid: np.ndarray) -> np.ndarray:

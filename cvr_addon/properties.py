@@ -227,8 +227,16 @@ class CVRSceneSettings(bpy.types.PropertyGroup):
         items=COMPOSITING_ITEMS,
         default="ALPHA_OVER",
     )
+    layer_with_scene: BoolProperty(
+        name="Layer Follows Scene",
+        description="Every scene render (F12, animations) renders the volume layer from the "
+        "volumes that render shows, and an empty layer when it shows none (turned on by "
+        "Setup Compositing)",
+        default=False,
+    )
     last_error: StringProperty(
         name="Last Error",
-        description="Why the volume layer could not be rendered with the scene last time",
+        description="Why the volume layer could not be rendered with the scene last time, "
+        "or what was left out of it",
         default="",
     )

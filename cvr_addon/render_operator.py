@@ -136,6 +136,18 @@ class CVR_OT_render(bpy.types.Operator):
         except BaseException as e:  # noqa: BLE001 - handed to the main thread
             self._error = e
 
+    def cancel(self, context: bpy.types.Context) -> None:
+        """Blender ends the operator (its window closes, Blender quits): stop the worker
+        quietly, leaving the images and files as they were."""
+        self._cancel.set()
+        self._thread.join(timeout=5.0)
+        try:
+            wm = context.window_manager
+            wm.event_timer_remove(self._timer)
+            wm.progress_end()
+        except (ReferenceError, RuntimeError, AttributeError):
+            pass  # the window manager is already gone
+
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         if event.type == "ESC" and event.value == "PRESS":
             self._cancel.set()

@@ -35,6 +35,7 @@ __all__ = [
     "Outcome",
     "scene_camera",
     "volume_objects",
+    "render_visible",
     "mapping_for",
     "prepare",
     "job_key",
@@ -42,6 +43,8 @@ __all__ = [
     "render",
     "store_images",
     "clear_images",
+    "render_size_of",
+    "publish_empty",
 ]
 
 IMAGE_NAME = "CVR Render"
@@ -61,6 +64,7 @@ class Prepared:
     exr_path: Path
     png_path: Path | None
     frame: int
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,14 +98,51 @@ def scene_camera(scene: bpy.types.Scene) -> bpy.types.Object:
     return cam
 
 
+def _layer_collection_visible(lc, obj) -> bool:
+    """Whether ``obj`` is reached through ``lc`` with no excluded or render-hidden step."""
+    if lc.exclude or lc.collection.hide_render:
+        return False
+    if obj.name in lc.collection.objects:
+        return True
+    return any(_layer_collection_visible(child, obj) for child in lc.children)
+
+
+def render_visible(scene: bpy.types.Scene, obj, depsgraph=None) -> bool:
+    """Whether a scene render shows ``obj``.
+
+    With a render depsgraph (``depsgraph.mode == "RENDER"``, the one a frame-change
+    handler gets during a render job): ``obj`` is among its evaluated objects, which
+    applies the frame's animated visibility.  Otherwise from the original data: the
+    object's camera icon (``hide_render``), and in some view layer that renders
+    (``use``) a path of collections to it that are neither excluded from the view layer
+    nor disabled for renders.
+    """
+    if depsgraph is not None and getattr(depsgraph, "mode", "") == "RENDER":
+        names = {o.original.name for o in depsgraph.objects}
+        return obj.name in names and not obj.evaluated_get(depsgraph).hide_render
+    if obj.hide_render:
+        return False
+    if obj.name in scene.collection.objects:
+        return any(vl.use for vl in scene.view_layers)
+    for vl in scene.view_layers:
+        if vl.use and any(_layer_collection_visible(c, obj) for c in vl.layer_collection.children):
+            return True
+    return False
+
+
 def volume_objects(
-    scene: bpy.types.Scene, view_layer: bpy.types.ViewLayer | None, scope: str
+    scene: bpy.types.Scene,
+    view_layer: bpy.types.ViewLayer | None,
+    scope: str,
+    depsgraph=None,
+    allow_none: bool = False,
 ) -> list[bpy.types.Object]:
     """The CVR objects to render, in name order.
 
     ``VISIBLE``: those visible in the view layer; ``ACTIVE``: the active object;
-    ``RENDER_WITH_SCENE``: those of the scene with *Render with Scene* on that are not
-    disabled for renders (the camera icon, ``hide_render``).
+    ``RENDER_WITH_SCENE``: those of the scene with *Render with Scene* on that the scene
+    render shows (:func:`render_visible`, with ``depsgraph`` when given).  No object is a
+    ``CvrInputError`` unless ``allow_none``.
     """
     errors = _errors()
     if scope not in SCOPES:
@@ -115,7 +156,7 @@ def volume_objects(
         objs = [
             o
             for o in scene.objects
-            if o.cvr.is_cvr and o.cvr.render_with_scene and not o.hide_render
+            if o.cvr.is_cvr and o.cvr.render_with_scene and render_visible(scene, o, depsgraph)
         ]
     else:
         pool = view_layer.objects if view_layer is not None else scene.objects
@@ -124,7 +165,7 @@ def volume_objects(
             for o in pool
             if o.cvr.is_cvr and (view_layer is None or o.visible_get(view_layer=view_layer))
         ]
-    if not objs:
+    if not objs and not allow_none:
         what = "with Render with Scene on" if scope == "RENDER_WITH_SCENE" else "visible"
         raise errors.CvrInputError(f"there is no compressed volume {what} in scene '{scene.name}'")
     return sorted(objs, key=lambda o: o.name)
@@ -132,8 +173,7 @@ def volume_objects(
 
 def mapping_for(scene: bpy.types.Scene, camera: bpy.types.Object, obj, shape, spacing):
     """The :class:`~cvr_addon.camera_map.ViewMapping` of ``camera`` for volume object ``obj``."""
-    r = scene.render
-    w, h = render_size(r.resolution_x, r.resolution_y, r.resolution_percentage)
+    w, h = render_size_of(scene)
     frame = [tuple(v) for v in camera.data.view_frame(scene=scene)]
     return build_mapping(
         np.array(camera.matrix_world),
@@ -166,6 +206,12 @@ def _job(scene, camera, obj, depsgraph=None) -> layers.VolumeJob:
     )
 
 
+def _output_paths(scene, filepath: str, write_png: bool) -> tuple[Path, Path | None]:
+    path = outputs.resolve_path(filepath, bpy.data.filepath, bpy.app.tempdir or None)
+    exr_path = outputs.frame_path(path, scene.frame_current)
+    return exr_path, (outputs.png_path_for(exr_path) if write_png else None)
+
+
 def prepare(
     scene: bpy.types.Scene,
     view_layer: bpy.types.ViewLayer | None,
@@ -173,17 +219,21 @@ def prepare(
     filepath: str = "",
     write_png: bool = False,
     depsgraph=None,
+    skip_unreadable: bool = False,
 ) -> Prepared:
     """Read the scene into render jobs and resolve the output paths (changes nothing).
 
     With a ``depsgraph`` (the render's, in a frame-change handler) camera and object
-    transforms and settings are taken from its evaluated copies.
+    transforms, settings and render visibility are taken from its evaluated copies.
+    A volume whose data cannot be read (a missing or damaged sidecar, say) raises its
+    ``CvrError``; with ``skip_unreadable`` it is left out instead and the message kept
+    in :attr:`Prepared.warnings`, and no volume at all gives a Prepared without jobs.
     """
     camera = scene_camera(scene)
     if depsgraph is not None:
         camera = camera.evaluated_get(depsgraph)
-    objs = volume_objects(scene, view_layer, scope)
-    jobs = []
+    objs = volume_objects(scene, view_layer, scope, depsgraph, allow_none=skip_unreadable)
+    jobs, warnings = [], []
     for obj in objs:
         try:
             jobs.append(_job(scene, camera, obj, depsgraph))
@@ -191,11 +241,11 @@ def prepare(
             msg = str(e)
             if obj.name not in msg:
                 msg = f"'{obj.name}': {msg}"
-            raise type(e)(msg) from None
-    path = outputs.resolve_path(filepath, bpy.data.filepath, bpy.app.tempdir or None)
-    exr_path = outputs.frame_path(path, scene.frame_current)
-    png = outputs.png_path_for(exr_path) if write_png else None
-    return Prepared(jobs, exr_path, png, scene.frame_current)
+            if not skip_unreadable:
+                raise type(e)(msg) from None
+            warnings.append(f"volume {msg}; rendered without it")
+    exr_path, png = _output_paths(scene, filepath, write_png)
+    return Prepared(jobs, exr_path, png, scene.frame_current, tuple(warnings))
 
 
 def job_key(prepared: Prepared) -> tuple:
@@ -220,11 +270,19 @@ def job_key(prepared: Prepared) -> tuple:
                 job.min_footprint,
             )
         )
-    return (prepared.frame, str(prepared.exr_path), str(prepared.png_path), tuple(parts))
+    return (
+        prepared.frame,
+        str(prepared.exr_path),
+        str(prepared.png_path),
+        tuple(parts),
+        prepared.warnings,
+    )
 
 
 def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
-    exr, png = core_module("image.exr"), core_module("image.png")
+    # The NumPy writer: the OpenEXR package would load a second OpenEXR library into
+    # Blender beside its own.
+    exr, png = core_module("image.exr_numpy"), core_module("image.png")
     errors = _errors()
     try:
         prepared.exr_path.parent.mkdir(parents=True, exist_ok=True)
@@ -238,7 +296,7 @@ def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
             prepared.exr_path, rgba, depth=layers.exr_depth(z), attributes=attrs, multilayer=True
         )
         if prepared.png_path is not None:
-            if all(job.tf.kind == "xray" for job in prepared.jobs):
+            if prepared.jobs and all(job.tf.kind == "xray" for job in prepared.jobs):
                 # An X-ray image is emission only: shown over black, at an automatic exposure.
                 flat = rgba.copy()
                 flat[..., 3] = 1.0
@@ -247,7 +305,7 @@ def _write_files(prepared: Prepared, rgba, z, attrs) -> None:
                 png.write_png(prepared.png_path, rgba)
 
 
-def _image(name: str, width: int, height: int, is_data: bool) -> bpy.types.Image:
+def _image(name: str, width: int, height: int, is_data: bool, empty) -> bpy.types.Image:
     img = bpy.data.images.get(name)
     if img is not None and img.source != "GENERATED":
         raise _errors().CvrSettingsError(
@@ -262,6 +320,10 @@ def _image(name: str, width: int, height: int, is_data: bool) -> bpy.types.Image
         img.scale(width, height)
     img.alpha_mode = "PREMUL"
     img.colorspace_settings.is_data = is_data
+    # What Blender regenerates the image with when a saved .blend is opened (the pixels
+    # of a generated image are not saved): an empty layer, never opaque black.
+    if tuple(img.generated_color) != tuple(empty):
+        img.generated_color = empty
     return img
 
 
@@ -275,8 +337,9 @@ def _fill(img: bpy.types.Image, pixels_top_down: np.ndarray) -> None:
 def store_images(rgba: np.ndarray, z: np.ndarray) -> tuple[bpy.types.Image, bpy.types.Image]:
     """Write the layer into the ``CVR Render`` and ``CVR Depth`` images (created if missing)."""
     h, w = rgba.shape[:2]
-    img = _image(IMAGE_NAME, w, h, is_data=False)
-    dimg = _image(DEPTH_IMAGE_NAME, w, h, is_data=True)
+    img = _image(IMAGE_NAME, w, h, False, (0.0, 0.0, 0.0, 0.0))
+    e = layers.EMPTY_Z
+    dimg = _image(DEPTH_IMAGE_NAME, w, h, True, (e, e, e, 1.0))
     _fill(img, rgba)
     d = layers.exr_depth(z)
     _fill(dimg, np.stack([d, d, d, np.ones_like(d)], axis=-1))
@@ -313,12 +376,35 @@ def _reload_file_images(path: Path) -> None:
 def publish(prepared: Prepared, rgba, z, rendered_layers, seconds: float) -> Outcome:
     """Write the files, then the images; returns the :class:`Outcome`."""
     attrs = layers.exr_attributes(prepared.jobs, rendered_layers, seconds, prepared.frame)
+    if prepared.warnings:
+        attrs["cvr.warnings"] = "; ".join(prepared.warnings)
     _write_files(prepared, rgba, z, attrs)
     store_images(rgba, z)
     _reload_file_images(prepared.exr_path)
     return Outcome(
         rgba, z, list(rendered_layers), seconds, prepared.exr_path, prepared.png_path, attrs
     )
+
+
+def render_size_of(scene: bpy.types.Scene) -> tuple[int, int]:
+    """``(width, height)`` in pixels of the scene's render (resolution times percentage)."""
+    r = scene.render
+    return render_size(r.resolution_x, r.resolution_y, r.resolution_percentage)
+
+
+def publish_empty(prepared: Prepared, scene: bpy.types.Scene) -> Outcome:
+    """An empty layer (transparent, depth :data:`~cvr_addon.layers.EMPTY_Z`) of the render
+    size, written like a rendered one: the frame shows no volume, not a stale one."""
+    w, h = render_size_of(scene)
+    rgba = np.zeros((h, w, 4), np.float32)
+    z = np.full((h, w), np.inf, np.float32)
+    attrs = {"cvr.frame": int(prepared.frame), "cvr.volumes": "[]"}
+    if prepared.warnings:
+        attrs["cvr.warnings"] = "; ".join(prepared.warnings)
+    _write_files(prepared, rgba, z, attrs)
+    store_images(rgba, z)
+    _reload_file_images(prepared.exr_path)
+    return Outcome(rgba, z, [], 0.0, prepared.exr_path, prepared.png_path, attrs)
 
 
 def render(prepared: Prepared, progress=None, cancel=None) -> Outcome:

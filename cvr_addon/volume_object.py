@@ -1,8 +1,9 @@
 """Create the Blender object of an imported volume: a proxy box carrying the compressed bytes.
 
 The object is a wire box (8 vertices, 12 edges, no faces) of the volume's
-physical size, centred at the object origin, with the axis mapping of
-:mod:`.geometry` (array axes 2, 1, 0 -> local x, y, z).  Having no faces it is
+size in units of the voxel spacing, centred at the object origin, with the axis
+mapping of :mod:`.geometry` (array axes 2, 1, 0 -> local x, y, z); the object's scale
+turns spacing units into scene units (1 mm = 0.001 m for millimetre files).  Having no faces it is
 drawn as a frame in the viewport and renders as nothing in any engine, while it
 stays in the render's depsgraph, so animated transforms are evaluated for every
 frame the volume layer is rendered (an object hidden from renders is left out of
@@ -43,12 +44,16 @@ def create_volume_object(
     prepared: PreparedVolume,
     storage_mode: str,
     sidecar_path: str = "",
+    scale: float = 1.0,
 ) -> bpy.types.Object:
     """Add a CVR object for ``prepared`` to the active collection, at the 3D cursor.
 
     ``storage_mode`` is ``"EMBEDDED"`` (bytes on the mesh) or ``"SIDECAR"``
-    (``sidecar_path``, already written, is recorded).  If anything fails, the
-    new mesh and object are removed again before the exception propagates.
+    (``sidecar_path``, already written, is recorded).  ``scale`` is the object's
+    uniform scale: scene units per unit of the voxel spacing (the box itself is in
+    spacing units).  The volume renders with the scene when the scene's layer follows
+    it (``scene.cvr.layer_with_scene``).  If anything fails, the new mesh and object are
+    removed again before the exception propagates.
     """
     mesh = bpy.data.meshes.new(prepared.name)
     obj = None
@@ -61,7 +66,9 @@ def create_volume_object(
         obj = bpy.data.objects.new(prepared.name, mesh)
         obj.display_type = "WIRE"
         obj.location = context.scene.cursor.location
+        obj.scale = (scale, scale, scale)
         _fill_settings(obj, prepared, storage_mode)
+        obj.cvr.render_with_scene = bool(getattr(context.scene.cvr, "layer_with_scene", False))
         if storage_mode == "SIDECAR":
             obj.cvr.sidecar_path = sidecar_path
         collection = context.collection or context.scene.collection

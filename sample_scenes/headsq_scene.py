@@ -91,12 +91,12 @@ def build_scene(bpy, head_path: Path, args) -> tuple:
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     t0 = time.perf_counter()
-    bpy.ops.cvr.import_volume(filepath=str(head_path), psnr=45.0)
+    bpy.ops.cvr.import_volume(filepath=str(head_path), psnr=45.0, unit="MILLIMETRE")
     import_seconds = time.perf_counter() - t0
     head = bpy.context.active_object
-    # The file is in millimetres: one Blender unit = 1 m.  Stand the head on the floor.
-    head.scale = (0.001, 0.001, 0.001)
-    head.location = (0.0, 0.0, head.dimensions.z * 0.001 / 2 + 0.005)
+    # The file's spacing is in millimetres, imported as 1 mm = 0.001 scene units (metres).
+    # Stand the head on the floor.
+    head.location = (0.0, 0.0, head.dimensions.z / 2 + 0.005)
     # Slice 1 of the file is the top of the head: turn it upright, the face along -y.
     head.rotation_euler = (math.pi, 0.0, math.radians(160.0))
     s = head.cvr

@@ -96,6 +96,7 @@ SCENE_FIELDS = {
     "write_png": "BOOLEAN",
     "resample_magnified": "BOOLEAN",
     "compositing_mode": "ENUM",
+    "layer_with_scene": "BOOLEAN",
     "last_error": "STRING",
 }
 SETTINGS_ENUMS = {
@@ -462,8 +463,13 @@ def check_panel(s: Session) -> None:
         for op in ("cvr.render", "cvr.setup_compositing", "cvr.build_preview"):
             expect(op in ops, f"panel has no {op} button")
         labels = " | ".join(name for kind, name in layout.calls if kind == "label")
-        for text in ("Size on disk", "ratio", "PSNR", "Source"):
+        for text in ("ratio", "PSNR", "Source"):
             expect(text in labels, f"panel does not show {text!r}: {labels}")
+        # Bytes inside the .blend are not "on disk"; a sidecar's are.
+        on_disk = "Size on disk" in labels
+        expect(on_disk == (storage == "SIDECAR"), f"{storage}: size label wrong: {labels}")
+        if storage == "EMBEDDED":
+            expect("inside the .blend" in labels, f"embedded size not shown: {labels}")
     # A sidecar that is not there is a message, not a traceback.
     obj.cvr.sidecar_path = str(s.scratch / "no_such_sidecar.cvr")
     layout = FakeLayout()
@@ -486,7 +492,13 @@ def check_panel(s: Session) -> None:
     layout = FakeLayout()
     layer_panel.draw(SimpleNamespace(layout=layout), SimpleNamespace(scene=scene))
     drawn = {name for kind, name in layout.calls if kind == "prop"}
-    want = {"output_path", "write_png", "resample_magnified", "compositing_mode"}
+    want = {
+        "output_path",
+        "write_png",
+        "resample_magnified",
+        "compositing_mode",
+        "layer_with_scene",
+    }
     expect(want <= drawn, f"layer panel draws {drawn}")
     labels = [name for kind, name in layout.calls if kind == "label"]
     expect("something failed" in labels and "The scene has no camera" in labels, f"{labels}")
@@ -502,8 +514,57 @@ def check_panel(s: Session) -> None:
     )
     op_cls.draw(fake_op, b.context)
     drawn = {name for kind, name in fake_op.layout.calls if kind == "prop"}
-    for name in ("block", "bits", "pad", "raw_shape", "raw_dtype", "raw_endian", "storage"):
+    for name in (
+        "block",
+        "bits",
+        "pad",
+        "raw_shape",
+        "raw_dtype",
+        "raw_endian",
+        "raw_offset",
+        "unit",
+        "storage",
+    ):
         expect(name in drawn, f"import options do not draw '{name}'")
+
+
+#: The CT head's box in metres: 64 x 64 x 93 voxels of 3.2 x 3.2 x 1.5 mm.
+HEADSQ_METRES = (64 * 3.2e-3, 64 * 3.2e-3, 93 * 1.5e-3)
+
+
+@check("install")
+def check_import_units(s: Session) -> None:
+    """The import's spacing unit: millimetres by default for NRRD, the other choices, and
+    files without a unit (.npy) taken as stored."""
+    import numpy as np
+
+    path = headsq_path()
+    if not path.is_file():
+        raise Skip(f"sample data not found: {path} (set CVR_SHARED_DATA)")
+    b = bpy()
+    want = {
+        "AUTO": HEADSQ_METRES,
+        "MILLIMETRE": HEADSQ_METRES,
+        "METRE": tuple(1000 * v for v in HEADSQ_METRES),
+        "AS_STORED": tuple(1000 * v for v in HEADSQ_METRES),
+        "MICROMETRE": tuple(1e-3 * v for v in HEADSQ_METRES),
+    }
+    for unit, dims in want.items():
+        reset()
+        expect(import_volume(filepath=str(path), unit=unit, block=16) == {"FINISHED"}, unit)
+        obj = b.data.objects["quarter"]
+        expect(close(obj.dimensions, dims, 1e-4 * max(dims)), f"{unit}: {obj.dimensions[:]}")
+    # The scene's unit scale: 1 scene unit = 1 cm gives a box 100 times as many units.
+    reset()
+    b.context.scene.unit_settings.scale_length = 0.01
+    expect(import_volume(filepath=str(path), block=16) == {"FINISHED"}, "cm scene import")
+    dims = b.data.objects["quarter"].dimensions
+    expect(close(dims, [100 * v for v in HEADSQ_METRES], 1e-3), f"cm scene: {dims[:]}")
+    reset()
+    npy = s.scratch / "units_ball.npy"
+    np.save(npy, sphere(12))
+    expect(import_volume(filepath=str(npy), block=4) == {"FINISHED"}, "npy import")
+    expect(close(b.data.objects["units_ball"].dimensions, (16, 14, 12)), "npy not as stored")
 
 
 @check("install")
@@ -531,7 +592,9 @@ def check_import_headsq(s: Session) -> None:
     expect(obj.type == "MESH" and obj.display_type in ("WIRE", "BOUNDS"), "not a wire box mesh")
     expect(len(obj.data.vertices) == 8 and len(obj.data.edges) == 12, "not an 8-vertex wire box")
     expect(len(obj.data.polygons) == 0 and not obj.hide_render, "the box must be a bare frame")
-    expect(close(obj.dimensions, (64 * 3.2, 64 * 3.2, 93 * 1.5)), f"dimensions {obj.dimensions[:]}")
+    # NRRD spacing is in millimetres: 1 mm = 0.001 m by default (the object's scale).
+    expect(close(obj.dimensions, HEADSQ_METRES), f"dimensions {obj.dimensions[:]}")
+    expect(close(obj.scale, (1e-3,) * 3, 1e-9), f"scale {obj.scale[:]}")
     xs = [v.co for v in obj.data.vertices]
     centre = [sum(c[i] for c in xs) / 8 for i in range(3)]
     expect(close(centre, (0, 0, 0)), f"box not centred at the object origin: {centre}")
@@ -578,7 +641,7 @@ def check_save_reload(s: Session) -> None:
     expect(sha(data) == s.data["headsq"]["sha"], "stored bytes changed on reload")
     decoded = codec.decode(cvrfile.from_bytes(data))
     expect(decoded.shape == (93, 64, 64), "reloaded volume does not decode")
-    expect(close(obj.dimensions, (64 * 3.2, 64 * 3.2, 93 * 1.5)), "dimensions changed")
+    expect(close(obj.dimensions, HEADSQ_METRES), "dimensions changed")
 
 
 @check("install")
@@ -628,6 +691,24 @@ def check_import_raw(s: Session) -> None:
     decoded = codec.decode(cvrfile.from_bytes(storage.payload_bytes(obj)))
     p = psnr(arr.astype(np.float32), decoded)
     expect(p > 30, f"raw volume decodes to {p:.1f} dB (byte order or axes wrong?)")
+    # A foreign header before the voxels: skipped with the dialog's Header Bytes.
+    headed = s.scratch / "headed_12x14x16.raw"
+    headed.write_bytes(b"H" * 64 + arr.tobytes())
+    kw = {"raw_shape": arr.shape, "raw_dtype": "int16", "raw_endian": "big", "block": 4}
+    expect(import_volume(filepath=str(headed), raw_offset=64, **kw) == {"FINISHED"}, "offset")
+    decoded = codec.decode(
+        cvrfile.from_bytes(storage.payload_bytes(bpy().data.objects["headed_12x14x16"]))
+    )
+    expect(psnr(arr.astype(np.float32), decoded) > 30, "header bytes not skipped")
+    # A size mismatch names the dialog's fields, not the core's keyword names.
+    try:
+        import_volume(filepath=str(headed), **kw)
+    except RuntimeError as e:
+        msg = str(e)
+        expect("Header Bytes" in msg and "raw_offset" not in msg, f"message: {msg}")
+        expect("raw_shape" not in msg and "Raw Shape" in msg, f"message: {msg}")
+    else:
+        raise AssertionError("a raw file of the wrong size was imported")
 
 
 @check("install")
@@ -1318,6 +1399,7 @@ def render_still(path: Path, compositing: bool, multilayer: bool = False) -> Non
     r.use_compositing = compositing
     set_image_format(r.image_settings, "OPEN_EXR", multilayer)
     r.image_settings.color_depth = "32"
+    r.image_settings.exr_codec = "ZIP"  # what core.image.exr_numpy reads back
     r.filepath = str(path)
     r.use_file_extension = False
     b.ops.render.render(write_still=True)
@@ -1568,6 +1650,188 @@ def check_preview(s: Session) -> None:
     expect(len(kids[0].data.vertices) == n_cells and n_cells > 0, "one point per occupied cell")
     expect(ev is not None and points, "the point cloud preview is not evaluated")
     expect(kids[0].hide_render and not kids[0].cvr.is_cvr, "fallback preview flags")
+
+
+# ------------------------------------------------- the layer follows the scene (group "render")
+#
+# Each check compares the F12 frame (bpy.ops.render.render with the compositor on) with
+# the scene's own render (compositor off, or the CVR nodes fed an empty layer): a volume
+# deleted, hidden or excluded must not show, one shown again or added must.
+
+
+def frame(path: Path):
+    """F12 with the compositor: the frame's RGBA (H, W, 4)."""
+    render_still(path, compositing=True)
+    return exr_rgba(exr_channels(path)[0])
+
+
+def plain_frame(path: Path):
+    """The scene's own render (compositor off): RGBA (H, W, 4)."""
+    render_still(path, compositing=False)
+    return exr_rgba(exr_channels(path)[0])
+
+
+def expect_frame(got, want, label: str, tol: float = 1e-3) -> None:
+    err = float(abs(got[..., :3] - want[..., :3]).max())
+    expect(err < tol, f"{label}: the frame differs from the expected one by {err:.4f}")
+
+
+def expect_volume_shown(got, plain, label: str) -> None:
+    err = float(abs(got[..., :3] - plain[..., :3]).max())
+    expect(err > 0.05, f"{label}: the frame shows no volume (max difference {err:.4f})")
+
+
+@check("registered", groups=RENDER_GROUP)
+def check_layer_follows_visibility(s: Session) -> None:
+    """Camera icon, a collection disabled for renders, a collection excluded from the view
+    layer, deleting and adding a volume: each changes the very next F12 frame."""
+    b = bpy()
+    obj = cycles_scene(s)
+    scene = b.context.scene
+    plain = plain_frame(s.scratch / "follow_plain.exr")
+    expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
+    expect(scene.cvr.layer_with_scene, "Setup Compositing did not make the layer follow")
+    shown = frame(s.scratch / "follow_shown.exr")
+    expect_volume_shown(shown, plain, "visible volume")
+    coll = b.data.collections.new("volumes")
+    scene.collection.children.link(coll)
+    coll.objects.link(obj)
+    scene.collection.objects.unlink(obj)
+    lc = b.context.view_layer.layer_collection.children["volumes"]
+    toggles = (
+        ("camera icon", lambda on: setattr(obj, "hide_render", not on)),
+        ("collection disabled for renders", lambda on: setattr(coll, "hide_render", not on)),
+        ("collection excluded from the view layer", lambda on: setattr(lc, "exclude", not on)),
+    )
+    for i, (label, toggle) in enumerate(toggles):
+        toggle(False)
+        expect_frame(frame(s.scratch / f"follow_off_{i}.exr"), plain, f"{label} off")
+        toggle(True)
+        expect_frame(frame(s.scratch / f"follow_on_{i}.exr"), shown, f"{label} on again")
+    expect(b.ops.cvr.setup_compositing(mode="Z_COMBINE") == {"FINISHED"}, "Z setup failed")
+    obj.hide_render = True
+    expect_frame(frame(s.scratch / "follow_z_hidden.exr"), plain, "Z Combine, hidden")
+    obj.hide_render = False
+    b.data.objects.remove(obj, do_unlink=True)
+    expect_frame(frame(s.scratch / "follow_deleted.exr"), plain, "volume deleted")
+    # A volume imported now renders with the scene at once.
+    b.context.view_layer.active_layer_collection = b.context.view_layer.layer_collection
+    path = s.scratch / "ball.npy"
+    expect(import_volume(filepath=str(path), block=4) == {"FINISHED"}, "second import failed")
+    added = b.data.objects["ball"]
+    expect(added.cvr.render_with_scene, "a volume added later does not render with the scene")
+    added.scale = (1.5, 1.5, 1.5)
+    added.cvr.transfer_function, added.cvr.k = "EXPONENTIAL", 6.0
+    expect_volume_shown(frame(s.scratch / "follow_added.exr"), plain, "volume added")
+
+
+@check("registered", groups=RENDER_GROUP)
+def check_layer_reopened_hidden(s: Session) -> None:
+    """A .blend saved with every volume hidden renders as the scene alone when reopened,
+    with the add-on running and without its handlers (as if it were not installed)."""
+    import numpy as np
+
+    b = bpy()
+    obj = cycles_scene(s)
+    plain = plain_frame(s.scratch / "reopen_plain.exr")
+    expect(b.ops.cvr.setup_compositing(mode="Z_COMBINE") == {"FINISHED"}, "setup failed")
+    expect_volume_shown(frame(s.scratch / "reopen_shown.exr"), plain, "before saving")
+    obj.hide_render = True
+    blend = s.scratch / "reopen_hidden.blend"
+    b.ops.wm.save_as_mainfile(filepath=str(blend))
+    reset()
+    b.ops.wm.open_mainfile(filepath=str(blend))
+    # Blender regenerates the layer images from their generated colour: empty, not black.
+    expect(float(np.abs(image_rgba("CVR Render")).max()) == 0.0, "CVR Render reopened not empty")
+    ours = _our_handlers()
+    for name, f in ours:
+        getattr(b.app.handlers, name).remove(f)
+    try:
+        expect_frame(frame(s.scratch / "reopen_no_addon.exr"), plain, "reopened, no handlers")
+    finally:
+        for name, f in ours:
+            getattr(b.app.handlers, name).append(f)
+    got = frame(s.scratch / "reopen_hidden.exr")
+    expect_frame(got, plain, "reopened with the volume hidden")
+    expect(float(got[..., 3].min()) > 0.99, "the reopened frame is not the opaque scene")
+
+
+@check("registered", groups=RENDER_GROUP)
+def check_layer_animated_visibility(s: Session) -> None:
+    """An animation whose volume is hidden on frame 2 only: frame 2 is the scene alone."""
+    b = bpy()
+    obj = cycles_scene(s)
+    scene = b.context.scene
+    plain = plain_frame(s.scratch / "anim_vis_plain.exr")
+    expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
+    for f, hidden in ((1, False), (2, True), (3, False)):
+        obj.hide_render = hidden
+        obj.keyframe_insert("hide_render", frame=f)
+    scene.frame_start, scene.frame_end = 1, 3
+    scene.frame_set(1)
+    r = scene.render
+    r.use_compositing = True
+    set_image_format(r.image_settings, "OPEN_EXR")
+    r.image_settings.exr_codec = "ZIP"
+    r.filepath = str(s.scratch / "anim_vis_####.exr")
+    r.use_file_extension = False
+    b.ops.render.render(animation=True)
+    for f in (1, 2, 3):
+        got = exr_rgba(exr_channels(s.scratch / f"anim_vis_{f:04d}.exr")[0])
+        if f == 2:
+            expect_frame(got, plain, "frame 2 (volume hidden)")
+        else:
+            expect_volume_shown(got, plain, f"frame {f}")
+
+
+@check("registered", groups=RENDER_GROUP)
+def check_layer_missing_sidecar(s: Session) -> None:
+    """F12 with a sidecar gone: the frame renders with the other volumes, and the warning
+    is in the layer file, the frame's metadata, the panel and the console."""
+    import numpy as np
+
+    b = bpy()
+    cycles_scene(s)
+    scene = b.context.scene
+    folder = s.scratch / "f12_sidecar"
+    folder.mkdir(exist_ok=True)
+    b.ops.wm.save_as_mainfile(filepath=str(folder / "scene.blend"))
+    np.save(folder / "side.npy", blob((8, 8, 8), (4, 4, 4)))
+    expect(
+        import_volume(filepath=str(folder / "side.npy"), storage="SIDECAR") == {"FINISHED"},
+        "sidecar import failed",
+    )
+    side = b.data.objects["side"]
+    side.location, side.scale = (-20.0, 0.0, 0.0), (2.0, 2.0, 2.0)
+    expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup failed")
+    plain = plain_frame(s.scratch / "side_plain.exr")
+    (folder / "side.cvr").unlink()
+    got = frame(s.scratch / "side_missing.exr")
+    expect_volume_shown(got, plain, "the embedded volume")
+    _ch, meta = exr_channels(s.scratch / "side_missing.exr")
+    note = str(meta.get("Note", ""))
+    expect("CVR warning" in note and "side.cvr" in note, f"frame metadata note: {note!r}")
+    layer_path = s.scratch / f"comp_layer_{scene.frame_current:04d}.exr"
+    _lch, lmeta = exr_channels(layer_path)
+    expect("side.cvr" in str(lmeta.get("cvr.warnings", "")), f"layer attributes {lmeta}")
+    expect([v["name"] for v in json.loads(lmeta["cvr.volumes"])] == ["ball"], "layer volumes")
+    expect("side.cvr" in scene.cvr.last_error, f"last_error {scene.cvr.last_error!r}")
+    expect(not scene.render.use_stamp_note, "the render's note was not restored")
+    b.data.objects.remove(side, do_unlink=True)
+    frame(s.scratch / "side_removed.exr")
+    expect(scene.cvr.last_error == "", f"warning kept after the fix: {scene.cvr.last_error!r}")
+
+
+@check("install", groups=BOTH)
+def check_no_second_openexr(s: Session) -> None:
+    """After imports and renders no OpenEXR Python module nor a second OpenEXR/Imath
+    library is loaded into Blender (the layer is written by core.image.exr_numpy)."""
+    expect("OpenEXR" not in sys.modules, "the OpenEXR package was imported inside Blender")
+    maps = Path("/proc/self/maps")
+    if maps.is_file():
+        libs = {line.split()[-1] for line in maps.read_text().splitlines() if "/" in line}
+        bad = sorted(p for p in libs if "openexr.libs" in p.lower() or "OpenEXR.cpython" in p)
+        expect(not bad, f"a second OpenEXR library is loaded: {bad}")
 
 
 #: Every check in running order; per group: what tests/test_blender_package.py

@@ -32,12 +32,21 @@ def volumes() -> dict[str, tuple[np.ndarray, codec.EncodeSettings]]:
         "blob_psnr45_n4": (blob, codec.EncodeSettings(block=4, psnr=45.0)),
         "blob_bits10_n4_overlap": (blob, codec.EncodeSettings(block=4, bits=10, overlap=1)),
         "noise_int16_bits6_n3": (noise, codec.EncodeSettings(block=3, bits=6)),
+        "noise_int16_psnr35_n3": (noise, codec.EncodeSettings(block=3, psnr=35.0)),
+        "blob_psnr50_n8": (blob, codec.EncodeSettings(block=8, psnr=50.0)),
     }
+
+
+def format_major(s: codec.EncodeSettings) -> int:
+    """The format version a volume encoded with ``s`` is written in."""
+    return codec.transforms.transform(s.resolved().transform).format_major
 
 
 def main() -> None:
     HERE.mkdir(parents=True, exist_ok=True)
     for name, (arr, s) in volumes().items():
+        if format_major(s) != cvrfile.VERSION[0]:
+            continue  # written in another version's folder
         cvr, decoded = HERE / f"{name}.cvr", HERE / f"{name}.decoded.npy"
         if cvr.exists() or decoded.exists():
             print(name, "kept (fixtures are append-only)")

@@ -135,3 +135,68 @@ def test_render_accepts_a_preset_and_options():
         render.render(cv, view, tf, quality="paper", compositing="layers")
     with pytest.raises(CvrSettingsError, match="batch_pixels"):
         render.RenderOptions(batch_pixels=0).resolved()
+
+
+# ---------------------------------------------------------------- import units and messages
+
+
+def test_spacing_units_map_millimetres_to_metres():
+    from cvr_addon import formats
+
+    assert formats.unit_scale("AUTO", "/d/head.nhdr") == pytest.approx(1e-3)
+    assert formats.unit_scale("AUTO", "/d/brain.nii.gz") == pytest.approx(1e-3)
+    for as_stored in ("/d/a.npy", "/d/a.raw", "/d/a.cvr", "/d/a.mrc", "/d/a.tif"):
+        assert formats.unit_scale("AUTO", as_stored) == 1.0, as_stored
+    assert formats.unit_scale("MILLIMETRE", "/d/a.npy") == pytest.approx(1e-3)
+    assert formats.unit_scale("MICROMETRE", "/d/a.tif") == pytest.approx(1e-6)
+    assert formats.unit_scale("METRE", "/d/a.nhdr") == pytest.approx(1.0)
+    assert formats.unit_scale("AS_STORED", "/d/a.nhdr") == 1.0
+    # a scene whose unit is the centimetre: 1 mm = 0.1 scene units
+    assert formats.unit_scale("AUTO", "/d/a.nrrd", 0.01) == pytest.approx(0.1)
+    assert {k for k, _l, _d in formats.UNIT_ITEMS} == {
+        "AUTO",
+        "MILLIMETRE",
+        "MICROMETRE",
+        "METRE",
+        "AS_STORED",
+    }
+    with pytest.raises(CvrSettingsError, match="unit must be one of"):
+        formats.unit_scale("FURLONG", "/d/a.nrrd")
+
+
+def test_raw_errors_name_the_dialog_fields(tmp_path):
+    from core.errors import CvrInputError
+
+    path = tmp_path / "v.raw"
+    path.write_bytes(bytes(64 + 2 * 4 * 5 * 6))
+    req = addon_pipeline.ImportRequest(
+        path=str(path), raw_shape=(4, 5, 6), raw_dtype="uint16", raw_offset=0
+    )
+    with pytest.raises(CvrInputError) as e:
+        addon_pipeline.prepare(req)
+    msg = str(e.value)
+    assert "Header Bytes" in msg and "Raw Shape" in msg and "Raw Type" in msg, msg
+    assert "raw_" not in msg, msg
+    ok = dataclasses.replace(req, raw_offset=64, block=4)
+    assert addon_pipeline.prepare(ok).shape == (4, 5, 6)
+    # every field named in a message is one the import dialog offers
+    fields = _assignments(ADDON / "import_operator.py")
+    for name, _label in addon_pipeline.RAW_FIELD_LABELS:
+        assert name in fields, name
+
+
+def test_missing_numpy_is_one_message_with_the_install_command(monkeypatch):
+    import importlib.util
+
+    import cvr_addon
+
+    assert cvr_addon.numpy_problem() is None
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "numpy" else real(name, *a)
+    )
+    msg = cvr_addon.numpy_problem("/opt/blender/4.3/python/bin/python3.11")
+    assert '"/opt/blender/4.3/python/bin/python3.11" -m pip install numpy' in msg
+    assert "\n" not in msg
+    with pytest.raises(cvr_addon.MissingDependency, match="pip install numpy"):
+        cvr_addon.register()

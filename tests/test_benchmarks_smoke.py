@@ -117,6 +117,14 @@ def test_bench_render_quick(tmp_path):
     assert {r["case"] for r in levers} >= {"default", "slabs=1"}
     assert levers[0]["slabs"] == render.QUALITY_PRESETS["balanced"].slabs_for(8)  # the default
     assert "Pinhole eye inside the volume" in report
+    assert "Worker threads" in report
+    assert all(r["max_diff"] <= 1e-6 for r in data["threads"]["rows"])
+    peers = (tmp_path / "peers_quick.md").read_text()  # the peers part's own report
+    assert "python -m benchmarks render --quick" in peers
+    if "skipped" not in data["peers"]:
+        assert json.loads((tmp_path / "peers_quick.json").read_text())["peers"]["rows"]
+        assert {r["renderer"] for r in data["peers"]["rows"]} >= {"VTK", "CVR balanced"}
+        assert "VTK against CVR" in peers and (tmp_path / "peers_quick.png").is_file()
 
 
 @pytest.mark.blender

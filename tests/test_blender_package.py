@@ -199,33 +199,16 @@ def test_zip_contents(package_zip):
         "wheels",
     }
     assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
-    # exactly the manifest's wheels: pure Python, except OpenEXR (the EXR writer, which
-    # Blender does not ship), one wheel for each platform the manifest lists and each
-    # Python Blender runs (3.11 in 4.2-5.0, 3.13 from 5.1)
+    # exactly the manifest's wheels, all pure Python: no compiled module (OpenEXR above
+    # all, whose library would clash with Blender's own) and so no platform restriction
     import tomllib
 
     meta = tomllib.loads(manifest.decode())
     listed = {w.removeprefix("./") for w in meta["wheels"]}
     assert {n for n in names if n.endswith(".whl")} == listed
-    binary = {w for w in listed if not w.endswith("-none-any.whl")}
-    assert all(w.startswith("wheels/openexr-") for w in binary)
-    tags = {"windows-x64": "win_amd64", "macos-x64": "x86_64", "macos-arm64": "arm64"}
-    tags["linux-x64"] = "manylinux_2_28_x86_64"
-    assert set(meta["platforms"]) == set(tags)
-    for platform, tag in tags.items():
-        os_part = {"windows": "win", "macos": "macosx", "linux": "manylinux"}[
-            platform.split("-")[0]
-        ]
-        for py in ("cp311", "cp313"):
-            # the file name's python, abi and platform tags, as Blender filters them
-            match = [
-                w
-                for w in binary
-                if w[:-4].split("-")[2:4] == [py, py]
-                and w[:-4].split("-")[4].startswith(os_part)
-                and w[:-4].split("-")[4].endswith(tag)
-            ]
-            assert len(match) == 1, (platform, py, match)
+    assert all(w.endswith("-none-any.whl") for w in listed), listed
+    assert not [n for n in names if "openexr" in n.lower() or "imath" in n.lower()]
+    assert "platforms" not in meta
 
 
 @pytest.mark.blender  # builds with Blender's own extension tool, shipped in bpy

@@ -147,7 +147,7 @@ def test_sampled_path_tables(monkeypatch, token_bytes):
     step agrees; packed with the sample's table, a slightly larger file that decodes the
     same."""
     vol = as_volume(blobs((64, 48, 48), seed=7))
-    s = codec.EncodeSettings(block=4, psnr=40.0)
+    s = codec.EncodeSettings(block=4, psnr=40.0, transform="dht")
     whole = codec.encode(vol, s)
     monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 100)
     monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 1500 * 64)
@@ -161,6 +161,24 @@ def test_sampled_path_tables(monkeypatch, token_bytes):
         assert 1.0 < sampled.encoded.payload.size / whole.encoded.payload.size < 1.05
 
 
+@pytest.mark.parametrize("token_bytes", [1 << 28, 1])
+def test_dct_sampled_search_lands_within_a_tenth_of_a_db(monkeypatch, token_bytes):
+    """The DCT's step searched on a sample of subcubes (packed with the sample's table or
+    not): the measured PSNR of the decoded volume meets the target and lies within 0.1 dB
+    of it, and the file is near the whole-volume search's (the MSE is not monotone in the
+    step on this synthetic volume, so either search may find the larger step)."""
+    vol = as_volume(blobs((64, 48, 48), seed=7))
+    s = codec.EncodeSettings(block=4, psnr=40.0)
+    whole = codec.encode(vol, s)
+    monkeypatch.setattr(encoder, "DCT_SEARCH_COEFFICIENTS", 300 * 64)
+    monkeypatch.setattr(encoder, "TOKEN_BYTES", token_bytes)
+    sampled = codec.encode(vol, s)
+    for cv in (whole, sampled):
+        p = codec.psnr(vol.data, codec.decode(cv), float(np.ptp(vol.data)))
+        assert 40.0 <= p <= 40.1 and cv.stats["psnr_db"] == pytest.approx(p, abs=1e-3)
+    assert 0.8 < sampled.encoded.payload.size / whole.encoded.payload.size < 1.25
+
+
 def test_sampled_misses_are_recalibrated_and_progress_never_goes_back(monkeypatch):
     """A sample that misjudges the error: the step is searched once more against the
     measured error, the target is met in a few coding passes, progress stays monotone."""
@@ -170,7 +188,7 @@ def test_sampled_misses_are_recalibrated_and_progress_never_goes_back(monkeypatc
     a[:] = 50 + 20 * np.sin(g / 9)
     a[16:32, 16:32, 16:32] += rng.normal(0, 40, (16, 16, 16))  # one textured subcube
     vol = as_volume(a)
-    s = codec.EncodeSettings(block=16, psnr=45.0)
+    s = codec.EncodeSettings(block=16, psnr=45.0, transform="dht")
     monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 100)
     monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 4 * 16**3)
     passes, seen = [], []
@@ -241,7 +259,8 @@ def _encode_peak(tmp_path, depth):
     assert isinstance(vol.data, np.memmap)
     tracemalloc.start()
     try:
-        cv = codec.encode(vol, codec.EncodeSettings(block=8, psnr=40.0))
+        # one slab in flight (each further thread holds one more slab's working set)
+        cv = codec.encode(vol, codec.EncodeSettings(block=8, psnr=40.0), threads=1)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -257,6 +276,7 @@ def test_encoding_a_mapped_volume_stays_in_bounded_memory(tmp_path, monkeypatch)
     monkeypatch.setattr(encoder, "SLAB_VOXELS", 8 * 64 * 64)
     monkeypatch.setattr(encoder, "SEARCH_COEFFICIENTS", 64 * 512)
     monkeypatch.setattr(encoder, "SAMPLE_COEFFICIENTS", 64 * 512)
+    monkeypatch.setattr(encoder, "DCT_SEARCH_COEFFICIENTS", 64 * 512)
     monkeypatch.setattr(blocks, "BATCH_VOXELS", 64 * 512)
     monkeypatch.setattr(encoder, "TOKEN_BYTES", 1)  # pack every slab at once (sample's table)
     small, large = _encode_peak(tmp_path, 64), _encode_peak(tmp_path, 512)

@@ -71,7 +71,8 @@ def test_one_subcube_read_on_its_own(tmp_path, blob):
     allspec = codec.decode_spectra(cv)
     for k in (0, 3, len(cv.block_ids) - 1):
         bid = int(cv.block_ids[k])
-        np.testing.assert_array_equal(cvrfile.read_subcube_spectrum(p, bid), allspec[k])
+        got = cvrfile.read_subcube_spectrum(p, bid)  # one subcube through the same matrices
+        np.testing.assert_allclose(got, allspec[k], rtol=0, atol=1e-12 * np.abs(allspec).max())
     if cv.empty.any():
         e = int(np.flatnonzero(cv.empty)[0])
         assert not cvrfile.read_subcube_spectrum(p, e).any()

@@ -1,4 +1,5 @@
-"""Tests of core.image.exr (OpenEXR output) and core.files.atomic (atomic replacement)."""
+"""Tests of core.image.exr (OpenEXR output), core.image.exr_numpy (the same files written with
+NumPy and zlib, checked against the OpenEXR package) and core.files.atomic (atomic replacement)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ import zlib
 import numpy as np
 import pytest
 
-from core.errors import CvrDependencyError, CvrFormatError, CvrInputError, CvrSettingsError
+from core.errors import CvrFormatError, CvrInputError, CvrSettingsError
 from core.files.atomic import atomic_write
-from core.image import exr
+from core.image import exr, exr_numpy
 
 pytest.importorskip("OpenEXR")
 
@@ -196,12 +197,29 @@ def test_half_overflow_is_refused(tmp_path):
     exr.write_exr(tmp_path / "x.exr", img)  # full float is fine
 
 
-def test_missing_openexr_is_dependency_error(tmp_path, monkeypatch):
+def test_missing_openexr_falls_back_to_the_numpy_writer(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "OpenEXR", None)
-    with pytest.raises(CvrDependencyError, match="pip install OpenEXR"):
-        exr.write_exr(tmp_path / "x.exr", _image())
-    with pytest.raises(CvrDependencyError):
-        exr.read_exr(tmp_path / "x.exr")
+    rgba = _image()
+    exr.write_exr(tmp_path / "x.exr", rgba, multilayer=True)
+    ch, attrs = exr.read_exr(tmp_path / "x.exr")
+    np.testing.assert_array_equal(ch["ViewLayer.Combined.G"], rgba[..., 1])
+    assert attrs["BlenderMultiChannel"].startswith("Blender")
+
+
+def test_inside_blender_openexr_is_never_used(tmp_path, monkeypatch):
+    """With ``bpy`` loaded (a Blender process) the OpenEXR package is not touched."""
+    import OpenEXR
+
+    def refuse(*_a, **_k):
+        raise AssertionError("OpenEXR used inside Blender")
+
+    monkeypatch.setattr(OpenEXR, "File", refuse)
+    monkeypatch.setitem(sys.modules, "bpy", type(sys)("bpy"))
+    rgba = _image(3, 4)
+    exr.write_exr(tmp_path / "b.exr", rgba, depth=np.ones((3, 4)), attributes={"cvr.k": 2})
+    ch, attrs = exr.read_exr(tmp_path / "b.exr")
+    np.testing.assert_array_equal(ch["A"], rgba[..., 3])
+    assert attrs["cvr.k"] == 2
 
 
 def test_read_errors(tmp_path):
@@ -239,6 +257,128 @@ def test_failed_write_keeps_existing_file(tmp_path, monkeypatch):
         exr.write_exr(p, _image(seed=2))
     assert p.read_bytes() == before
     assert os.listdir(tmp_path) == ["keep.exr"]
+
+
+# -- core.image.exr_numpy, read back by the OpenEXR package -----------------------------------
+
+
+def _openexr_read(path):
+    """Channels and header of ``path`` as the OpenEXR package reads them."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        header = dict(f.header())
+        channels = {n: np.array(c.pixels) for n, c in f.channels().items()}
+    return channels, header
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 7), (16, 3), (17, 3), (40, 33)])
+@pytest.mark.parametrize("compression", [exr_numpy.ZIP_COMPRESSION, exr_numpy.NO_COMPRESSION])
+@pytest.mark.parametrize("half", [False, True])
+def test_numpy_writer_is_read_by_openexr(tmp_path, shape, compression, half):
+    rng = np.random.default_rng(sum(shape))
+    rgba = _image(*shape, seed=shape[0])
+    rgba[0, 0] = (3.0, -2.0, 100.0, 1.0)  # values outside [0, 1] survive too
+    depth = rng.uniform(0.1, 500, shape).astype(np.float32)
+    depth[-1, -1] = 1e10
+    m = rng.standard_normal((4, 4))
+    attrs_in = {
+        "cvr.pixel_to_index": m,
+        "cvr.tf": "exponential",
+        "cvr.frame": -7,
+        "cvr.k": 2.5,
+        "cvr.volumes": '[{"name": "h\u00e9ad"}]',
+        "cvr.an_attribute_name_longer_than_31_characters": "long names flag",
+    }
+    p = tmp_path / "n.exr"
+    exr_numpy.write_exr(
+        p,
+        rgba,
+        depth=depth,
+        attributes=attrs_in,
+        half=half,
+        multilayer=True,
+        compression=compression,
+    )
+    ch, header = _openexr_read(p)
+    ctype = np.float16 if half else np.float32
+    assert set(ch) == {f"ViewLayer.Combined.{c}" for c in "RGBA"} | {"ViewLayer.Depth.Z"}
+    for i, c in enumerate("RGBA"):
+        assert ch[f"ViewLayer.Combined.{c}"].dtype == ctype
+        np.testing.assert_array_equal(ch[f"ViewLayer.Combined.{c}"], rgba[..., i].astype(ctype))
+    np.testing.assert_array_equal(ch["ViewLayer.Depth.Z"], depth)
+    assert header["BlenderMultiChannel"].startswith("Blender")
+    np.testing.assert_array_equal(header["cvr.pixel_to_index"], m)
+    assert [float(v) for v in header["cvr.pixel_to_index_text"].split()] == list(m.ravel())
+    for key in (
+        "cvr.tf",
+        "cvr.frame",
+        "cvr.volumes",
+        "cvr.an_attribute_name_longer_than_31_characters",
+    ):
+        assert header[key] == attrs_in[key]
+    assert header["cvr.k"] == pytest.approx(2.5)
+    assert int(header["lineOrder"].value) == 0  # INCREASING_Y: row 0 is the top
+    # and the NumPy reader gives the same channels and attributes back
+    ch2, attrs2 = exr_numpy.read_exr(p)
+    assert set(ch2) == set(ch)
+    for name in ch:
+        assert ch2[name].dtype == ch[name].dtype
+        np.testing.assert_array_equal(ch2[name], ch[name])
+    np.testing.assert_array_equal(attrs2["cvr.pixel_to_index"], m)
+    assert attrs2["cvr.volumes"] == attrs_in["cvr.volumes"] and attrs2["cvr.frame"] == -7
+
+
+def test_numpy_zip_blocks_decode_independently(tmp_path):
+    rgba = _image(6, 3)
+    rgba[0] = 1.0
+    p = tmp_path / "z.exr"
+    exr_numpy.write_exr(p, rgba)
+    raw = _raw_zip_scanlines(p)
+    for i, c in enumerate("RGBA"):
+        np.testing.assert_array_equal(raw[c], rgba[..., i])
+
+
+def test_numpy_reader_reads_openexr_files(tmp_path):
+    rgba = _image(21, 5)
+    depth = np.linspace(1, 2, 105, dtype=np.float32).reshape(21, 5)
+    p = tmp_path / "o.exr"
+    exr.write_exr(p, rgba, depth=depth, attributes={"cvr.pixel_to_index": np.eye(4)})
+    ch, attrs = exr_numpy.read_exr(p)
+    for i, c in enumerate("RGBA"):
+        np.testing.assert_array_equal(ch[c], rgba[..., i])
+    np.testing.assert_array_equal(ch["Z"], depth)
+    np.testing.assert_array_equal(attrs["cvr.pixel_to_index"], np.eye(4))
+    assert attrs["compression"] == exr_numpy.ZIP_COMPRESSION
+
+
+def test_numpy_writer_checks_like_the_openexr_writer(tmp_path):
+    with pytest.raises(CvrInputError):
+        exr_numpy.write_exr(tmp_path / "x.exr", np.zeros((2, 2, 3)))
+    with pytest.raises(CvrInputError):
+        exr_numpy.write_exr(tmp_path / "x.exr", np.full((2, 2, 4), np.nan))
+    with pytest.raises(CvrSettingsError):
+        exr_numpy.write_exr(tmp_path / "x.exr", np.zeros((2, 2, 4)), attributes={"channels": "x"})
+    with pytest.raises(CvrSettingsError):
+        exr_numpy.write_exr(tmp_path / "x.exr", np.full((2, 2, 4), 1e6), half=True)
+    assert not (tmp_path / "x.exr").exists()
+
+
+def test_numpy_reader_refuses_damaged_files(tmp_path):
+    p = tmp_path / "d.exr"
+    exr_numpy.write_exr(p, _image(20, 4))
+    good = p.read_bytes()
+    with pytest.raises(CvrInputError):
+        exr_numpy.read_exr(tmp_path / "missing.exr")
+    for bad in (b"not an exr", good[:40], good[:-10], good[:8] + b"\xff" * 30):
+        p.write_bytes(bad)
+        with pytest.raises(CvrFormatError):
+            exr_numpy.read_exr(p)
+    tiled = bytearray(good)
+    tiled[5] |= 0x02  # the tiled flag
+    p.write_bytes(bytes(tiled))
+    with pytest.raises(CvrFormatError, match="scanline"):
+        exr_numpy.read_exr(p)
 
 
 # -- core.files.atomic ---------------------------------------------------------------------------

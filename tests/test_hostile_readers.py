@@ -610,3 +610,126 @@ def test_core_imports_with_numpy_alone(tmp_path):
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
     assert out.stdout.strip() == "ok", out.stderr
+
+
+# --------------------------------------------------------------------------- VTK, Zarr, HDF5
+
+
+def zlib_bomb(inflate: int = BOMB, wbits: int = 15) -> bytes:
+    """A zlib (or gzip, ``wbits=31``) stream of ``inflate`` zero bytes (level 9, ~1000:1)."""
+    import io
+
+    out = io.BytesIO()
+    c = zlib.compressobj(9, zlib.DEFLATED, wbits)
+    write_zeros(out, c, inflate)
+    out.write(c.flush())
+    return out.getvalue()
+
+
+def vti_text(extent: str, array: str, appended: bytes = b"", top: str = "") -> bytes:
+    head = (
+        f'<VTKFile type="ImageData" version="1.0" byte_order="LittleEndian" '
+        f'header_type="UInt32"{top}>\n'
+        f'<ImageData WholeExtent="{extent}" Origin="0 0 0" Spacing="1 1 1">\n'
+        f'<Piece Extent="{extent}"><PointData>{array}</PointData></Piece>\n</ImageData>\n'
+    )
+    tail = b""
+    if appended:
+        tail = b'<AppendedData encoding="raw">\n_' + appended + b"\n</AppendedData>\n"
+    return head.encode() + tail + b"</VTKFile>\n"
+
+
+def test_vti_zlib_block_bomb_is_refused(tmp_path):
+    """A 4x4x4 uint8 array whose one zlib block inflates to 200 MiB."""
+    bomb = zlib_bomb()
+    header = struct.pack("<4I", 1, 64, 0, len(bomb))
+    array = '<DataArray type="UInt8" Name="a" format="appended" offset="0"/>'
+    p = tmp_path / "bomb.vti"
+    p.write_bytes(
+        vti_text("0 3 0 3 0 3", array, header + bomb, ' compressor="vtkZLibDataCompressor"')
+    )
+    assert p.stat().st_size < 2 * MIB
+    refused_small(p, "inflates past its declared 64 bytes")
+    assert_one_line_error(encode(p, tmp_path), "bomb.vti", "inflates past")
+
+
+def test_vti_and_vtk_sizes_checked_against_the_file(tmp_path):
+    array = '<DataArray type="Float32" Name="a" format="appended" offset="0"/>'
+    p = tmp_path / "short.vti"
+    p.write_bytes(vti_text("0 999 0 999 0 999", array, struct.pack("<I", 4 * 10**9 % 2**32)))
+    refused_small(p, "4,000,000,000 bytes", "truncated")
+    p = tmp_path / "huge.vti"
+    p.write_bytes(vti_text("0 99999999 0 99999999 0 99999999", array, b"\0" * 8))
+    refused_small(p, "MAX_VOXELS")
+    p = tmp_path / "short.vtk"
+    p.write_bytes(
+        b"# vtk DataFile Version 3.0\nt\nBINARY\nDATASET STRUCTURED_POINTS\n"
+        b"DIMENSIONS 1000 1000 1000\nPOINT_DATA 1000000000\nSCALARS s float\n"
+        b"LOOKUP_TABLE default\n" + bytes(64)
+    )
+    refused_small(p, "4,000,000,000 bytes of data", "truncated")
+    assert_one_line_error(encode(p, tmp_path), "short.vtk", "truncated")
+
+
+def test_vti_entity_expansion_is_refused(tmp_path):
+    lol = "".join(f'<!ENTITY l{k} "{f"&l{k - 1};" * 10}">' for k in range(1, 10))
+    p = tmp_path / "laughs.vti"
+    p.write_text(
+        f'<?xml version="1.0"?>\n<!DOCTYPE VTKFile [<!ENTITY l0 "lol">{lol}]>\n'
+        '<VTKFile type="ImageData"><ImageData WholeExtent="0 0 0 0 0 0">&l9;</ImageData>'
+        "</VTKFile>\n"
+    )
+    refused_small(p, "document type declaration")
+
+
+def test_zarr_gzip_chunk_bomb_is_refused(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    import numcodecs
+
+    store = tmp_path / "bomb.zarr"
+    zarr.create_array(store=str(store), shape=(64, 64, 64), chunks=(64, 64, 64), dtype="u1",
+                      zarr_format=2, compressors=numcodecs.GZip())[:] = 1  # fmt: skip
+    (store / "0.0.0").write_bytes(zlib_bomb(wbits=31))
+    refused_small(store, "holds more than the 262,144 bytes")
+    assert_one_line_error(encode(store, tmp_path), "bomb.zarr", "holds more than")
+
+
+def test_zarr_chunk_that_is_a_device_is_refused(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    store = tmp_path / "dev.zarr"
+    zarr.create_array(store=str(store), shape=(4, 4, 4), chunks=(4, 4, 4), dtype="u1",
+                      zarr_format=2, compressors=None)[:] = 1  # fmt: skip
+    (store / "0.0.0").unlink()
+    (store / "0.0.0").symlink_to("/dev/zero")
+    refused_small(store, "a device")
+
+
+def test_zarr_metadata_bounded(tmp_path):
+    pytest.importorskip("zarr")
+    store = tmp_path / "deep.zarr"
+    store.mkdir()
+    (store / ".zarray").write_text("[" * 100000 + "]" * 100000)
+    out, _ = peak_of(io_formats.read, store)
+    assert type(out).__name__ in ("CvrFormatError", "CvrInputError"), out
+    assert "nested deeper" in str(out)
+
+
+def test_hdf5_deflate_chunk_bomb_is_refused(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    p = tmp_path / "bomb.h5"
+    with h5py.File(p, "w") as f:
+        ds = f.create_dataset("v", shape=(64, 64, 64), chunks=(64, 64, 64), dtype="u1",
+                              compression="gzip")  # fmt: skip
+        ds.id.write_direct_chunk((0, 0, 0), zlib_bomb())
+    assert p.stat().st_size < 2 * MIB
+    refused_small(p, "holds more than the 262,144 bytes")
+    assert_one_line_error(encode(p, tmp_path), "bomb.h5", "holds more than")
+
+
+def test_hdf5_external_storage_is_refused(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    p = tmp_path / "ext.h5"
+    with h5py.File(p, "w") as f:
+        f.create_dataset("v", shape=(64, 64, 64), dtype="u1",
+                         external=[("/dev/zero", 0, h5py.h5f.UNLIMITED)])  # fmt: skip
+    refused_small(p, "external files")

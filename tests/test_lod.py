@@ -20,8 +20,10 @@ from tests.test_render import XRAY, density, mse255
 EXP = TransferFunction("exponential", 1.0)
 
 
-def _encode(a, n=8, overlap=0):
-    return codec.encode(as_volume(a), codec.EncodeSettings(block=n, overlap=overlap))
+def _encode(a, n=8, overlap=0, transform=None):
+    return codec.encode(
+        as_volume(a), codec.EncodeSettings(block=n, overlap=overlap, transform=transform)
+    )
 
 
 def _box_mean(dens: np.ndarray, shape_blocks, s: int) -> np.ndarray:
@@ -64,7 +66,7 @@ def test_prefix_matrix_and_coefficients_match_the_full_path(overlap):
     the full route (scatter the spectrum, :func:`lod.box_filter`) on those positions."""
     rng = np.random.default_rng(5)
     a = (rng.random((32, 24, 40)) * 50).astype(np.float32)
-    cv = _encode(a, 8, overlap)
+    cv = _encode(a, 8, overlap, "dht")
     m, n = cv.m, 8
     rows = codec.entropy_rows(cv)
     P = lod.prefix_length(m)
@@ -79,6 +81,28 @@ def test_prefix_matrix_and_coefficients_match_the_full_path(overlap):
     for s in (2, 4):
         ref = lod.box_filter(cut.reshape(-1, m, m, m), overlap, n, s).reshape(len(rows), -1)
         got = vals @ lod._prefix_box(m, overlap, n, s, "ranked", P)
+        np.testing.assert_allclose(got, ref, atol=1e-5 * np.abs(ref).max())
+
+
+def test_dct_prefix_matrix_gives_the_box_means_of_the_inverse_dct():
+    """DCT files: the prefix (``u + v + w`` up to the band) times the matrix equals the box
+    means, in space, of the inverse DCT of those coefficients alone (an independent route)."""
+    rng = np.random.default_rng(6)
+    a = (rng.random((32, 24, 40)) * 50).astype(np.float32)
+    cv = _encode(a, 8, 0, "dct")
+    m, n = cv.m, 8
+    rows = codec.entropy_rows(cv)
+    P = lod.prefix_length(m, "paper", "dct")
+    assert P == lod.prefix_length(m)  # the same band as the DHT's prefix, the same count
+    order = zigzag.coefficient_order(m, "paper")
+    vals = codec.prefix_coefficients(cv, rows, P, 0.5)
+    cut = np.zeros((len(rows), m**3))
+    cut[:, order[:P]] = vals
+    vox = codec.transforms.idct3(cut.reshape(-1, m, m, m))
+    for s in (2, 4):
+        t = n // s
+        ref = vox.reshape(-1, t, s, t, s, t, s).mean(axis=(2, 4, 6)).reshape(len(rows), -1)
+        got = vals @ lod._prefix_box(m, 0, n, s, "paper", P, "dct")
         np.testing.assert_allclose(got, ref, atol=1e-5 * np.abs(ref).max())
 
 

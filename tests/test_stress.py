@@ -668,7 +668,9 @@ def test_raycast_pixel_limit_is_exact(monkeypatch):
 
 _HUGE_EMPTY = """
 from dataclasses import replace
-base = codec.encode(as_volume(np.zeros((4, 4, 4), np.float32)), codec.EncodeSettings(block=2))
+base = codec.encode(
+    as_volume(np.zeros((4, 4, 4), np.float32)), codec.EncodeSettings(block=2, transform="dht")
+)
 s = replace(base.settings, block=64, pad=32)
 huge = replace(base, shape=(2048, 2048, 2048), grid=(32, 32, 32), settings=s,
                empty=np.ones(32 ** 3, bool),

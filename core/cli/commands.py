@@ -49,6 +49,15 @@ def _triple(kind):
     return parse
 
 
+def _threads(text: str) -> int:
+    from ..workers import check_threads
+
+    try:
+        return check_threads(text, "the value")
+    except CvrSettingsError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _pair(text: str):
     parts = text.replace("x", ",").split(",")
     if len(parts) != 2:
@@ -75,7 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     e = sub.add_parser("encode", help="compress a volume file into a .cvr")
-    e.add_argument("input", help="volume file (.npy, .nrrd/.nhdr, .nii[.gz], .mrc, .tif, raw)")
+    e.add_argument(
+        "input",
+        help="volume file (.npy, .nrrd/.nhdr, .nii[.gz], .mrc, .tif, .vtk, .vti, "
+        ".h5[:/dataset], a .zarr folder, raw)",
+    )
     e.add_argument(
         "-o", "--output", required=True, help="output .cvr path (a regular file, not the input)"
     )
@@ -98,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="frequency-dependent quantization table weight (0 = flat)",
     )
     e.add_argument("--deadzone", type=float, default=None, help="dead-zone width in [0, 0.5)")
+    e.add_argument(
+        "--transform",
+        choices=("dct", "dht"),
+        default=None,
+        help="subcube transform: dct (default; format 2) or the paper's dht (format 1; "
+        "the default with --bits or --overlap 1)",
+    )
     e.add_argument("--raw-shape", type=_triple(int), help="raw files: shape i0,i1,i2 (i2 fastest)")
     e.add_argument("--raw-dtype", help="raw files: dtype, e.g. uint8, int16, float32")
     e.add_argument("--raw-endian", choices=("little", "big"), default="little")
@@ -119,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("input")
     i.add_argument("--json", action="store_true", help="print the header and figures as JSON")
 
+    _add_render_parser(sub)
+    return p
+
+
+def _add_render_parser(sub) -> None:
+    """The ``render`` subcommand's options."""
     r = sub.add_parser("render", help="render a .cvr to OpenEXR (and optionally PNG)")
     r.add_argument("input")
     r.add_argument("-o", "--output", required=True, help="output .exr (a regular file)")
@@ -144,13 +170,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="with --method raycast: K x K rays per pixel, averaged (antialiased ground truth)",
     )
+    r.add_argument(
+        "--threads",
+        type=_threads,
+        default=None,
+        help="worker threads of a fourier render (default: $CVR_THREADS, else every core); "
+        "the image does not depend on it",
+    )
     r.add_argument("--half", action="store_true", help="write half-float channels")
     r.add_argument(
         "--preview",
         help="also write an 8-bit PNG preview here (an old preview is removed before the "
         "new EXR takes its name, so a kill never leaves a new EXR beside an old PNG)",
     )
-    return p
 
 
 def _encode(a) -> int:
@@ -176,6 +208,7 @@ def _encode(a) -> int:
         psnr=a.psnr,
         freq_weight=a.freq_weight,
         deadzone=a.deadzone,
+        transform=a.transform,
     )
     cv = codec.encode(vol, s)
     nbytes = cvrfile.write(a.output, cv)
@@ -224,12 +257,13 @@ def _info(a) -> int:
         "value_range": [h["value_min"], h["value_max"]],
         "settings": h["settings"],
         "transform": h["transform"],
+        "coder": h.get("coder", "run-length + Huffman, one stream per subcube"),
         "file_bytes": size,
         "raw_bytes": raw,
         "ratio": raw / size if size else None,
         "bits_per_voxel": 8.0 * size / max(1, int(np.prod(h["shape"]))),
         "subcubes": n_sub,
-        "empty_subcubes": n_sub - int(h["n_stored"]),
+        "empty_subcubes": st.get("n_empty", n_sub - int(h["n_stored"])),
         "psnr_db": st.get("psnr_db"),
         "max_abs_error": st.get("max_abs_error"),
         "tool": h.get("tool"),
@@ -247,6 +281,7 @@ def _info(a) -> int:
         f"{', '.join(f'{v:g}' for v in h['spacing'])}"
     )
     print(f"  values    {h['value_min']:g} .. {h['value_max']:g}")
+    print(f"  coder     {info['coder']}")
     print(
         f"  codec     {h['transform'].upper()}, n = {s['block']}, overlap {s['overlap']}, "
         f"Z = {s['pad']}, {mode}, dead zone {s['deadzone']}, table weight {s['freq_weight']}"

@@ -20,6 +20,7 @@ from ..format import cvrfile
 from ..render.camera import fit_pixel_size, orthographic_view
 from ..render.pipeline import render, render_raycast
 from ..render.transfer import TransferFunction, load_table
+from ..workers import resolve_threads
 
 __all__ = ["render_command", "render_file"]
 
@@ -45,6 +46,7 @@ def render_file(
     method: str = "fourier",
     quality: str = "balanced",
     samples: int = 1,
+    threads: int | None = None,
 ):
     """Open a .cvr, frame the default orthographic view and render it.
 
@@ -52,26 +54,30 @@ def render_file(
     for the volume; with ``size`` and no ``pixel_size``, the whole volume fitted into an
     image of that size (:func:`core.render.camera.fit_pixel_size`).
 
-    Returns ``(result, view, cv, seconds)`` where ``seconds`` is the wall time from
-    opening the file to the finished image in memory (entropy decoding included for
-    ``fourier``, full decoding for ``raycast``; file writing excluded).  ``samples`` rays
-    per pixel and axis (``raycast`` only) give the antialiased ground truth.
+    Returns ``(result, view, cv, seconds, cpu_seconds)`` where ``seconds`` is the wall time
+    from opening the file to the finished image in memory (entropy decoding included for
+    ``fourier``, full decoding for ``raycast``; file writing excluded) and ``cpu_seconds``
+    the processor time of the process over the same span, all threads.  ``samples`` rays
+    per pixel and axis (``raycast`` only) give the antialiased ground truth.  ``threads``:
+    worker threads of a ``fourier`` render (None: ``$CVR_THREADS``, else every core;
+    :mod:`core.workers`), checked before the file is read.
     """
     if samples != 1 and method != "raycast":
         raise CvrSettingsError("--supersample applies to --method raycast only")
-    t0 = time.perf_counter()
+    threads = resolve_threads(threads)
+    t0, c0 = time.perf_counter(), time.process_time()
     cv = cvrfile.read(path)
     tf = tf or TransferFunction("exponential", 1.0)
     if pixel_size is None:
         pixel_size = 1.0 if size is None else fit_pixel_size(cv.shape, view_dir, size, up=up)
     view = orthographic_view(cv.shape, view_dir, up=up, size=size, pixel_size=pixel_size)
     if method == "fourier":
-        res = render(cv, view, tf, quality=quality)
+        res = render(cv, view, tf, quality=quality, threads=threads)
     elif method == "raycast":
         res = render_raycast(cv, view, tf, samples=samples)
     else:
         raise CvrSettingsError(f"method must be 'fourier' or 'raycast', got {method!r}")
-    return res, view, cv, time.perf_counter() - t0
+    return res, view, cv, time.perf_counter() - t0, time.process_time() - c0
 
 
 def render_command(a) -> int:
@@ -82,7 +88,7 @@ def render_command(a) -> int:
 
     output_targets([a.output, a.preview], [a.input, a.table])  # before any work
     tf = _transfer(a.tf, a.k, a.table)
-    res, view, cv, seconds = render_file(
+    res, view, cv, seconds, cpu_seconds = render_file(
         a.input,
         view_dir=a.view_dir,
         up=a.up,
@@ -92,6 +98,7 @@ def render_command(a) -> int:
         method=a.method,
         quality=a.quality,
         samples=a.supersample,
+        threads=a.threads,
     )
     attrs = {
         "cvr.pixel_to_index": view.pixel_to_index,
@@ -103,6 +110,8 @@ def render_command(a) -> int:
         "cvr.block": int(cv.settings.block),
         "cvr.source": Path(a.input).name,
         "cvr.render_seconds": float(seconds),
+        "cvr.cpu_seconds": float(cpu_seconds),
+        "cvr.threads": int(res.stats.threads or 1),
         "cvr.supersample": int(a.supersample),
     }
     depth = np.where(np.isfinite(res.depth), res.depth, np.float32(1e10)).astype(np.float32)

@@ -105,13 +105,16 @@ def slab_windows(
     rows: tuple[int, int],
     offset: float = 0.0,
     dtype=np.float64,
+    edge: bool = False,
 ) -> np.ndarray:
     """The (expanded) subcubes of block rows ``b0 <= b < b1`` along axis 0, reading only
     voxel rows ``[b0*n - overlap, b1*n + overlap)`` of ``data`` (so a memory-mapped volume
     is read one slab at a time).
 
     Values are ``data - offset`` (in ``dtype``), zero outside the volume: block for block
-    equal to ``split(data - offset, n, overlap)`` restricted to those rows.  Returns a
+    equal to ``split(data - offset, n, overlap)`` restricted to those rows.  With ``edge``
+    (no overlap), voxels past the volume's far faces repeat its last voxel instead of
+    zero (the DCT codec's padding, :mod:`core.codec.transforms`).  Returns a
     read-only view of shape ``(b1 - b0, g1, g2, m, m, m)``, block ``(b, i1, i2)`` being flat
     block ``(b0 + b) * g1 * g2 + i1 * g2 + i2``.
     """
@@ -130,6 +133,11 @@ def slab_windows(
     part[...] = data[s0:s1]
     if offset:
         part -= offset
+    if edge and overlap == 0:
+        e0, e1, e2 = s1 - lo, data.shape[1], data.shape[2]
+        padded[e0:] = padded[e0 - 1 : e0]
+        padded[:, e1:] = padded[:, e1 - 1 : e1]
+        padded[:, :, e2:] = padded[:, :, e2 - 1 : e2]
     return sliding_window_view(padded, (m, m, m))[::n, ::n, ::n]
 
 
@@ -148,23 +156,27 @@ def assemble(
     (zeros by default).  Returns ``out`` (float32 unless ``out`` says otherwise).
     """
     grid = block_grid(shape, n)
-    full = tuple(g * n for g in grid)
     if out is None:
         out = np.zeros(shape, dtype=np.float32)
     core = blocks[:, overlap : overlap + n, overlap : overlap + n, overlap : overlap + n]
     if ids is None:
         ids = np.arange(int(np.prod(grid)))
     ids = np.asarray(ids, dtype=np.int64)
-    if tuple(full) == tuple(shape) and out.flags.c_contiguous:
-        # View the output as (g0, n, g1, n, g2, n) and scatter whole blocks at once.
-        view = out.reshape(grid[0], n, grid[1], n, grid[2], n)
-        b0, b1, b2 = np.unravel_index(ids, grid)
-        view[b0, :, b1, :, b2, :] = core
-        return out
-    tmp = np.zeros(full, dtype=out.dtype)
-    tmp[: shape[0], : shape[1], : shape[2]] = out
-    assemble(blocks, full, n, overlap, ids, tmp)
-    out[...] = tmp[: shape[0], : shape[1], : shape[2]]
+    b = np.stack(np.unravel_index(ids, grid), axis=1)
+    whole = np.array([s // n for s in shape], np.int64)  # blocks wholly inside the volume
+    inner = np.all(b < whole, axis=1)
+    if inner.any():
+        # View the whole-block part of the output as (g0, n, g1, n, g2, n) (splitting an
+        # axis never copies) and scatter those blocks at once; only these voxels are written.
+        w = tuple(int(g) * n for g in whole)
+        view = out[: w[0], : w[1], : w[2]].reshape(whole[0], n, whole[1], n, whole[2], n)
+        bi = b[inner]
+        view[bi[:, 0], :, bi[:, 1], :, bi[:, 2], :] = core[inner]
+    for k in np.flatnonzero(~inner):  # edge blocks, cropped to the volume (a surface's worth)
+        lo = b[k] * n
+        hi = np.minimum(lo + n, shape)
+        ext = hi - lo
+        out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = core[k, : ext[0], : ext[1], : ext[2]]
     return out
 
 

@@ -1,27 +1,41 @@
 """Voxels back from a :class:`CompressedVolume` (Fig. 1b): the whole volume
 (:func:`decode`) or one index box of it (:func:`decode_box`), by the inverse DHT of
-Eq. 12 of the dequantized spectra."""
+Eq. 12 of the dequantized spectra (or the stored DCT's inverse)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import CvrSettingsError
-from . import blocks, hartley
+from ..workers import Workers, resolve_threads
+from . import blocks, hartley, transforms
 from .model import CompressedVolume, add_offset, wide_range
 from .settings import Progress
-from .spectra import decode_spectra, render_spectra
+from .spectra import entropy_rows, render_spectra, rows_to_coefficients
 
 __all__ = ["decode", "decode_box", "MAX_DECODE_VOXELS"]
 
 MAX_DECODE_VOXELS = 1 << 31  # 8 GiB of float32: decode() refuses larger outputs up front
 
 
-def decode(cv: CompressedVolume, progress: Progress | None = None) -> np.ndarray:
+def _voxels(cv: CompressedVolume, ids: np.ndarray) -> np.ndarray:
+    """Voxel blocks (B, m, m, m) float64 of non-empty subcubes ``ids``, minus the value
+    offset: the stored transform's inverse of their dequantized coefficients."""
+    rows = entropy_rows(cv, ids)
+    tr = transforms.transform(cv.transform)
+    return tr.inverse(rows_to_coefficients(rows, cv.step_base, cv.dc_step, cv.settings))
+
+
+def decode(
+    cv: CompressedVolume, progress: Progress | None = None, threads: int | None = None
+) -> np.ndarray:
     """Reconstruct the volume (Fig. 1b): float32 array of the true shape, original value offset.
 
-    Refuses (CvrSettingsError) volumes over ``MAX_DECODE_VOXELS`` voxels before allocating;
-    render such volumes straight from the compressed data instead, in bounded memory.
+    Batches of subcubes are decoded by ``threads`` worker threads (default: every core,
+    :func:`core.workers.resolve_threads`); each writes its own subcubes' voxels, so the
+    result does not depend on the count.  Refuses (CvrSettingsError) volumes over
+    ``MAX_DECODE_VOXELS`` voxels before allocating; render such volumes straight from the
+    compressed data instead, in bounded memory.
     """
     nvox = int(cv.shape[0]) * int(cv.shape[1]) * int(cv.shape[2])
     if nvox > MAX_DECODE_VOXELS:
@@ -34,14 +48,21 @@ def decode(cv: CompressedVolume, progress: Progress | None = None) -> np.ndarray
     out = np.full(cv.shape, cv.value_min, np.float32) if wide else np.zeros(cv.shape, np.float32)
     ids = cv.block_ids
     per = blocks.batch_size(cv.m)
-    for start in range(0, len(ids), per):
-        b = ids[start : start + per]
-        vox = hartley.idht3(decode_spectra(cv, b))
+    batches = [ids[i : i + per] for i in range(0, len(ids), per)]
+    workers = Workers(resolve_threads(threads))
+
+    def one(b: np.ndarray) -> None:
+        vox = _voxels(cv, b)
         if wide:
             add_offset(vox, cv.value_min)
-        blocks.assemble(vox, cv.shape, n, ov, b, out)
+        blocks.assemble(vox, cv.shape, n, ov, b, out)  # disjoint voxels per subcube
+
+    for g in range(0, len(batches), workers.threads):
+        group = batches[g : g + workers.threads]
+        workers.map(one, group)
         if progress:
-            progress((start + len(b)) / max(1, len(ids)), "decoding subcubes")
+            done = min(len(ids), (g + len(group)) * per)
+            progress(done / max(1, len(ids)), "decoding subcubes")
     if cv.value_min != 0 and not wide:
         out += np.float32(cv.value_min)
     return out

@@ -4,11 +4,13 @@ Pipeline per subcube (all subcubes batched through each stage):
 
 1. subtract the volume minimum, so background is 0 and zero padding means "empty";
 2. split into n^3 subcubes (optionally the paper's (n+2)^3 overlap) -- :mod:`core.codec.blocks`;
-3. 3-D DHT, Eq. 12 -- :mod:`core.codec.hartley`;
+3. the orthonormal 3-D DCT-II, or the paper's DHT of Eq. 12 -- :mod:`core.codec.transforms`;
 4. quantize, Eqs. 2-4 or a PSNR target -- :mod:`core.codec.quantize`,
    :mod:`core.codec.rate_control`;
 5. 3-D zig-zag order -- :mod:`core.codec.zigzag`;
-6. run-length + canonical Huffman coding, one stream per subcube -- :mod:`core.codec.entropy`.
+6. run-length + canonical Huffman coding, one stream per subcube -- :mod:`core.codec.entropy`;
+   for the DCT the DC values form one plane of their own (:mod:`core.codec.dc_plane`) and
+   a subcube's stream holds only its AC coefficients (none when they are all zero).
 
 The encoder reads the volume in slabs of whole subcube rows along axis 0
 (``SLAB_VOXELS``), so a memory-mapped volume larger than memory (see
@@ -30,13 +32,14 @@ import numpy as np
 
 from ..errors import CvrSettingsError
 from ..volume import Volume
-from . import blocks, hartley, quantize, rate_control, zigzag
+from ..workers import Workers, resolve_threads
+from . import blocks, dc_plane, quantize, rate_control, transforms, zigzag
 from .entropy import encode_token_parts, join_encoded
 from .huffman import HuffmanTable
 from .model import CompressedVolume, add_offset, wide_range
 from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
 from .settings import Cancel, EncodeSettings, Progress, check_cancel
-from .spectra import rows_to_spectra
+from .spectra import rows_to_coefficients
 
 __all__ = ["encode"]
 
@@ -50,6 +53,11 @@ SLAB_VOXELS = 1 << 22
 # transforms and codes slab by slab.
 SEARCH_COEFFICIENTS = 1 << 25
 SAMPLE_COEFFICIENTS = 1 << 22
+# The DCT codec searches its (continuous) step on at most this many coefficients, a fixed
+# random sample of subcubes above it: its MSE is exact per subcube by Parseval, so a sample
+# of 8192 subcubes lands within a few hundredths of a dB (the coding pass measures the
+# whole volume and rescales the step when it lands further off).
+DCT_SEARCH_COEFFICIENTS = 1 << 22
 # A sampled volume keeps its run-length tokens (6 bytes each) for one optimal Huffman
 # table while they take at most this much; beyond it, slabs are packed with the table of
 # the sample's tokens as they are coded (slightly larger payloads).
@@ -58,6 +66,12 @@ TOKEN_BYTES = 1 << 28
 # codes); below the target or further above, the step is searched once more on the sample
 # against the measured error, at the cost of a second coding pass.
 SAMPLE_TOLERANCE_DB = 1.0
+# The DCT codec's step is continuous: a pass landing more than this above the target (a
+# sampled search's misjudgement) is coded again with the step rescaled by the measured
+# miss, at most DCT_RETRIES times; a pass below the target is always coded again.
+DCT_TOLERANCE_DB = 0.08
+DCT_RETRIES = 3
+MAX_CODE = quantize.MAX_STEP_CODE  # the DCT's step code is informative: kept in range
 
 
 def _monotone(progress: Progress) -> Progress:
@@ -102,15 +116,20 @@ def _nonzero_blocks(
     slabs: list,
     cancel: Cancel | None,
     dtype: type = np.float32,
+    workers: Workers | None = None,
 ) -> np.ndarray:
     """Flat ids of blocks whose (expanded) region holds a voxel other than ``vmin``."""
     grid = blocks.block_grid(data.shape, n)
-    out = []
-    for rows in slabs:
-        check_cancel(cancel)
+    workers = workers or Workers(1)
+
+    def live(rows: tuple[int, int]) -> np.ndarray:
         win = blocks.slab_windows(data, n, overlap, rows, vmin, dtype)
-        live = (win != 0).any(axis=(3, 4, 5)).reshape(-1)
-        out.append(_slab_ids(rows, grid, np.flatnonzero(live)))
+        return _slab_ids(rows, grid, np.flatnonzero((win != 0).any(axis=(3, 4, 5)).reshape(-1)))
+
+    out = []
+    for g in range(0, len(slabs), workers.threads):
+        check_cancel(cancel)
+        out += workers.map(live, slabs[g : g + workers.threads])
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
 
@@ -146,7 +165,11 @@ class _Scan:
 
 
 def _scan(
-    data: np.ndarray, s: EncodeSettings, cancel: Cancel | None, progress: Progress | None
+    data: np.ndarray,
+    s: EncodeSettings,
+    cancel: Cancel | None,
+    progress: Progress | None,
+    workers: Workers,
 ) -> _Scan:
     """Value range, empty subcubes and the step search's sample of a volume."""
     n, ov = s.block, s.overlap
@@ -157,37 +180,63 @@ def _scan(
     if progress:
         progress(0.0, "finding empty subcubes")
     ids = (
-        _nonzero_blocks(data, vmin, n, ov, slabs, cancel, np.float64 if wide else np.float32)
+        _nonzero_blocks(
+            data, vmin, n, ov, slabs, cancel, np.float64 if wide else np.float32, workers
+        )
         if vmax - vmin > 0
         else np.zeros(0, dtype=np.int64)
     )
     # Every non-empty subcube's spectrum while they fit the search budget (the usual case);
     # above it a fixed random sample for the step search, and the coding pass transforms
     # each slab again.
-    whole = len(ids) * m**3 <= SEARCH_COEFFICIENTS
+    budget = SEARCH_COEFFICIENTS if s.transform == "dht" else DCT_SEARCH_COEFFICIENTS
+    whole = len(ids) * m**3 <= budget
     if whole:
         sample = ids
     else:
+        size = SAMPLE_COEFFICIENTS if s.transform == "dht" else DCT_SEARCH_COEFFICIENTS
         pick = np.random.default_rng(0).choice(
-            len(ids), max(1, min(len(ids), SAMPLE_COEFFICIENTS // m**3)), replace=False
+            len(ids), max(1, min(len(ids), size // m**3)), replace=False
         )
         sample = ids[np.sort(pick)]
     grid = blocks.block_grid(data.shape, n)
     return _Scan(tuple(data.shape), vmin, vmax, grid, slabs, ids, sample, whole)
 
 
+class _SlabBlocks:
+    """The subcubes of one slab of block rows (voxels minus ``vmin``, padded past the
+    volume's far faces as the transform wants: zero for the DHT, the edge voxel for the
+    DCT), gathered a batch at a time: ``blocks[local]`` copies only the subcubes asked for
+    (local numbers: C order within the slab) as (B, m, m, m)."""
+
+    def __init__(self, data: np.ndarray, s: EncodeSettings, rows: tuple[int, int], vmin: float):
+        edge = transforms.transform(s.transform).edge_padding == "edge"
+        self.win = blocks.slab_windows(data, s.block, s.overlap, rows, vmin, edge=edge)
+
+    def __getitem__(self, local: np.ndarray) -> np.ndarray:
+        i0, i1, i2 = np.unravel_index(np.asarray(local, np.int64), self.win.shape[:3])
+        return self.win[i0, i1, i2]
+
+
+def _windows(data: np.ndarray, s: EncodeSettings, rows: tuple[int, int], vmin: float):
+    """:class:`_SlabBlocks` of the slab ``rows``."""
+    return _SlabBlocks(data, s, rows, vmin)
+
+
 def _slab_spectra(
-    data: np.ndarray, vmin: float, n: int, overlap: int, rows: tuple[int, int], ids: np.ndarray
+    data: np.ndarray, vmin: float, s: EncodeSettings, rows: tuple[int, int], ids: np.ndarray
 ) -> np.ndarray:
-    """DHT (Eq. 12) of subcubes ``ids`` (all inside the slab ``rows``), float64 (B, m, m, m)."""
-    grid = blocks.block_grid(data.shape, n)
-    m = n + 2 * overlap
-    win = blocks.slab_windows(data, n, overlap, rows, vmin).reshape(-1, m, m, m)
+    """Coefficients (DCT or DHT) of subcubes ``ids`` (all inside the slab ``rows``),
+    float64 (B, m, m, m)."""
+    grid = blocks.block_grid(data.shape, s.block)
+    m = s.block + 2 * s.overlap
+    tr = transforms.transform(s.transform)
+    win = _windows(data, s, rows, vmin)
     local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
     out = np.empty((len(ids), m, m, m), dtype=np.float64)
     per = blocks.batch_size(m)
     for i in range(0, len(ids), per):
-        out[i : i + per] = hartley.dht3(win[local[i : i + per]])
+        out[i : i + per] = tr.forward(win[local[i : i + per]])
     return out
 
 
@@ -198,22 +247,27 @@ def _spectra(
     cancel: Cancel | None,
     progress: Progress | None,
     frac: tuple[float, float],
+    workers: Workers,
 ) -> np.ndarray:
-    """DHT (Eq. 12) of the sampled subcubes, float64 (B, m, m, m), slab by slab."""
-    n, ov = s.block, s.overlap
-    m = n + 2 * ov
+    """Coefficients (DCT or DHT) of the sampled subcubes, float64 (B, m, m, m), slab by
+    slab, as many slabs at once as ``workers`` has threads."""
+    m = s.block + 2 * s.overlap
     ids = scan.sample
     out = np.empty((len(ids), m, m, m), dtype=np.float64)
-    for rows in scan.slabs:
-        check_cancel(cancel)
+
+    def fill(rows: tuple[int, int]) -> int:
         sl = _in_slab(ids, rows, scan.grid)
         if sl.stop > sl.start:
-            out[sl] = _slab_spectra(data, scan.vmin, n, ov, rows, ids[sl])
+            out[sl] = _slab_spectra(data, scan.vmin, s, rows, ids[sl])
+        return sl.stop
+
+    k = workers.threads
+    for g in range(0, len(scan.slabs), k):
+        check_cancel(cancel)
+        done = max(workers.map(fill, scan.slabs[g : g + k]))
         if progress is not None:
-            progress(
-                frac[0] + (frac[1] - frac[0]) * sl.stop / max(1, len(ids)),
-                "transforming subcubes",
-            )
+            frac_done = frac[0] + (frac[1] - frac[0]) * done / max(1, len(ids))
+            progress(frac_done, "transforming subcubes")
     return out
 
 
@@ -232,8 +286,9 @@ def _coded_rows(
         codes = np.where(R > 0, rate_control.bits_codes(R, s.bits), base).astype(np.int64)
     else:
         codes = np.full(len(spec), base, dtype=np.int64)
+    steps = quantize.step_from_code(codes) if s.transform == "dht" else np.full(len(spec), dc_step)
     q = quantize.quantize_rows(
-        spec, quantize.step_from_code(codes), table, dc_step, s.deadzone, order
+        spec, steps, table, dc_step, s.deadzone, order
     )
     return np.concatenate([(codes - base)[:, None], q], axis=1)
 
@@ -245,10 +300,9 @@ def _sample_table(spec: np.ndarray, base: int, dc_step: float, s: EncodeSettings
     m = s.block + 2 * s.overlap
     table = quantize.frequency_table(m, s.freq_weight)
     order = zigzag.coefficient_order(m, s.zigzag)
-    freqs = np.bincount(
-        tokenize_rows(_coded_rows(spec, base, dc_step, table, order, s)).symbols,
-        minlength=NUM_SYMBOLS,
-    )
+    q_rows = _coded_rows(spec, base, dc_step, table, order, s)
+    rows_st, _ = _stream_rows(q_rows, np.arange(len(q_rows)), s)
+    freqs = np.bincount(tokenize_rows(rows_st).symbols, minlength=NUM_SYMBOLS)
     return HuffmanTable.from_frequencies(4096 * freqs + valid_symbol_mask())
 
 
@@ -281,6 +335,31 @@ def _first_step(
     )  # fmt: skip
 
 
+@dataclass
+class _SlabCode:
+    """One slab coded: the coded parts (run-length tokens, or rows packed with the sampled
+    table), the ids of its non-empty subcubes with their quantized DC values, the ids of
+    the subcubes that have a stream (format 2: those with a nonzero AC coefficient; format
+    1: all non-empty ones), and the summed squared and largest voxel error."""
+
+    parts: list
+    ids: np.ndarray
+    dc: np.ndarray
+    stream_ids: np.ndarray
+    sq_err: float
+    max_err: float
+
+
+def _stream_rows(q_rows: np.ndarray, ids: np.ndarray, s: EncodeSettings):
+    """The rows a slab stores and their subcube ids: whole rows for the DHT; for the DCT
+    the AC part of the rows that have a nonzero AC coefficient (the DC goes to the plane)."""
+    if s.transform == "dht":
+        return q_rows, ids
+    ac = q_rows[:, 2:]
+    has = np.any(ac != 0, axis=1)
+    return ac[has], ids[has]
+
+
 def _code_slab(
     data: np.ndarray,
     vmin: float,
@@ -292,18 +371,20 @@ def _code_slab(
     s: EncodeSettings,
     huff: HuffmanTable | None,
     wide: bool = False,
-) -> tuple[list, np.ndarray, float, float]:
+    exact: bool = True,
+) -> _SlabCode:
     """Quantize and code the non-empty subcubes ``ids`` of one slab, batch by batch.
 
-    ``spec`` holds their spectra, or None to transform them here from the slab's voxels.
-    Returns the coded parts (run-length tokens, or rows packed with ``huff``), the ids of
-    the subcubes stored, and the summed squared and the largest voxel error over the
-    slab's true voxels of what :func:`core.codec.decode` returns (float32, with the value
-    offset: its rounding can matter when the offset dwarfs the range; ``wide``: the offset
-    added in float64, as decoding does for a :func:`wide_range`).
+    ``spec`` holds their coefficients, or None to transform them here from the slab's
+    voxels.  The errors are over the slab's true voxels of what :func:`core.codec.decode`
+    returns (float32, with the value offset: its rounding can matter when the offset
+    dwarfs the range; ``wide``: the offset added in float64, as decoding does for a
+    :func:`wide_range`); with ``exact`` False (the DCT only) from the coefficients
+    (:func:`_code_slab_dct`).
     """
     n, ov = s.block, s.overlap
     m = n + 2 * ov
+    tr = transforms.transform(s.transform)
     grid = blocks.block_grid(data.shape, n)
     order = zigzag.coefficient_order(m, s.zigzag)
     table = quantize.frequency_table(m, s.freq_weight)
@@ -311,20 +392,25 @@ def _code_slab(
     slab_shape = (z1 - z0, int(data.shape[1]), int(data.shape[2]))
     out = np.full(slab_shape, vmin, np.float32) if wide else np.zeros(slab_shape, np.float32)
     local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
-    win = None
-    if spec is None and len(ids):
-        win = blocks.slab_windows(data, n, ov, rows, vmin).reshape(-1, m, m, m)
-    parts, stored = [], []
+    win = _windows(data, s, rows, vmin) if spec is None and len(ids) else None
+    if not exact:  # the DCT's error from its coefficients (_rounding_negligible)
+        return _code_slab_dct(data, rows, ids, spec, win, dc_step, s, huff)
+    row_length = _row_length(s)
+    parts, stored, dcs, streams = [], [], [], []
     per = blocks.batch_size(m)
     for i in range(0, len(ids), per):
-        sp = spec[i : i + per] if spec is not None else hartley.dht3(win[local[i : i + per]])
+        sp = spec[i : i + per] if spec is not None else tr.forward(win[local[i : i + per]])
         q_rows = _coded_rows(sp, base, dc_step, table, order, s)
         keep = np.any(q_rows != 0, axis=1)
         q_rows = q_rows[keep]
-        stored.append(ids[i : i + per][keep])
-        tokens = tokenize_rows(q_rows)
-        parts.append(tokens if huff is None else encode_token_parts([tokens], m**3 + 1, huff))
-        vox = hartley.idht3(rows_to_spectra(q_rows, base, dc_step, s))
+        kept = ids[i : i + per][keep]
+        stored.append(kept)
+        dcs.append(q_rows[:, 1])
+        rows_st, ids_st = _stream_rows(q_rows, kept, s)
+        streams.append(ids_st)
+        tokens = tokenize_rows(rows_st)
+        parts.append(tokens if huff is None else encode_token_parts([tokens], row_length, huff))
+        vox = tr.inverse(rows_to_coefficients(q_rows, base, dc_step, s))
         if wide:
             add_offset(vox, vmin)
         blocks.assemble(vox, slab_shape, n, ov, local[i : i + per][keep], out)
@@ -334,21 +420,103 @@ def _code_slab(
     del out
     err -= data[z0:z1]
     sq, mx = float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
-    ids_out = np.concatenate(stored) if stored else np.zeros(0, dtype=np.int64)
-    return parts, ids_out, sq, mx
+
+    def cat(parts: list) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    return _SlabCode(parts, cat(stored), cat(dcs), cat(streams), sq, mx)
+
+
+def _rounding_negligible(vmin: float, vmax: float, s: EncodeSettings) -> bool:
+    """Whether float32 rounding of the decoded volume (half an ulp of its largest magnitude)
+    is under 1e-4 of the target RMS error: the coefficient error is then the decoded
+    volume's error to a thousandth of a dB."""
+    if s.psnr is None or not vmax > vmin:
+        return False
+    rms = (vmax - vmin) * 10.0 ** (-s.psnr / 20.0)
+    return max(abs(vmin), abs(vmax)) * 2.0**-24 < 1e-4 * rms
+
+
+def _code_slab_dct(
+    data: np.ndarray,
+    rows: tuple[int, int],
+    ids: np.ndarray,
+    spec: np.ndarray | None,
+    win: np.ndarray | None,
+    step: float,
+    s: EncodeSettings,
+    huff: HuffmanTable | None,
+) -> _SlabCode:
+    """:func:`_code_slab` for the DCT codec: the error of each subcube is the inverse DCT
+    of its coefficient error (orthonormal, so interior subcubes need nothing more), summed
+    and maxed over its voxels inside the volume; no slab of decoded voxels is built."""
+    n = s.block
+    tr = transforms.transform("dct")
+    grid = blocks.block_grid(data.shape, n)
+    order = zigzag.coefficient_order(n, s.zigzag)
+    table = quantize.frequency_table(n, s.freq_weight)
+    local = np.asarray(ids, dtype=np.int64) - rows[0] * grid[1] * grid[2]
+    parts, stored, dcs, streams = [], [], [], []
+    sq, mx = 0.0, 0.0
+    per = blocks.batch_size(n)
+    for i in range(0, len(ids), per):
+        sp = spec[i : i + per] if spec is not None else tr.forward(win[local[i : i + per]])
+        q_rows = _coded_rows(sp, 0, step, table, order, s)
+        err = tr.inverse(sp - rows_to_coefficients(q_rows, 0, step, s))
+        keep = np.any(q_rows != 0, axis=1)  # an all-zero row is not stored
+        inside = _inside_mask(grid, n, ids[i : i + per], data.shape)
+        if inside is not None:
+            err *= inside
+        sq += float(np.einsum("ijkl,ijkl->", err, err))
+        mx = max(mx, float(np.abs(err).max(initial=0.0)))
+        q_rows, kept = q_rows[keep], ids[i : i + per][keep]
+        stored.append(kept)
+        dcs.append(q_rows[:, 1])
+        rows_st, ids_st = _stream_rows(q_rows, kept, s)
+        streams.append(ids_st)
+        tokens = tokenize_rows(rows_st)
+        parts.append(tokens if huff is None else encode_token_parts([tokens], n**3 - 1, huff))
+
+    def cat(parts: list) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+    return _SlabCode(parts, cat(stored), cat(dcs), cat(streams), sq, mx)
+
+
+def _inside_mask(grid: tuple, n: int, ids: np.ndarray, shape: tuple) -> np.ndarray | None:
+    """1 for the voxels of subcubes ``ids`` inside the volume, 0 past its far faces
+    (float (B, n, n, n)); None when every one is whole."""
+    o = blocks.block_origins(grid, n, ids)
+    if not np.any(o + n > np.asarray(shape)):
+        return None
+    r = np.arange(n)
+    return (
+        ((o[:, 0, None, None, None] + r[None, :, None, None]) < shape[0])
+        & ((o[:, 1, None, None, None] + r[None, None, :, None]) < shape[1])
+        & ((o[:, 2, None, None, None] + r[None, None, None, :]) < shape[2])
+    ).astype(np.float64)
 
 
 @dataclass
 class _Pass:
     """One coding pass over every slab: the coded parts (run-length tokens, or rows packed
-    with ``huff`` when a sampled volume had too many tokens to keep), the ids of the
-    subcubes stored, and the summed squared and the largest voxel error."""
+    with ``huff`` when a sampled volume had too many tokens to keep), per slab the ids of
+    the non-empty subcubes, their DC values and the ids of the subcubes with a stream, and
+    the summed squared and the largest voxel error."""
 
     parts: list
     huff: HuffmanTable | None
     stored_ids: list[np.ndarray]
+    dc: list[np.ndarray]
+    stream_ids: list[np.ndarray]
     sq_err: float
     max_err: float
+
+
+def _row_length(s: EncodeSettings) -> int:
+    """Entries per stored stream row: the whole row for the DHT, the AC part for the DCT."""
+    m = s.block + 2 * s.overlap
+    return m**3 + 1 if s.transform == "dht" else m**3 - 1
 
 
 def _coding_pass(
@@ -360,30 +528,48 @@ def _coding_pass(
     dc_step: float,
     cancel: Cancel | None,
     progress: Progress | None,
+    workers: Workers,
 ) -> _Pass:
-    """Quantize and code every slab with step code ``base`` and DC step ``dc_step``."""
-    m = s.block + 2 * s.overlap
-    ps = _Pass(parts=[], huff=None, stored_ids=[], sq_err=0.0, max_err=0.0)
+    """Quantize and code every slab with step code ``base`` and DC step ``dc_step``, as
+    many slabs at once as ``workers`` has threads; results are taken in slab order, so the
+    file does not depend on the thread count."""
+    ps = _Pass([], None, [], [], [], 0.0, 0.0)
+    exact = s.transform == "dht" or scan.wide or not _rounding_negligible(scan.vmin, scan.vmax, s)
     token_bytes = 0  # run-length tokens are kept while they fit
-    for rows in scan.slabs:
-        check_cancel(cancel)
+    rl = _row_length(s)
+
+    def code(rows: tuple[int, int], huff: HuffmanTable | None) -> _SlabCode:
         sl = _in_slab(scan.ids, rows, scan.grid)
-        coded = _code_slab(
+        return _code_slab(
             data, scan.vmin, rows, scan.ids[sl], spec[sl] if scan.whole else None, base,
-            dc_step, s, ps.huff, scan.wide,
+            dc_step, s, huff, scan.wide, exact,
         )  # fmt: skip
-        ps.parts += coded[0]
-        if ps.huff is None:
-            token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in coded[0])
-            if not scan.whole and token_bytes > TOKEN_BYTES:
-                # too many to keep: these and the rest are coded with the sample's table
-                ps.huff = _sample_table(spec, base, dc_step, s)
-                ps.parts = [encode_token_parts([t], m**3 + 1, ps.huff) for t in ps.parts]
-        ps.stored_ids.append(coded[1])
-        ps.sq_err += coded[2]
-        ps.max_err = max(ps.max_err, coded[3])
-        if progress is not None and not scan.whole:
-            progress(0.8 + 0.18 * sl.stop / max(1, len(scan.ids)), "quantizing and coding")
+
+    k = workers.threads
+    for g in range(0, len(scan.slabs), k):
+        check_cancel(cancel)
+        group = scan.slabs[g : g + k]
+        huff = ps.huff
+        coded_group = workers.map(lambda r, h=huff: code(r, h), group)
+        for rows, coded in zip(group, coded_group, strict=True):
+            parts = coded.parts
+            if ps.huff is not None and huff is None:  # the table came in this group
+                parts = [encode_token_parts([t], rl, ps.huff) for t in parts]
+            ps.parts += parts
+            if ps.huff is None:
+                token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in parts)
+                if not scan.whole and token_bytes > TOKEN_BYTES:
+                    # too many to keep: these and the rest are coded with the sample's table
+                    ps.huff = _sample_table(spec, base, dc_step, s)
+                    ps.parts = [encode_token_parts([t], rl, ps.huff) for t in ps.parts]
+            ps.stored_ids.append(coded.ids)
+            ps.dc.append(coded.dc)
+            ps.stream_ids.append(coded.stream_ids)
+            ps.sq_err += coded.sq_err
+            ps.max_err = max(ps.max_err, coded.max_err)
+            if progress is not None and not scan.whole:
+                done = _in_slab(scan.ids, rows, scan.grid).stop
+                progress(0.8 + 0.18 * done / max(1, len(scan.ids)), "quantizing and coding")
     return ps
 
 
@@ -429,6 +615,7 @@ def _code_to_target(
     dc_step: float,
     cancel: Cancel | None,
     progress: Progress | None,
+    workers: Workers,
 ) -> tuple[_Pass, int, float, float, float]:
     """Coding passes until the measured PSNR meets the target (one pass in bits mode, or
     when the spectra are whole; a sampled volume is searched again once, then each miss
@@ -439,9 +626,22 @@ def _code_to_target(
     nvox = float(np.prod(data.shape))
     calibrated = scan.whole
     for attempt in range(49):
-        ps = _coding_pass(data, spec, s, scan, base, dc_step, cancel, progress)
+        ps = _coding_pass(data, spec, s, scan, base, dc_step, cancel, progress, workers)
         mse = ps.sq_err / nvox
         p = _psnr_db(mse, vrange)
+        if target is not None and s.transform == "dct":
+            if p >= target and (
+                p - target <= DCT_TOLERANCE_DB or attempt >= DCT_RETRIES or not np.isfinite(p)
+            ):
+                break
+            # the DCT's step is continuous: rescale it by the measured miss (the MSE goes
+            # as the step squared), aiming just above the target
+            dc_step *= 10.0 ** ((p - target - 0.5 * DCT_TOLERANCE_DB) / 20.0)
+            # on a grid of 1/4096 octave: the last digits of the summed error (which the
+            # slab count changes) never change the file
+            dc_step = float(2.0 ** (np.round(np.log2(dc_step) * 4096) / 4096))
+            base = int(np.clip(quantize.code_for_step(dc_step), -MAX_CODE, MAX_CODE))
+            continue
         if target is None or (p >= target and (calibrated or p - target <= SAMPLE_TOLERANCE_DB)):
             break
         if attempt == 48:
@@ -472,6 +672,7 @@ def encode(
     settings: EncodeSettings | None = None,
     progress: Progress | None = None,
     cancel: Cancel | None = None,
+    threads: int | None = None,
 ) -> CompressedVolume:
     """Compress a volume (Sec. 2, Fig. 1a).
 
@@ -485,6 +686,9 @@ def encode(
         Called as work advances (fraction in [0, 1]).
     cancel : callable() -> bool, optional
         Polled between batches; when it returns True, :class:`CvrCancelled` is raised.
+    threads : int, optional
+        Slabs transformed and coded at once (default ``$CVR_THREADS``, else the CPU
+        count: :func:`core.workers.resolve_threads`); the file is the same for any count.
 
     Returns
     -------
@@ -492,30 +696,40 @@ def encode(
     """
     t0 = time.perf_counter()
     s = (settings or EncodeSettings()).resolved()
-    m = s.block + 2 * s.overlap
     if progress is not None:
         progress = _monotone(progress)
-    scan = _scan(volume.data, s, cancel, progress)
-    spec = _spectra(volume.data, s, scan, cancel, progress, (0.02, 0.5))
+    workers = Workers(resolve_threads(threads))
+    scan = _scan(volume.data, s, cancel, progress, workers)
+    spec = _spectra(volume.data, s, scan, cancel, progress, (0.02, 0.5), workers)
     base, dc_step = _first_step(spec, s, scan, cancel, progress)
     check_cancel(cancel)
     if progress:
         progress(0.8, "entropy coding")
     ps, base, dc_step, mse, p = _code_to_target(
-        volume.data, spec, s, scan, base, dc_step, cancel, progress
+        volume.data, spec, s, scan, base, dc_step, cancel, progress, workers
     )
     del spec
     nblocks = int(np.prod(scan.grid))
     empty = np.ones(nblocks, dtype=bool)
-    empty[np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)] = False
+    stored = np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)
+    empty[stored] = False
     # the optimal table of all the tokens, unless a sampled volume had too many to keep
-    enc = join_encoded(ps.parts) if ps.huff is not None else encode_token_parts(ps.parts, m**3 + 1)
+    rl = _row_length(s)
+    enc = join_encoded(ps.parts) if ps.huff is not None else encode_token_parts(ps.parts, rl)
+    dc_enc, ac_stored = None, None
+    if s.transform == "dct":
+        dc = np.zeros(nblocks, np.int64)
+        dc[stored] = np.concatenate(ps.dc) if ps.dc else np.zeros(0, np.int64)
+        dc_enc = dc_plane.encode_plane(dc, scan.grid)
+        ac_stored = np.zeros(nblocks, dtype=bool)
+        ac_stored[np.concatenate(ps.stream_ids) if ps.stream_ids else []] = True
     stats = {
         "psnr_db": p if np.isfinite(p) else None,
         "max_abs_error": ps.max_err,
         "rmse": float(np.sqrt(mse)),
         "raw_bytes": int(volume.nbytes_source),
-        "payload_bytes": int(enc.payload.nbytes),
+        "payload_bytes": int(enc.payload.nbytes)
+        + (int(dc_enc.payload.nbytes) if dc_enc is not None else 0),
         "n_subcubes": nblocks,
         "n_empty": int(np.count_nonzero(empty)),
         "encode_seconds": time.perf_counter() - t0,
@@ -526,5 +740,6 @@ def encode(
         shape=volume.shape, spacing=volume.spacing, origin=volume.origin,
         source_dtype=volume.source_dtype, source=volume.source, value_min=scan.vmin,
         value_max=scan.vmax, settings=s, grid=scan.grid, empty=empty, step_base=int(base),
-        dc_step=float(dc_step), encoded=enc, stats=stats,
+        dc_step=float(dc_step), encoded=enc, stats=stats, dc_encoded=dc_enc,
+        ac_stored=ac_stored,
     )  # fmt: skip

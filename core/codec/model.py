@@ -23,10 +23,19 @@ FLOAT32_MAX = float(np.finfo(np.float32).max)
 class CompressedVolume:
     """A volume as per-subcube quantized spectra: what the .cvr file holds and the renderer reads.
 
-    Each non-empty subcube is one integer row ``[step_delta, dc_q, ac_q...]``:
-    ``step_delta`` is its step code minus ``step_base`` (always 0 in PSNR mode), ``dc_q``
-    the DC quantized with ``dc_step``, then the AC coefficients in zig-zag order
-    (:mod:`core.codec.zigzag`).  All-zero subcubes are flagged ``empty`` and store no stream.
+    The renderer and decoder see each non-empty subcube as one integer row
+    ``[step_delta, dc_q, ac_q...]`` (:func:`core.codec.spectra.entropy_rows`): ``step_delta``
+    is its step code minus ``step_base`` (always 0 in PSNR mode), ``dc_q`` the DC quantized
+    with ``dc_step``, then the AC coefficients in zig-zag order (:mod:`core.codec.zigzag`).
+    All-zero subcubes are flagged ``empty``.
+
+    How the rows are stored depends on the transform (``settings.transform``):
+
+    * ``dht`` (format 1): every non-empty subcube's whole row is one stream of ``encoded``;
+    * ``dct`` (format 2): the DC values of the whole grid are one plane coded apart
+      (``dc_encoded``: its 3-D Lorenzo prediction residuals, one stream per grid row of
+      subcubes, :mod:`core.codec.dc_plane`), and only the subcubes flagged ``ac_stored``
+      have a stream in ``encoded``, holding their AC coefficients (row length ``m^3 - 1``).
 
     Attributes
     ----------
@@ -48,9 +57,14 @@ class CompressedVolume:
     dc_step : float
         Quantization step of the DC coefficient.
     encoded : EncodedRows
-        Entropy-coded rows of the non-empty subcubes, in increasing subcube number.
+        Entropy-coded rows (format 1: of the non-empty subcubes; format 2: the AC
+        coefficients of the ``ac_stored`` subcubes), in increasing subcube number.
     stats : dict
         Measured figures (PSNR, max error, sizes, encode time).
+    dc_encoded : EncodedRows or None
+        Format 2: the DC plane's residual rows (``grid[0] * grid[1]`` rows of ``grid[2]``).
+    ac_stored : bool ndarray (g0*g1*g2,) or None
+        Format 2: which subcubes have an AC stream (a subset of the non-empty ones).
     """
 
     shape: tuple[int, int, int]
@@ -67,6 +81,13 @@ class CompressedVolume:
     dc_step: float
     encoded: EncodedRows
     stats: dict = field(default_factory=dict)
+    dc_encoded: EncodedRows | None = None
+    ac_stored: np.ndarray | None = None
+
+    @property
+    def transform(self) -> str:
+        """``"dht"`` (format 1) or ``"dct"`` (format 2)."""
+        return self.settings.transform or "dht"
 
     @property
     def m(self) -> int:
@@ -85,6 +106,28 @@ class CompressedVolume:
         ids = np.flatnonzero(~self.empty)
         ids.setflags(write=False)
         return ids
+
+    @cached_property
+    def stream_ids(self) -> np.ndarray:
+        """Subcube numbers of the rows of ``encoded`` (format 1: the non-empty subcubes;
+        format 2: the ``ac_stored`` ones), int64, read-only."""
+        if self.ac_stored is None:
+            return self.block_ids
+        ids = np.flatnonzero(self.ac_stored)
+        ids.setflags(write=False)
+        return ids
+
+    @cached_property
+    def dc_plane(self) -> np.ndarray | None:
+        """Format 2: every subcube's quantized DC (int64 (g0*g1*g2,), read-only), decoded
+        once from ``dc_encoded``; None for format 1 (the DC is in each row)."""
+        if self.dc_encoded is None:
+            return None
+        from .dc_plane import decode_plane
+
+        dc = decode_plane(self.dc_encoded, self.grid)
+        dc.setflags(write=False)
+        return dc
 
     @cached_property
     def bit_offsets(self) -> np.ndarray:
@@ -113,9 +156,16 @@ class CompressedVolume:
         w.setflags(write=False)
         return w
 
+    def _settings_dict(self) -> dict:
+        """The settings as stored: format 1 headers name the transform only at the top."""
+        d = asdict(self.settings)
+        if self.transform == "dht":
+            d.pop("transform")
+        return d
+
     def header(self) -> dict:
         """JSON-serialisable description (the .cvr header, docs/file-format.md)."""
-        return {
+        h = {
             "shape": list(self.shape),
             "spacing": list(self.spacing),
             "origin": list(self.origin),
@@ -123,16 +173,20 @@ class CompressedVolume:
             "source": self.source,
             "value_min": self.value_min,
             "value_max": self.value_max,
-            "settings": asdict(self.settings),
-            "transform": "dht",
+            "settings": self._settings_dict(),
+            "transform": self.transform,
             "grid": list(self.grid),
             "step_base": self.step_base,
             "dc_step": self.dc_step,
             "row_length": self.encoded.row_length,
-            "n_stored": int(np.count_nonzero(~self.empty)),
+            "n_stored": int(len(self.stream_ids)),
             "stats": self.stats,
             "tool": f"cvr {__version__}",
         }
+        if self.dc_encoded is not None:
+            h["coder"] = "rle-huffman"  # AC streams per subcube; the DC plane apart
+            h["dc_prediction"] = "lorenzo"
+        return h
 
 
 def wide_range(value_min: float, value_max: float) -> bool:

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import blocks, hartley, quantize
+from . import blocks, quantize, transforms
 from .settings import Cancel, EncodeSettings, Progress, check_cancel
 
 __all__ = ["psnr", "bits_codes", "exact_mse", "search_step"]
@@ -43,11 +43,12 @@ def _volume_sq_error(
     ids: np.ndarray,
     grid: tuple[int, int, int],
     shape: tuple[int, int, int],
+    transform: str = "dht",
 ) -> float:
     """Exact sum of squared voxel errors of one batch of subcubes ``ids`` over their own
-    voxels inside the true volume (inverse DHT of the error)."""
+    voxels inside the true volume (inverse transform of the error)."""
     r = np.arange(n)
-    err = hartley.idht3(spec - deq)
+    err = transforms.transform(transform).inverse(spec - deq)
     err = err[:, overlap : overlap + n, overlap : overlap + n, overlap : overlap + n]
     o = blocks.block_origins(grid, n, ids)
     # Only voxels inside the true shape count (blocks at the far edges are padded).
@@ -83,16 +84,22 @@ def exact_mse(
         st = np.full(len(sp), step)
         q = quantize.quantize_rows(sp, st, table, step, s.deadzone, order)
         deq = quantize.dequantize_rows(q, st, table, step, order, m)
-        total += _volume_sq_error(sp, deq, n, ov, ids[i : i + per], grid, shape)
+        total += _volume_sq_error(sp, deq, n, ov, ids[i : i + per], grid, shape, s.transform)
     return total / nvox
 
 
 def _parseval_mse(
-    flat: np.ndarray, table: np.ndarray, deadzone: float, nvox: float, cancel: Cancel | None
+    flat: np.ndarray,
+    table: np.ndarray,
+    deadzone: float,
+    nvox: float,
+    cancel: Cancel | None,
+    parseval: float,
 ) -> Callable[[int], float]:
     """The per-voxel MSE bound of step code ``code`` for the spectra ``flat`` (B, m^3):
-    for the DHT of Eq. 12 a block's summed squared voxel error is ``m^3`` times its summed
-    squared coefficient error (Parseval), counted over the whole stored block."""
+    a block's summed squared voxel error is ``parseval`` times its summed squared
+    coefficient error (``m^3`` for the DHT of Eq. 12, 1 for the orthonormal DCT), counted
+    over the whole stored block."""
     m3 = flat.shape[1]
     tab = table.reshape(1, -1)
     dz = np.full((1, m3), 0.5 - deadzone)
@@ -111,7 +118,7 @@ def _parseval_mse(
             err *= st
             err -= absx
             total += float(np.einsum("ij,ij->", err, err))
-        return m3 * total / nvox
+        return parseval * total / nvox
 
     return mse
 
@@ -175,7 +182,10 @@ def search_step(
         return 0, 1.0
     if target_mse is None:
         target_mse = vrange**2 / 10.0 ** (s.psnr / 10.0)
-    mse_parseval = _parseval_mse(spec.reshape(len(ids), m**3), table, s.deadzone, nvox, cancel)
+    tr = transforms.transform(s.transform or "dht")
+    mse_parseval = _parseval_mse(
+        spec.reshape(len(ids), m**3), table, s.deadzone, nvox, cancel, tr.parseval(m)
+    )
 
     def mse_exact(code: int) -> float:
         check_cancel(cancel)
@@ -184,7 +194,7 @@ def search_step(
     # Codes above MAX_STEP_CODE are not stored: the search treats them as failing, so a
     # volume near the float32 limits gets the largest storable (smaller, safe) step.
     top_code = quantize.MAX_STEP_CODE
-    guess = float(np.sqrt(12.0 * target_mse / m**3))
+    guess = float(np.sqrt(12.0 * target_mse / tr.parseval(m)))
     lo_code, hi_code = _bracketed(
         mse_parseval, target_mse, int(quantize.code_for_step(guess)) - 8, top_code
     )
@@ -196,4 +206,86 @@ def search_step(
         while top <= top_code and mse_exact(top) <= target_mse:
             top = min(top + 16, top_code + 1)
         code = _largest_passing(code + 1, top, mse_exact, target_mse)
+    if tr.name == "dct" and code < top_code:
+        return code, _finest_step(spec, s, table, order, ids, grid, shape, nvox, target_mse, code)
     return code, float(quantize.step_from_code(code))
+
+
+def _edge_blocks(ids: np.ndarray, n: int, grid: tuple, shape: tuple) -> np.ndarray:
+    """Which subcubes ``ids`` reach past the volume's far faces (bool)."""
+    o = blocks.block_origins(grid, n, ids)
+    return np.any(o + n > np.asarray(shape), axis=1)
+
+
+def _dct_mse(
+    spec: np.ndarray,
+    step: float,
+    s: EncodeSettings,
+    table: np.ndarray,
+    order: np.ndarray,
+    ids: np.ndarray,
+    grid: tuple,
+    shape: tuple,
+    nvox: float,
+    edge: np.ndarray,
+) -> float:
+    """Per-voxel MSE of the DCT codec with the global step ``step``: exact, by Parseval
+    (orthonormal: a subcube's squared voxel error is its squared coefficient error) for the
+    interior subcubes, by the inverse DCT over the voxels inside the volume for edge ones."""
+    m = s.block
+    flat = spec.reshape(len(spec), m**3)
+    st = step * table.reshape(1, -1)
+    dz = np.full((1, m**3), 0.5 - s.deadzone)
+    dz[0, 0] = 0.5  # the DC is plainly rounded
+    total = 0.0
+    inner = np.flatnonzero(~edge)
+    per = max(1, blocks.BATCH_VOXELS // m**3)
+    for i in range(0, len(inner), per):
+        absx = np.abs(flat[inner[i : i + per]])
+        err = np.floor(absx / st + dz)
+        err *= st
+        err -= absx
+        total += float(np.einsum("ij,ij->", err, err))
+    sel = np.flatnonzero(edge)
+    for i in range(0, len(sel), per):
+        sp = spec[sel[i : i + per]]
+        steps = np.full(len(sp), step)
+        q = quantize.quantize_rows(sp, steps, table, step, s.deadzone, order)
+        deq = quantize.dequantize_rows(q, steps, table, step, order, m)
+        total += _volume_sq_error(sp, deq, m, 0, ids[sel[i : i + per]], grid, shape, "dct")
+    return total / nvox
+
+
+#: The DCT codec's step is refined to this fraction of an octave, and aims this many dB
+#: above the target (float32 rounding of the decoded volume must not make it miss).
+STEP_RESOLUTION = 1 / 1024
+TARGET_MARGIN_DB = 0.005
+
+
+def _finest_step(
+    spec: np.ndarray,
+    s: EncodeSettings,
+    table: np.ndarray,
+    order: np.ndarray,
+    ids: np.ndarray,
+    grid: tuple,
+    shape: tuple,
+    nvox: float,
+    target_mse: float,
+    code: int,
+) -> float:
+    """The largest step in ``[step(code), step(code + 1))`` meeting ``target_mse`` (less the
+    margin), by bisection in the logarithm of the step to :data:`STEP_RESOLUTION` octave."""
+    edge = _edge_blocks(ids, s.block, grid, shape)
+    goal = target_mse * 10.0 ** (-TARGET_MARGIN_DB / 10.0)
+    lo, hi = code / 16.0, (code + 1) / 16.0  # log2 of the step
+
+    def ok(e: float) -> bool:
+        return _dct_mse(spec, 2.0**e, s, table, order, ids, grid, shape, nvox, edge) <= goal
+
+    if not ok(lo):
+        return float(2.0**lo)  # the margin is finer than a code: keep the code's own step
+    while hi - lo > STEP_RESOLUTION:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return float(2.0**lo)

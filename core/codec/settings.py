@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import CvrCancelled, CvrSettingsError
-from . import blocks, zigzag
+from . import blocks, transforms, zigzag
 
 __all__ = [
     "BITS_RANGE",
@@ -67,11 +67,18 @@ class EncodeSettings:
     freq_weight : float
         Weight of the frequency-dependent table (0 = flat, the paper's choice).
     deadzone : float or None
-        Dead-zone width theta in [0, 0.5); default 0 for ``bits`` (the paper's rounding), 0.1
-        for ``psnr`` (smaller files than 0 or 0.2 at 40-50 dB: the dead-zone levers of
-        benchmarks/bench_codec.py).
-    zigzag : str
-        "ranked" (default: paper traversal over signed-frequency ranks) or "paper".
+        Dead-zone width theta in [0, 0.5); default 0 for ``bits`` (the paper's rounding),
+        for ``psnr`` 0.1 with the DHT and 0.15 with the DCT (smaller files than either
+        side at 40-50 dB: the dead-zone levers of benchmarks/bench_codec.py).
+    zigzag : str or None
+        "ranked" (paper traversal over signed-frequency ranks) or "paper"; default: the
+        transform's ("ranked" for the DHT, "paper" for the DCT, whose indices are
+        non-negative frequencies).
+    transform : str or None
+        "dct" (the orthonormal DCT-II, format version 2) or "dht" (the paper's Hartley
+        transform, format version 1); default "dct", except "dht" for the paper's ``bits``
+        mode and for ``overlap`` = 1, which are the DHT codec's
+        (:mod:`core.codec.transforms`).
     """
 
     block: int = DEFAULT_BLOCK
@@ -81,7 +88,8 @@ class EncodeSettings:
     psnr: float | None = None
     freq_weight: float = 0.0
     deadzone: float | None = None
-    zigzag: str = "ranked"
+    zigzag: str | None = None
+    transform: str | None = None
 
     def resolved(self) -> EncodeSettings:
         """Validate and fill the defaults (mode, pad, dead zone); raises CvrSettingsError."""
@@ -101,16 +109,38 @@ class EncodeSettings:
         pad = s.block // 2 if s.pad is None else s.pad
         if not (isinstance(pad, int | np.integer) and 0 <= pad <= max_pad(s.block)):
             raise CvrSettingsError(f"padding Z must be an integer in 0..2n+2, got {pad!r}")
-        dz = (0.0 if s.bits is not None else 0.1) if s.deadzone is None else float(s.deadzone)
+        tr = s._resolved_transform()
+        dz = s._default_deadzone(tr.name) if s.deadzone is None else float(s.deadzone)
         if not 0.0 <= dz < 0.5:
             raise CvrSettingsError(f"dead zone must be in [0, 0.5), got {dz}")
-        if s.zigzag not in zigzag.ZIGZAG_MODES:
+        zz = tr.zigzag if s.zigzag is None else s.zigzag
+        if zz not in zigzag.ZIGZAG_MODES:
             raise CvrSettingsError(f"zig-zag mode must be one of {zigzag.ZIGZAG_MODES}")
         if not (np.isfinite(s.freq_weight) and 0 <= s.freq_weight <= 1e3):
             raise CvrSettingsError(
                 f"frequency table weight must be in 0..1000, got {s.freq_weight}"
             )
-        return replace(s, pad=int(pad), deadzone=dz, block=int(s.block))
+        return replace(
+            s, pad=int(pad), deadzone=dz, block=int(s.block), zigzag=zz, transform=tr.name
+        )
+
+    def _default_deadzone(self, transform: str) -> float:
+        """0 for ``bits`` (the paper's rounding); in PSNR mode 0.1 for the DHT and 0.15 for
+        the DCT (the smallest files at 40-50 dB: benchmarks/bench_codec.py, part levers)."""
+        if self.bits is not None:
+            return 0.0
+        return 0.15 if transform == "dct" else 0.1
+
+    def _resolved_transform(self) -> transforms.Transform:
+        """The transform asked for, or the default for this mode and overlap."""
+        paper_only = self.bits is not None or self.overlap
+        if self.transform is None:
+            return transforms.transform("dht" if paper_only else "dct")
+        tr = transforms.transform(self.transform)
+        if tr.name == "dct" and paper_only:
+            what = "bits mode (the paper's Eq. 4)" if self.bits is not None else "overlap"
+            raise CvrSettingsError(f"{what} is the DHT codec's: use transform 'dht'")
+        return tr
 
     @property
     def mode(self) -> str:

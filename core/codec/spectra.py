@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import CvrFormatError, CvrSettingsError
-from . import blocks, hartley, quantize, zigzag
-from .entropy import decode_rows
+from . import blocks, hartley, quantize, transforms, zigzag
+from .entropy import _stop_limit, decode_rows
 from .model import CompressedVolume
 from .settings import EncodeSettings
 
@@ -24,6 +24,7 @@ __all__ = [
     "spectra_from_rows",
     "decode_spectra",
     "rows_to_spectra",
+    "rows_to_coefficients",
     "prefix_coefficients",
     "edge_subcubes",
     "crop_to_volume",
@@ -42,6 +43,8 @@ def entropy_rows(
     The decoder advances every requested stream one token per step, so its cost per call
     is set by the longest stream: decode many subcubes per call (thousands), not a few.
     """
+    if cv.ac_stored is not None:
+        return _format2_rows(cv, ids, stop)
     stored = cv.block_ids
     if ids is None:
         rows_idx = np.arange(len(stored))
@@ -56,6 +59,11 @@ def entropy_rows(
             )
     if len(rows_idx) == 0:
         return np.zeros((0, cv.encoded.row_length), dtype=np.int32)
+    return _stream_rows(cv, rows_idx, stop)
+
+
+def _stream_rows(cv: CompressedVolume, rows_idx: np.ndarray, stop: int | None) -> np.ndarray:
+    """Entropy-decoded rows ``rows_idx`` of ``cv.encoded`` (int32)."""
     offs = cv.bit_offsets[rows_idx]
     lens = np.asarray(cv.encoded.bit_lengths, dtype=np.uint64)[rows_idx]
     return decode_rows(
@@ -68,6 +76,27 @@ def entropy_rows(
         stop=stop,
         windows=cv.payload_windows,
     )
+
+
+def _format2_rows(cv: CompressedVolume, ids: np.ndarray | None, stop: int | None) -> np.ndarray:
+    """:func:`entropy_rows` of a format-2 volume: the DC from the plane, the AC from the
+    streams of the subcubes that have one."""
+    if stop is not None:
+        stop = _stop_limit(stop, cv.m**3 + 1)  # validated as the stream decoder does
+    ids = cv.block_ids if ids is None else np.asarray(ids, dtype=np.int64)
+    if ids.size and (ids.min() < 0 or ids.max() >= cv.empty.size or cv.empty[ids].any()):
+        raise CvrSettingsError("entropy_rows: some requested subcubes are empty or out of range")
+    out = np.zeros((len(ids), cv.m**3 + 1), dtype=np.int32)
+    if not len(ids):
+        return out
+    if stop is None or stop > 1:
+        out[:, 1] = cv.dc_plane[ids]
+    have = np.flatnonzero(cv.ac_stored[ids])
+    if len(have) and (stop is None or stop > 2):
+        idx = np.searchsorted(cv.stream_ids, ids[have])
+        ac_stop = None if stop is None else stop - 2
+        out[have, 2:] = _stream_rows(cv, idx, ac_stop)
+    return out
 
 
 def spectra_from_rows(
@@ -96,6 +125,28 @@ def decode_spectra(cv: CompressedVolume, ids: np.ndarray | None = None) -> np.nd
     return spectra_from_rows(cv, entropy_rows(cv, ids))
 
 
+def rows_to_coefficients(
+    rows: np.ndarray,
+    step_base: int,
+    dc_step: float,
+    settings: EncodeSettings,
+    dtype: type = np.float64,
+    scale: float = 1.0,
+    batch_last: bool = False,
+) -> np.ndarray:
+    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to the stored
+    transform's (B, m, m, m) coefficients (DHT or DCT, ``settings.transform``; times
+    ``scale``; ``batch_last``: a view of (m, m, m, B) memory,
+    :func:`core.codec.quantize.dequantize_rows`)."""
+    m = settings.block + 2 * settings.overlap
+    steps = _row_steps(step_base, rows, dc_step, settings.transform)
+    order = zigzag.coefficient_order(m, settings.zigzag)
+    table = quantize.frequency_table(m, settings.freq_weight)
+    return quantize.dequantize_rows(
+        rows[:, 1:], steps, table, dc_step, order, m, dtype, scale, batch_last=batch_last
+    )
+
+
 def rows_to_spectra(
     rows: np.ndarray,
     step_base: int,
@@ -105,20 +156,32 @@ def rows_to_spectra(
     scale: float = 1.0,
     batch_last: bool = False,
 ) -> np.ndarray:
-    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) spectra
-    (times ``scale``; ``batch_last``: a view of (m, m, m, B) memory,
-    :func:`core.codec.quantize.dequantize_rows`)."""
-    m = settings.block + 2 * settings.overlap
-    steps = _row_steps(step_base, rows)
-    order = zigzag.coefficient_order(m, settings.zigzag)
-    table = quantize.frequency_table(m, settings.freq_weight)
-    return quantize.dequantize_rows(
-        rows[:, 1:], steps, table, dc_step, order, m, dtype, scale, batch_last=batch_last
-    )
+    """Dequantize decoded integer rows ``[step_delta, dc_q, ac_q...]`` to (B, m, m, m) DHT
+    spectra (Eq. 12; a DCT file's coefficients through the separable map of
+    :func:`core.codec.transforms.dct_to_dht`), times ``scale``; ``batch_last``: a view of
+    (m, m, m, B) memory."""
+    tr = transforms.transform(settings.transform or "dht")
+    if tr.name == "dht":
+        return rows_to_coefficients(
+            rows, step_base, dc_step, settings, dtype, scale, batch_last
+        )
+    c = rows_to_coefficients(rows, step_base, dc_step, settings, dtype, scale)
+    h = tr.to_dht(c, dtype)
+    if batch_last:
+        B, m = h.shape[0], h.shape[1]
+        mem = np.ascontiguousarray(h.reshape(B, -1).T)
+        return mem.reshape(m, m, m, B).transpose(3, 0, 1, 2)
+    return h
 
 
-def _row_steps(step_base: int, rows: np.ndarray) -> np.ndarray:
-    """Each row's AC quantization step from its step code (row column 0), float64."""
+def _row_steps(
+    step_base: int, rows: np.ndarray, dc_step: float, transform: str | None
+) -> np.ndarray:
+    """Each row's AC quantization step, float64: the DCT codec's one global step (the DC
+    step: any positive value, so a PSNR target is met closely), or the DHT codec's step
+    code (row column 0, relative to ``step_base``)."""
+    if transform == "dct":
+        return np.full(len(rows), float(dc_step))
     codes = step_base + rows[:, 0].astype(np.int64)
     if codes.size and np.abs(codes).max() > quantize.MAX_STEP_CODE:
         raise CvrFormatError("a subcube's quantization step code is out of range (corrupt data)")
@@ -132,7 +195,7 @@ def prefix_coefficients(
     first), float32 (B, count), times ``scale``: what :func:`rows_to_spectra` puts at those
     zig-zag positions, without scattering whole spectra."""
     m = cv.m
-    steps = _row_steps(cv.step_base, rows) * scale
+    steps = _row_steps(cv.step_base, rows, cv.dc_step, cv.transform) * scale
     order = zigzag.coefficient_order(m, cv.settings.zigzag)[:count]
     table = quantize.frequency_table(m, cv.settings.freq_weight).reshape(-1)[order]
     out = rows[:, 1 : 1 + count].astype(np.float32)

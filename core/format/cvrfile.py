@@ -50,12 +50,14 @@ import json
 import math
 import os
 import struct
-from dataclasses import asdict, fields, replace
+import zlib
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..codec import CompressedVolume, EncodeSettings, quantize, rows_to_spectra
+from ..codec.dc_plane import decode_plane
 from ..codec.entropy import EncodedRows, decode_rows
 from ..codec.huffman import HuffmanTable
 from ..errors import CvrFormatError, CvrInputError, CvrSettingsError
@@ -76,7 +78,9 @@ __all__ = [
 ]
 
 MAGIC = b"\x89CVR\r\n\x1a\n"
-VERSION = (1, 0)
+VERSION = (2, 0)
+#: Format majors this reader reads: 1 (the DHT codec), 2 (the DCT codec, written by default).
+READ_MAJORS = (1, 2)
 MAX_VOXELS = 2**34
 MAX_HEADER = 1 << 20
 MAX_TABLE = 1 << 16
@@ -85,12 +89,25 @@ _PRE = struct.Struct("<8sHHIIQQ")  # 36 bytes, then its CRC
 PREAMBLE = _PRE.size + 4
 
 
+def _inflate(raw: bytes, limit: int, what: str) -> bytes:
+    """A format-2 section (zlib) inflated to at most ``limit`` bytes; a larger or broken
+    stream is refused before more than ``limit + 1`` bytes exist."""
+    d = zlib.decompressobj()
+    try:
+        out = d.decompress(raw, limit + 1)
+    except zlib.error:
+        raise CvrFormatError(f".cvr {what} is not a valid zlib stream (file is corrupt)") from None
+    if len(out) > limit or d.unconsumed_tail or not d.eof or d.unused_data:
+        raise CvrFormatError(f".cvr {what} does not inflate to at most {limit} bytes (corrupt)")
+    return out
+
+
 def _crc(b: bytes | memoryview) -> int:
     return binascii.crc32(b) & 0xFFFFFFFF
 
 
-def _pack_index(empty: np.ndarray, bit_lengths: np.ndarray) -> bytes:
-    flags = np.packbits(empty.astype(np.uint8))
+def _pack_lengths(bit_lengths: np.ndarray) -> bytes:
+    """1 byte ``w``, then each stream's bit length in ``w`` bits (MSB first), byte-padded."""
     bl = np.asarray(bit_lengths, dtype=np.uint64)
     w = int(bl.max()).bit_length() if bl.size else 0
     w = max(w, 1)
@@ -99,36 +116,71 @@ def _pack_index(empty: np.ndarray, bit_lengths: np.ndarray) -> bytes:
         packed = np.packbits(bits.ravel())
     else:
         packed = np.zeros(0, dtype=np.uint8)
-    return flags.tobytes() + bytes([w]) + packed.tobytes()
+    return bytes([w]) + packed.tobytes()
 
 
-def _unpack_index(b: bytes, n_blocks: int, n_stored: int) -> tuple[np.ndarray, np.ndarray]:
+def _pack_index(empty: np.ndarray, bit_lengths: np.ndarray) -> bytes:
+    flags = np.packbits(empty.astype(np.uint8))
+    return flags.tobytes() + _pack_lengths(bit_lengths)
+
+
+def _unpack_lengths(b: bytes, count: int, what: str) -> tuple[np.ndarray, int]:
+    """The ``count`` stream lengths of :func:`_pack_lengths` at the start of ``b``, and the
+    bytes they took."""
+    if len(b) < 1:
+        raise CvrFormatError(f"index: {what} stream lengths are missing")
+    w = b[0]
+    if not 1 <= w <= 63:
+        raise CvrFormatError(f"index: invalid stream-length width {w}")
+    size = 1 + (count * w + 7) // 8
+    if len(b) < size:
+        raise CvrFormatError(f"index section is too short for the {what} stream lengths")
+    bits = np.unpackbits(np.frombuffer(b, dtype=np.uint8, count=size - 1, offset=1))
+    bits = bits[: count * w].reshape(count, w).astype(np.uint64)
+    lengths = (bits << np.arange(w - 1, -1, -1, dtype=np.uint64)).sum(axis=1, dtype=np.uint64)
+    return lengths, size
+
+
+def _unpack_index(
+    b: bytes, n_blocks: int, n_stored: int, n_dc_rows: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Flags (True: no stream), the streams' bit lengths and, for format 2
+    (``n_dc_rows`` > 0), the DC plane rows' bit lengths."""
     nf = (n_blocks + 7) // 8
     if len(b) < nf + 1:
         raise CvrFormatError("index section is too short for the subcube grid")
     flags = np.unpackbits(np.frombuffer(b, dtype=np.uint8, count=nf))[:n_blocks].astype(bool)
-    w = b[nf]
-    if not 1 <= w <= 63:
-        raise CvrFormatError(f"index: invalid stream-length width {w}")
-    if len(b) != nf + 1 + (n_stored * w + 7) // 8:
+    lengths, used = _unpack_lengths(b[nf:], n_stored, "subcube")
+    dc = None
+    if n_dc_rows:
+        dc, more = _unpack_lengths(b[nf + used :], n_dc_rows, "DC plane")
+        used += more
+    if len(b) != nf + used:
         raise CvrFormatError("index section length does not match the number of stored subcubes")
     if int(np.count_nonzero(~flags)) != n_stored:
         raise CvrFormatError("index: empty flags disagree with the number of stored subcubes")
-    bits = np.unpackbits(np.frombuffer(b, dtype=np.uint8, offset=nf + 1))[: n_stored * w]
-    bits = bits.reshape(n_stored, w).astype(np.uint64)
-    lengths = (bits << np.arange(w - 1, -1, -1, dtype=np.uint64)).sum(axis=1, dtype=np.uint64)
-    return flags, lengths
+    return flags, lengths, dc
+
+
+def _sections(cv: CompressedVolume) -> tuple[int, bytes, bytes, bytes]:
+    """Format major, table, index and payload sections of ``cv`` (format 1 for the DHT
+    codec, format 2 for the DCT codec)."""
+    table = cv.encoded.table.to_bytes()
+    payload = np.ascontiguousarray(cv.encoded.payload, dtype=np.uint8).tobytes()
+    if cv.dc_encoded is None:
+        return 1, table, _pack_index(cv.empty, cv.encoded.bit_lengths), payload
+    dc = cv.dc_encoded
+    table = struct.pack("<H", len(table)) + table + dc.table.to_bytes()
+    index = _pack_index(~cv.ac_stored, cv.encoded.bit_lengths) + _pack_lengths(dc.bit_lengths)
+    payload += np.ascontiguousarray(dc.payload, dtype=np.uint8).tobytes()
+    return 2, table, zlib.compress(index, 9), payload
 
 
 def to_bytes(cv: CompressedVolume) -> bytes:
     """Serialise a CompressedVolume to the bytes of a ``.cvr`` file."""
     header = json.dumps(cv.header(), allow_nan=False, separators=(",", ":")).encode("utf-8")
-    table = cv.encoded.table.to_bytes()
-    index = _pack_index(cv.empty, cv.encoded.bit_lengths)
-    payload = np.ascontiguousarray(cv.encoded.payload, dtype=np.uint8).tobytes()
-    pre = _PRE.pack(
-        MAGIC, VERSION[0], VERSION[1], len(header), len(table), len(index), len(payload)
-    )
+    major, table, index, payload = _sections(cv)
+    pre = _PRE.pack(MAGIC, major, 0, len(header), len(table), len(index), len(payload))
     out = io.BytesIO()
     out.write(pre)
     out.write(struct.pack("<I", _crc(pre)))
@@ -138,7 +190,7 @@ def to_bytes(cv: CompressedVolume) -> bytes:
     return out.getvalue()
 
 
-def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int]:
+def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int, int]:
     if len(pre) < PREAMBLE:
         raise CvrFormatError(
             f"not a .cvr file: only {len(pre)} bytes (a .cvr has at least {PREAMBLE + 16})"
@@ -146,10 +198,10 @@ def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int]:
     magic, major, minor, H, T, I, P = _PRE.unpack(pre[: _PRE.size])
     if magic != MAGIC:
         raise CvrFormatError("not a .cvr file (wrong magic bytes)")
-    if major != VERSION[0]:
+    if major not in READ_MAJORS:
         raise CvrFormatError(
             f".cvr format version {major}.{minor} is not supported by this reader "
-            f"(version {VERSION[0]}.x)"
+            f"(versions {', '.join(f'{v}.x' for v in READ_MAJORS)})"
         )
     (crc,) = struct.unpack("<I", pre[_PRE.size : PREAMBLE])
     if crc != _crc(pre[: _PRE.size]):
@@ -164,7 +216,7 @@ def _parse_preamble(pre: bytes, file_size: int) -> tuple[int, int, int, int]:
             f".cvr section lengths add up to {expected} bytes but the file has {file_size} "
             "(truncated or corrupt)"
         )
-    return H, T, I, P
+    return H, T, I, P, major
 
 
 def _section(buf: bytes, pos: int, length: int, name: str) -> tuple[bytes, int]:
@@ -219,6 +271,7 @@ _SETTING_KINDS = {
     "freq_weight": (_is_number, "a finite number"),
     "deadzone": (_optional(_is_number), "a finite number or null"),
     "zigzag": (lambda v: isinstance(v, str), "a string"),
+    "transform": (lambda v: v in ("dct", "dht"), "'dct' or 'dht'"),
 }
 
 # Figures of the header's 'stats' that readers display; other entries are left alone.
@@ -255,6 +308,10 @@ def _settings(h: dict) -> EncodeSettings:
             raise CvrFormatError(
                 f".cvr header is malformed: setting {key!r} must be {what}, got {_brief(v)}"
             )
+    sd = dict(sd)
+    sd.setdefault("transform", h.get("transform"))  # format 1 names it at the top only
+    if sd["transform"] != h.get("transform"):
+        raise CvrFormatError(".cvr header: the settings' transform differs from 'transform'")
     try:
         return EncodeSettings(**sd).resolved()
     except CvrSettingsError as e:
@@ -274,7 +331,7 @@ def _check_stats(h: dict) -> None:
             )
 
 
-def _header_object(raw: bytes) -> dict:
+def _header_object(raw: bytes, major: int = 1) -> dict:
     """The header's JSON object (bounded parse; no field checked yet)."""
     try:
         text = raw.decode("utf-8")
@@ -304,9 +361,9 @@ def _check_geometry(h: dict) -> tuple:
     return tuple(shape), tuple(grid), tuple(map(float, spacing)), tuple(map(float, origin))
 
 
-def _parse_header(raw: bytes) -> dict:
+def _parse_header(raw: bytes, major: int = 1) -> dict:
     """The validated header of the raw section (:func:`_validated`)."""
-    return _validated(_header_object(raw))
+    return _validated(_header_object(raw, major))
 
 
 def _validated(h: dict) -> dict:
@@ -321,7 +378,7 @@ def _validated(h: dict) -> dict:
     step_base = _field(h, "step_base", _is_int, "an integer")
     dc_step = float(_field(h, "dc_step", _is_number, "a finite number"))
     _field(h, "source_dtype", _numeric_dtype, "a numeric dtype name such as 'float32'")
-    _field(h, "transform", lambda v: v == "dht", "'dht'")
+    _field(h, "transform", lambda v: v in ("dct", "dht"), "'dct' or 'dht'")
     _check_stats(h)
     for key in ("source", "tool"):
         if key in h and not isinstance(h[key], str):
@@ -330,7 +387,7 @@ def _validated(h: dict) -> dict:
     if grid != tuple(-(-s // n) for s in shape):
         raise CvrFormatError(f".cvr header: grid {grid} does not match shape {shape} and block {n}")
     m = n + 2 * settings.overlap
-    if row_length != m**3 + 1:
+    if row_length != (m**3 + 1 if settings.transform == "dht" else m**3 - 1):
         raise CvrFormatError(f".cvr header: row length {row_length} does not match block size")
     n_blocks = grid[0] * grid[1] * grid[2]
     if not 0 <= n_stored <= n_blocks:
@@ -357,54 +414,106 @@ def _validated(h: dict) -> dict:
     )
 
 
-def _build(
-    h: dict, table: HuffmanTable, empty: np.ndarray, lengths: np.ndarray, payload: np.ndarray
-) -> CompressedVolume:
-    return CompressedVolume(
-        shape=h["shape"],
-        spacing=h["spacing"],
-        origin=h["origin"],
-        source_dtype=str(h["source_dtype"]),
-        source=str(h.get("source", "")),
-        value_min=h["value_min"],
-        value_max=h["value_max"],
-        settings=h["settings"],
-        grid=h["grid"],
-        empty=empty,
-        step_base=h["step_base"],
-        dc_step=h["dc_step"],
-        encoded=EncodedRows(
-            payload=payload, bit_lengths=lengths, table=table, row_length=h["row_length"]
-        ),
-        stats=dict(h.get("stats") or {}),
-    )
+@dataclass(frozen=True)
+class _Meta:
+    """Everything before the payload: the validated header, the format major, the AC (or
+    format-1 row) table and stream lengths, the flags (True: no stream), for format 2 the
+    DC plane's table and row lengths, where the payload starts and its length."""
+
+    h: dict
+    major: int
+    table: HuffmanTable
+    flags: np.ndarray
+    lengths: np.ndarray
+    dc_table: HuffmanTable | None
+    dc_lengths: np.ndarray | None
+    pos: int
+    P: int
+
+    @property
+    def ac_bytes(self) -> int:
+        """Bytes of the payload holding the (AC) streams; format 2's DC rows follow them."""
+        return _bytes_of(self.lengths)
 
 
-def _read_meta(buf: bytes, file_size: int):
-    H, T, I, P = _parse_preamble(buf[:PREAMBLE], file_size)
+def _bytes_of(lengths: np.ndarray) -> int:
+    total = int(lengths.sum(dtype=np.uint64)) if lengths.size else 0
+    return (total + 7) // 8
+
+
+def _tables(raw: bytes, major: int) -> tuple[HuffmanTable, HuffmanTable | None]:
+    if major == 1:
+        return HuffmanTable.from_bytes(raw), None
+    if len(raw) < 2:
+        raise CvrFormatError(".cvr Huffman table section is truncated")
+    (n,) = struct.unpack("<H", raw[:2])
+    if n > len(raw) - 2:
+        raise CvrFormatError(".cvr Huffman table section is shorter than its AC table")
+    return HuffmanTable.from_bytes(raw[2 : 2 + n]), HuffmanTable.from_bytes(raw[2 + n :])
+
+
+def _read_meta(buf: bytes, file_size: int) -> _Meta:
+    H, T, I, P, major = _parse_preamble(buf[:PREAMBLE], file_size)
     pos = PREAMBLE
     raw_h, pos = _section(buf, pos, H, "header")
-    h = _parse_header(raw_h)
-    raw_t, pos = _section(buf, pos, T, "Huffman table")
-    table = HuffmanTable.from_bytes(raw_t)
-    raw_i, pos = _section(buf, pos, I, "index")
-    n_blocks = int(np.prod(h["grid"]))
-    empty, lengths = _unpack_index(raw_i, n_blocks, h["n_stored"])
-    total_bits = int(lengths.sum(dtype=np.uint64)) if lengths.size else 0
-    if (total_bits + 7) // 8 != P:
+    h = _parse_header(raw_h, major)
+    if (major == 2) != (h["settings"].transform == "dct"):
         raise CvrFormatError(
-            f".cvr payload is {P} bytes but the index describes {total_bits} bits of streams"
+            f".cvr format {major} does not hold the {h['settings'].transform} codec"
         )
-    return h, table, empty, lengths, pos, P
+    raw_t, pos = _section(buf, pos, T, "Huffman table")
+    table, dc_table = _tables(raw_t, major)
+    raw_i, pos = _section(buf, pos, I, "index")
+    g = h["grid"]
+    n_dc = g[0] * g[1] if major == 2 else 0
+    if major == 2:
+        most = (g[0] * g[1] * g[2] + 7) // 8 + 2 + (63 * (h["n_stored"] + n_dc) + 7) // 8 + 1
+        raw_i = _inflate(raw_i, most, "index")
+    flags, lengths, dc_lengths = _unpack_index(raw_i, g[0] * g[1] * g[2], h["n_stored"], n_dc)
+    described = _bytes_of(lengths) + (_bytes_of(dc_lengths) if n_dc else 0)
+    if described != P:
+        raise CvrFormatError(
+            f".cvr payload is {P} bytes but the index describes {described} bytes of streams"
+        )
+    return _Meta(h, major, table, flags, lengths, dc_table, dc_lengths, pos, P)
+
+
+def _build(meta: _Meta, payload: np.ndarray) -> CompressedVolume:
+    h = meta.h
+    dc_enc, ac_stored = None, None
+    cut = meta.ac_bytes
+    empty = meta.flags
+    if meta.major == 2:
+        dc_enc = EncodedRows(
+            payload=payload[cut:], bit_lengths=meta.dc_lengths, table=meta.dc_table,
+            row_length=h["grid"][2],
+        )  # fmt: skip
+        ac_stored = ~meta.flags
+        try:
+            dc = decode_plane(dc_enc, h["grid"])
+        except CvrFormatError as e:
+            raise CvrFormatError(f".cvr DC plane: {e}") from None
+        empty = ~ac_stored & (dc == 0)
+    cv = CompressedVolume(
+        shape=h["shape"], spacing=h["spacing"], origin=h["origin"],
+        source_dtype=str(h["source_dtype"]), source=str(h.get("source", "")),
+        value_min=h["value_min"], value_max=h["value_max"], settings=h["settings"],
+        grid=h["grid"], empty=empty, step_base=h["step_base"], dc_step=h["dc_step"],
+        encoded=EncodedRows(
+            payload=payload[:cut], bit_lengths=meta.lengths, table=meta.table,
+            row_length=h["row_length"],
+        ),
+        stats=dict(h.get("stats") or {}), dc_encoded=dc_enc, ac_stored=ac_stored,
+    )  # fmt: skip
+    return cv
 
 
 def from_bytes(data: bytes | bytearray | memoryview) -> CompressedVolume:
     """Parse the bytes of a ``.cvr`` file (validated; raises :class:`CvrFormatError`)."""
     buf = bytes(data)
-    h, table, empty, lengths, pos, P = _read_meta(buf, len(buf))
-    raw_p, _ = _section(buf, pos, P, "payload")
-    payload = np.frombuffer(raw_p, dtype=np.uint8)
-    return _build(h, table, empty, lengths, payload)
+    meta = _read_meta(buf, len(buf))
+    raw_p, _ = _section(buf, meta.pos, meta.P, "payload")
+    return _build(meta, np.frombuffer(raw_p, dtype=np.uint8))
 
 
 def write(path: str | os.PathLike, cv: CompressedVolume) -> int:
@@ -433,7 +542,7 @@ def read(path: str | os.PathLike) -> CompressedVolume:
         raise CvrFormatError(f"{shown(p.name)}: not a .cvr file ({size} bytes is too short)")
     with _reader(p) as f:
         pre = f.read(PREAMBLE)
-        H, T, I, P = _parse_preamble(pre, size)  # validates lengths before reading the rest
+        _parse_preamble(pre, size)  # validates lengths before reading the rest
         rest = f.read(size - PREAMBLE + 1)  # one byte more shows a file that grew
     try:
         cv = from_bytes(pre + rest)
@@ -450,10 +559,10 @@ def read_header(path: str | os.PathLike) -> dict:
     p, size = _open(path)
     with _reader(p) as f:
         pre = f.read(PREAMBLE)
-        H, _, _, _ = _parse_preamble(pre, size)
+        H, _, _, _, major = _parse_preamble(pre, size)
         raw = f.read(H + 4)
     sec, _ = _section(raw, 0, H, "header")
-    h = _header_object(sec)
+    h = _header_object(sec, major)
     h["settings"] = asdict(_validated(h)["settings"])
     h["file_bytes"] = size
     return h
@@ -500,23 +609,30 @@ def verify(path: str | os.PathLike) -> tuple[str, ...]:
 
 def _verify_open(f, size: int) -> None:
     pre = f.read(PREAMBLE)
-    H, T, I, P = _parse_preamble(pre, size)
-    raw, _ = _section(f.read(H + 4), 0, H, "header")
-    h = _parse_header(raw)
-    table, _ = _section(f.read(T + 4), 0, T, "Huffman table")
-    HuffmanTable.from_bytes(table)
-    index_at = f.tell()
-    _stream_crc(f, I, "index")
+    H, T, I, P, _ = _parse_preamble(pre, size)
+    _read_meta(pre + f.read(H + T + I + 12), size)  # every section before the payload
     _stream_crc(f, P, "payload")
-    nf = (h["grid"][0] * h["grid"][1] * h["grid"][2] + 7) // 8
-    f.seek(index_at + nf)
-    w = f.read(1)  # the stream-length width, inside the index when I > nf
-    if I < nf + 1 or not 1 <= w[0] <= 63 or I != nf + 1 + (h["n_stored"] * w[0] + 7) // 8:
-        raise CvrFormatError("index section length does not match the number of stored subcubes")
+
+
+def _stream_of(f, meta: _Meta, k: int) -> np.ndarray:
+    """Entropy-decoded row of stream ``k``, reading only its bytes (``f`` seekable)."""
+    start = int(meta.lengths[:k].sum(dtype=np.uint64))
+    nbits = int(meta.lengths[k])
+    first, last = start // 8, (start + nbits + 7) // 8
+    f.seek(meta.pos + first)
+    chunk = np.frombuffer(f.read(last - first), dtype=np.uint8)
+    return decode_rows(
+        chunk,
+        np.array([start - 8 * first], dtype=np.uint64),
+        meta.table,
+        meta.h["row_length"],
+        np.array([nbits], dtype=np.uint64),
+    )[0]
 
 
 def read_subcube_spectrum(path: str | os.PathLike, block_id: int) -> np.ndarray:
-    """Dequantized DHT spectrum (m, m, m) of one subcube, reading only that subcube's stream.
+    """Dequantized DHT spectrum (m, m, m) of one subcube, reading only that subcube's
+    stream (and, for format 2, the DC plane, a few bytes per row of subcubes).
 
     Returns zeros for an empty subcube.  The payload checksum is not verified
     (it covers the whole payload, which this function deliberately does not read).
@@ -524,27 +640,25 @@ def read_subcube_spectrum(path: str | os.PathLike, block_id: int) -> np.ndarray:
     p, size = _open(path)
     with _reader(p) as f:
         pre = f.read(PREAMBLE)
-        H, T, I, P = _parse_preamble(pre, size)
-        meta = pre + f.read(H + T + I + 12)
-        h, table, empty, lengths, pos, P = _read_meta(meta, size)
-        if not 0 <= block_id < empty.size:
-            raise CvrInputError(f"subcube {block_id} is out of range 0..{empty.size - 1}")
+        H, T, I, P, _ = _parse_preamble(pre, size)
+        meta = _read_meta(pre + f.read(H + T + I + 12), size)
+        h, flags = meta.h, meta.flags
+        if not 0 <= block_id < flags.size:
+            raise CvrInputError(f"subcube {block_id} is out of range 0..{flags.size - 1}")
         m = h["settings"].block + 2 * h["settings"].overlap
-        if empty[block_id]:
-            return np.zeros((m, m, m))
-        k = int(np.count_nonzero(~empty[:block_id]))
-        start = int(lengths[:k].sum(dtype=np.uint64))
-        nbits = int(lengths[k])
-        first, last = start // 8, (start + nbits + 7) // 8
-        f.seek(pos + first)
-        chunk = np.frombuffer(f.read(last - first), dtype=np.uint8)
-    row = decode_rows(
-        chunk,
-        np.array([start - 8 * first], dtype=np.uint64),
-        table,
-        h["row_length"],
-        np.array([nbits], dtype=np.uint64),
-    )
+        k = int(np.count_nonzero(~flags[:block_id]))
+        if meta.major == 1:
+            if flags[block_id]:
+                return np.zeros((m, m, m))
+            row = _stream_of(f, meta, k)
+        else:
+            f.seek(meta.pos + meta.ac_bytes)
+            dc_payload = np.frombuffer(f.read(meta.P - meta.ac_bytes), dtype=np.uint8)
+            plane = EncodedRows(dc_payload, meta.dc_lengths, meta.dc_table, h["grid"][2])
+            row = np.zeros(m**3 + 1, dtype=np.int64)
+            row[1] = decode_plane(plane, h["grid"])[block_id]
+            if not flags[block_id]:
+                row[2:] = _stream_of(f, meta, k)
     return rows_to_spectra(
-        np.asarray(row, dtype=np.int64), h["step_base"], h["dc_step"], h["settings"]
+        np.asarray(row, dtype=np.int64)[None], h["step_base"], h["dc_step"], h["settings"]
     )[0]

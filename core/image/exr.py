@@ -1,5 +1,10 @@
 """OpenEXR output (and input for checks) through the ``OpenEXR`` package (3.x API).
 
+Without that package, and always inside Blender (which links its own OpenEXR library, and
+a second copy of it loaded beside would crash it), both functions go through
+:mod:`core.image.exr_numpy` instead: the same layout written with NumPy and zlib, and
+read back for the files it writes (single-part scanline, no/ZIPS/ZIP compression).
+
 Layout written by :func:`write_exr`:
 
 * single layer: channels ``R, G, B, A`` (premultiplied, as EXR expects) and, with a
@@ -23,90 +28,29 @@ round-trip ``repr`` -- readable in Blender's metadata panel and by tools without
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import numpy as np
 
-from ..errors import CvrDependencyError, CvrFormatError, CvrInputError, CvrSettingsError
+from ..errors import CvrFormatError, CvrInputError, CvrSettingsError
 from ..files.atomic import atomic_write
 from ..files.guards import shown
+from . import exr_numpy
+from .exr_numpy import HALF_MAX, checked_image, header_attributes, matrix_text
 
 __all__ = ["write_exr", "read_exr", "matrix_text", "HALF_MAX"]
 
-#: Largest finite float16 value.
-HALF_MAX = 65504.0
-
-_RESERVED = {
-    "channels",
-    "compression",
-    "dataWindow",
-    "displayWindow",
-    "lineOrder",
-    "pixelAspectRatio",
-    "screenWindowCenter",
-    "screenWindowWidth",
-    "type",
-    "BlenderMultiChannel",
-}
-
-
 def _openexr():
+    """The ``OpenEXR`` package, or None: missing, or this process is Blender, whose own
+    OpenEXR library a second copy must never be loaded beside."""
+    if "bpy" in sys.modules:
+        return None
     try:
         import OpenEXR
     except ImportError:
-        raise CvrDependencyError(
-            "reading or writing EXR files needs the OpenEXR package: pip install OpenEXR"
-        ) from None
+        return None
     return OpenEXR
-
-
-def _image(a: Any, name: str, shape: tuple[int, ...] | None, ndim: int) -> np.ndarray:
-    arr = np.asarray(a)
-    if arr.dtype.kind not in "biuf":
-        raise CvrInputError(f"{name} must be numeric, got dtype {arr.dtype}")
-    if arr.ndim != ndim or (shape is not None and arr.shape != shape) or 0 in arr.shape:
-        want = "(H, W, 4)" if ndim == 3 else f"(H, W) = {shape[:2] if shape else '(H, W)'}"
-        raise CvrInputError(f"{name} must have shape {want}, got {arr.shape}")
-    arr = arr.astype(np.float32)
-    if not np.isfinite(arr).all():
-        raise CvrInputError(f"{name} contains NaN or Inf; replace them before writing the EXR")
-    return arr
-
-
-def matrix_text(m: np.ndarray) -> str:
-    """The 16 numbers of a 4x4 matrix, row-major, space-separated, round-trip exact."""
-    return " ".join(repr(float(x)) for x in np.asarray(m, np.float64).ravel())
-
-
-def _header_attributes(attributes: dict | None) -> dict:
-    out: dict[str, Any] = {}
-    for key, value in (attributes or {}).items():
-        if not isinstance(key, str) or not key or key in _RESERVED:
-            raise CvrSettingsError(f"invalid or reserved EXR attribute name {key!r}")
-        if isinstance(value, str):
-            out[key] = value
-        elif isinstance(value, (bool, np.bool_)):
-            raise CvrSettingsError(f"EXR attribute {key!r}: write booleans as 0/1 or a string")
-        elif isinstance(value, (int, np.integer)):
-            if not -(2**31) <= int(value) < 2**31:
-                raise CvrSettingsError(f"EXR attribute {key!r}: int {value} exceeds 32 bits")
-            out[key] = int(value)
-        elif isinstance(value, (float, np.floating)):
-            if not np.isfinite(value):
-                raise CvrSettingsError(f"EXR attribute {key!r} is not finite: {value}")
-            out[key] = float(value)
-        else:
-            m = np.asarray(value)
-            if m.shape != (4, 4) or m.dtype.kind not in "iuf" or not np.isfinite(m).all():
-                raise CvrSettingsError(
-                    f"EXR attribute {key!r}: use a string, int, float or finite 4x4 matrix, "
-                    f"got {type(value).__name__} {getattr(m, 'shape', '')}"
-                )
-            if f"{key}_text" in (attributes or {}):
-                raise CvrSettingsError(f"EXR attribute {key}_text would be written twice")
-            out[key] = np.ascontiguousarray(m, dtype=np.float64)
-            out[f"{key}_text"] = matrix_text(m)
-    return out
 
 
 def write_exr(
@@ -141,8 +85,6 @@ def write_exr(
 
     Raises
     ------
-    CvrDependencyError
-        The OpenEXR package is missing.
     CvrInputError
         Wrong shapes, non-numeric or non-finite pixels.
     CvrSettingsError
@@ -152,12 +94,17 @@ def write_exr(
         The OpenEXR library refused to write the file.
     """
     exr = _openexr()
-    img = _image(rgba, "rgba", None, 3)
+    if exr is None:
+        exr_numpy.write_exr(
+            path, rgba, depth=depth, attributes=attributes, half=half, multilayer=multilayer
+        )
+        return
+    img = checked_image(rgba, "rgba", None, 3)
     if img.shape[2] != 4:
         raise CvrInputError(f"rgba must have shape (H, W, 4), got {img.shape}")
-    z = None if depth is None else _image(depth, "depth", img.shape[:2], 2)
+    z = None if depth is None else checked_image(depth, "depth", img.shape[:2], 2)
     header = {"compression": exr.ZIP_COMPRESSION, "type": exr.scanlineimage}
-    header.update(_header_attributes(attributes))
+    header.update(header_attributes(attributes))
     if half:
         peak = float(np.abs(img).max())
         if peak > HALF_MAX:
@@ -204,14 +151,14 @@ def read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, 
 
     Raises
     ------
-    CvrDependencyError
-        The OpenEXR package is missing.
     CvrInputError
         The file does not exist.
     CvrFormatError
         The file is not a readable OpenEXR file.
     """
     exr = _openexr()
+    if exr is None:
+        return exr_numpy.read_exr(path)
     p = os.fspath(path)
     if not os.path.isfile(p):
         raise CvrInputError(f"EXR file not found: {shown(p)}")

@@ -2,8 +2,9 @@
 
 Map
 ---
-``formats``  ``read(path)``: dispatch by extension (or a TIFF stack for a folder / glob
-             pattern), the format table (``describe_formats``) and the public names
+``formats``  ``read(path)``: dispatch by extension (a Zarr store or a TIFF stack for a
+             folder, a TIFF stack for a glob pattern), the format table
+             (``describe_formats``) and the public names
 ``common``   what every reader shares: voxel, dtype and memory checks, ``_Parsed`` and
              ``_finish``, optional library imports, one-line errors, natural sort
 ``npy``      ``.npy``: header checked against the file, then memory-mapped
@@ -14,6 +15,15 @@ Map
 ``mrc``      MRC/CCP4, ``.gz``/``.bz2`` through a bounded stream
 ``tiff``     TIFF single, OME and ImageJ files, and stacks of 2-D slices; loops and
              oversized strips refused
+``vtk_legacy``  legacy ``.vtk`` STRUCTURED_POINTS (ASCII/BINARY), one scalar array;
+             the VTK geometry and text parsing the XML reader shares
+``vtk_xml``  ``.vti`` ImageData: expat fed in pieces, ascii/base64/appended data,
+             zlib blocks inflated no further than declared
+``chunks``   Zarr/HDF5 chunk bounds: each chunk's decoded size checked before decoding
+``zarr_store``  Zarr v2/v3 and OME-Zarr stores (optional ``zarr``), read a chunk row at
+             a time
+``hdf5``     HDF5 datasets (optional ``h5py``): named or the only 3-D one, mapped when
+             contiguous
 """
 
 from .formats import read

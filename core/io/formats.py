@@ -4,8 +4,11 @@ The paper (Chiueh et al., Sec. 4 and Table 2) works on 3-D scalar grids such as
 the CT *head*; this module is the front door that brings such grids in from the
 file formats they are published in.  :func:`read` dispatches on the file
 extension (case-insensitive) to one reader module of this package (``npy``,
-``raw``, ``nrrd``, ``nifti``, ``mrc``, ``tiff``) or, for a directory or a glob
-pattern, reads a stack of 2-D TIFF slices; :func:`describe_formats` lists the
+``raw``, ``nrrd``, ``nifti``, ``mrc``, ``tiff``, ``vtk_legacy``, ``vtk_xml``,
+``hdf5``) or, for a ``.zarr`` folder (or any folder holding Zarr metadata), to
+``zarr_store``; any other directory or a glob pattern is read as a stack of 2-D
+TIFF slices.  ``FILE.h5:/inner/path`` and ``STORE.zarr:/inner/path`` name a
+dataset or array inside the file or store.  :func:`describe_formats` lists the
 formats for help texts.
 
 Axis convention
@@ -63,6 +66,7 @@ naming the file and the format.  Integer data up to 16 bits is exact in float32;
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -71,7 +75,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import CvrInputError
-from ..files.guards import regular_input
+from ..files.guards import regular_input, shown
 from ..volume import Volume
 from .common import (
     MAX_VOXELS,
@@ -81,12 +85,16 @@ from .common import (
     _plain_errors,
     natural_sort_key,
 )
+from .hdf5 import _read_hdf5
 from .mrc import _read_mrc
 from .nifti import _read_nifti
 from .npy import _read_npy
 from .nrrd import _read_nrrd
 from .raw import _read_raw
 from .tiff import _TIFF_SUFFIXES, _read_tiff, _stack_files, read_tiff_stack
+from .vtk_legacy import _read_vtk_legacy
+from .vtk_xml import _read_vti
+from .zarr_store import _read_zarr
 
 __all__ = [
     "MAX_VOXELS",
@@ -140,6 +148,30 @@ _FORMATS: tuple[_Format, ...] = (
         "tifffile",
         "multi-page file, or a directory / glob pattern of 2-D slices (natural order)",
     ),
+    _Format(
+        "VTK",
+        (".vtk",),
+        None,
+        "legacy STRUCTURED_POINTS, ASCII or BINARY, one SCALARS array",
+    ),
+    _Format(
+        "VTK XML",
+        (".vti",),
+        None,
+        "ImageData, one point-data array: ascii, base64, appended; zlib compressed or not",
+    ),
+    _Format(
+        "HDF5",
+        (".h5", ".hdf5"),
+        "h5py",
+        "FILE.h5:/path/to/dataset or the only 3-D dataset; spacing from element_size_um",
+    ),
+    _Format(
+        "Zarr",
+        (".zarr",),
+        "zarr",
+        "v2/v3 store folder, OME-Zarr (level 0, scale/translation); STORE.zarr:/path/to/array",
+    ),
 )
 
 SUPPORTED_EXTENSIONS: tuple[str, ...] = tuple(e for f in _FORMATS for e in f.extensions)
@@ -184,9 +216,38 @@ _READERS = {
     ".map.bz2": _read_mrc,
     ".tif": _read_tiff,
     ".tiff": _read_tiff,
+    ".vtk": _read_vtk_legacy,
+    ".vti": _read_vti,
+    ".h5": _read_hdf5,
+    ".hdf5": _read_hdf5,
 }
+_INNER = re.compile(r"(?s)(.*\.(?:h5|hdf5|zarr)):(/.*)", re.IGNORECASE)
+_ZARR_MARKERS = ("zarr.json", ".zarray", ".zgroup")
 _RAW_EXTENSIONS = (".raw", ".bin", ".dat")
 _FORMAT_NAME = {e: f.name for f in _FORMATS for e in f.extensions}
+
+
+def _read_container(
+    p: Path, nan_policy: str, spacing: tuple[float, float, float] | None
+) -> Volume | None:
+    """A Zarr store folder or an ``FILE:/inner`` HDF5/Zarr path as a Volume; None for others."""
+    inner = ""
+    if not p.exists() and (m := _INNER.fullmatch(str(p))):
+        p, inner = Path(m.group(1)), m.group(2)
+        if not p.exists():
+            raise CvrInputError(f"file not found: {shown(p)}")
+    if p.is_dir():
+        if p.name.lower().endswith(".zarr") or any((p / name).exists() for name in _ZARR_MARKERS):
+            return _finish(_read_zarr(p, inner), p, "Zarr", nan_policy, spacing)
+        if inner:
+            raise CvrInputError(f"{shown(p.name)} is a folder but not a Zarr store")
+        return None
+    if inner:
+        regular_input(p)
+        if p.name.lower().endswith(".zarr"):
+            raise CvrInputError(f"{shown(p.name)} is a file; a Zarr store is a folder")
+        return _finish(_read_hdf5(p, inner), p, "HDF5", nan_policy, spacing)
+    return None
 
 
 def _extension(path: Path) -> str | None:
@@ -213,9 +274,12 @@ def read(
     ----------
     path : str or path-like
         A file whose extension (case-insensitive) is one of
-        :data:`SUPPORTED_EXTENSIONS`; or a directory of 2-D ``.tif``/``.tiff``
-        slices; or a glob pattern (``*``, ``?``, ``[``) matching such slices.
-        Slices are ordered naturally (``2`` before ``10``) along axis 0.
+        :data:`SUPPORTED_EXTENSIONS`; a Zarr store folder (``.zarr``, or one
+        holding Zarr metadata); ``FILE.h5:/inner/path`` or
+        ``STORE.zarr:/inner/path`` for a dataset inside; or a directory of 2-D
+        ``.tif``/``.tiff`` slices; or a glob pattern (``*``, ``?``, ``[``)
+        matching such slices.  Slices are ordered naturally (``2`` before
+        ``10``) along axis 0.
     raw_shape : 3 ints, optional
         Headerless raw only (required there): ``(n0, n1, n2)`` in array-index
         order, axis 2 fastest in the file.
@@ -257,6 +321,8 @@ def read(
     spacing = _check_spacing(spacing)
     p = Path(os.fspath(path)).expanduser()
     with _plain_errors():
+        if (vol := _read_container(p, nan_policy, spacing)) is not None:
+            return vol
         if p.is_dir() or (not p.exists() and _GLOB_CHARS & set(str(p))):
             vol = read_tiff_stack(
                 _stack_files(p), spacing=spacing, nan_policy=nan_policy, source=p.name

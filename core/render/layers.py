@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import CvrCancelled
+from ..workers import Workers, split_work
 from . import composite
 from .composite import LENS_FLOOR
 from .lod import BlockSource
@@ -44,6 +45,9 @@ __all__ = [
 
 #: Coefficients entropy-decoded per call when rendering (int32: 16 MiB).
 DECODE_AHEAD_VALUES = 1 << 22
+
+#: Fewest box pixels (times slabs) per row band when compositing a layer on several threads.
+BAND_PIXELS = 1 << 15
 
 #: Composite only the pixels still open when fewer than this fraction of the layer's box is:
 #: gathering them costs more than it saves while most of the box is open (docs/rendering.md).
@@ -90,6 +94,9 @@ class LayerSettings:
         Early termination threshold, opacity in (0, 1).
     batch_pixels : int
         Window pixels projected per batch (the memory bound), at least 1.
+    threads : int
+        Worker threads for the projections, the compositing and the warp
+        (:mod:`core.workers`); the image does not depend on it.
     """
 
     margin: int
@@ -106,6 +113,7 @@ class LayerSettings:
     early_termination: bool = True
     eps: float = 1e-3
     batch_pixels: int = 1 << 20
+    threads: int = 1
 
 
 @dataclass
@@ -159,14 +167,19 @@ def composite_layers(
     stats: dict,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
+    threads: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Run the loop of the module docstring; returns the frame's accumulators
     ``(rgb (C, H, W), alpha (H, W), depth numerator, depth weight)``, float32.
 
     X-ray sums every projection into ``rgb`` (no layers needed, ``alpha`` stays 0).  The
     depth numerator and weight average each layer's mid-segment ``t`` weighted by the light
-    it adds; the caller turns them into a depth image.
+    it adds; the caller turns them into a depth image.  ``threads`` worker threads project
+    a layer's pieces (:func:`~core.workers.split_work`) and composite its rows in
+    bands; layers stay in front-to-back order and the image is the same for any thread
+    count.
     """
+    workers = Workers(threads)
     n = source.n
     xray = tf.kind == "xray"
     terminate = terminate and not xray
@@ -203,7 +216,7 @@ def composite_layers(
         box = _layer_box(setup.starts, sel, (S_r, S_c), (H, W))
         if box is None:  # the whole layer is off the frame (skip_offscreen off)
             continue
-        sums = _layer_sums(source, setup, sel, per, ns, box, ahead, stats)
+        sums = _layer_sums(source, setup, sel, per, ns, box, ahead, stats, workers)
         t2 = time.perf_counter()
         r0, r1, c0, c1 = box
         if setup.sum_scale is not None:
@@ -211,9 +224,10 @@ def composite_layers(
         if xray:
             acc_rgb[0, r0:r1, c0:c1] += sums[0]
         else:
-            _composite_layer(
-                tf, sums, setup.windows, abs(int(k)) * n, N_a, setup, box, acc_rgb, acc_a, dnum,
-                dw, eps if terminate else None,
+            acc = (acc_rgb, acc_a, dnum, dw)
+            _composite_bands(
+                tf, sums, setup, abs(int(k)) * n, N_a, box, acc, eps if terminate else None,
+                workers,
             )  # fmt: skip
         stats["t_composite"] += time.perf_counter() - t2
         if progress is not None:
@@ -326,25 +340,40 @@ def _layer_sums(
     box: tuple[int, int, int, int],
     ahead: _DecodeAhead,
     stats: dict,
+    workers: Workers,
 ) -> np.ndarray:
     """One layer's projection sums over ``box``, float32 (slabs, r1 - r0, c1 - c0): the
-    projections of ``sel``, ``per`` subcubes at a time, added by overlap-add (Eq. 15)."""
+    projections of ``sel``, ``per`` subcubes at a time cut into pieces
+    (:func:`~core.workers.split_work`), projected by ``workers`` and added by
+    overlap-add (Eq. 15) in the pieces' order."""
     r0, r1, c0, c1 = box
     sums = np.zeros((ns, r1 - r0, c1 - c0), np.float32)
-    for s0 in range(0, len(sel), per):
-        part = sel[s0 : s0 + per]
+    S_r, S_c = setup.windows.size
+
+    def project(part: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         t0 = time.perf_counter()
         pos = np.where(ahead.stored[part], ahead.pos[part], -1)
         spec = source.spectra(setup.ids[part], ahead.data, pos, setup.batch_last)
         t1 = time.perf_counter()
         img, starts = setup.project(part, spec)
-        t_proj = time.perf_counter() - t1
-        _overlap_add(img, starts, box, sums)
-        del spec
-        stats["t_decode"] += t1 - t0
-        stats["t_project"] += t_proj
-        stats["t_composite"] += time.perf_counter() - t1 - t_proj
-        stats["projected"] += len(part)
+        return img, starts, t1 - t0, time.perf_counter() - t1
+
+    for s0 in range(0, len(sel), per):
+        pieces = split_work(sel[s0 : s0 + per], S_r * S_c * ns)
+        t0 = time.perf_counter()
+        done = workers.map(project, pieces)
+        wall = time.perf_counter() - t0
+        # stage times in wall clock: the region's time shared by what its pieces spent
+        t_spec, t_proj = sum(d[2] for d in done), sum(d[3] for d in done)
+        share = wall / max(t_spec + t_proj, 1e-12)
+        stats["t_decode"] += t_spec * share
+        stats["t_project"] += t_proj * share
+        t1 = time.perf_counter()
+        for img, starts, _, _ in done:
+            _overlap_add(img, starts, box, sums)
+        del done
+        stats["t_composite"] += time.perf_counter() - t1
+        stats["projected"] += sum(len(p) for p in pieces)
     return sums
 
 
@@ -436,27 +465,73 @@ def _bincount_add(img, starts, box, out) -> None:
         )
 
 
-def _composite_layer(
-    tf, sums, plan, a_first, N_a, setup, box, acc_rgb, acc_a, dnum, dw, eps: float | None = None
+def _composite_bands(
+    tf: TransferFunction,
+    sums: np.ndarray,
+    setup: LayerSetup,
+    a_first: int,
+    N_a: int,
+    box: tuple[int, int, int, int],
+    acc: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    eps: float | None,
+    workers: Workers,
 ) -> None:
+    """:func:`_composite_layer` over ``box``, its rows cut into bands that ``workers``
+    composite at once (each pixel's arithmetic is its own, so the bands do not change the
+    image); ``acc`` is ``(rgb, alpha, depth numerator, depth weight)`` of the frame."""
+    r0, r1, c0, c1 = box
+    rows = max(1, BAND_PIXELS // max(1, (c1 - c0) * sums.shape[0]))
+    bands = workers.bands(r1 - r0, rows)
+    compact = None
+    if eps is not None:  # one choice for the whole box, whatever the bands
+        compact = _compact(acc[1][r0:r1, c0:c1] < np.float32(1.0 - eps))
+        if compact is None:
+            return
+
+    def one(band: tuple[int, int]) -> None:
+        b0, b1 = band
+        _composite_layer(
+            tf, sums[:, b0:b1], setup.windows, a_first, N_a, setup, (r0 + b0, r0 + b1, c0, c1),
+            *acc, eps, compact,
+        )  # fmt: skip
+
+    workers.map(one, bands)
+
+
+def _compact(open_: np.ndarray) -> bool | None:
+    """Whether a box whose open pixels are ``open_`` is composited on those alone (fewer
+    than :data:`COMPACT_BELOW` of it open); None: no pixel is open."""
+    n_open = int(np.count_nonzero(open_))
+    if n_open == 0:
+        return None
+    return n_open < COMPACT_BELOW * open_.size
+
+
+def _composite_layer(
+    tf, sums, plan, a_first, N_a, setup, box, acc_rgb, acc_a, dnum, dw, eps: float | None = None,
+    compact: bool | None = None,
+) -> None:  # fmt: skip
     """Composite one layer's slabs (front to back) over the frame accumulators (Eqs. 24-30).
 
     With ``eps`` (early termination on), pixels whose accumulated opacity is already above
-    ``1 - eps`` are finished, as a ray caster stops its ray: they take no more light (at
-    most ``eps`` of it), and when they are many the others are gathered and composited
-    alone.
+    ``1 - eps`` are finished, as a ray caster stops its ray: when they are many
+    (:func:`_compact`, or ``compact`` as the caller decided it for a larger box) they take
+    no more light (at most ``eps`` of it) and the others are gathered and composited alone.
     """
     r0, r1, c0, c1 = box
     Wf = acc_a.shape[1]
     C = acc_rgb.shape[0]
     idx = None
-    if eps is not None:
+    if eps is not None and compact is not False:
         open_ = acc_a[r0:r1, c0:c1] < np.float32(1.0 - eps)
-        n_open = int(np.count_nonzero(open_))
-        if n_open == 0:
-            return
-        if n_open < COMPACT_BELOW * open_.size:
+        if compact is None:
+            compact = _compact(open_)
+            if compact is None:
+                return
+        if compact:
             rr, cc = np.nonzero(open_)
+            if rr.size == 0:
+                return
             idx = (rr + r0) * Wf + (cc + c0)
             loc = rr * (c1 - c0) + cc
 

@@ -212,10 +212,15 @@ def box_filter(spectra: np.ndarray, overlap: int, n: int, s: int) -> np.ndarray:
 PREFIX_RANKS = 0.75
 
 
-def prefix_length(m: int, mode: str = "ranked") -> int:
+def prefix_length(m: int, mode: str = "ranked", transform: str = "dht") -> int:
     """Zig-zag positions a coarse level reads of an interior ``m^3`` subcube
-    (:data:`PREFIX_RANKS`); all ``m^3`` for the ``paper`` order, which does not put low
-    frequencies first."""
+    (:data:`PREFIX_RANKS`); all ``m^3`` for the DHT in the ``paper`` order, which does not
+    put low frequencies first.  For the DCT (``paper`` order: ``u + v + w`` ascending, index
+    ``u`` is ``u/2`` cycles per subcube, as rank ``u`` is for the DHT) the coefficients with
+    ``u + v + w <= ceil(PREFIX_RANKS * m)``: the same band and the same count."""
+    if transform == "dct" and mode == "paper":
+        zz = zigzag.zigzag_3d(m)
+        return int(np.count_nonzero(zz.sum(axis=1) <= int(np.ceil(PREFIX_RANKS * m))))
     if mode != "ranked":
         return m**3
     zz = zigzag.zigzag_3d(m)
@@ -224,12 +229,21 @@ def prefix_length(m: int, mode: str = "ranked") -> int:
 
 
 @lru_cache(maxsize=32)
-def _prefix_box(m: int, overlap: int, n: int, s: int, mode: str, count: int) -> np.ndarray:
+def _prefix_box(
+    m: int, overlap: int, n: int, s: int, mode: str, count: int, transform: str = "dht"
+) -> np.ndarray:
     """Real (count, (n/s)^3) matrix: the box means of :func:`box_filter` from the first
-    ``count`` zig-zag coefficients (``cas`` = the real plus the imaginary part of the
-    separable exponential means)."""
-    W = _box_matrix(m, overlap, n, s).astype(np.complex128)
+    ``count`` zig-zag coefficients.  DHT: ``cas`` = the real plus the imaginary part of the
+    separable exponential means; DCT: the separable means of the DCT-III basis."""
     u = np.stack(np.unravel_index(zigzag.coefficient_order(m, mode)[:count], (m,) * 3), -1)
+    if transform == "dct":
+        x = overlap + np.arange(n).reshape(n // s, s)
+        W = codec.transforms.dct_matrix(m)[:, x].mean(axis=2)  # (m, n/s): C[u, x] means
+        E = W[u[:, 0], :, None, None] * W[u[:, 1], None, :, None] * W[u[:, 2], None, None, :]
+        B = E.reshape(count, -1).astype(np.float32)
+        B.setflags(write=False)
+        return B
+    W = _box_matrix(m, overlap, n, s).astype(np.complex128)
     E = W[u[:, 0], :, None, None] * W[u[:, 1], None, :, None] * W[u[:, 2], None, None, :]
     B = (E.real + E.imag).reshape(count, -1).astype(np.float32)
     B.setflags(write=False)
@@ -252,7 +266,7 @@ def coarse_blocks(cv: codec.CompressedVolume, s: int) -> BlockSource:
     level = _CoarseLevel(
         cv=cv, s=s, G=G, Gc=Gc,
         delta=np.stack(np.unravel_index(np.arange(s**3), (s, s, s)), axis=-1),  # (s^3, 3)
-        P=prefix_length(m, cv.settings.zigzag),
+        P=prefix_length(m, cv.settings.zigzag, cv.transform),
         scale=1.0 / cv.value_range if cv.value_range > 0 else 0.0,
     )  # fmt: skip
     return BlockSource(
@@ -330,7 +344,7 @@ class _CoarseLevel:
             e = edge[k]
             if np.any(~e):
                 vals = codec.prefix_coefficients(cv, inner[slot[k[~e]]], self.P, self.scale)
-                B_ = _prefix_box(m, ov, n, s, cv.settings.zigzag, self.P)
+                B_ = _prefix_box(m, ov, n, s, cv.settings.zigzag, self.P, cv.transform)
                 tiles[~e] = (vals @ B_).reshape(-1, t, t, t)
             if np.any(e):
                 spec = codec.render_spectra(

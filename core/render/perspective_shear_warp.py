@@ -702,9 +702,12 @@ def render_perspective(
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         lod.stored_blocks(cv), tf, setup, terminate=s.early_termination, eps=s.eps,
         batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
+        threads=s.threads,
     )  # fmt: skip
     t2 = time.perf_counter()
-    out = _warp_perspective(view, frame, tf, (acc_rgb, acc_a, dnum, dw), setup.step_len, pixel_mask)
+    out = _warp_perspective(
+        view, frame, tf, (acc_rgb, acc_a, dnum, dw), setup.step_len, pixel_mask, s.threads
+    )
     stats["t_composite"] += time.perf_counter() - t2
     return out
 
@@ -794,10 +797,12 @@ def _warp_perspective(
     acc: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     step_len: np.ndarray,
     pixel_mask: np.ndarray | None,
+    threads: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Resample the base-plane accumulators ``acc`` (rgb, alpha, depth numerator and weight
     of :func:`core.render.layers.composite_layers`) to the output pixels: ``(rgb (H, W, C),
-    alpha, depth)``, ``k`` applied for X-ray; pixels outside ``pixel_mask`` are left empty."""
+    alpha, depth)``, ``k`` applied for X-ray; pixels outside ``pixel_mask`` are left empty;
+    ``threads`` worker threads resample bands of rows."""
     acc_rgb, acc_a, dnum, dw = acc
     xray = tf.kind == "xray"
     base_depth = None
@@ -814,7 +819,9 @@ def _warp_perspective(
         ok = s > 0 if pixel_mask is None else (s > 0) & pixel_mask  # others: not sampled
         u = np.where(ok, (pc - frame.lo[0]) / frame.h, np.nan)
         v = np.where(ok, (pr - frame.lo[1]) / frame.h, np.nan)
-    rgb, alpha, depth = resample_base(acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped)
+    rgb, alpha, depth = resample_base(
+        acc_rgb, acc_a, base_depth, u, v, xray, minify=frame.capped, threads=threads
+    )
     if pixel_mask is not None:
         rgb[~pixel_mask] = 0.0
         alpha[~pixel_mask] = 0.0

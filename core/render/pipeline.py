@@ -51,6 +51,7 @@ import numpy as np
 from .. import codec
 from ..codec import blocks
 from ..errors import CvrCancelled, CvrSettingsError
+from ..workers import Workers, resolve_threads, single_threaded_blas, split_work
 from . import composite, fourier_projection, perspective_shear_warp, perspective_split, shear_warp
 from .camera import View, is_axis_aligned
 from .composite import LENS_FLOOR
@@ -196,7 +197,7 @@ class QualityPreset:
         """The :class:`~core.render.layers.LayerSettings` :func:`render` gives the layer
         path ``path`` (:func:`render_path`) for subcubes of size ``n``: this preset's
         numbers, the path's kernel and margin (:meth:`ortho_window`, :meth:`pinhole_window`)
-        and the skips, ``eps`` and ``batch_pixels`` of ``options`` (default
+        and the skips, ``eps``, ``batch_pixels`` and ``threads`` of ``options`` (default
         :class:`RenderOptions`)."""
         opts = RenderOptions() if options is None else options
         if path == "layers":
@@ -211,7 +212,7 @@ class QualityPreset:
             min_spacing=min_spacing, max_spacing=max_spacing, oversample=self.oversample,
             kernel=kernel, lod_ratio=self.lod_ratio, skip_empty=opts.skip_empty,
             skip_offscreen=opts.skip_offscreen, early_termination=opts.early_termination,
-            eps=opts.eps, batch_pixels=opts.batch_pixels,
+            eps=opts.eps, batch_pixels=opts.batch_pixels, threads=resolve_threads(opts.threads),
         )  # fmt: skip
 
     def _window(self, keep_tent: bool) -> tuple[str, int]:
@@ -302,6 +303,10 @@ class RenderOptions:
         composited on a base plane and warped (see :func:`render_path`).  ``subcubes``:
         the paper's per-subcube macro-voxels composited per pixel (Eqs. 29-30 over each
         ray's subcubes).  ``auto``: what the preset says (:attr:`QualityPreset.layers`).
+    threads : int or None
+        Worker threads (:mod:`core.workers`): projections, compositing and the warp
+        of independent pieces run at once; the image does not depend on the count.  None:
+        ``$CVR_THREADS`` if set, else ``os.cpu_count()``; :meth:`resolved` makes it an int.
     """
 
     quality: str | QualityPreset = "balanced"
@@ -311,10 +316,12 @@ class RenderOptions:
     eps: float = 1e-3
     batch_pixels: int = FRAGMENT_BUDGET
     compositing: str = "auto"
+    threads: int | None = None
 
     def resolved(self) -> RenderOptions:
         """Validate (``CvrSettingsError``) and return the options with ``quality`` a
-        :class:`QualityPreset`."""
+        :class:`QualityPreset` and ``threads`` a count
+        (:func:`~core.workers.resolve_threads`)."""
         q = self.quality
         if isinstance(q, QualityPreset):
             preset = q.check()
@@ -336,7 +343,7 @@ class RenderOptions:
             raise CvrSettingsError(
                 f"quality {preset.name!r} composites per subcube, as the paper does"
             )
-        return replace(self, quality=preset)
+        return replace(self, quality=preset, threads=resolve_threads(self.threads))
 
     @property
     def preset(self) -> QualityPreset:
@@ -362,7 +369,12 @@ class RenderStats:
     decoded : int or None
         Subcubes entropy-decoded on the layer paths (shared by super-blocks).
     t_decode, t_project, t_composite, seconds : float
-        Decoding, projection and compositing (+ warp) time, and the whole render.
+        Decoding, projection and compositing (+ warp) time, and the whole render (wall
+        clock; with several threads a stage's share of the wall time its pieces ran in).
+    cpu_seconds : float
+        Processor time of the whole process during the render, all threads (seconds).
+    threads : int or None
+        Worker threads the render ran on (None: the ray caster).
     compositing : str or None
         ``subcubes``, ``layers`` or ``split`` (None: the ray caster).
     scheme, kernel : str or None
@@ -400,6 +412,8 @@ class RenderStats:
     t_project: float = 0.0
     t_composite: float = 0.0
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    threads: int | None = None
     compositing: str | None = None
     scheme: str | None = None
     kernel: str | None = None
@@ -596,7 +610,7 @@ def render(
         the eye (index-space length) for perspective views; ``stats`` a
         :class:`RenderStats`.
     """
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     opts = _resolve(options, kwargs)
     if not isinstance(view, View | PerspectiveView):
         raise CvrSettingsError(f"view must be a View or PerspectiveView, got {type(view).__name__}")
@@ -607,14 +621,17 @@ def render(
         )
     path = render_path(cv, view, tf, opts)
     stats = _new_stats(cv)
-    if path == "subcubes":
-        rgba, depth = _render_subcubes(cv, view, tf, opts, stats, progress, cancel)
-    else:
-        rgb, alpha, depth = _render_layers(cv, view, tf, opts, path, stats, progress, cancel)
-        if tf.kind == "xray":
-            alpha = composite.xray_alpha(rgb[..., 0], 1.0)
-        rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
+    stats["threads"] = opts.threads
+    with single_threaded_blas(opts.threads):
+        if path == "subcubes":
+            rgba, depth = _render_subcubes(cv, view, tf, opts, stats, progress, cancel)
+        else:
+            rgb, alpha, depth = _render_layers(cv, view, tf, opts, path, stats, progress, cancel)
+            if tf.kind == "xray":
+                alpha = composite.xray_alpha(rgb[..., 0], 1.0)
+            rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
     stats["seconds"] = time.perf_counter() - t_start
+    stats["cpu_seconds"] = time.process_time() - cpu_start
     return RenderResult(rgba=rgba, depth=depth, stats=RenderStats.from_dict(stats))
 
 
@@ -695,6 +712,7 @@ def _render_subcubes(
     per_block = int(np.prod(any_plan.size)) * any_plan.oversample**2 * max(1, slabs)
     per = max(1, opts.batch_pixels // per_block)
     acc = _Accumulators.zeros(H * W, C)
+    workers = Workers(opts.threads)
     for s in range(0, len(ids), per):
         if cancel is not None and cancel():
             raise CvrCancelled("render cancelled")
@@ -703,7 +721,7 @@ def _render_subcubes(
             b = _drop_occluded(geo, b, acc.a.reshape(H, W), opts.eps, stats)
             if len(b) == 0:
                 continue
-        _render_batch(geo, tf, b, acc, stats)
+        _render_batch(geo, tf, b, acc, stats, workers)
         if progress is not None:
             progress(min(1.0, (s + len(b)) / max(1, len(ids))), "rendering subcubes")
     if tf.kind == "xray":
@@ -737,10 +755,16 @@ def _visible_ids(geo: Placement, opts: RenderOptions, stats: dict) -> np.ndarray
 
 
 def _render_batch(
-    geo: Placement, tf: TransferFunction, b: np.ndarray, acc: _Accumulators, stats: dict
+    geo: Placement,
+    tf: TransferFunction,
+    b: np.ndarray,
+    acc: _Accumulators,
+    stats: dict,
+    workers: Workers | None = None,
 ) -> None:
     """Decode, project and composite one batch of subcubes ``b`` (front to back) behind
-    everything in ``acc`` (Eqs. 29-30; X-ray: the plain sum of Eq. 17), in place."""
+    everything in ``acc`` (Eqs. 29-30; X-ray: the plain sum of Eq. 17), in place; the
+    projections of pieces of each plan's subcubes run on ``workers``."""
     cv, view = geo.cv, geo.view
     H, W = view.height, view.width
     t0 = time.perf_counter()
@@ -748,16 +772,22 @@ def _render_batch(
     t1 = time.perf_counter()
     keys = geo.keys(b)
     q = geo.own_origin_px(b, keys)
-    frags = []
+    jobs = []
     for key in np.unique(keys):
-        sel = np.flatnonzero(keys == key)
         plan = geo.plans[int(key)]
+        per_block = int(np.prod(plan.size)) * plan.oversample**2 * len(plan.slab_ranges())
+        jobs += [(sel, plan) for sel in split_work(np.flatnonzero(keys == key), per_block)]
+
+    def project(job: tuple[np.ndarray, fourier_projection.ProjectionPlan]) -> tuple:
+        sel, plan = job
         local = blocks.block_origins(cv.grid, geo.n, b[sel]) - cv.settings.overlap
         img, st, cov = fourier_projection.project_blocks(
             plan, spec[sel], local, with_coverage=True, own_origin_px=q[sel]
         )
-        frags.append((sel, img, st, cov, plan))
-    del spec
+        return sel, img, st, cov, plan
+
+    frags = (workers or Workers(1)).map(project, jobs)
+    spec = None  # the batch's spectra are projected: free them before compositing
     t2 = time.perf_counter()
     rank, pix, sums, lens, mids = _batch_fragments(geo, tf, b, frags, W, H)
     if tf.kind == "xray":

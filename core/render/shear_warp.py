@@ -57,6 +57,7 @@ import numpy as np
 from .. import codec
 from ..codec import blocks
 from ..errors import CvrSettingsError
+from ..workers import Workers
 from . import composite, fourier_projection, layers, lod
 from .camera import View, is_axis_aligned
 from .transfer import TransferFunction
@@ -79,6 +80,8 @@ BILINEAR_MAGNIFICATION = 2.0
 #: Output pixels the warp resamples per block (bounds its temporaries: about 160 bytes each,
 #: measured with tracemalloc; the full-size position arrays u, v, tau are made once).
 WARP_BLOCK_PIXELS = 1 << 18
+#: Fewest output pixels per block when the warp runs on several threads.
+WARP_BAND_PIXELS = 1 << 14
 #: At most this many warp samples per output pixel and axis when minifying.
 MAX_MINIFY = 32
 #: Base planes that ``max_spacing`` made finer than the output pixels are kept to about this
@@ -368,9 +371,10 @@ def render_layers(
     acc_rgb, acc_a, dnum, dw = layers.composite_layers(
         source, tf, setup, terminate=s.early_termination, eps=s.eps,
         batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
+        threads=s.threads,
     )  # fmt: skip
     t2 = time.perf_counter()
-    rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray)
+    rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray, threads=s.threads)
     stats["t_composite"] += time.perf_counter() - t2
     if xray:
         rgb *= np.float32(tf.k)
@@ -505,10 +509,18 @@ def _keys_weights(f: np.ndarray) -> list[np.ndarray]:
 
 
 def _warp(
-    frame: BaseFrame, view: View, acc_rgb, acc_a, dnum, dw, xray: bool, cubic: bool | None = None
+    frame: BaseFrame,
+    view: View,
+    acc_rgb,
+    acc_a,
+    dnum,
+    dw,
+    xray: bool,
+    cubic: bool | None = None,
+    threads: int = 1,
 ):
     """Resample the base-plane result onto the output pixel grid (Keys cubic or bilinear;
-    ``None``: :func:`warp_kernel_is_cubic`)."""
+    ``None``: :func:`warp_kernel_is_cubic`), bands of rows on ``threads`` threads."""
     H, W = view.height, view.width
     A = frame.warp
     x = np.arange(W, dtype=np.float64) + 0.5
@@ -520,7 +532,7 @@ def _warp(
     if not xray:
         base_depth = composite.mean_depth(dnum, dw, np.nan)
     rgb, alpha, depth = resample_base(
-        acc_rgb, acc_a, base_depth, u, v, xray, cubic, minify=frame.capped
+        acc_rgb, acc_a, base_depth, u, v, xray, cubic, minify=frame.capped, threads=threads
     )
     return rgb, alpha, np.where(alpha > 0, depth - tau, np.inf).astype(np.float32)
 
@@ -566,6 +578,7 @@ def resample_base(
     xray: bool,
     cubic: bool | None = None,
     minify: bool = False,
+    threads: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sample base-plane images at continuous base-pixel positions ``(u, v)`` (H, W; pixel
     ``j``'s centre at ``j + 1/2``; NaN: outside).
@@ -580,12 +593,14 @@ def resample_base(
     small for large images.  With ``minify``, an output pixel that spans more than one base
     pixel (:func:`minify_samples`) is the mean of that many bilinear samples over its
     footprint (a base plane made finer than the pixels on purpose); without, every output
-    pixel is a point sample.
+    pixel is a point sample.  ``threads`` worker threads resample the blocks of rows (each
+    output pixel is computed alone: the image does not depend on it).
     """
+    workers = Workers(threads)
     kx, ky = minify_samples(u, v) if minify else (1, 1)
     src = _padded_sources(acc_rgb, acc_a, base_depth, xray)
     if kx * ky == 1:
-        return _resample_points(src, acc_rgb.shape, u, v, xray, cubic)
+        return _resample_points(src, acc_rgb.shape, u, v, xray, cubic, workers)
     # Minification: the mean of kx x ky bilinear samples spread over each output pixel's
     # footprint (a box filter of the base image), colour and opacity alike; depth is the
     # opacity-weighted mean of the samples' depths.
@@ -603,7 +618,7 @@ def resample_base(
             oy = (j + 0.5) / ky - 0.5
             us = u + ox * dudx + oy * dudy
             vs = v + ox * dvdx + oy * dvdy
-            r, a, d = _resample_points(src, acc_rgb.shape, us, vs, xray, False)
+            r, a, d = _resample_points(src, acc_rgb.shape, us, vs, xray, False, workers)
             rgb += r
             alpha += a
             seen = np.isfinite(d) & (a > 0)
@@ -663,9 +678,9 @@ def _padded_sources(acc_rgb, acc_a, base_depth, xray):
     return src, bd, live.ravel()
 
 
-def _resample_points(sources, base_shape, u, v, xray, cubic):
+def _resample_points(sources, base_shape, u, v, xray, cubic, workers: Workers | None = None):
     """Point samples of :func:`resample_base` at ``(u, v)`` from :func:`_padded_sources`
-    of images of ``base_shape`` (C, Hb, Wb)."""
+    of images of ``base_shape`` (C, Hb, Wb), blocks of rows spread over ``workers``."""
     src, bd, live = sources
     C, Hb, Wb = base_shape
     H, W = u.shape
@@ -674,11 +689,17 @@ def _resample_points(sources, base_shape, u, v, xray, cubic):
     rgb = np.zeros((H, W, C), np.float32)
     alpha = np.zeros((H, W), np.float32)
     depth = np.full((H, W), np.inf, np.float32)
+    workers = workers or Workers(1)
     step = max(1, WARP_BLOCK_PIXELS // max(W, 1))
-    for r0 in range(0, H, step):
+    if workers.threads > 1:  # at least one block per thread, none under WARP_BAND_PIXELS
+        step = min(step, max(1, -(-H // workers.threads), WARP_BAND_PIXELS // max(W, 1)))
+
+    def block(r0: int) -> None:
         r1 = min(H, r0 + step)
         _resample_block(src, bd, live, (Hb, Wb), u[r0:r1], v[r0:r1], C, cubic,
                         rgb[r0:r1], alpha[r0:r1], depth[r0:r1])  # fmt: skip
+
+    workers.map(block, range(0, H, step))
     return rgb, alpha, depth
 
 
