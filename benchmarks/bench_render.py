@@ -2168,6 +2168,9 @@ PEER_VOLUMES = ("bonsai", "mni152_t1")
 PEER_DIR = (0.3, 0.5, 0.81)
 PEER_FRAMINGS = (0.5, 1.0, 2.0, 4.0)
 PEER_SIDE = 512
+#: Quick mode: volumes block-averaged to at most this many voxels a side, views this wide.
+PEER_QUICK_VOXELS = 48
+PEER_QUICK_SIDE = 96
 PEER_REPS = 5
 PEER_REF_SAMPLES = 4
 PEER_REF_STEP = 0.25
@@ -2190,12 +2193,30 @@ def _peer_views(shape, side: int) -> dict:
 
 def _peer_cases(shape, quick: bool) -> list[tuple[str, str, object, tuple[str, ...]]]:
     """``(case, camera, view, transfer functions)`` of one volume."""
-    side = 96 if quick else PEER_SIDE
+    side = PEER_QUICK_SIDE if quick else PEER_SIDE
     cases = [(f"{side}x{side}", cam, v, PEER_TFS) for cam, v in _peer_views(shape, side).items()]
     for ps in (2.0,) if quick else PEER_FRAMINGS:
-        v = orthographic_view(shape, PEER_DIR, pixel_size=ps * (4 if quick else 1))
+        v = orthographic_view(shape, PEER_DIR, pixel_size=ps)
         cases.append((f"{ps:g} voxel/px", "orthographic", v, PEER_TFS[:1]))
     return cases
+
+
+def _peer_quick_volume(arr: np.ndarray, side: int = PEER_QUICK_VOXELS) -> np.ndarray:
+    """Quick mode's stand-in for a whole volume: block means of ``f^3`` voxels, ``f`` the
+    smallest factor that brings every side to at most ``side`` (a remainder of fewer than
+    ``f`` voxels is dropped).  Unlike a centre crop it keeps the volume's own borders (air
+    for mni152_t1), so the quick MSEs measure what the full run measures; a crop of the
+    head's interior is opaque up to its cut faces, where the supersampled trilinear
+    reference and CVR's slab model of a density step part most."""
+    a = np.asarray(arr, np.float32)
+    f = max(1, -(-max(a.shape) // side))
+    n = [s // f for s in a.shape]
+    a = a[: n[0] * f, : n[1] * f, : n[2] * f]
+    return (
+        a.reshape(n[0], f, n[1], f, n[2], f)
+        .mean(axis=(1, 3, 5), dtype=np.float64)
+        .astype(np.float32)
+    )
 
 
 class _VtkPeer:
@@ -2347,10 +2368,11 @@ def _peak_rss(fn) -> float:
 
 def _peer_reference(name: str, case: str, tfk: str, dens: np.ndarray, view, tf) -> np.ndarray:
     """The supersampled ray cast of the original volume (``PEER_REF_SAMPLES``^2 rays per
-    pixel, step ``PEER_REF_STEP``), cached under results/tmp/ by volume, case, transfer
-    function and view matrix (it takes minutes)."""
+    pixel, step ``PEER_REF_STEP``), cached under results/tmp/ by volume, case, camera,
+    transfer function and view matrix (it takes minutes)."""
     tmp = results_dir(ROOT / "results" / "tmp")
-    key = f"{name}_{case}_{tfk}_{PEER_REF_SAMPLES}x{PEER_REF_STEP:g}".replace(" ", "_")
+    cam = "pinhole" if isinstance(view, PerspectiveView) else "orthographic"
+    key = f"{name}_{case}_{cam}_{tfk}_{PEER_REF_SAMPLES}x{PEER_REF_STEP:g}".replace(" ", "_")
     path = tmp / f"peers_ref_{key.replace('/', '_')}.npz"
     M = view.pixel_to_index if isinstance(view, View) else view.pixel_to_ray
     if path.is_file():
@@ -2418,7 +2440,7 @@ def _peer_case(name, arr, cv, dens_dec, vtk_peer, case, camera, view, tfk, reps,
     fns = _peer_renderers(cv, dens_dec, vtk_peer, view, tf)
     tm = interleaved_cpu(fns, reps, warmup=1)
     imgs = _peer_images(fns, vtk_peer)
-    with_mem = "x" in case and not quick
+    with_mem = "voxel/px" not in case and not quick  # the 512^2 views
     rows = []
     for k in fns:
         row = {
@@ -2455,8 +2477,9 @@ def peers(quick: bool) -> dict:
     time of ``PEER_REPS`` interleaved runs after one warm-up, its median CPU seconds (the
     process's, all threads), its peak resident memory above the process's level (512^2
     views) and its MSE (0..255) against ``PEER_REF_SAMPLES``^2 rays per pixel at step
-    ``PEER_REF_STEP`` through the original volume.  Quick: 48^3 crops at 96^2 and one
-    framing, one timed run."""
+    ``PEER_REF_STEP`` through the original volume.  Quick: the volumes block-averaged to at
+    most ``PEER_QUICK_VOXELS`` a side (:func:`_peer_quick_volume`), views of
+    ``PEER_QUICK_SIDE``^2 and the 2 voxels per pixel framing, one timed run."""
     try:
         import vtk
     except ImportError:
@@ -2465,7 +2488,7 @@ def peers(quick: bool) -> dict:
     reps = 1 if quick else PEER_REPS
     rows, volumes = [], {}
     for name in PEER_VOLUMES:
-        arr = crop_cube(load(name), 48) if quick else load(name)
+        arr = _peer_quick_volume(load(name)) if quick else load(name)
         cv = encode(arr, 8)
         dens_dec = density(cv)
         vtk_peer = _VtkPeer(arr, cv.value_min, cv.value_range)
@@ -2526,6 +2549,23 @@ def peers_report(res: dict, cmd: str, plot: str | None) -> str:
         "Goals (the issue): CVR's default (`balanced`) at most 1.0x VTK's time, `fast` at "
         "most 0.5x, MSE at most 7.07 exponential / 9.13 linear.",
         "",
+        "Reading the MSE column: `fast` composites one macro-voxel per layer of 8-voxel "
+        "subcubes (`layer_slabs=1`, the paper's n^3 macro-voxel), so its error grows with "
+        "the opacity a ray gathers in 8 voxels; `balanced` cuts every layer into slabs of "
+        "at most 2 voxels. The framed views at 2 and 4 voxels per pixel alias for the "
+        "renderers that cast one ray per pixel (VTK, the ray caster), which the "
+        "supersampled reference does not.",
+        "",
+        *(
+            [
+                f"Quick mode: the volumes block-averaged to at most {PEER_QUICK_VOXELS} "
+                f"voxels a side, {PEER_QUICK_SIDE}x{PEER_QUICK_SIDE} views and the 2 voxels "
+                "per pixel framing, one timed run: a smoke test, not the measurement.",
+                "",
+            ]
+            if res.get("quick")
+            else []
+        ),
         "Machine:",
         "",
         machine_md(res["machine"]),

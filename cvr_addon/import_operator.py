@@ -27,13 +27,24 @@ from .formats import (
     is_raw_path,
     unit_scale,
 )
+from .import_job import CANCELLED, FAILED, RUNNING, ImportJob
 from .properties import STORAGE_ITEMS
 from .volume_object import create_volume_object, remove_volume_object
 
-__all__ = ["CVR_OT_import_volume", "CVR_FH_import_volume", "menu_func_import"]
+__all__ = [
+    "CVR_OT_import_volume",
+    "CVR_FH_import_volume",
+    "menu_func_import",
+    "add_volume_objects",
+    "AddVolumeError",
+    "status_line",
+]
 
 # the codec's ranges and defaults (cvr_addon.pipeline.encode_limits)
 LIMITS = pipeline.ENCODE_LIMITS
+
+#: How often the background import's progress is polled, seconds.
+POLL_SECONDS = 0.1
 
 MENU_LABEL = "Compressed Volume (.cvr, .nrrd, .nii, .mrc, .tif, .npy, raw)"
 
@@ -120,6 +131,13 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         min=0,
     )
     storage: EnumProperty(name="Storage", items=STORAGE_ITEMS, default="EMBEDDED")
+    run_in_background: BoolProperty(
+        name="Run in Background",
+        description="Read and encode in a worker thread with progress and Esc to cancel "
+        "(set when the import starts from the interface; scripts run synchronously)",
+        default=False,
+        options={"HIDDEN", "SKIP_SAVE"},
+    )
     unit: EnumProperty(
         name="Spacing Unit",
         description="What one unit of the file's voxel spacing is in the scene (the "
@@ -151,6 +169,7 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         layout.prop(self, "storage")
 
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        self.run_in_background = True
         if self.properties.is_property_set("filepath"):
             # Dropped onto the viewport: ask for the settings, not for a file.
             return self.invoke_popup(context)
@@ -178,74 +197,194 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
         )
 
     def execute(self, context: bpy.types.Context) -> set[str]:
+        requests = [self._request(path) for path in self._paths()]
+        if self.run_in_background and has_event_loop(context):
+            # The job's own progress and Esc from here on; a redo runs synchronously.
+            self.run_in_background = False
+            return self._start_job(context, requests)
+        return self._run_here(context, requests)
+
+    def _run_here(
+        self, context: bpy.types.Context, requests: list[pipeline.ImportRequest]
+    ) -> set[str]:
+        """Read, encode and add the objects in this call (scripts, background Blender)."""
         errors = core_module("errors")
         wm = context.window_manager
-        paths = self._paths()
-        created: list[tuple[bpy.types.Object, bpy.types.Mesh]] = []
-        written: list[Path] = []
-        lines: list[str] = []
-        path = paths[0]
         wm.progress_begin(0, 1000)
+        job = ImportJob(requests, on_progress=lambda f, _m: wm.progress_update(int(1000 * f)))
         try:
-            for i, path in enumerate(paths):
-
-                def progress(fraction: float, _message: str, i: int = i) -> None:
-                    wm.progress_update(int(1000 * (i + fraction) / len(paths)))
-
-                prepared = pipeline.prepare(self._request(path), progress=progress)
-                sidecar = ""
-                if self.storage == "SIDECAR":
-                    sidecar = self._sidecar_for(prepared, written)
-                scale = unit_scale(self.unit, path, context.scene.unit_settings.scale_length)
-                obj = create_volume_object(context, prepared, self.storage, sidecar, scale)
-                created.append((obj, obj.data))
-                lines.append(pipeline.summary(prepared))
+            job.run()
         except (errors.CvrError, OSError, MemoryError, ImportError) as e:
-            self._roll_back(created, written)
-            self.report({"ERROR"}, f"Cannot import {os.path.basename(path)}: {_message(e)}")
+            self.report({"ERROR"}, _failure(job.current_path, e))
             return {"CANCELLED"}
-        except BaseException:
-            self._roll_back(created, written)
-            raise
         finally:
             wm.progress_end()
+        return self._finish(context, job.results)
 
-        for obj in context.selected_objects:
-            obj.select_set(False)
-        for obj, _mesh in created:
-            obj.select_set(True)
-        context.view_layer.objects.active = created[-1][0]
-        for line in lines:
+    def _start_job(
+        self, context: bpy.types.Context, requests: list[pipeline.ImportRequest]
+    ) -> set[str]:
+        """Start the read + encode in a worker thread; :meth:`modal` follows it."""
+        wm = context.window_manager
+        self._job = ImportJob(requests)
+        self._job.start()
+        self._timer = wm.event_timer_add(POLL_SECONDS, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 1000)
+        _show_status(context, status_line(self._job))
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+            _show_status(context, status_line(job))
+            return {"RUNNING_MODAL"}  # Esc is ours while the import runs
+        if event.type != "TIMER" or event.timer is not self._timer:
+            return {"PASS_THROUGH"}
+        state = job.step()
+        if state == RUNNING:
+            context.window_manager.progress_update(int(1000 * job.progress[0]))
+            _show_status(context, status_line(job))
+            return {"PASS_THROUGH"}
+        self._end_job(context)
+        if state == CANCELLED:
+            self.report({"WARNING"}, "Import cancelled: nothing was added")
+            return {"CANCELLED"}
+        if state == FAILED:
+            self.report({"ERROR"}, _failure(job.current_path, job.error))
+            return {"CANCELLED"}
+        return self._finish(context, job.results)
+
+    def cancel(self, context: bpy.types.Context) -> None:
+        """Blender ends the operator (a file is loaded, the window closes): stop the job."""
+        job = getattr(self, "_job", None)
+        if job is not None:
+            job.cancel()  # the worker stops at its next poll; it never touches bpy
+            self._end_job(context)
+
+    def _end_job(self, context: bpy.types.Context) -> None:
+        wm = context.window_manager
+        timer, self._timer = getattr(self, "_timer", None), None
+        if timer is not None:
+            wm.event_timer_remove(timer)
+        wm.progress_end()
+        _show_status(context, None)
+
+    def _finish(
+        self, context: bpy.types.Context, prepared: list[pipeline.PreparedVolume]
+    ) -> set[str]:
+        """Add an object for each prepared volume (all or none); select them."""
+        try:
+            add_volume_objects(context, prepared, self.storage, self.unit)
+        except AddVolumeError as e:
+            self.report({"ERROR"}, _failure(e.path, e.cause))
+            return {"CANCELLED"}
+        for line in map(pipeline.summary, prepared):
             self.report({"INFO"}, line)
         return {"FINISHED"}
 
-    @staticmethod
-    def _sidecar_for(prepared: pipeline.PreparedVolume, written: list[Path]) -> str:
-        """The ``sidecar_path`` to record; writes a new ``.cvr`` unless the input is one."""
-        if not prepared.reencoded:
-            # A .cvr input already is the sidecar: reference it where it is.
-            if bpy.data.filepath:
-                try:
-                    return bpy.path.relpath(prepared.source_path)
-                except ValueError:  # another drive (Windows): no relative path exists
-                    pass
-            return prepared.source_path
-        target, rel = storage.new_sidecar_path(prepared.name)
-        storage.write_sidecar(target, prepared.data)
-        written.append(target)
-        return rel
 
-    @staticmethod
-    def _roll_back(
-        created: list[tuple[bpy.types.Object, bpy.types.Mesh]], written: list[Path]
-    ) -> None:
-        for obj, mesh in reversed(created):
-            remove_volume_object(obj, mesh)
-        for path in written:
-            path.unlink(missing_ok=True)
+class AddVolumeError(Exception):
+    """Adding the object of ``path`` failed with ``cause``; nothing was left behind."""
+
+    def __init__(self, path: str, cause: BaseException) -> None:
+        super().__init__(str(cause))
+        self.path, self.cause = path, cause
 
 
-def _message(e: BaseException) -> str:
+def add_volume_objects(
+    context: bpy.types.Context,
+    prepared: list[pipeline.PreparedVolume],
+    storage_mode: str,
+    unit: str,
+) -> list[bpy.types.Object]:
+    """Add an object for each prepared volume, select them and make the last one active.
+
+    ``storage_mode`` is ``"EMBEDDED"`` or ``"SIDECAR"`` (a new ``.cvr`` is written beside
+    the .blend unless the input is one), ``unit`` an item of ``formats.UNIT_ITEMS``.  All
+    or nothing: on failure the objects and sidecar files made so far are removed and
+    :class:`AddVolumeError` names the file (other exceptions propagate after the same
+    clean-up).  Main thread only; both the synchronous and the background import end here.
+    """
+    errors = core_module("errors")
+    created: list[tuple[bpy.types.Object, bpy.types.Mesh]] = []
+    written: list[Path] = []
+    path = prepared[0].source_path if prepared else ""
+    try:
+        for item in prepared:
+            path = item.source_path
+            sidecar = _sidecar_for(item, written) if storage_mode == "SIDECAR" else ""
+            scale = unit_scale(unit, path, context.scene.unit_settings.scale_length)
+            obj = create_volume_object(context, item, storage_mode, sidecar, scale)
+            created.append((obj, obj.data))
+    except (errors.CvrError, OSError, MemoryError) as e:
+        _roll_back(created, written)
+        raise AddVolumeError(path, e) from e
+    except BaseException:
+        _roll_back(created, written)
+        raise
+    for obj in context.selected_objects:
+        obj.select_set(False)
+    for obj, _mesh in created:
+        obj.select_set(True)
+    if created:
+        context.view_layer.objects.active = created[-1][0]
+    return [obj for obj, _mesh in created]
+
+
+def _sidecar_for(prepared: pipeline.PreparedVolume, written: list[Path]) -> str:
+    """The ``sidecar_path`` to record; writes a new ``.cvr`` unless the input is one."""
+    if not prepared.reencoded:
+        # A .cvr input already is the sidecar: reference it where it is.
+        if bpy.data.filepath:
+            try:
+                return bpy.path.relpath(prepared.source_path)
+            except ValueError:  # another drive (Windows): no relative path exists
+                pass
+        return prepared.source_path
+    target, rel = storage.new_sidecar_path(prepared.name)
+    storage.write_sidecar(target, prepared.data)
+    written.append(target)
+    return rel
+
+
+def _roll_back(created: list[tuple[bpy.types.Object, bpy.types.Mesh]], written: list[Path]) -> None:
+    for obj, mesh in reversed(created):
+        remove_volume_object(obj, mesh)
+    for path in written:
+        path.unlink(missing_ok=True)
+
+
+def has_event_loop(context: bpy.types.Context) -> bool:
+    """True when Blender runs its UI, so a modal job gets timer events."""
+    return not bpy.app.background and context.window is not None
+
+
+def status_line(job: ImportJob) -> str:
+    """The status bar's text while ``job`` runs."""
+    fraction, message = job.progress
+    name = os.path.basename(job.current_path)
+    if job.cancel_requested:
+        return f"Importing {name}: cancelling..."
+    count = len(job.requests)
+    which = f" (file {job.index + 1} of {count})" if count > 1 else ""
+    return f"Importing {name}{which}: {100 * fraction:.0f}%, {message}. Esc to cancel"
+
+
+def _show_status(context: bpy.types.Context, text: str | None) -> None:
+    workspace = context.workspace
+    if workspace is not None:
+        workspace.status_text_set(text)
+
+
+def _failure(path: str, e: BaseException | None) -> str:
+    return f"Cannot import {os.path.basename(path)}: {_message(e)}"
+
+
+def _message(e: BaseException | None) -> str:
+    if e is None:
+        return "unknown error"
     if isinstance(e, OSError):
         where = f": {e.filename}" if e.filename else ""
         return f"{e.strerror or e}{where}"

@@ -835,6 +835,110 @@ def check_sidecar(s: Session) -> None:
     fifo.unlink()
 
 
+def drive_job(job, timeout: float = 300.0) -> str:
+    """Start ``job`` and poll ``step()`` as the import's modal timer does, until it ends."""
+    job.start()
+    deadline = time.monotonic() + timeout
+    while (state := job.step()) == "RUNNING":
+        expect(time.monotonic() < deadline, f"the import job still runs after {timeout} s")
+        time.sleep(0.01)
+    return state
+
+
+@check("install")
+def check_import_job(s: Session) -> None:
+    """The background import's job, driven as its timer does: progress from 0 to 1, then the
+    same object as the synchronous import; a scripted call with run_in_background set still
+    runs synchronously here (no event loop)."""
+    import numpy as np
+
+    b = bpy()
+    storage, pipeline = addon("cvr_addon.storage"), addon("cvr_addon.pipeline")
+    jobs, op = addon("cvr_addon.import_job"), addon("cvr_addon.import_operator")
+    src = s.scratch / "job_ball.npy"
+    np.save(src, sphere(40))
+    reset()
+    expect(import_volume(filepath=str(src), block=4, psnr=40.0) == {"FINISHED"}, "sync import")
+    sync = b.context.active_object
+    want = (sha(storage.payload_bytes(sync)), snapshot_settings(sync), tuple(sync.scale))
+    reset()
+    seen: list[tuple[float, str]] = []
+    req = pipeline.ImportRequest(path=str(src), block=4, psnr=40.0)
+    job = jobs.ImportJob([req], on_progress=lambda f, m: seen.append((f, m)))
+    before = scene_state()
+    expect(drive_job(job) == jobs.DONE, f"job ended {job.step()}: {job.error}")
+    expect(scene_state() == before, "the job touched the scene before it was finished")
+    fractions = [f for f, _m in seen]
+    expect(len(seen) >= 3 and fractions == sorted(fractions), f"progress {seen}")
+    expect(fractions[0] <= 0.05 and fractions[-1] == 1.0, f"progress {fractions}")
+    expect(job.progress == (1.0, "done"), f"final progress {job.progress}")
+    line = op.status_line(job)
+    expect("job_ball" in line and "100%" in line and "Esc" in line, f"status line {line!r}")
+    made = op.add_volume_objects(b.context, job.results, "EMBEDDED", "AUTO")
+    expect(len(made) == 1 and b.context.active_object == made[0], f"objects {made}")
+    obj = made[0]
+    expect(obj.select_get() and obj.name == sync.name, f"object {obj.name}")
+    got = (sha(storage.payload_bytes(obj)), snapshot_settings(obj), tuple(obj.scale))
+    expect(got == want, f"the job's object differs from the synchronous one: {got} != {want}")
+    reset()
+    result = import_volume(filepath=str(src), block=4, psnr=40.0, run_in_background=True)
+    expect(result == {"FINISHED"}, f"run_in_background without a window: {result}")
+    expect(sha(storage.payload_bytes(b.context.active_object)) == want[0], "background flag")
+
+
+@check("install")
+def check_import_job_cancel(s: Session) -> None:
+    """Cancelling the background import during encoding, or after its work is done but
+    before the objects are made, leaves the scene and the folder as they were."""
+    import numpy as np
+
+    b = bpy()
+    pipeline, jobs = addon("cvr_addon.pipeline"), addon("cvr_addon.import_job")
+    op = addon("cvr_addon.import_operator")
+    errors = core("errors")
+    folder = s.scratch / "job_cancel"
+    folder.mkdir()
+    reset()
+    b.ops.wm.save_as_mainfile(filepath=str(folder / "scene.blend"))
+    src = folder / "job_orb.npy"
+    np.save(src, sphere(48))
+    files = sorted(folder.iterdir())
+    before = scene_state()
+    req = pipeline.ImportRequest(path=str(src), block=4)
+    holder: list = []
+
+    def cancel_midway(fraction: float, message: str) -> None:
+        if fraction > 0.1 and not holder[0].cancel_requested:
+            holder[0].cancel()
+            holder.append(message)
+
+    job = jobs.ImportJob([req], on_progress=cancel_midway)
+    holder.append(job)
+    expect(drive_job(job) == jobs.CANCELLED, f"job ended {job.step()}: {job.error}")
+    expect(len(holder) == 2, "the job was never cancelled")
+    expect(isinstance(job.error, errors.CvrCancelled), f"error {job.error!r}")
+    expect(job.progress[0] < 1.0, f"a job cancelled at {holder[1]!r} ran to the end")
+    expect("cancelling" in op.status_line(job), op.status_line(job))
+    try:
+        job.results
+    except RuntimeError:
+        pass
+    else:
+        raise AssertionError("a cancelled job handed out results")
+    late = jobs.ImportJob([req])
+    expect(drive_job(late) == jobs.DONE, f"job ended {late.step()}")
+    late.cancel()
+    expect(late.step() == jobs.CANCELLED, "cancel after the work did not cancel the import")
+    expect(scene_state() == before, "a cancelled import changed the scene")
+    expect(sorted(folder.iterdir()) == files, f"files left: {sorted(folder.iterdir())}")
+    # The same job, not cancelled, writes its sidecar only when the objects are made.
+    done = jobs.ImportJob([req])
+    expect(drive_job(done) == jobs.DONE, f"job ended {done.step()}")
+    expect(sorted(folder.iterdir()) == files, "the job wrote files before it was finished")
+    op.add_volume_objects(b.context, done.results, "SIDECAR", "AUTO")
+    expect((folder / "job_orb.cvr").is_file(), "no sidecar after the job's objects were made")
+
+
 @check("install")
 def check_large_payload(s: Session) -> None:
     """Embedded bytes beyond Blender's 16 MiB bytes-property limit survive save/reload."""

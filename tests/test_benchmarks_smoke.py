@@ -125,6 +125,13 @@ def test_bench_render_quick(tmp_path):
         assert json.loads((tmp_path / "peers_quick.json").read_text())["peers"]["rows"]
         assert {r["renderer"] for r in data["peers"]["rows"]} >= {"VTK", "CVR balanced"}
         assert "VTK against CVR" in peers and (tmp_path / "peers_quick.png").is_file()
+        # VTK's cameras see what CVR's views see: on the square views its image is within a
+        # few MSE of the ray caster's (a mirrored or flipped pinhole image is in the hundreds)
+        vtk_rows = [r for r in data["peers"]["rows"] if r["renderer"] == "VTK"]
+        assert {r["camera"] for r in vtk_rows} == {"orthographic", "pinhole"}
+        for r in vtk_rows:
+            if "voxel/px" not in r["case"]:
+                assert r["mse_vs_raycast"] < 30.0, r
 
 
 @pytest.mark.blender

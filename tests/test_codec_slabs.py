@@ -344,3 +344,25 @@ def test_constant_and_cancelled_mapped_volumes(tmp_path, monkeypatch):
     with pytest.raises(CvrCancelled):
         codec.encode(as_volume(np.load(path, mmap_mode="r")), codec.EncodeSettings(block=4),
                      cancel=cancel)  # fmt: skip
+
+
+@pytest.mark.parametrize("transform", ["dct", "dht"])
+def test_the_file_and_the_decoded_volume_do_not_depend_on_the_thread_count(
+    monkeypatch, transform
+):
+    # Small slabs and batches, so that 3 threads each get several pieces of a 29x21x35 volume
+    # (whose edge subcubes are cropped: the scatter path of blocks.assemble).
+    monkeypatch.setattr(blocks, "BATCH_VOXELS", 4 * 4**3)
+    rng = np.random.default_rng(7)
+    z, y, x = np.mgrid[0:29, 0:21, 0:35].astype(np.float32)
+    arr = np.sin(z / 5) * np.cos(x / 7) + 0.3 * np.sin(y / 3) + 0.05 * rng.random(z.shape)
+    vol = as_volume(arr.astype(np.float32))
+    s = codec.EncodeSettings(block=4, psnr=38.0, transform=transform)
+    files = [codec.encode(vol, s, threads=t) for t in (1, 3)]
+    from core.format import cvrfile
+
+    files[1].stats["encode_seconds"] = files[0].stats["encode_seconds"]  # the one clock
+    assert cvrfile.to_bytes(files[0]) == cvrfile.to_bytes(files[1])  # integer codes
+    one, three = (codec.decode(files[0], threads=t) for t in (1, 3))
+    np.testing.assert_allclose(one, three, rtol=0, atol=1e-6)
+    assert codec.psnr(arr, one) >= 38.0

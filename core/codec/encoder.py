@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -41,7 +42,7 @@ from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
 from .settings import Cancel, EncodeSettings, Progress, check_cancel
 from .spectra import rows_to_coefficients
 
-__all__ = ["encode"]
+__all__ = ["Geometry", "encode", "encode_slabs"]
 
 DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2^16
 # The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
@@ -85,14 +86,27 @@ def _monotone(progress: Progress) -> Progress:
     return report
 
 
-def _value_range(data: np.ndarray, cancel: Cancel | None = None) -> tuple[float, float]:
-    """Minimum and maximum of the volume, read one slab of ``SLAB_VOXELS`` at a time."""
+def _slab_range(data: np.ndarray, span: tuple[int, int]) -> tuple[float, float]:
+    """Minimum and maximum of voxel rows ``span[0] <= i < span[1]`` (axis 0) of the volume."""
+    part = data[span[0] : span[1]]
+    return float(part.min()), float(part.max())
+
+
+def _value_range(
+    data: np.ndarray, cancel: Cancel | None = None, workers: Workers | None = None
+) -> tuple[float, float]:
+    """Minimum and maximum of the volume, read one slab of ``SLAB_VOXELS`` at a time: the
+    slabs' own ranges (as many at once as ``workers`` runs), then their min and max (exact
+    in any order, so any mapper gives the same range)."""
+    workers = workers or Workers(1)
     per = max(1, SLAB_VOXELS // max(1, int(data.shape[1]) * int(data.shape[2])))
+    spans = [(i, min(i + per, int(data.shape[0]))) for i in range(0, data.shape[0], per)]
     lo, hi = np.inf, -np.inf
-    for i in range(0, data.shape[0], per):
+    k = max(1, workers.threads)
+    for g in range(0, len(spans), k):
         check_cancel(cancel)
-        part = data[i : i + per]
-        lo, hi = min(lo, float(part.min())), max(hi, float(part.max()))
+        for a, b in workers.map(partial(_slab_range, data), spans[g : g + k]):
+            lo, hi = min(lo, a), max(hi, b)
     return lo, hi
 
 
@@ -108,6 +122,16 @@ def _in_slab(ids: np.ndarray, rows: tuple[int, int], grid: tuple[int, int, int])
     return slice(int(lo), int(hi))
 
 
+def _live_ids(
+    data: np.ndarray, vmin: float, n: int, overlap: int, dtype: type, rows: tuple[int, int]
+) -> np.ndarray:
+    """Flat ids of the blocks of slab ``rows`` whose (expanded) region holds a voxel other
+    than ``vmin`` (one slab task: it reads only that slab of ``data``)."""
+    grid = blocks.block_grid(data.shape, n)
+    win = blocks.slab_windows(data, n, overlap, rows, vmin, dtype)
+    return _slab_ids(rows, grid, np.flatnonzero((win != 0).any(axis=(3, 4, 5)).reshape(-1)))
+
+
 def _nonzero_blocks(
     data: np.ndarray,
     vmin: float,
@@ -119,13 +143,8 @@ def _nonzero_blocks(
     workers: Workers | None = None,
 ) -> np.ndarray:
     """Flat ids of blocks whose (expanded) region holds a voxel other than ``vmin``."""
-    grid = blocks.block_grid(data.shape, n)
     workers = workers or Workers(1)
-
-    def live(rows: tuple[int, int]) -> np.ndarray:
-        win = blocks.slab_windows(data, n, overlap, rows, vmin, dtype)
-        return _slab_ids(rows, grid, np.flatnonzero((win != 0).any(axis=(3, 4, 5)).reshape(-1)))
-
+    live = partial(_live_ids, data, vmin, n, overlap, dtype)
     out = []
     for g in range(0, len(slabs), workers.threads):
         check_cancel(cancel)
@@ -174,7 +193,7 @@ def _scan(
     """Value range, empty subcubes and the step search's sample of a volume."""
     n, ov = s.block, s.overlap
     m = n + 2 * ov
-    vmin, vmax = _value_range(data, cancel)
+    vmin, vmax = _value_range(data, cancel, workers)
     wide = wide_range(vmin, vmax)
     slabs = blocks.slab_rows(data.shape, n, SLAB_VOXELS)
     if progress:
@@ -254,21 +273,28 @@ def _spectra(
     m = s.block + 2 * s.overlap
     ids = scan.sample
     out = np.empty((len(ids), m, m, m), dtype=np.float64)
-
-    def fill(rows: tuple[int, int]) -> int:
-        sl = _in_slab(ids, rows, scan.grid)
-        if sl.stop > sl.start:
-            out[sl] = _slab_spectra(data, scan.vmin, s, rows, ids[sl])
-        return sl.stop
-
+    # one task per slab holding sampled subcubes: its rows and their ids
+    runs = [(rows, _in_slab(ids, rows, scan.grid)) for rows in scan.slabs]
+    runs = [(rows, sl) for rows, sl in runs if sl.stop > sl.start]
+    task = partial(_piece_spectra, data, scan.vmin, s)
     k = workers.threads
-    for g in range(0, len(scan.slabs), k):
+    for g in range(0, len(runs), k):
         check_cancel(cancel)
-        done = max(workers.map(fill, scan.slabs[g : g + k]))
+        group = runs[g : g + k]
+        specs = workers.map(task, [(r, ids[sl]) for r, sl in group])
+        for (_, sl), spec in zip(group, specs, strict=True):
+            out[sl] = spec
         if progress is not None:
-            frac_done = frac[0] + (frac[1] - frac[0]) * done / max(1, len(ids))
+            frac_done = frac[0] + (frac[1] - frac[0]) * group[-1][1].stop / max(1, len(ids))
             progress(frac_done, "transforming subcubes")
     return out
+
+
+def _piece_spectra(
+    data: np.ndarray, vmin: float, s: EncodeSettings, piece: tuple[tuple[int, int], np.ndarray]
+) -> np.ndarray:
+    """:func:`_slab_spectra` of one ``(rows, ids)`` piece (a slab task)."""
+    return _slab_spectra(data, vmin, s, piece[0], piece[1])
 
 
 def _coded_rows(
@@ -538,19 +564,19 @@ def _coding_pass(
     token_bytes = 0  # run-length tokens are kept while they fit
     rl = _row_length(s)
 
-    def code(rows: tuple[int, int], huff: HuffmanTable | None) -> _SlabCode:
+    def piece(rows: tuple[int, int]) -> tuple:
         sl = _in_slab(scan.ids, rows, scan.grid)
-        return _code_slab(
-            data, scan.vmin, rows, scan.ids[sl], spec[sl] if scan.whole else None, base,
-            dc_step, s, huff, scan.wide, exact,
-        )  # fmt: skip
+        return rows, scan.ids[sl], spec[sl] if scan.whole else None
 
     k = workers.threads
     for g in range(0, len(scan.slabs), k):
         check_cancel(cancel)
         group = scan.slabs[g : g + k]
         huff = ps.huff
-        coded_group = workers.map(lambda r, h=huff: code(r, h), group)
+        code = partial(
+            _code_piece, data, scan.vmin, base, dc_step, s, huff, scan.wide, exact
+        )  # one slab task per piece: it reads only its slab of ``data``
+        coded_group = workers.map(code, [piece(r) for r in group])
         for rows, coded in zip(group, coded_group, strict=True):
             parts = coded.parts
             if ps.huff is not None and huff is None:  # the table came in this group
@@ -571,6 +597,22 @@ def _coding_pass(
                 done = _in_slab(scan.ids, rows, scan.grid).stop
                 progress(0.8 + 0.18 * done / max(1, len(scan.ids)), "quantizing and coding")
     return ps
+
+
+def _code_piece(
+    data: np.ndarray,
+    vmin: float,
+    base: int,
+    dc_step: float,
+    s: EncodeSettings,
+    huff: HuffmanTable | None,
+    wide: bool,
+    exact: bool,
+    piece: tuple[tuple[int, int], np.ndarray, np.ndarray | None],
+) -> _SlabCode:
+    """:func:`_code_slab` of one ``(rows, ids, spectra or None)`` piece (a slab task)."""
+    rows, ids, spec = piece
+    return _code_slab(data, vmin, rows, ids, spec, base, dc_step, s, huff, wide, exact)
 
 
 def _psnr_db(mse: float, vrange: float) -> float:
@@ -673,6 +715,7 @@ def encode(
     progress: Progress | None = None,
     cancel: Cancel | None = None,
     threads: int | None = None,
+    client: object | None = None,
 ) -> CompressedVolume:
     """Compress a volume (Sec. 2, Fig. 1a).
 
@@ -689,26 +732,92 @@ def encode(
     threads : int, optional
         Slabs transformed and coded at once (default ``$CVR_THREADS``, else the CPU
         count: :func:`core.workers.resolve_threads`); the file is the same for any count.
+    client : dask.distributed.Client or str, optional
+        Run the slab tasks on a Dask cluster instead (a client, ``"tcp://HOST:PORT"`` or
+        ``"local:N"``; :func:`core.distributed.encode`): the volume's data must then be a
+        memory-mapped file, which every worker maps itself.  The file is the same.
 
     Returns
     -------
     CompressedVolume
     """
+    if client is not None:
+        from ..distributed import encode as cluster_encode
+
+        return cluster_encode(volume, settings, client=client, progress=progress, cancel=cancel)
+    return encode_slabs(
+        volume.data, Geometry.of(volume), settings, progress, cancel,
+        Workers(resolve_threads(threads)),
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What the file records of a volume besides its voxels: shape (array-index order),
+    spacing and origin (file units), the source dtype and name, and the source's size in
+    bytes (the "original size" of compression ratios)."""
+
+    shape: tuple[int, int, int]
+    spacing: tuple[float, float, float]
+    origin: tuple[float, float, float]
+    source_dtype: str
+    source: str
+    raw_bytes: int
+
+    @classmethod
+    def of(cls, volume: Volume) -> Geometry:
+        """The geometry of a :class:`Volume`."""
+        return cls(
+            volume.shape, volume.spacing, volume.origin, volume.source_dtype, volume.source,
+            int(volume.nbytes_source),
+        )  # fmt: skip
+
+
+def encode_slabs(
+    data: np.ndarray,
+    geometry: Geometry,
+    settings: EncodeSettings | None,
+    progress: Progress | None,
+    cancel: Cancel | None,
+    workers: Workers,
+) -> CompressedVolume:
+    """:func:`encode` of ``data`` (anything with ``.shape`` whose ``data[a:b]`` is the float
+    voxel rows ``a <= i0 < b``), its slab tasks run by ``workers`` (any object with the
+    :class:`~core.workers.Workers` interface: ``threads`` and an ordered ``map``); the file
+    does not depend on the mapper."""
     t0 = time.perf_counter()
     s = (settings or EncodeSettings()).resolved()
     if progress is not None:
         progress = _monotone(progress)
-    workers = Workers(resolve_threads(threads))
-    scan = _scan(volume.data, s, cancel, progress, workers)
-    spec = _spectra(volume.data, s, scan, cancel, progress, (0.02, 0.5), workers)
+    scan = _scan(data, s, cancel, progress, workers)
+    spec = _spectra(data, s, scan, cancel, progress, (0.02, 0.5), workers)
     base, dc_step = _first_step(spec, s, scan, cancel, progress)
     check_cancel(cancel)
     if progress:
         progress(0.8, "entropy coding")
     ps, base, dc_step, mse, p = _code_to_target(
-        volume.data, spec, s, scan, base, dc_step, cancel, progress, workers
+        data, spec, s, scan, base, dc_step, cancel, progress, workers
     )
     del spec
+    cv = _assemble(geometry, s, scan, ps, base, dc_step, mse, p, t0)
+    if progress:
+        progress(1.0, "done")
+    return cv
+
+
+def _assemble(
+    g: Geometry,
+    s: EncodeSettings,
+    scan: _Scan,
+    ps: _Pass,
+    base: int,
+    dc_step: float,
+    mse: float,
+    p: float,
+    t0: float,
+) -> CompressedVolume:
+    """The CompressedVolume of a finished coding pass (``t0``: the encode's start, for the
+    ``encode_seconds`` stat)."""
     nblocks = int(np.prod(scan.grid))
     empty = np.ones(nblocks, dtype=bool)
     stored = np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)
@@ -727,18 +836,16 @@ def encode(
         "psnr_db": p if np.isfinite(p) else None,
         "max_abs_error": ps.max_err,
         "rmse": float(np.sqrt(mse)),
-        "raw_bytes": int(volume.nbytes_source),
+        "raw_bytes": int(g.raw_bytes),
         "payload_bytes": int(enc.payload.nbytes)
         + (int(dc_enc.payload.nbytes) if dc_enc is not None else 0),
         "n_subcubes": nblocks,
         "n_empty": int(np.count_nonzero(empty)),
         "encode_seconds": time.perf_counter() - t0,
     }
-    if progress:
-        progress(1.0, "done")
     return CompressedVolume(
-        shape=volume.shape, spacing=volume.spacing, origin=volume.origin,
-        source_dtype=volume.source_dtype, source=volume.source, value_min=scan.vmin,
+        shape=g.shape, spacing=g.spacing, origin=g.origin,
+        source_dtype=g.source_dtype, source=g.source, value_min=scan.vmin,
         value_max=scan.vmax, settings=s, grid=scan.grid, empty=empty, step_base=int(base),
         dc_step=float(dc_step), encoded=enc, stats=stats, dc_encoded=dc_enc,
         ac_stored=ac_stored,

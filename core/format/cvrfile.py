@@ -1,10 +1,10 @@
 """The ``.cvr`` file: a versioned, indexed, checksummed container for a CompressedVolume.
 
-Layout (all integers little-endian; format version 1.0)::
+Layout (all integers little-endian)::
 
     offset  size  field
     0       8     magic  b"\\x89CVR\\r\\n\\x1a\\n"
-    8       2     version major (1)        -- a reader refuses other majors
+    8       2     version major (2; 1 for the DHT codec) -- a reader refuses other majors
     10      2     version minor (0)        -- newer minors stay readable
     12      4     H = header length        (<= 1 MiB)
     16      4     T = Huffman table length (<= 64 KiB)
@@ -12,19 +12,40 @@ Layout (all integers little-endian; format version 1.0)::
     28      8     P = payload length
     36      4     CRC32 of bytes 0..35
     40      H     header: UTF-8 JSON (shape, dtype, spacing, origin, value range,
-                  settings n/Z/c/PSNR/table/dead zone/zig-zag, transform, grid,
-                  step base, DC step, row length, stats, tool version)
+                  settings n/Z/c/PSNR/table/dead zone/zig-zag/transform, grid,
+                  step base, DC step, row length, stats, tool version; format 2 adds
+                  "coder": "rle-huffman" and "dc_prediction": "lorenzo")
             4     CRC32 of the header
-            T     Huffman table (code length per symbol, see core.codec.huffman)
+            T     Huffman tables (see below)
             4     CRC32 of the table
-            I     index: ceil(G/8) bytes of "empty" flags (one bit per subcube,
-                  C order over the grid, MSB first), 1 byte w, then the bit length
-                  of each stored subcube's stream in w bits each (MSB first),
-                  padded to a byte
+            I     index (see below)
             4     CRC32 of the index
-            P     payload: the stored subcubes' streams, concatenated bit-wise in
-                  subcube order; stream k starts at the sum of the lengths before it
+            P     payload (see below)
             4     CRC32 of the payload
+
+Format 1 (``transform`` "dht", the paper's codec; written for ``--transform dht``):
+
+* table: the code length per symbol of the one run-length/Huffman table
+  (:mod:`core.codec.huffman`);
+* index: ceil(G/8) bytes of "empty" flags (one bit per subcube, C order over the
+  grid, MSB first), 1 byte w, then the bit length of each stored subcube's stream in
+  w bits each (MSB first), padded to a byte;
+* payload: the stored subcubes' streams (each one's m^3 zig-zag codes), concatenated
+  bit-wise in subcube order; stream k starts at the sum of the lengths before it.
+
+Format 2 (``transform`` "dct", the orthonormal DCT-II; the default):
+
+* table: u16 length of the AC table, the AC table, then the DC plane's table;
+* index: zlib-compressed (inflated size bounded by the grid before inflating): ceil(G/8)
+  bytes of "no AC stream" flags, then w and the AC stream lengths as in format 1, then
+  a second w and the bit lengths of the DC plane's g0*g1 row streams;
+* payload: the AC streams (the m^3 - 1 zig-zag AC codes of each subcube that has a
+  nonzero one, run-length + Huffman, in subcube order), then the DC plane's row streams
+  (:mod:`core.codec.dc_plane`: 3-D Lorenzo residuals of every subcube's quantized DC,
+  one stream per grid row).  A subcube is empty when it has no AC stream and a zero DC.
+
+Random access: one subcube needs the header, tables and index, the DC plane (a few bytes
+per row of subcubes; decoded once per volume by a renderer) and its own AC stream.
 
 The file size must be exactly ``40 + H + T + I + P + 16``.  Every length is
 checked against that size and against the header (grid, number of stored

@@ -288,9 +288,10 @@ def _read_rows(arr: Any, index: tuple, where: str, root: Path) -> np.ndarray:
     return out
 
 
-def _read_zarr(path: Path, inner: str = "") -> _Parsed:
-    """A Zarr store (v2 or v3) or OME-Zarr image as an in-memory array with its geometry
-    (see the module docstring); ``inner`` names an array or image inside the store."""
+def zarr_plan(path: Path, inner: str = "") -> tuple[Any, tuple, list, list, dict]:
+    """What reading a Zarr store (v2 or v3) or OME-Zarr image takes, nothing decoded yet:
+    the zarr array, the index selecting its 3-D volume (t = 0, c = 0; ints drop axes), the
+    volume's spacing and origin (array order, the axes' unit) and the Volume meta."""
     zarr = import_optional("zarr", "zarr", "Zarr stores")
     where = f"{_label(path)} (Zarr)"
     if not hasattr(getattr(zarr, "Array", None), "compressors"):
@@ -302,24 +303,30 @@ def _read_zarr(path: Path, inner: str = "") -> _Parsed:
     shape = tuple(int(s) for s in arr.shape)
     _check_voxels(shape, where)
     _check_dtype(np.dtype(arr.dtype), where)
-    if ms is not None:
-        index, geo = _ome_selection(ms, shape, where)
-    else:
-        index, geo = tuple(slice(None) for _ in shape), {}
-        if len(shape) != 3:
-            keep = [k for k, s in enumerate(shape) if s > 1]
-            if len(keep) != 3:
-                raise CvrInputError(
-                    f"{where}: the array has shape {shape}; a volume needs 3 axes longer than 1"
-                )
-            index = tuple(slice(None) if k in keep else 0 for k in range(len(shape)))
-    _check_chunks(arr, folder, where)
-    data = _read_rows(arr, index, where, path)
-    meta: dict[str, Any] = {"zarr_format": int(arr.metadata.zarr_format)}
+    meta: dict[str, Any] = {"zarr_format": int(arr.metadata.zarr_format), "folder": folder}
     if inner:
         meta["inner_path"] = inner
     if ms is not None:
+        index, geo = _ome_selection(ms, shape, where)
         meta.update(ome_axes=geo["axes"], units=geo["units"])
-        return _Parsed(data, geo["spacing"], geo["origin"], meta)
+        return arr, index, geo["spacing"], geo["origin"], meta
+    index = tuple(slice(None) for _ in shape)
+    if len(shape) != 3:
+        keep = [k for k, s in enumerate(shape) if s > 1]
+        if len(keep) != 3:
+            raise CvrInputError(
+                f"{where}: the array has shape {shape}; a volume needs 3 axes longer than 1"
+            )
+        index = tuple(slice(None) if k in keep else 0 for k in range(len(shape)))
     meta["spacing_source"] = "default"
-    return _Parsed(data, [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], meta)
+    return arr, index, [1.0, 1.0, 1.0], [0.0, 0.0, 0.0], meta
+
+
+def _read_zarr(path: Path, inner: str = "") -> _Parsed:
+    """A Zarr store (v2 or v3) or OME-Zarr image as an in-memory array with its geometry
+    (see the module docstring); ``inner`` names an array or image inside the store."""
+    arr, index, spacing, origin, meta = zarr_plan(path, inner)
+    where = f"{_label(path)} (Zarr)"
+    _check_chunks(arr, meta.pop("folder"), where)
+    data = _read_rows(arr, index, where, path)
+    return _Parsed(data, spacing, origin, meta)

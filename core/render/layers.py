@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -39,6 +39,9 @@ __all__ = [
     "LayerSettings",
     "LayerSetup",
     "composite_layers",
+    "composite_part",
+    "layer_part",
+    "over",
     "DECODE_AHEAD_VALUES",
     "COMPACT_BELOW",
 ]
@@ -233,6 +236,72 @@ def composite_layers(
         if progress is not None:
             progress((li + 1) / len(ranks), "rendering layers")
     return acc_rgb, acc_a, dnum, dw
+
+
+def layer_part(setup: LayerSetup, part: tuple[int, int]) -> LayerSetup:
+    """Part ``k`` of ``K`` (``part = (k, K)``) of a frame's layers: the ``k``-th of ``K``
+    runs of consecutive layers in front-to-back order, cut where the subcube counts reach
+    ``k / K`` of the total (a layer is never cut).  The parts depend on ``setup`` alone, so
+    every worker that builds the same setup cuts the same parts; composited apart (from
+    empty accumulators) and joined front to back by :func:`over`, they give the image of
+    all the layers (early termination off: a part does not know the opacity in front)."""
+    k, parts = int(part[0]), int(part[1])
+    order = np.argsort(setup.rank, kind="stable")
+    _, first = np.unique(setup.rank[order], return_index=True)
+    cuts = np.searchsorted(first, len(order) * np.arange(parts + 1) / parts, side="left")
+    cuts[-1] = len(first)
+    bounds = np.r_[first, len(order)]
+    keep = np.sort(order[bounds[cuts[k]] : bounds[cuts[k + 1]]])
+    project = setup.project
+
+    def project_part(idx: np.ndarray, spec: np.ndarray):
+        return project(keep[idx], spec)
+
+    return replace(
+        setup, ids=setup.ids[keep], own=setup.own[keep], starts=setup.starts[keep],
+        rank=setup.rank[keep], project=project_part,
+    )  # fmt: skip
+
+
+Accumulators = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def over(front: Accumulators | None, back: Accumulators | None) -> Accumulators | None:
+    """The frame accumulators of ``front`` composited over ``back`` (Eqs. 29-30: each
+    part's light is dimmed by the transmittance ``1 - alpha`` in front of it; X-ray sums
+    have ``alpha`` 0 and add).  ``(rgb (C, H, W), alpha, depth numerator, depth weight)``,
+    float32; None is an empty part."""
+    if front is None or back is None:
+        return back if front is None else front
+    rgb_f, a_f, dn_f, dw_f = front
+    rgb_b, a_b, dn_b, dw_b = back
+    T = np.float32(1) - a_f
+    return (rgb_f + T * rgb_b, a_f + T * a_b, dn_f + T * dn_b, dw_f + T * dw_b)
+
+
+def composite_part(
+    source: BlockSource,
+    tf: TransferFunction,
+    setup: LayerSetup,
+    s: LayerSettings,
+    stats: dict,
+    progress: Callable[[float, str], None] | None,
+    cancel: Callable[[], bool] | None,
+    part: tuple[int, int] | None = None,
+    partial: Accumulators | None = None,
+) -> Accumulators:
+    """The frame accumulators of a layer path: ``partial`` when given (parts composited
+    elsewhere and joined by :func:`over`), else :func:`composite_layers` of the layers of
+    ``part`` (:func:`layer_part`; None: all of them) with the settings ``s``."""
+    if partial is not None:
+        return partial
+    if part is not None:
+        setup = layer_part(setup, part)
+    return composite_layers(
+        source, tf, setup, terminate=s.early_termination and part is None, eps=s.eps,
+        batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
+        threads=s.threads,
+    )  # fmt: skip
 
 
 class _OpenWindows:

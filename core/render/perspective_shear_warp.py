@@ -654,7 +654,9 @@ def render_perspective(
     z_range: tuple[float, float] | None = None,
     pixel_mask: np.ndarray | None = None,
     first_plane_half: bool = False,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    part: tuple[int, int] | None = None,
+    partial: layers.Accumulators | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | layers.Accumulators | None:
     """Render a pinhole view by perspective shear-warp (module docstring).
 
     Returns ``(rgb, alpha, depth)`` like :func:`core.render.shear_warp.render_layers` (``depth``:
@@ -667,7 +669,9 @@ def render_perspective(
     :mod:`core.render.perspective_split`).  ``settings.kernel`` (:data:`KERNELS`, module
     docstring item 2): ``tent`` integrates the trilinear interpolant along each subcube's
     central ray, ``bilinear`` samples each voxel plane's bilinear interpolant; X-ray keeps
-    the tent.  ``settings.lod_ratio`` and ``max_level`` are not used.
+    the tent.  ``settings.lod_ratio`` and ``max_level`` are not used.  ``part`` and
+    ``partial``: as in :func:`core.render.shear_warp.render_layers` (a part that sees
+    nothing returns None).
     """
     s = settings
     check_kernel(s.kernel)
@@ -686,12 +690,16 @@ def render_perspective(
     )  # fmt: skip
     kernel = "tent" if xray else s.kernel
     stats.update(compositing="layers", scheme="exact", plans=1, layer_axis=a, kernel=kernel)
+    if frame is None and part is not None:
+        return None
     if frame is None:
         return _sees_nothing(view, tf, stats, window=[0, 0], base=[0, 0], spacing=None)
     t0 = time.perf_counter()
     ids, own = _layer_subcubes(cv, frame, s.skip_empty, z_range)
     proj_args = (slabs, s.margin, s.oversample, z_range, first_plane_half, kernel)
     ids, own, proj = _visible_subcubes(frame, cv, ids, own, proj_args, s.skip_offscreen, stats)
+    if proj is None and part is not None:
+        return None
     if proj is None:  # nothing stored (in these planes) or every subcube off the plane
         return _sees_nothing(
             view, tf, stats, window=[0, 0], base=list(frame.shape), spacing=frame.h
@@ -699,15 +707,13 @@ def render_perspective(
     setup = _perspective_setup(frame, proj, ids, own, cv, xray, z_range, first_plane_half)
     stats.update(window=list(proj.size), base=list(frame.shape), spacing=frame.h)
     stats["t_project"] += time.perf_counter() - t0
-    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        lod.stored_blocks(cv), tf, setup, terminate=s.early_termination, eps=s.eps,
-        batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
-        threads=s.threads,
-    )  # fmt: skip
-    t2 = time.perf_counter()
-    out = _warp_perspective(
-        view, frame, tf, (acc_rgb, acc_a, dnum, dw), setup.step_len, pixel_mask, s.threads
+    acc = layers.composite_part(
+        lod.stored_blocks(cv), tf, setup, s, stats, progress, cancel, part, partial
     )
+    if part is not None:
+        return acc
+    t2 = time.perf_counter()
+    out = _warp_perspective(view, frame, tf, acc, setup.step_len, pixel_mask, s.threads)
     stats["t_composite"] += time.perf_counter() - t2
     return out
 

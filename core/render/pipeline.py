@@ -583,6 +583,7 @@ def render(
     *,
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
+    partial: tuple | None = None,
     **kwargs: Any,
 ) -> RenderResult:
     """Render straight from the compressed subcube spectra (the ``fourier`` method).
@@ -602,6 +603,10 @@ def render(
     **kwargs
         Fields of :class:`RenderOptions` (``quality="fast"``, ``eps=...``), applied over
         ``options``.
+    partial : tuple, optional
+        Base-plane accumulators of all the layers, composited elsewhere by
+        :func:`render_part` and joined by :func:`core.render.layers.over`: only the warp
+        and the colour finish are done here (layer paths only).
 
     Returns
     -------
@@ -626,13 +631,53 @@ def render(
         if path == "subcubes":
             rgba, depth = _render_subcubes(cv, view, tf, opts, stats, progress, cancel)
         else:
-            rgb, alpha, depth = _render_layers(cv, view, tf, opts, path, stats, progress, cancel)
-            if tf.kind == "xray":
-                alpha = composite.xray_alpha(rgb[..., 0], 1.0)
-            rgba = composite.finish_rgba(tf, rgb, alpha.astype(np.float32))
+            layers_out = _render_layers(
+                cv, view, tf, opts, path, stats, progress, cancel, partial=partial
+            )
+            rgba, depth = _finish_layers(tf, *layers_out)
     stats["seconds"] = time.perf_counter() - t_start
     stats["cpu_seconds"] = time.process_time() - cpu_start
     return RenderResult(rgba=rgba, depth=depth, stats=RenderStats.from_dict(stats))
+
+
+def _finish_layers(
+    tf: TransferFunction, rgb: np.ndarray, alpha: np.ndarray, depth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """RGBA (H, W, 4) and depth of a layer path's warped colour, opacity and depth."""
+    if tf.kind == "xray":
+        alpha = composite.xray_alpha(rgb[..., 0], 1.0)
+    return composite.finish_rgba(tf, rgb, alpha.astype(np.float32)), depth
+
+
+#: The paths a render can be cut into depth-ordered parts of layers (:func:`render_part`).
+PART_PATHS = ("layers", "pinhole-layers")
+
+
+def render_part(
+    cv: codec.CompressedVolume,
+    view: View | PerspectiveView,
+    tf: TransferFunction,
+    options: RenderOptions,
+    part: tuple[int, int],
+) -> tuple[tuple | None, dict]:
+    """Part ``k`` of ``K`` (``part = (k, K)``) of a layer render: the base-plane accumulators
+    of its run of layers (:func:`core.render.layers.layer_part`; premultiplied colour
+    (C, Hb, Wb), opacity, light-weighted depth numerator and weight, float32; None when it
+    sees nothing) and its stats.  Joined front to back by :func:`core.render.layers.over`
+    and handed to :func:`render` as ``partial``, the parts give the image of the whole
+    render with ``early_termination`` off.  Only the :data:`PART_PATHS` can be cut."""
+    opts = options.resolved()
+    path = render_path(cv, view, tf, opts)
+    if path not in PART_PATHS:
+        raise CvrSettingsError(
+            f"this view takes the {path!r} path, which cannot be cut into parts of layers "
+            f"(only {', '.join(PART_PATHS)} can: orthographic or pinhole views outside the "
+            "volume, quality fast, balanced or high)"
+        )
+    stats = _new_stats(cv)
+    with single_threaded_blas(opts.threads):
+        acc = _render_layers(cv, view, tf, opts, path, stats, None, None, part=part)
+    return acc, stats
 
 
 def _render_layers(
@@ -644,19 +689,26 @@ def _render_layers(
     stats: dict,
     progress: Callable[[float, str], None] | None,
     cancel: Callable[[], bool] | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    part: tuple[int, int] | None = None,
+    partial: tuple | None = None,
+) -> tuple:
     """``(rgb, alpha, depth)`` of a layer path (:func:`render_path`) with the preset's
-    numbers (:meth:`QualityPreset.layer_settings`); ``stats`` is filled in place."""
+    numbers (:meth:`QualityPreset.layer_settings`); ``stats`` is filled in place.  ``part``
+    and ``partial``: :func:`core.render.shear_warp.render_layers` (the two
+    :data:`PART_PATHS` only)."""
     n = cv.settings.block
     settings = opts.preset.layer_settings(n, path, tf.kind == "xray", opts)
+    cut = {"part": part, "partial": partial}
     if path == "layers":
         return shear_warp.render_layers(
-            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats
+            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats, **cut
         )
     if path == "pinhole-layers":
         return perspective_shear_warp.render_perspective(
-            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats
+            cv, view, tf, settings, progress=progress, cancel=cancel, stats=stats, **cut
         )
+    if part is not None or partial is not None:
+        raise CvrSettingsError(f"the {path!r} path cannot be cut into parts of layers")
     return perspective_split.render_split(
         cv, view, tf, settings, radius=near_radius(n), progress=progress, cancel=cancel,
         stats=stats,

@@ -320,7 +320,9 @@ def render_layers(
     progress: Callable[[float, str], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     stats: dict | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    part: tuple[int, int] | None = None,
+    partial: layers.Accumulators | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | layers.Accumulators | None:
     """Render an orthographic view by layer compositing on the base plane (module docstring).
 
     The slices take the voxel band on axis-aligned views and ``settings.kernel`` on the
@@ -338,6 +340,11 @@ def render_layers(
     timings of :func:`core.render.pipeline.render` (``offscreen``, ``terminated``, ``projected``,
     ``t_decode``, ``t_project``, ``t_composite``; a ``defaultdict(float)`` will do) plus the
     base plane's size, spacing and ``q``.
+
+    ``part = (k, K)`` composites only part ``k`` of ``K`` of the layers
+    (:func:`core.render.layers.layer_part`) and returns its base-plane accumulators (None
+    when the image misses the volume) instead of an image; ``partial`` warps accumulators
+    so made (joined by :func:`core.render.layers.over`) instead of compositing.
     """
     s = settings
     n = cv.settings.block
@@ -354,6 +361,8 @@ def render_layers(
     if level > 1 and not xray:
         slabs = lod.coarse_slabs(slabs, n, level)
     if frame is None:
+        if part is not None:
+            return None
         z = np.zeros((Hout, Wout), np.float32)
         stats.update(window=[0, 0], base=[0, 0], spacing=None, q=None, plans=0)
         return np.zeros((Hout, Wout, C), np.float32), z, np.full_like(z, np.inf)
@@ -368,11 +377,10 @@ def render_layers(
     )  # fmt: skip
     ids, own, st = _placed_subcubes(source, frame, plan, s.skip_empty, s.skip_offscreen, stats)
     setup = _base_setup(frame, plan, source, ids, own, st, xray, level)
-    acc_rgb, acc_a, dnum, dw = layers.composite_layers(
-        source, tf, setup, terminate=s.early_termination, eps=s.eps,
-        batch_pixels=s.batch_pixels, stats=stats, progress=progress, cancel=cancel,
-        threads=s.threads,
-    )  # fmt: skip
+    acc = layers.composite_part(source, tf, setup, s, stats, progress, cancel, part, partial)
+    if part is not None:
+        return acc
+    acc_rgb, acc_a, dnum, dw = acc
     t2 = time.perf_counter()
     rgb, alpha, depth = _warp(frame, view, acc_rgb, acc_a, dnum, dw, xray, threads=s.threads)
     stats["t_composite"] += time.perf_counter() - t2

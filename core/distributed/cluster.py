@@ -1,0 +1,137 @@
+"""A Dask cluster as the mapper of the codec's slab tasks and the renderer's parts.
+
+:func:`connect` turns what a caller names into a ``dask.distributed.Client``: a client
+(used as it is), ``"tcp://HOST:PORT"`` (a running scheduler) or ``"local:N"`` (a
+``LocalCluster`` of N worker processes of one thread each on 127.0.0.1, closed again when
+the block ends).  :class:`ClusterWorkers` has the :class:`core.workers.Workers` interface:
+``map(fn, pieces)`` runs one task per piece on the cluster and returns the results in the
+pieces' order.  A task's own :class:`~core.errors.CvrError` comes back as it is; a worker
+that died (Dask retries a task whose worker dies, up to its ``allowed-failures``) or any
+other failure of a task becomes one ``CvrError`` line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import re
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TypeVar
+
+from ..errors import CvrError, CvrSettingsError
+
+__all__ = ["ClusterWorkers", "connect", "import_distributed", "parse_address"]
+
+#: Tasks kept in flight per worker thread (the encoder hands the mapper ``threads`` pieces
+#: at a time; more than one per thread keeps a worker busy while the client gathers).
+IN_FLIGHT = 4
+#: Seconds to wait for a scheduler named by address.
+CONNECT_TIMEOUT = 20
+#: Largest N of ``local:N``.
+MAX_LOCAL_WORKERS = 64
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def import_distributed() -> Any:
+    """The ``distributed`` module; one ``CvrSettingsError`` line when Dask is missing."""
+    try:
+        import distributed
+    except ImportError:
+        raise CvrSettingsError(
+            "running on a Dask cluster needs dask.distributed, which is not installed: "
+            "pip install dask[distributed]"
+        ) from None
+    return distributed
+
+
+def parse_address(spec: str) -> tuple[str, int | str]:
+    """``("local", N)`` for ``"local:N"``, ``("tcp", "tcp://HOST:PORT")`` for a scheduler
+    address; ``CvrSettingsError`` for anything else."""
+    text = str(spec).strip()
+    if m := re.fullmatch(r"local:(\d{1,3})", text):
+        n = int(m.group(1))
+        if not 1 <= n <= MAX_LOCAL_WORKERS:
+            raise CvrSettingsError(f"local:N needs 1 <= N <= {MAX_LOCAL_WORKERS}, got {text!r}")
+        return "local", n
+    if re.fullmatch(r"tcp://[A-Za-z0-9._\-\[\]:]+:\d{1,5}", text):
+        return "tcp", text
+    raise CvrSettingsError(
+        f"--dask takes tcp://HOST:PORT (a running scheduler) or local:N (N local workers), "
+        f"got {spec!r}"
+    )
+
+
+@contextlib.contextmanager
+def connect(client: Any) -> Iterator[Any]:
+    """A ``Client`` for ``client`` (module docstring); a cluster started here is closed
+    when the block ends."""
+    if not isinstance(client, str):
+        yield client
+        return
+    kind, arg = parse_address(client)
+    distributed = import_distributed()
+    if kind == "tcp":
+        try:
+            c = distributed.Client(arg, timeout=CONNECT_TIMEOUT)
+        except (OSError, TimeoutError) as e:
+            raise CvrSettingsError(f"cannot reach the Dask scheduler at {arg}: {e}") from None
+        with c:
+            yield c
+        return
+    cluster = distributed.LocalCluster(
+        n_workers=int(arg), threads_per_worker=1, processes=True, host="127.0.0.1",
+        dashboard_address=None,
+    )  # fmt: skip
+    with cluster, distributed.Client(cluster) as c:
+        yield c
+
+
+def gather(client: Any, futures: list) -> list:
+    """``client.gather(futures)`` with a task's failure as one ``CvrError`` line (its own
+    ``CvrError`` as it is); the other futures are cancelled."""
+    distributed = import_distributed()
+    try:
+        return client.gather(futures)
+    except CvrError:
+        client.cancel(futures)
+        raise
+    except distributed.KilledWorker as e:
+        client.cancel(futures)
+        raise CvrError(
+            f"a Dask worker died running task {_task_name(e)} (as many times as the scheduler "
+            "allows); nothing was written"
+        ) from None
+    except Exception as e:  # a task's own failure, re-raised by dask
+        client.cancel(futures)
+        text = " ".join(str(e).split())[:200]
+        raise CvrError(f"a task on the Dask cluster failed: {type(e).__name__}: {text}") from None
+
+
+def _task_name(exc: BaseException) -> str:
+    """The task a ``KilledWorker`` names (its key's function part), for the error line."""
+    key = getattr(exc, "task", None) or (exc.args[0] if exc.args else "?")
+    return str(key[0] if isinstance(key, tuple) else key).rsplit("-", 1)[0][:60]
+
+
+class ClusterWorkers:
+    """The :class:`core.workers.Workers` interface over a Dask client: ``threads`` pieces
+    in flight per call (:data:`IN_FLIGHT` per worker thread), results in piece order."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        nthreads = sum(client.nthreads().values())
+        if nthreads < 1:
+            raise CvrSettingsError("the Dask cluster has no workers")
+        self.threads = IN_FLIGHT * int(nthreads)
+
+    def map(self, fn: Callable[[T], R], pieces: Sequence[T]) -> list[R]:
+        """``[fn(p) for p in pieces]``, one task per piece on the cluster, in order."""
+        if not pieces:
+            return []
+        futures = self.client.map(fn, list(pieces), pure=False)
+        return gather(self.client, futures)
+
+    def bands(self, length: int, min_band: int) -> list[tuple[int, int]]:
+        """One band: a task composites its rows itself (the interface of ``Workers``)."""
+        return [(0, length)] if length > 0 else []
