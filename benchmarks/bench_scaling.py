@@ -1,6 +1,6 @@
 """Scaling of render time and peak memory: CVR against ray casting.
 
-    python -m benchmarks.bench_scaling [--quick] [--part volume|image|empty|large|all]
+    python -m benchmarks.bench_scaling [--quick] [--part volume|image|empty|large|dask|all]
         [--sides 64 128 ...] [--out results/scaling]
 
 Synthetic CT-like phantoms (a smooth head-sized blob with a hard-edged shell and empty space
@@ -25,6 +25,9 @@ Parts:
   levels, for X-ray), against a 4x4-supersampled ray casting (the antialiased image) and
   the plain one.
 
+* ``dask``: encode and render on 2 local Dask workers against one single-threaded process
+  (:mod:`benchmarks.bench_dask`, its own ``dask.md``; not part of ``all``).
+
 Each part writes ``<part>.json``; ``report.md`` holds every part measured so far.
 """
 
@@ -33,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 import tracemalloc
 from functools import partial
@@ -305,6 +309,12 @@ HEAD = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "dask" in args and args[args.index("dask") - 1 : args.index("dask")] == ["--part"]:
+        from benchmarks import bench_dask
+
+        i = args.index("dask")
+        return bench_dask.main(args[: i - 1] + args[i + 1 :])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, one run each")
     ap.add_argument("--part", choices=(*PARTS, "all"), default="all")

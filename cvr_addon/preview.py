@@ -1,19 +1,30 @@
 """``bpy.ops.cvr.build_preview``: a low-resolution viewport preview without decoding.
 
 One value per subcube, its DC coefficient (the subcube mean,
-:func:`cvr_addon.preview_grid.dc_grid`), becomes
+:func:`cvr_addon.preview_grid.dc_grid`, read from the entropy-coded streams without the
+inverse transform), goes through the object's transfer function and k
+(:func:`cvr_addon.preview_grid.proxy_grids`) and becomes
 
-* a Blender Volume object through the OpenVDB bindings bundled with Blender
-  (grid ``density``, one voxel per subcube, placed to fill the CVR box), or
+* a Blender Volume object through the OpenVDB bindings bundled with Blender (one voxel
+  per subcube, placed to fill the CVR box) with grids ``density`` (what Solid shading
+  draws: the extinction, or ``k D`` for X-ray), ``absorption`` and ``emission`` (RGB) and
+  the material ``CVR Preview`` built from the last two (Material Preview and Rendered
+  shading), or
 * where ``openvdb`` cannot be imported, a point cloud: a mesh of the subcube
-  centres with a ``density`` attribute and a Geometry Nodes modifier turning it
-  into points whose radius follows the density.
+  centres with a ``density`` attribute (the transfer function's display value over its
+  peak) and a Geometry Nodes modifier turning it into points whose radius follows it.
+
+Changing the transfer function or k of the CVR object updates its preview
+(:func:`refresh_previews`, called from those properties' update): the coarse density is
+cached, so only the transfer function is evaluated again and a new small ``.vdb`` written.
 
 The preview is a child of the CVR object (it follows its transform), is not
 rendered by the scene (``hide_render``), is flagged ``cvr.is_preview`` and is
 never a CVR volume itself, so the CVR render leaves it out.  Building it again
 replaces the previous one.  The ``.vdb`` file is written beside the saved
-.blend (``//<name>_preview.vdb``) or in Blender's temporary folder.
+.blend (``//<name>_preview.vdb``, then ``<name>_preview.<n>.vdb`` for each update, the
+previous one deleted: Blender caches a file it has read by its path) or in Blender's
+temporary folder.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from collections import OrderedDict
 from pathlib import Path
 
 import bpy
@@ -29,7 +41,14 @@ from bpy.props import BoolProperty
 
 from . import storage
 from ._core import core_module
-from .preview_grid import cell_centres_local, dc_grid, preview_transform, vdb_array
+from .preview_grid import (
+    cell_centres_local,
+    dc_grid,
+    preview_transform,
+    proxy_grids,
+    vdb_array,
+)
+from .transfer_ramp import transfer_function
 
 __all__ = [
     "CVR_OT_build_preview",
@@ -37,6 +56,8 @@ __all__ = [
     "previews_of",
     "remove_previews",
     "build_preview",
+    "refresh_previews",
+    "coarse_density",
     "POINTS_GROUP",
 ]
 
@@ -85,35 +106,134 @@ def remove_previews(obj: bpy.types.Object) -> None:
                     break
 
 
-def _vdb_path(name: str) -> tuple[Path, str]:
+#: Coarse density grids kept by :func:`coarse_density` (a transfer-function change reuses them).
+_grid_cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+GRID_CACHE_SIZE = 4
+#: Material of a Volume preview (emission and absorption from its grids).
+MATERIAL_NAME = "CVR Preview"
+
+
+def coarse_density(obj: bpy.types.Object, cv=None) -> np.ndarray:
+    """The normalised subcube-mean grid of ``obj`` (:func:`~.preview_grid.dc_grid`), cached
+    by the stored bytes' key, so changing the transfer function decodes nothing."""
+    key = storage.payload_key(obj)
+    grid = _grid_cache.get(key)
+    if grid is None:
+        grid = dc_grid(cv if cv is not None else storage.load_compressed_cached(obj))
+        _grid_cache[key] = grid
+        while len(_grid_cache) > GRID_CACHE_SIZE:
+            _grid_cache.popitem(last=False)
+    _grid_cache.move_to_end(key)
+    return grid
+
+
+def _vdb_path(name: str, generation: int) -> tuple[Path, str]:
+    # A new name for each update: Blender keeps a .vdb file it has read cached by path.
     safe = bpy.path.clean_name(name) or "volume"
+    file = f"{safe}_preview.vdb" if generation == 0 else f"{safe}_preview.{generation}.vdb"
     if bpy.data.filepath:
-        folder = Path(bpy.path.abspath("//"))
-        return folder / f"{safe}_preview.vdb", f"//{safe}_preview.vdb"
+        return Path(bpy.path.abspath("//")) / file, f"//{file}"
     folder = Path(bpy.app.tempdir or os.path.join(os.path.expanduser("~"), ".cache"))
-    path = folder / f"{safe}_preview.vdb"
-    return path, str(path)
+    return folder / file, str(folder / file)
 
 
-def _volume_data(vdb, obj, cv, grid: np.ndarray) -> bpy.types.Volume:
-    g = vdb.FloatGrid()
-    g.copyFromArray(vdb_array(grid))
-    g.name = "density"
-    # OpenVDB matrices are row-vector (translation in the last row): transpose ours.
-    m = preview_transform(cv.shape, cv.spacing, cv.settings.block)
-    g.transform = vdb.createLinearTransform(m.T.tolist())
-    path, rel = _vdb_path(f"{obj.name}")
+def _proxy(obj: bpy.types.Object, grid: np.ndarray) -> dict[str, np.ndarray]:
+    """The transfer function and k of ``obj`` applied to ``grid`` (per object-local unit)."""
+    voxel = float(np.mean([float(v) for v in obj.cvr.spacing]))
+    return proxy_grids(grid, transfer_function(obj), voxel)
+
+
+def _write_vdb(vdb, obj, grids: dict[str, np.ndarray], generation: int) -> tuple[Path, str]:
+    m = preview_transform(obj.cvr.shape, obj.cvr.spacing, obj.cvr.block)
+    out = []
+    for name in ("density", "absorption", "emission"):
+        g = vdb.Vec3SGrid() if grids[name].ndim == 4 else vdb.FloatGrid()
+        g.copyFromArray(vdb_array(grids[name]))
+        g.name = name
+        # OpenVDB matrices are row-vector (translation in the last row): transpose ours.
+        g.transform = vdb.createLinearTransform(m.T.tolist())
+        out.append(g)
+    path, rel = _vdb_path(obj.name, generation)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        vdb.write(str(tmp), grids=[g])
+        vdb.write(str(tmp), grids=out)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+    return path, rel
+
+
+def _proxy_material() -> bpy.types.Material:
+    """Absorption from grid ``absorption`` plus emission from grid ``emission`` (EEVEE and
+    Cycles read them in material preview and rendered shading)."""
+    mat = bpy.data.materials.get(MATERIAL_NAME)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(MATERIAL_NAME)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    for n in list(nodes):
+        nodes.remove(n)
+    out = nodes.new("ShaderNodeOutputMaterial")
+    absorb_attr, emit_attr = nodes.new("ShaderNodeAttribute"), nodes.new("ShaderNodeAttribute")
+    absorb_attr.attribute_name, emit_attr.attribute_name = "absorption", "emission"
+    absorb = nodes.new("ShaderNodeVolumeAbsorption")
+    absorb.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    links.new(absorb_attr.outputs["Fac"], absorb.inputs["Density"])
+    emit = nodes.new("ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 1.0
+    links.new(emit_attr.outputs["Vector"], emit.inputs["Color"])
+    add = nodes.new("ShaderNodeAddShader")
+    links.new(absorb.outputs[0], add.inputs[0])
+    links.new(emit.outputs[0], add.inputs[1])
+    links.new(add.outputs[0], out.inputs["Volume"])
+    return mat
+
+
+def _load_grids(vol: bpy.types.Volume) -> None:
+    """Load the grids; make ``density`` the active one (what Solid shading draws)."""
+    vol.grids.load()
+    names = [g.name for g in vol.grids]
+    if "density" in names:
+        vol.grids.active_index = names.index("density")
+
+
+def _volume_data(vdb, obj, cv) -> bpy.types.Volume:
+    _path, rel = _write_vdb(vdb, obj, _proxy(obj, coarse_density(obj, cv)), 0)
     vol = bpy.data.volumes.new(f"{obj.name} Preview")
     vol.filepath = rel
-    vol.grids.load()
+    _load_grids(vol)
+    vol.materials.append(_proxy_material())
+    vol["cvr_generation"] = 0
     return vol
+
+
+def refresh_previews(obj: bpy.types.Object) -> int:
+    """Apply ``obj``'s current transfer function and k to its previews; returns how many.
+
+    A Volume preview gets new grids from the cached coarse density (a new ``.vdb`` file;
+    the previous one is deleted); a point-cloud preview is rebuilt.
+    """
+    kids = previews_of(obj) if obj.cvr.is_cvr else []
+    for child in kids:
+        if child.type != "VOLUME":
+            build_preview(obj, use_openvdb=False)
+            continue
+        vdb = openvdb_module()
+        if vdb is None:
+            raise core_module("errors").CvrInputError("Blender's openvdb module is missing")
+        vol = child.data
+        old = Path(bpy.path.abspath(vol.filepath))
+        generation = int(vol.get("cvr_generation", 0)) + 1
+        _path, rel = _write_vdb(vdb, obj, _proxy(obj, coarse_density(obj)), generation)
+        vol.filepath = rel
+        vol["cvr_generation"] = generation
+        _load_grids(vol)
+        if old != _path and old.suffix == ".vdb" and "_preview" in old.name:
+            old.unlink(missing_ok=True)  # the file this function or build_preview wrote
+    return len(kids)
 
 
 def _points_group() -> bpy.types.NodeTree:
@@ -144,6 +264,9 @@ def _points_group() -> bpy.types.NodeTree:
 
 def _points_data(obj, cv, grid: np.ndarray) -> tuple[bpy.types.Mesh, float]:
     centres = cell_centres_local(grid.shape, cv.shape, cv.spacing, cv.settings.block)
+    shown = _proxy(obj, grid)["density"]
+    peak = float(shown.max())
+    grid = shown / peak if peak > 0 else shown  # the transfer function's display, in [0, 1]
     keep = grid > POINT_THRESHOLD
     pts = centres[keep]
     mesh = bpy.data.meshes.new(f"{obj.name} Preview")
@@ -162,12 +285,11 @@ def build_preview(obj: bpy.types.Object, use_openvdb: bool = True) -> bpy.types.
     if not obj.cvr.is_cvr:
         raise errors.CvrInputError(f"'{obj.name}' is not a compressed volume")
     cv = storage.load_compressed_cached(obj)
-    grid = dc_grid(cv)
     vdb = openvdb_module() if use_openvdb else None
     cell = 0.0
-    data = _volume_data(vdb, obj, cv, grid) if vdb is not None else None
+    data = _volume_data(vdb, obj, cv) if vdb is not None else None
     if data is None:
-        data, cell = _points_data(obj, cv, grid)
+        data, cell = _points_data(obj, cv, coarse_density(obj, cv))
     remove_previews(obj)
     child = bpy.data.objects.new(f"{obj.name} Preview", data)
     try:

@@ -19,7 +19,18 @@ import numpy as np
 
 from ._core import core_module
 
-__all__ = ["BATCH", "dc_grid", "vdb_array", "preview_transform", "cell_centres_local"]
+__all__ = [
+    "BATCH",
+    "SIGMA_MAX",
+    "dc_grid",
+    "proxy_grids",
+    "vdb_array",
+    "preview_transform",
+    "cell_centres_local",
+]
+
+#: Largest extinction per voxel length in the proxy (an opacity of 1 has none finite).
+SIGMA_MAX = 50.0
 
 #: Subcubes whose spectra are decoded at a time (bounds the memory of render_spectra).
 BATCH = 4096
@@ -43,9 +54,41 @@ def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
     return np.clip(means, 0.0, 1.0).astype(np.float32).reshape(tuple(cv.grid))
 
 
+def proxy_grids(density: np.ndarray, tf, voxel_length: float) -> dict[str, np.ndarray]:
+    """The proxy's grids from a normalised density grid and a core ``TransferFunction``.
+
+    CVR's model per voxel of path length: extinction ``sigma = -log(1 - O(D))`` and emitted
+    colour ``C(D) sigma`` (X-ray: no extinction, emission ``k D``).  Returned per unit of
+    object-local length (``voxel_length`` local units per voxel), float32:
+
+    * ``"absorption"``: ``sigma`` (capped at :data:`SIGMA_MAX` per voxel);
+    * ``"emission"``: RGB emission, shape ``density.shape + (3,)``;
+    * ``"density"``: what a one-channel display shows: ``sigma``, or ``k D`` for X-ray.
+    """
+    if not voxel_length > 0:
+        raise core_module("errors").CvrSettingsError(f"voxel length {voxel_length} is not > 0")
+    d = np.clip(np.asarray(density, np.float32), 0.0, 1.0)
+    if tf.kind == "xray":
+        sigma = np.zeros_like(d)
+        emission = np.repeat((np.float32(tf.k) * d)[..., None], 3, axis=-1)
+        display = np.float32(tf.k) * d
+    else:
+        sigma = np.minimum(-tf.log_transmittance(d), np.float32(SIGMA_MAX))
+        emission = tf.color(d) * sigma[..., None]
+        display = sigma
+    scale = np.float32(1.0 / voxel_length)
+    return {
+        "density": (display * scale).astype(np.float32),
+        "absorption": (sigma * scale).astype(np.float32),
+        "emission": (emission * scale).astype(np.float32),
+    }
+
+
 def vdb_array(grid: np.ndarray) -> np.ndarray:
-    """The grid in OpenVDB order: index ``(x, y, z)`` = subcube ``(a2, a1, a0)``."""
-    return np.ascontiguousarray(np.transpose(grid, (2, 1, 0)))
+    """The grid in OpenVDB order: index ``(x, y, z)`` = subcube ``(a2, a1, a0)`` (a trailing
+    channel axis stays last)."""
+    axes = (2, 1, 0) + tuple(range(3, grid.ndim))
+    return np.ascontiguousarray(np.transpose(grid, axes))
 
 
 def preview_transform(shape, spacing, block: int) -> np.ndarray:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import bpy
 from bpy.props import (
     BoolProperty,
@@ -14,6 +16,7 @@ from bpy.props import (
     StringProperty,
 )
 
+from ._core import core_module
 from .layers import quality_items
 from .outputs import DEFAULT_EXR
 
@@ -74,6 +77,23 @@ def _transfer_update(self, context: bpy.types.Context) -> None:
         from .transfer_ramp import new_ramp_texture
 
         self.ramp = new_ramp_texture(self.id_data.name)
+    _preview_update(self, context)
+
+
+def _preview_update(self, context: bpy.types.Context) -> None:
+    """The viewport preview follows the transfer function, its ramp and k."""
+    obj = self.id_data
+    if not isinstance(obj, bpy.types.Object) or not self.is_cvr:
+        return
+    from . import preview
+
+    if not preview.previews_of(obj):
+        return
+    try:
+        preview.refresh_previews(obj)
+    except (core_module("errors").CvrError, OSError, RuntimeError) as e:
+        # An update callback cannot report: one line on the console, the old preview stays.
+        print(f"CVR: cannot update the preview of '{obj.name}': {e}", file=sys.stderr)
 
 
 def _ramp_poll(self, texture: bpy.types.Texture) -> bool:
@@ -118,6 +138,7 @@ class CVRObjectSettings(bpy.types.PropertyGroup):
         description="Texture holding the colour ramp of the Colour Ramp transfer function",
         type=bpy.types.Texture,
         poll=_ramp_poll,
+        update=_preview_update,
     )
     k: FloatProperty(
         name="k",
@@ -125,6 +146,7 @@ class CVRObjectSettings(bpy.types.PropertyGroup):
         default=1.0,
         min=0.0,
         soft_max=10.0,
+        update=_preview_update,
     )
     quality: EnumProperty(
         name="Quality",

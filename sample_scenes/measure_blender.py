@@ -2,6 +2,14 @@
 
     python sample_scenes/measure_blender.py --out DIR [--resolution 1920 1080]
         [--samples 1 4 16] [--no-full-size] [--camera ortho|persp]
+    python sample_scenes/measure_blender.py --out DIR --import-only [--import-size 512]
+
+``--import-only`` times File > Import alone on the bonsai of the shared data resampled to
+``N^3`` uint8 (``scipy.ndimage.zoom``, order 1; needs SciPy), with the import's default
+settings: ``bpy.ops.cvr.import_volume`` as a script calls it (synchronous), then the
+background job the import dialog runs (``cvr_addon.import_job``, polled every 0.1 s as
+the operator's timer does) up to its object; ``DIR/measurements.json`` gets both times,
+the size, ratio and PSNR, the CPU count and the process's peak resident memory.
 
 Volume: the MNI152 T1 brain of the shared data (189 x 233 x 197, 1 mm) cropped to
 128 slices and zero-padded to 256 x 256 (array shape (128, 256, 256), uint8), so
@@ -67,6 +75,66 @@ def make_volume(path: Path):
     out[:, o1 : o1 + a.shape[1], o2 : o2 + a.shape[2]] = a
     np.save(path, out)
     return out
+
+
+def make_bonsai(path: Path, n: int) -> None:
+    """The shared bonsai (256^3) resampled to ``n^3`` uint8 (trilinear), saved as .npy."""
+    import numpy as np
+
+    try:
+        from scipy import ndimage
+    except ImportError:
+        raise blender_setup.SetupError("--import-only needs SciPy: pip install scipy") from None
+    src = blender_setup.shared_data_dir() / "bonsai" / "bonsai.npy"
+    if not src.is_file():
+        raise blender_setup.SetupError(
+            f"sample volume not found: {src} (set CVR_SHARED_DATA to the shared data folder)"
+        )
+    a = np.load(src)
+    zoomed = ndimage.zoom(a, [n / s for s in a.shape], order=1)
+    np.save(path, np.clip(zoomed, 0, 255).astype(np.uint8))
+
+
+def run_import(args) -> dict:
+    """Time the synchronous import and the background job on the resampled bonsai."""
+    import resource
+
+    bpy = blender_setup.import_bpy()
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    res: dict = {"cpu_count": os.cpu_count(), "size": args.import_size}
+    with tempfile.TemporaryDirectory(prefix="cvr-measure-") as tmp:
+        work = Path(tmp)
+        blender_setup.install_extension(work)
+        jobs = importlib.import_module(f"{blender_setup.MODULE}.cvr_addon.import_job")
+        op = importlib.import_module(f"{blender_setup.MODULE}.cvr_addon.import_operator")
+        pipeline = importlib.import_module(f"{blender_setup.MODULE}.cvr_addon.pipeline")
+        src = work / f"bonsai_{args.import_size}.npy"
+        make_bonsai(src, args.import_size)
+        bpy.ops.wm.read_homefile(use_empty=True)
+        t0 = time.perf_counter()
+        if bpy.ops.cvr.import_volume(filepath=str(src)) != {"FINISHED"}:
+            raise blender_setup.SetupError(f"the import of {src} failed")
+        res["import_sync_s"] = time.perf_counter() - t0
+        s = bpy.context.active_object.cvr
+        res.update(
+            shape=list(s.shape),
+            ratio=s.raw_bytes / s.compressed_bytes,
+            psnr_db=s.psnr,
+        )
+        bpy.ops.wm.read_homefile(use_empty=True)
+        t0 = time.perf_counter()
+        job = jobs.ImportJob([pipeline.ImportRequest(path=str(src))])
+        job.start()
+        while job.step() == jobs.RUNNING:
+            time.sleep(op.POLL_SECONDS)
+        if job.step() != jobs.DONE:
+            raise blender_setup.SetupError(f"the background import ended {job.step()}")
+        op.add_volume_objects(bpy.context, job.results, "EMBEDDED", "AUTO")
+        res["import_job_s"] = time.perf_counter() - t0
+    res["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    (out / "measurements.json").write_text(json.dumps(res, indent=2) + "\n")
+    return res
 
 
 def compare(img, ref) -> dict:
@@ -271,9 +339,13 @@ def main() -> int:
     p.add_argument("--no-full-size", dest="full_size", action="store_false")
     p.add_argument("--camera", choices=("ortho", "persp"), default="ortho")
     p.add_argument("--k", type=float, default=K, help=f"exponential gain (default {K})")
+    p.add_argument("--import-only", action="store_true", help="time the import alone")
+    p.add_argument("--import-size", type=int, default=512, help="edge of the resampled bonsai")
     args = p.parse_args(argv)
+    if args.import_size < 8:
+        p.error(f"--import-size {args.import_size}: at least 8")
     try:
-        res = run(args)
+        res = run_import(args) if args.import_only else run(args)
     except blender_setup.SetupError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

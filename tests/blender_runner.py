@@ -860,7 +860,15 @@ def check_import_job(s: Session) -> None:
     reset()
     expect(import_volume(filepath=str(src), block=4, psnr=40.0) == {"FINISHED"}, "sync import")
     sync = b.context.active_object
-    want = (sha(storage.payload_bytes(sync)), snapshot_settings(sync), tuple(sync.scale))
+
+    def facts(o) -> tuple:
+        """What must match; the stored header's encode_seconds (and so the byte count) vary."""
+        cv = core("format.cvrfile").from_bytes(storage.payload_bytes(o))
+        settings = {k: v for k, v in snapshot_settings(o).items() if k != "compressed_bytes"}
+        return sha(core("codec").decode(cv).tobytes()), settings, tuple(o.scale)
+
+    want = facts(sync)
+    name = sync.name
     reset()
     seen: list[tuple[float, str]] = []
     req = pipeline.ImportRequest(path=str(src), block=4, psnr=40.0)
@@ -877,13 +885,13 @@ def check_import_job(s: Session) -> None:
     made = op.add_volume_objects(b.context, job.results, "EMBEDDED", "AUTO")
     expect(len(made) == 1 and b.context.active_object == made[0], f"objects {made}")
     obj = made[0]
-    expect(obj.select_get() and obj.name == sync.name, f"object {obj.name}")
-    got = (sha(storage.payload_bytes(obj)), snapshot_settings(obj), tuple(obj.scale))
+    expect(obj.select_get() and obj.name == name, f"object {obj.name}")
+    got = facts(obj)
     expect(got == want, f"the job's object differs from the synchronous one: {got} != {want}")
     reset()
     result = import_volume(filepath=str(src), block=4, psnr=40.0, run_in_background=True)
     expect(result == {"FINISHED"}, f"run_in_background without a window: {result}")
-    expect(sha(storage.payload_bytes(b.context.active_object)) == want[0], "background flag")
+    expect(facts(b.context.active_object) == want, "run_in_background changed the import")
 
 
 @check("install")
@@ -920,11 +928,10 @@ def check_import_job_cancel(s: Session) -> None:
     expect(job.progress[0] < 1.0, f"a job cancelled at {holder[1]!r} ran to the end")
     expect("cancelling" in op.status_line(job), op.status_line(job))
     try:
-        job.results
+        handed = job.results
     except RuntimeError:
-        pass
-    else:
-        raise AssertionError("a cancelled job handed out results")
+        handed = None
+    expect(handed is None, "a cancelled job handed out results")
     late = jobs.ImportJob([req])
     expect(drive_job(late) == jobs.DONE, f"job ended {late.step()}")
     late.cancel()
@@ -937,6 +944,112 @@ def check_import_job_cancel(s: Session) -> None:
     expect(sorted(folder.iterdir()) == files, "the job wrote files before it was finished")
     op.add_volume_objects(b.context, done.results, "SIDECAR", "AUTO")
     expect((folder / "job_orb.cvr").is_file(), "no sidecar after the job's objects were made")
+
+
+@check("install")
+def check_import_modal(s: Session) -> None:
+    """The import operator's modal handler fed timer and Esc events, as Blender's event loop
+    would (background Blender has none to start it): it passes other events through, follows
+    the job, ends CANCELLED with nothing added after Esc and FINISHED with the object."""
+    import numpy as np
+
+    b = bpy()
+    pipeline, jobs = addon("cvr_addon.pipeline"), addon("cvr_addon.import_job")
+    op_class = addon("cvr_addon.import_operator").CVR_OT_import_volume
+
+    class Operator:  # the operator instance: its properties, report() and the real methods
+        storage, unit = "EMBEDDED", "AUTO"
+        modal, _end_job, _finish = op_class.modal, op_class._end_job, op_class._finish
+
+        def __init__(self, job) -> None:
+            wm = b.context.window_manager
+            self._job, self._timer, self.reports = job, wm.event_timer_add(0.1), []
+            job.start()
+            wm.progress_begin(0, 1000)
+
+        def report(self, kind: set, text: str) -> None:
+            self.reports.append((set(kind), text))
+
+    def event(kind: str, value: str = "NOTHING", timer=None) -> SimpleNamespace:
+        return SimpleNamespace(type=kind, value=value, timer=timer)
+
+    def run(operator, esc_at: float | None = None) -> set[str]:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            if esc_at is not None and operator._job.progress[0] >= esc_at:
+                got = operator.modal(b.context, event("ESC", "PRESS"))
+                expect(got == {"RUNNING_MODAL"}, f"Esc returned {got}")
+                esc_at = None
+            expect(operator.modal(b.context, event("MOUSEMOVE")) == {"PASS_THROUGH"}, "mouse")
+            got = operator.modal(b.context, event("TIMER", timer=operator._timer))
+            if got != {"PASS_THROUGH"}:
+                expect(operator._timer is None, "the job's timer was not removed")
+                return got
+            time.sleep(0.01)
+        raise AssertionError("the modal import did not end")
+
+    src = s.scratch / "modal_ball.npy"
+    np.save(src, sphere(48))
+    reset()
+    before = scene_state()
+    req = pipeline.ImportRequest(path=str(src), block=4)
+    cancelled = Operator(jobs.ImportJob([req]))
+    expect(run(cancelled, esc_at=0.1) == {"CANCELLED"}, "Esc did not cancel the import")
+    expect(cancelled.reports == [({"WARNING"}, "Import cancelled: nothing was added")], "report")
+    expect(scene_state() == before, "a cancelled modal import changed the scene")
+    missing = Operator(jobs.ImportJob([pipeline.ImportRequest(path=str(s.scratch / "no.npy"))]))
+    expect(run(missing) == {"CANCELLED"}, "a missing file did not cancel the import")
+    expect([k for k, _t in missing.reports] == [{"ERROR"}], f"reports {missing.reports}")
+    expect("Cannot import no.npy: no such file" in missing.reports[0][1], missing.reports[0][1])
+    done = Operator(jobs.ImportJob([req]))
+    expect(run(done) == {"FINISHED"}, "the modal import did not finish")
+    obj = only_new_object(before)
+    expect(b.context.active_object == obj and obj.name == "modal_ball", f"object {obj.name}")
+    expect([k for k, _t in done.reports] == [{"INFO"}], f"reports {done.reports}")
+
+
+@check("install")
+def check_preview_follows_transfer(s: Session) -> None:
+    """The viewport proxy of the 256^3 bonsai follows transfer function and k changes (the
+    update is timed); its grids are the proxy of the subcube means, its old files removed."""
+    import numpy as np
+
+    b = bpy()
+    src = headsq_path().parents[1] / "bonsai" / "bonsai.npy"
+    if not src.is_file():
+        raise Skip(f"sample data not found: {src} (set CVR_SHARED_DATA)")
+    preview, pg = addon("cvr_addon.preview"), addon("cvr_addon.preview_grid")
+    vdb = preview.openvdb_module()
+    if vdb is None:
+        raise Skip("Blender's openvdb module cannot be imported here")
+    reset()
+    folder = s.scratch / "proxy"
+    folder.mkdir()
+    b.ops.wm.save_as_mainfile(filepath=str(folder / "proxy.blend"))
+    expect(import_volume(filepath=str(src)) == {"FINISHED"}, "bonsai import failed")
+    obj = b.context.active_object
+    cv = addon("cvr_addon.storage").load_compressed(obj)
+    t0 = time.perf_counter()
+    expect(b.ops.cvr.build_preview() == {"FINISHED"}, "build_preview failed")
+    s.data["preview_256_build_seconds"] = time.perf_counter() - t0
+    vol = preview.previews_of(obj)[0].data
+    dc, voxel = pg.dc_grid(cv), float(np.mean(cv.spacing))
+    tfs = addon("cvr_addon.transfer_ramp")
+    seconds = []
+    for kind, k in (("EXPONENTIAL", 0.5), ("EXPONENTIAL", 4.0), ("LINEAR", 2.0), ("XRAY", 3.0)):
+        t0 = time.perf_counter()
+        obj.cvr.transfer_function, obj.cvr.k = kind, k  # each assignment updates the proxy
+        seconds.append(time.perf_counter() - t0)
+        want = pg.proxy_grids(dc, tfs.transfer_function(obj), voxel)
+        for name in ("density", "emission"):
+            got = vdb_grid(vdb, vol, name, cv.grid)
+            axes = (2, 1, 0, 3) if name == "emission" else (2, 1, 0)
+            expect(np.allclose(got, want[name].transpose(axes)), f"{kind} k={k}: {name} grid")
+    expect(vol.grids[vol.grids.active_index].name == "density", "active grid after updates")
+    files = sorted(p.name for p in folder.glob("*.vdb"))
+    expect(files == [Path(vol.filepath).name], f"preview files left: {files}")
+    s.data["preview_256_update_seconds"] = max(seconds)
+    expect(max(seconds) < 1.0, f"a proxy update of a 256^3 volume took {max(seconds):.2f} s")
 
 
 @check("install")
@@ -1695,6 +1808,16 @@ def check_render_save_reload(s: Session) -> None:
     expect(np.array_equal(a, c), f"render after reload differs (max {np.abs(a - c).max()})")
 
 
+def vdb_grid(vdb, vol, name: str, grid_shape):
+    """Grid ``name`` of a Volume's ``.vdb`` file as an array in OpenVDB (x, y, z) order."""
+    import numpy as np
+
+    g = vdb.read(bpy().path.abspath(vol.filepath), name)
+    arr = np.zeros(tuple(grid_shape)[::-1] + ((3,) if name == "emission" else ()), np.float32)
+    g.copyToArray(arr)
+    return arr
+
+
 @check("render_ortho", groups=RENDER_GROUP)
 def check_preview(s: Session) -> None:
     """Viewport preview from the DC coefficients: a VDB volume (or points), child, unrendered."""
@@ -1719,17 +1842,21 @@ def check_preview(s: Session) -> None:
     expect(not child.cvr.is_cvr, "the preview must not be a CVR volume")
     vol = child.data
     vol.grids.load()
-    expect([g.name for g in vol.grids] == ["density"], f"grids {[g.name for g in vol.grids]}")
+    names = [g.name for g in vol.grids]
+    expect(sorted(names) == ["absorption", "density", "emission"], f"grids {names}")
+    active = vol.grids[vol.grids.active_index]
+    expect(active.name == "density", "Solid shading would not draw the density")
+    expect(vol.materials[0].name == preview.MATERIAL_NAME, "the preview has no material")
     # Blender places the grid with preview_transform: one cell per subcube, filling the box.
     pg = addon("cvr_addon.preview_grid")
-    m = np.array(vol.grids[0].matrix_object)
+    m = np.array(active.matrix_object)
     expect(np.allclose(m, pg.preview_transform(cv.shape, cv.spacing, cv.settings.block)), f"{m}")
     vdb = preview.openvdb_module()
-    grid = vdb.read(bpy().path.abspath(vol.filepath), "density")
-    arr = np.zeros(tuple(cv.grid)[::-1], np.float32)
-    grid.copyToArray(arr)
     dc = pg.dc_grid(cv)
-    expect(np.allclose(arr, dc.transpose(2, 1, 0)), "the VDB grid is not the subcube means")
+    tf = addon("cvr_addon.transfer_ramp").transfer_function(obj)
+    want = pg.proxy_grids(dc, tf, float(np.mean(cv.spacing)))["density"]
+    arr = vdb_grid(vdb, vol, "density", cv.grid)
+    expect(np.allclose(arr, want.transpose(2, 1, 0)), "the VDB grid is not the proxy density")
     # cell corners (-0.5 .. g - 0.5) map onto the box corners (g n >= shape: within a block)
     box = np.array([list(v) for v in obj.bound_box])
     lo = m @ [-0.5, -0.5, -0.5, 1.0]
@@ -1750,10 +1877,38 @@ def check_preview(s: Session) -> None:
     dg = b.context.evaluated_depsgraph_get()
     ev = kids[0].evaluated_get(dg)
     points = [g for g in dg.object_instances if g.object.original == kids[0]]
-    n_cells = int(np.count_nonzero(dc > preview.POINT_THRESHOLD))
+    shown = pg.proxy_grids(dc, tf, float(np.mean(cv.spacing)))["density"]
+    n_cells = int(np.count_nonzero(shown / shown.max() > preview.POINT_THRESHOLD))
     expect(len(kids[0].data.vertices) == n_cells and n_cells > 0, "one point per occupied cell")
     expect(ev is not None and points, "the point cloud preview is not evaluated")
     expect(kids[0].hide_render and not kids[0].cvr.is_cvr, "fallback preview flags")
+
+
+@check("render_ortho", groups=RENDER_GROUP)
+def check_preview_points(s: Session) -> None:
+    """The point-cloud preview (Blender without openvdb) shows the transfer function's
+    display value and is rebuilt when the transfer function or k changes."""
+    import numpy as np
+
+    b = bpy()
+    obj, _cam = blob_scene(s, "ORTHO")
+    b.context.view_layer.objects.active = obj
+    preview, pg = addon("cvr_addon.preview"), addon("cvr_addon.preview_grid")
+    tfs = addon("cvr_addon.transfer_ramp")
+    cv = addon("cvr_addon.storage").load_compressed(obj)
+    dc, voxel = pg.dc_grid(cv), float(np.mean(cv.spacing))
+    expect(b.ops.cvr.build_preview(use_openvdb=False) == {"FINISHED"}, "point preview failed")
+    for kind, k in (("XRAY", 1.0), ("LINEAR", 40.0), ("EXPONENTIAL", 0.2)):
+        obj.cvr.transfer_function, obj.cvr.k = kind, k
+        kids = preview.previews_of(obj)
+        expect(len(kids) == 1 and kids[0].type == "MESH", f"{kind}: previews {kids}")
+        shown = pg.proxy_grids(dc, tfs.transfer_function(obj), voxel)["density"]
+        shown = shown / shown.max()
+        keep = shown > preview.POINT_THRESHOLD
+        values = np.zeros(len(kids[0].data.vertices), np.float32)
+        kids[0].data.attributes["density"].data.foreach_get("value", values)
+        expect(len(values) == int(keep.sum()), f"{kind} k={k}: {len(values)} points")
+        expect(np.allclose(np.sort(values), np.sort(shown[keep])), f"{kind} k={k}: densities")
 
 
 # ------------------------------------------------- the layer follows the scene (group "render")

@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="raise",
         help="NaN/Inf voxels: refuse (default) or replace with 0",
     )
+    e.add_argument("--dask", metavar="ADDRESS", type=_dask_address, default=None, help=_DASK_HELP)
 
     d = sub.add_parser("decode", help="reconstruct a .cvr into a float32 .npy")
     d.add_argument("input")
@@ -177,11 +178,68 @@ def _add_render_parser(sub) -> None:
         help="worker threads of a fourier render (default: $CVR_THREADS, else every core); "
         "the image does not depend on it",
     )
+    r.add_argument("--dask", metavar="ADDRESS", type=_dask_address, default=None, help=_DASK_HELP)
     r.add_argument("--half", action="store_true", help="write half-float channels")
     r.add_argument(
         "--preview",
         help="also write an 8-bit PNG preview here (an old preview is removed before the "
         "new EXR takes its name, so a kill never leaves a new EXR beside an old PNG)",
+    )
+
+
+_DASK_HELP = (
+    "run on a Dask cluster: tcp://HOST:PORT (a running scheduler) or local:N (N local "
+    "single-threaded worker processes); needs pip install dask[distributed]"
+)
+
+
+def _dask_address(text: str) -> str:
+    from ..distributed.cluster import parse_address
+
+    try:
+        parse_address(text)
+    except CvrSettingsError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
+def _encode_settings(a):
+    from .. import codec
+
+    return codec.EncodeSettings(
+        block=a.block or codec.DEFAULT_BLOCK,
+        overlap=a.overlap,
+        pad=a.pad,
+        bits=a.bits,
+        psnr=a.psnr,
+        freq_weight=a.freq_weight,
+        deadzone=a.deadzone,
+        transform=a.transform,
+    )
+
+
+def _encode_on_cluster(a) -> int:
+    """``encode --dask``: the slab tasks on the cluster, the .cvr written atomically."""
+    from ..distributed import encode_file
+
+    if a.raw_shape or a.raw_dtype or a.nan != "raise":
+        raise CvrSettingsError(
+            "--dask reads .npy, Zarr and HDF5 inputs as they are (no --raw-* or --nan)"
+        )
+    s = _encode_settings(a)  # settings checked before the cluster starts
+    s.resolved()
+    cv = encode_file(a.input, a.output, s, client=a.dask)
+    _report_encode(a.output, cv, os.path.getsize(a.output))
+    return 0
+
+
+def _report_encode(output: str, cv, nbytes: int) -> None:
+    ps = cv.stats.get("psnr_db")
+    print(
+        f"{shown(output)}: {cv.shape[0]}x{cv.shape[1]}x{cv.shape[2]} {cv.source_dtype}, "
+        f"{cv.stats['raw_bytes']} -> {nbytes} bytes ({cv.stats['raw_bytes'] / nbytes:.1f}:1), "
+        f"PSNR {'inf' if ps is None else f'{ps:.2f}'} dB, "
+        f"{cv.stats['n_empty']}/{cv.stats['n_subcubes']} subcubes empty"
     )
 
 
@@ -192,6 +250,8 @@ def _encode(a) -> int:
     from ..io import formats as io_formats
 
     output_targets([a.output], [a.input])  # before the read: a bad output costs nothing
+    if a.dask is not None:
+        return _encode_on_cluster(a)
     vol = io_formats.read(
         a.input,
         raw_shape=a.raw_shape,
@@ -200,25 +260,9 @@ def _encode(a) -> int:
         raw_offset=a.raw_offset,
         nan_policy=a.nan,
     )
-    s = codec.EncodeSettings(
-        block=a.block or codec.DEFAULT_BLOCK,
-        overlap=a.overlap,
-        pad=a.pad,
-        bits=a.bits,
-        psnr=a.psnr,
-        freq_weight=a.freq_weight,
-        deadzone=a.deadzone,
-        transform=a.transform,
-    )
-    cv = codec.encode(vol, s)
+    cv = codec.encode(vol, _encode_settings(a))
     nbytes = cvrfile.write(a.output, cv)
-    ps = cv.stats.get("psnr_db")
-    print(
-        f"{shown(a.output)}: {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]} {vol.source_dtype}, "
-        f"{cv.stats['raw_bytes']} -> {nbytes} bytes ({cv.stats['raw_bytes'] / nbytes:.1f}:1), "
-        f"PSNR {'inf' if ps is None else f'{ps:.2f}'} dB, "
-        f"{cv.stats['n_empty']}/{cv.stats['n_subcubes']} subcubes empty"
-    )
+    _report_encode(a.output, cv, nbytes)
     return 0
 
 

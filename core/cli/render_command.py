@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import CvrSettingsError
 from ..format import cvrfile
 from ..render.camera import fit_pixel_size, orthographic_view
-from ..render.pipeline import render, render_raycast
+from ..render.pipeline import RenderOptions, render, render_raycast
 from ..render.transfer import TransferFunction, load_table
 from ..workers import resolve_threads
 
@@ -47,6 +47,7 @@ def render_file(
     quality: str = "balanced",
     samples: int = 1,
     threads: int | None = None,
+    dask: str | None = None,
 ):
     """Open a .cvr, frame the default orthographic view and render it.
 
@@ -60,11 +61,16 @@ def render_file(
     the processor time of the process over the same span, all threads.  ``samples`` rays
     per pixel and axis (``raycast`` only) give the antialiased ground truth.  ``threads``:
     worker threads of a ``fourier`` render (None: ``$CVR_THREADS``, else every core;
-    :mod:`core.workers`), checked before the file is read.
+    :mod:`core.workers`), checked before the file is read.  ``dask``: a scheduler address
+    (``tcp://HOST:PORT``) or ``local:N``: a ``fourier`` render's parts of layers run on that
+    Dask cluster (:mod:`core.distributed.rendering`; every worker reads ``path``, the client
+    only its header, and ``cv`` is returned as that header).
     """
     if samples != 1 and method != "raycast":
         raise CvrSettingsError("--supersample applies to --method raycast only")
     threads = resolve_threads(threads)
+    if dask is not None:
+        return _render_on_cluster(path, view_dir, up, size, pixel_size, tf, method, quality, dask)
     t0, c0 = time.perf_counter(), time.process_time()
     cv = cvrfile.read(path)
     tf = tf or TransferFunction("exponential", 1.0)
@@ -78,6 +84,25 @@ def render_file(
     else:
         raise CvrSettingsError(f"method must be 'fourier' or 'raycast', got {method!r}")
     return res, view, cv, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _render_on_cluster(path, view_dir, up, size, pixel_size, tf, method, quality, dask):
+    """:func:`render_file` of a ``fourier`` render on a Dask cluster (``dask``: its address)."""
+    from ..distributed import connect
+    from ..distributed import render as cluster_render
+
+    if method != "fourier":
+        raise CvrSettingsError("--dask renders with --method fourier only")
+    with connect(dask) as client:  # a bad address or a missing Dask fails before any work
+        t0, c0 = time.perf_counter(), time.process_time()
+        header = cvrfile.read_header(path)
+        shape = tuple(int(s) for s in header["shape"])
+        tf = tf or TransferFunction("exponential", 1.0)
+        if pixel_size is None:
+            pixel_size = 1.0 if size is None else fit_pixel_size(shape, view_dir, size, up=up)
+        view = orthographic_view(shape, view_dir, up=up, size=size, pixel_size=pixel_size)
+        res = cluster_render(path, view, tf, RenderOptions(quality=quality), client=client)
+    return res, view, header, time.perf_counter() - t0, time.process_time() - c0
 
 
 def render_command(a) -> int:
@@ -99,7 +124,9 @@ def render_command(a) -> int:
         quality=a.quality,
         samples=a.supersample,
         threads=a.threads,
+        dask=a.dask,
     )
+    block = cv["settings"]["block"] if isinstance(cv, dict) else cv.settings.block
     attrs = {
         "cvr.pixel_to_index": view.pixel_to_index,
         "cvr.view_dir": json.dumps([float(x) for x in view.view_dir]),
@@ -107,7 +134,7 @@ def render_command(a) -> int:
         "cvr.quality": a.quality,
         "cvr.tf": tf.kind,
         "cvr.k": float(tf.k),
-        "cvr.block": int(cv.settings.block),
+        "cvr.block": int(block),
         "cvr.source": Path(a.input).name,
         "cvr.render_seconds": float(seconds),
         "cvr.cpu_seconds": float(cpu_seconds),

@@ -463,6 +463,27 @@ def _rounding_negligible(vmin: float, vmax: float, s: EncodeSettings) -> bool:
     return max(abs(vmin), abs(vmax)) * 2.0**-24 < 1e-4 * rms
 
 
+def _dct_error(
+    tr: transforms.Transform, d: np.ndarray, inside: np.ndarray | None
+) -> tuple[float, float]:
+    """Summed squared and largest voxel error of subcubes whose coefficient error is ``d``
+    (B, n, n, n), counting only voxels inside the volume (``inside``, None: all).  The DCT
+    is orthonormal, so a whole subcube's squared error is that of its coefficients
+    (Parseval, float64); only subcubes cut by the far faces go through the inverse for
+    their sum.  The largest error takes the inverse of every subcube in float32 (its
+    rounding, ~1e-7 of the error, is far below what the stat reports)."""
+    vox = tr.inverse(d, np.float32)
+    if inside is None:
+        return float(np.einsum("ijkl,ijkl->", d, d)), float(np.abs(vox).max(initial=0.0))
+    cut = ~np.all(inside.reshape(len(d), -1) > 0, axis=1)
+    whole = d[~cut]
+    sq = float(np.einsum("ijkl,ijkl->", whole, whole))
+    if cut.any():
+        e = tr.inverse(d[cut]) * inside[cut]
+        sq += float(np.einsum("ijkl,ijkl->", e, e))
+    return sq, float(np.abs(vox * inside).max(initial=0.0))
+
+
 def _code_slab_dct(
     data: np.ndarray,
     rows: tuple[int, int],
@@ -488,13 +509,10 @@ def _code_slab_dct(
     for i in range(0, len(ids), per):
         sp = spec[i : i + per] if spec is not None else tr.forward(win[local[i : i + per]])
         q_rows = _coded_rows(sp, 0, step, table, order, s)
-        err = tr.inverse(sp - rows_to_coefficients(q_rows, 0, step, s))
+        d = sp - rows_to_coefficients(q_rows, 0, step, s)
+        sq_i, mx_i = _dct_error(tr, d, _inside_mask(grid, n, ids[i : i + per], data.shape))
+        sq, mx = sq + sq_i, max(mx, mx_i)
         keep = np.any(q_rows != 0, axis=1)  # an all-zero row is not stored
-        inside = _inside_mask(grid, n, ids[i : i + per], data.shape)
-        if inside is not None:
-            err *= inside
-        sq += float(np.einsum("ijkl,ijkl->", err, err))
-        mx = max(mx, float(np.abs(err).max(initial=0.0)))
         q_rows, kept = q_rows[keep], ids[i : i + per][keep]
         stored.append(kept)
         dcs.append(q_rows[:, 1])

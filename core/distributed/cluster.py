@@ -19,7 +19,13 @@ from typing import Any, TypeVar
 
 from ..errors import CvrError, CvrSettingsError
 
-__all__ = ["ClusterWorkers", "connect", "import_distributed", "parse_address"]
+__all__ = [
+    "ClusterWorkers",
+    "connect",
+    "import_distributed",
+    "parse_address",
+    "worker_environ",
+]
 
 #: Tasks kept in flight per worker thread (the encoder hands the mapper ``threads`` pieces
 #: at a time; more than one per thread keeps a worker busy while the client gathers).
@@ -79,12 +85,29 @@ def connect(client: Any) -> Iterator[Any]:
         with c:
             yield c
         return
-    cluster = distributed.LocalCluster(
-        n_workers=int(arg), threads_per_worker=1, processes=True, host="127.0.0.1",
-        dashboard_address=None,
-    )  # fmt: skip
+    with worker_environ():
+        cluster = distributed.LocalCluster(
+            n_workers=int(arg), threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address=None,
+        )  # fmt: skip
     with cluster, distributed.Client(cluster) as c:
         yield c
+
+
+@contextlib.contextmanager
+def worker_environ() -> Iterator[None]:
+    """Worker processes started inside the block get Dask's usual environment (one BLAS and
+    OpenMP thread each) without ``MALLOC_TRIM_THRESHOLD_``: glibc then stops moving its
+    mmap threshold, every large temporary array is mapped and faulted in afresh, and the
+    slab tasks (many large NumPy temporaries) run several times slower (docs/scaling.md).
+    A cluster started elsewhere should set ``distributed.nanny.pre-spawn-environ`` the
+    same way."""
+    import dask
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        yield
 
 
 def gather(client: Any, futures: list) -> list:

@@ -625,6 +625,8 @@ def render(
             "pixels (about 40 bytes per pixel of accumulators); render it in tiles"
         )
     path = render_path(cv, view, tf, opts)
+    if partial is not None and path not in PART_PATHS:
+        raise CvrSettingsError(f"the {path!r} path cannot be cut into parts of layers")
     stats = _new_stats(cv)
     stats["threads"] = opts.threads
     with single_threaded_blas(opts.threads):
