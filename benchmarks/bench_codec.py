@@ -1339,7 +1339,28 @@ def report_peers(res: dict) -> str:
                 + "."
             )
             L.append("")
+    L.extend(_peers_overhead(res))
     return "\n".join(L)
+
+
+def _peers_overhead(res: dict) -> list[str]:
+    """Where a v2 file's bytes go at the first target: header, tables, the index (the
+    price of random access: one stream length per stored subcube and per DC row) and the
+    payload, as shares of the file."""
+    t = str(res["targets"][0])
+    L = [f"File sections of CVR v2 at {float(t):g} dB (share of the file):", ""]
+    hdr = ["volume", "file bytes", "header", "tables", "index", "payload"]
+    rows = []
+    for name, e in res["volumes"].items():
+        sec = e["CVR v2 (DCT)"][t].get("sections")
+        if not sec:
+            continue
+        tot = sec["total"]
+        cells = [f"{100 * sec[k] / tot:.1f}%" for k in ("header", "table", "index", "payload")]
+        rows.append([name, str(tot), *cells])
+    L.append(md_table(hdr, rows))
+    L.append("")
+    return L
 
 
 def report_throughput(res: dict) -> str:

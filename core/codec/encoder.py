@@ -355,9 +355,15 @@ def _first_step(
         return base, dc_step
     table = quantize.frequency_table(m, s.freq_weight)
     order = zigzag.coefficient_order(m, s.zigzag)
+    target_mse = None
+    if s.transform == "dct" and not scan.whole and scan.vrange > 0:
+        # A sample's error misjudges the volume's by a few hundredths of a dB either way:
+        # aim half the landing tolerance above the target, so that the first coding pass
+        # lands in [target, target + tolerance] and no second pass is needed.
+        target_mse = scan.vrange**2 / 10.0 ** ((s.psnr + 0.5 * DCT_TOLERANCE_DB) / 10.0)
     return rate_control.search_step(
         spec, s, table, order, scan.sample, scan.grid, scan.shape, scan.vrange, cancel,
-        progress, nvox=scan.sample_voxels,
+        progress, nvox=scan.sample_voxels, target_mse=target_mse,
     )  # fmt: skip
 
 

@@ -128,10 +128,32 @@ def quantize_rows(
     ``dc_step``; int64 (B, m^3) in the zig-zag ``order`` (DC first)."""
     B = spec.shape[0]
     flat = spec.reshape(B, int(np.prod(spec.shape[1:])))
-    steps = ac_steps[:, None] * table.reshape(1, -1)
-    q = quantize(flat, steps, deadzone)
-    q[:, 0] = quantize(flat[:, 0], dc_step, 0.0)  # DC: plain rounding, its own step
-    return q[:, order]
+    if B and _one_step(ac_steps, table):
+        q = _quantize_uniform(flat[:, order], float(ac_steps[0]), deadzone)
+    else:
+        steps = ac_steps[:, None] * table.reshape(1, -1)
+        q = quantize(flat, steps, deadzone)[:, order]
+    q[:, 0] = quantize(flat[:, 0], dc_step, 0.0)  # DC (order[0] = 0): plain rounding
+    return q
+
+
+def _one_step(ac_steps: np.ndarray, table: np.ndarray) -> bool:
+    """Whether every coefficient of the batch has the same finite, positive step."""
+    a = np.asarray(ac_steps)
+    s0 = float(a.flat[0])
+    return bool(np.isfinite(s0) and s0 > 0 and np.all(a == s0) and np.all(table == 1.0))
+
+
+def _quantize_uniform(x: np.ndarray, step: float, deadzone: float) -> np.ndarray:
+    """:func:`quantize` with one scalar step, in three passes over finite ``x``:
+    ``trunc(x / step + sign(x) (1/2 - deadzone))`` is ``sign(x) floor(|x| / step + 1/2 -
+    deadzone)``."""
+    if not 0.0 <= deadzone < 0.5:
+        raise CvrSettingsError(f"dead zone must be in [0, 0.5), got {deadzone}")
+    r = x / step
+    r += np.copysign(0.5 - deadzone, r)
+    np.trunc(r, out=r)
+    return r.astype(np.int64)
 
 
 def dequantize_rows(
