@@ -572,7 +572,8 @@ def peers_summary(res: dict, t: float) -> dict:
 
 def throughput_volume(quick: bool) -> tuple[str, np.ndarray]:
     """The throughput volume: bonsai resampled trilinearly to 512^3 uint8 (a real CT at
-    the issue's size), else the synthetic smooth volume; 32^3 in quick mode."""
+    the size the throughput figures are quoted for), else the synthetic smooth volume;
+    32^3 in quick mode."""
     size = 32 if quick else 512
     src = load_shared("bonsai")
     if src is None:

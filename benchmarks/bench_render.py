@@ -2546,7 +2546,7 @@ def peers_report(res: dict, cmd: str, plot: str | None) -> str:
         "the original volume (compression error included); VTK's 8-bit framebuffer adds "
         "about 0.08 of rounding.",
         "",
-        "Goals (the issue): CVR's default (`balanced`) at most 1.0x VTK's time, `fast` at "
+        "Goals: CVR's default (`balanced`) at most 1.0x VTK's time, `fast` at "
         "most 0.5x, MSE at most 7.07 exponential / 9.13 linear.",
         "",
         "Reading the MSE column: `fast` composites one macro-voxel per layer of 8-voxel "
