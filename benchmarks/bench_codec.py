@@ -1079,9 +1079,9 @@ def rd_summary(res: dict, t: float) -> dict:
 def report_rd(res: dict) -> str:
     L = ["## 2. Rate-distortion against zfp and a trivial codec", ""]
     L.append(
-        f"CVR: PSNR mode, other settings default (overlap 0, dead zone {_DEFAULT_DZ}, flat "
-        "table, ranked zig-zag); its global step moves in 1/16-octave codes, so it lands "
-        "0-0.4 dB above the target (shown), which slightly *penalizes* CVR. zfp: zfpy "
+        f"CVR: PSNR mode, other settings default (format 2: the DCT, overlap 0, dead zone "
+        f"{_DEFAULT_DZ}, flat table, the paper's zig-zag); its global step is searched to land "
+        "within 0.1 dB above the target (shown). zfp: zfpy "
         "fixed-accuracy on float32; its tolerance only acts through floor(log2 tol), so "
         "bisection lands on the largest "
         'power-of-two tolerance meeting the target ("zfp ≥", its PSNR shown), and "zfp @t" '
@@ -1194,12 +1194,13 @@ def rd_goal_lines(summ: dict, ns: list[int]) -> list[str]:
 def report_levers(res: dict) -> str:
     L = ["## 3. Levers (one setting changed from the defaults)", ""]
     L.append(
-        f"PSNR mode; defaults are overlap 0, dead zone θ = {_DEFAULT_DZ}, frequency weight w = 0, "
-        "ranked zig-zag. Each cell is the geometric mean over the volumes of "
+        f"PSNR mode; defaults are the DCT (format 2), overlap 0, dead zone θ = {_DEFAULT_DZ}, "
+        "frequency weight w = 0, the paper's zig-zag. Each cell is the geometric mean over "
+        "the volumes of "
         "file bytes(variant) / file bytes(default) at the same target (< 1: the lever "
         "helps). Every encode meets the target (PSNR mode searches the step for each "
-        "variant), but lands 0-0.4 dB above it on its 1/16-octave step grid, which alone "
-        "moves sizes by a few percent; so both sizes are first brought to exactly the "
+        "variant), but lands up to 0.1 dB (the DHT: 0.4 dB) above it, which alone "
+        "moves sizes by up to a few percent; so both sizes are first brought to exactly the "
         "target with the local slope d ln(bytes)/d PSNR of the defaults (measured from a "
         f"second encode {LEVER_DB:g} dB lower). The raw (as landed) ratios follow the "
         "normalized table."
