@@ -187,8 +187,13 @@ def search_step(
         spec.reshape(len(ids), m**3), table, s.deadzone, nvox, cancel, tr.parseval(m)
     )
 
+    edge = _edge_blocks(ids, s.block, grid, shape) if tr.name == "dct" else None
+
     def mse_exact(code: int) -> float:
         check_cancel(cancel)
+        if edge is not None:  # the same MSE; only subcubes cut by the far faces inverted
+            step = float(quantize.step_from_code(code))
+            return _dct_mse(spec, step, s, table, order, ids, grid, shape, nvox, edge)
         return exact_mse(spec, code, s, table, order, ids, grid, shape, nvox)
 
     # Codes above MAX_STEP_CODE are not stored: the search treats them as failing, so a
