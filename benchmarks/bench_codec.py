@@ -64,10 +64,12 @@ from benchmarks.common import (  # noqa: E402
     fmt,
     geomean,
     git_state,
+    interleaved,
     load_shared,
     machine_info,
     machine_md,
     md_table,
+    package_version,
     read_json,
     results_dir,
     shared_data_root,
@@ -246,33 +248,33 @@ def interp_rate(target: float, a: dict, b: dict) -> float:
     return float(math.exp(math.log(a["bpv"]) + t * (math.log(b["bpv"]) - math.log(a["bpv"]))))
 
 
-def zfp_at(ref: np.ndarray, target: float, iters: int = 24) -> dict:
-    """zfp landing as close as possible above ``target``; also its exact-target interpolation.
-
-    Bisection over log2(tolerance) in [-12, 24]: ``passing`` is the largest tolerance
-    found with PSNR >= target, ``failing`` the smallest with PSNR < target.
-    """
-    f32 = ref.astype(np.float32)
-    lo, hi = -12.0, 24.0  # log2 tol: lo passes (near lossless), hi fails
-    pass_pt = zfp_point(f32, ref, 2.0**lo)
-    fail_pt = zfp_point(f32, ref, 2.0**hi)
-    evals = 2
+def bisect_at(point, lo: float, hi: float, ref: np.ndarray, target: float, iters: int) -> dict:
+    """An error-bounded codec landing as close as possible above ``target`` dB, and its
+    exact-target interpolation: ``point(x)`` encodes at bound parameter ``x`` (larger x,
+    lower PSNR), ``lo`` passes and ``hi`` fails; bisection keeps the last point above
+    (``above``) and below (``below``) the target, then :func:`interp_rate` between them."""
+    above, below = point(lo), point(hi)
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        pt = zfp_point(f32, ref, 2.0**mid)
-        evals += 1
+        pt = point(mid)
         if pt["psnr"] >= target:
-            lo, pass_pt = mid, pt
+            lo, above = mid, pt
         else:
-            hi, fail_pt = mid, pt
-    bpv = interp_rate(target, pass_pt, fail_pt)
+            hi, below = mid, pt
+    bpv = interp_rate(target, above, below)
     return {
-        "above": pass_pt,
-        "below": fail_pt,
+        "above": above,
+        "below": below,
         "interp_bpv": bpv,
         "interp_ratio": 8.0 * ref.itemsize / bpv,
-        "evaluations": evals,
+        "evaluations": iters + 2,
     }
+
+
+def zfp_at(ref: np.ndarray, target: float, iters: int = 24) -> dict:
+    """zfp bisected over log2(tolerance) in [-12, 24] (:func:`bisect_at`)."""
+    f32 = ref.astype(np.float32)
+    return bisect_at(lambda e: zfp_point(f32, ref, 2.0**e), -12.0, 24.0, ref, target, iters)
 
 
 def curve_interp(points: list[dict], target: float) -> float | None:
@@ -473,30 +475,11 @@ def sz3_point(ref: np.ndarray, bound: float) -> dict:
 
 
 def sz3_at(ref: np.ndarray, target: float, iters: int = 20) -> dict:
-    """SZ3 bisected (log of the absolute bound) to land just above ``target`` dB, and its
-    log-rate interpolation to exactly ``target`` between the last points above and below."""
+    """SZ3 bisected over the logarithm of its absolute bound, 1e-7 to 1 times the value
+    range (:func:`bisect_at`)."""
     span = max(float(ref.max()) - float(ref.min()), 1e-30)
-    lo, hi = math.log(span * 1e-7), math.log(span)  # lo passes, hi fails
-    above, below = sz3_point(ref, math.exp(lo)), sz3_point(ref, math.exp(hi))
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        pt = sz3_point(ref, math.exp(mid))
-        if pt["psnr"] >= target:
-            lo, above = mid, pt
-        else:
-            hi, below = mid, pt
-    bpv = interp_rate(target, above, below)
-    return {
-        "above": above,
-        "below": below,
-        "interp_bpv": bpv,
-        "interp_ratio": 8.0 * ref.itemsize / bpv,
-    }
-
-
-def _exact(points: dict, target: float) -> float | None:
-    """Bits/voxel at exactly ``target`` from points keyed by their PSNR target."""
-    return cvr_exact_bpv(points, target)
+    bounds = (math.log(span * 1e-7), math.log(span))
+    return bisect_at(lambda x: sz3_point(ref, math.exp(x)), *bounds, ref, target, iters)
 
 
 PEER_CODECS = ("CVR v2 (DCT)", "CVR v1 (DHT)", "zfp", "SZ3", "trivial")
@@ -522,7 +505,7 @@ def _peer_volume(arr: np.ndarray, targets: list, curve: list, iters: int) -> dic
     for t in targets:
         row = {}
         for label in _PEER_SETTINGS:
-            row[label] = _exact(e[label], t)
+            row[label] = cvr_exact_bpv(e[label], t)
         row["trivial"] = e["trivial"][str(t)]["bpv"]
         for label in ("zfp", "SZ3"):
             row[label] = e[label][str(t)]["interp_bpv"] if e[label] else None
@@ -535,21 +518,12 @@ def part_peers(vols: dict, quick: bool) -> dict:
     targets = [40.0] if quick else [40.0, 50.0]
     curve = [35.0, 40.0] if quick else [30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0]
     out = {"targets": targets, "curve": curve, "codecs": list(PEER_CODECS), "volumes": {}}
-    out["sz3"] = _version("pysz") if pysz is not None else None
-    out["zfp"] = _version("zfpy") if zfpy is not None else None
+    out["sz3"] = package_version("pysz") if pysz is not None else None
+    out["zfp"] = package_version("zfpy") if zfpy is not None else None
     for name, arr in vols.items():
         print(f"[bench_codec] peers: {name}", flush=True)
         out["volumes"][name] = _peer_volume(arr, targets, curve, 8 if quick else 20)
     return out
-
-
-def _version(dist: str) -> str | None:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(dist)
-    except PackageNotFoundError:  # pragma: no cover - depends on the environment
-        return None
 
 
 def peers_summary(res: dict, t: float) -> dict:
@@ -592,21 +566,8 @@ THROUGHPUT_CASES = (  # (label, transform, threads); None threads = every core
 )
 
 
-def _interleaved(fns: dict, repeat: int) -> dict:
-    """Wall seconds of each function, interleaved round by round: {label: [times]}."""
-    times = {k: [] for k in fns}
-    for _ in range(repeat):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t0)
-    return times
-
-
 def part_throughput(quick: bool) -> dict:
     """Encode and decode MB/s of raw uint8 at 40 dB, n = 8, per :data:`THROUGHPUT_CASES`."""
-    import statistics
-
     label, arr = throughput_volume(quick)
     vol = as_volume(arr)
     repeat = 1 if quick else 3
@@ -620,9 +581,9 @@ def part_throughput(quick: bool) -> dict:
     for case, tr, th in THROUGHPUT_CASES:
         enc[case] = lambda tr=tr, th=th: codec.encode(vol, settings[tr], threads=th)
         dec[case] = lambda tr=tr, th=th: codec.decode(cvrfile.from_bytes(blobs[tr]), threads=th)
-    t_enc, t_dec = _interleaved(enc, repeat), _interleaved(dec, repeat)
+    t_enc, t_dec = interleaved(enc, repeat, warmup=0), interleaved(dec, repeat, warmup=1)
     for case, tr, th in THROUGHPUT_CASES:
-        me, md = statistics.median(t_enc[case]), statistics.median(t_dec[case])
+        (me, runs_e), (md, runs_d) = t_enc[case], t_dec[case]
         out["rows"].append(
             {
                 "case": case,
@@ -632,8 +593,8 @@ def part_throughput(quick: bool) -> dict:
                 "ratio": arr.nbytes / len(blobs[tr]),
                 "encode_s": me,
                 "decode_s": md,
-                "encode_runs": t_enc[case],
-                "decode_runs": t_dec[case],
+                "encode_runs": runs_e,
+                "decode_runs": runs_d,
                 "encode_MBps": arr.nbytes / me / 1e6,
                 "decode_MBps": arr.nbytes / md / 1e6,
             }

@@ -82,6 +82,7 @@ from benchmarks.common import (
     blob_phantom,
     framing_camera,
     git_state,
+    interleaved,
     load_shared,
     look_at,
     machine_info,
@@ -689,25 +690,6 @@ def _peak_mem(fn) -> float:
         return tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-
-
-def interleaved(fns: dict, reps: int, warmup: int = 1) -> dict:
-    """Median wall time of each callable, the runs of all of them interleaved.
-
-    On a shared machine, load changes over a run; alternating the candidates (ABCABC...)
-    makes their ratios far more stable than timing each in its own block.
-    Returns ``{name: (median seconds, [times])}``.
-    """
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times = {k: [] for k in fns}
-    for _ in range(max(1, reps)):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t0)
-    return {k: (float(np.median(v)), v) for k, v in times.items()}
 
 
 def speed(quick: bool) -> dict:

@@ -117,12 +117,21 @@ def _fft_info() -> str:
     return "numpy.fft, pocketfft " + ("C (NumPy 1.x)" if major < 2 else "C++ (NumPy 2.x)")
 
 
-def _version(mod: str) -> str:
+def package_version(mod: str) -> str:
+    """The installed version of module ``mod`` (its ``__version__``, else its distribution's
+    metadata), "installed" when neither says, "not installed" when it does not import."""
     try:
         m = __import__(mod)
     except ImportError:
         return "not installed"
-    return str(getattr(m, "__version__", "installed"))
+    if hasattr(m, "__version__"):
+        return str(m.__version__)
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(mod)
+    except PackageNotFoundError:
+        return "installed"
 
 
 def machine_info() -> dict:
@@ -134,9 +143,9 @@ def machine_info() -> dict:
         "platform": platform.platform(),
         "python": sys.version.split()[0],
         "numpy": np.__version__,
-        "scipy": _version("scipy"),
-        "zfpy": _version("zfpy"),
-        "matplotlib": _version("matplotlib"),
+        "scipy": package_version("scipy"),
+        "zfpy": package_version("zfpy"),
+        "matplotlib": package_version("matplotlib"),
         "blas": _blas_info(),
         "simd": _simd_info(),
         "fft": _fft_info(),
@@ -184,6 +193,25 @@ def machine_md(info: dict) -> str:
 
 
 # --------------------------------------------------------------------------- timing
+
+
+def interleaved(fns: dict, reps: int, warmup: int = 1) -> dict:
+    """Median wall time of each callable, the runs of all of them interleaved.
+
+    On a shared machine, load changes over a run; alternating the candidates (ABCABC...)
+    makes their ratios far more stable than timing each in its own block.
+    Returns ``{name: (median seconds, [times])}``.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {k: [] for k in fns}
+    for _ in range(max(1, reps)):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: (float(statistics.median(v)), v) for k, v in times.items()}
 
 
 def median_time(fn: Callable[[], object], repeat: int = 3, warmup: int = 1) -> tuple[float, list]:

@@ -46,3 +46,19 @@ def test_subset_and_batched_assembly():
 def test_bad_settings(n, ov):
     with pytest.raises(CvrSettingsError):
         blocks.check_block(n, ov)
+
+
+def test_assembly_writes_only_its_subcubes_even_into_a_strided_view():
+    rng = np.random.default_rng(2)
+    a = rng.random((9, 10, 7)).astype(np.float32)
+    n, grid = 4, blocks.block_grid(a.shape, 4)
+    part = np.array([0, np.prod(grid) - 1, 5])  # a whole subcube and two cut by the far faces
+    base = np.full((9, 20, 7), -1.0, np.float32)
+    out = base[:, ::2]  # not C-contiguous
+    blocks.assemble(blocks.split(a, n, 0, part), a.shape, n, 0, part, out)
+    mine = np.zeros(a.shape, bool)
+    for k in part:
+        o = np.array(np.unravel_index(k, grid)) * n
+        mine[o[0] : o[0] + n, o[1] : o[1] + n, o[2] : o[2] + n] = True
+    np.testing.assert_array_equal(out[mine], a[mine])
+    assert np.all(out[~mine] == -1.0)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from core import codec, volume
 from core.codec import bitstream, blocks, encoder, entropy, rle
 from core.errors import CvrCancelled, CvrInputError
+from core.format import cvrfile
 from core.volume import as_volume
 
 
@@ -359,8 +360,6 @@ def test_the_file_and_the_decoded_volume_do_not_depend_on_the_thread_count(
     vol = as_volume(arr.astype(np.float32))
     s = codec.EncodeSettings(block=4, psnr=38.0, transform=transform)
     files = [codec.encode(vol, s, threads=t) for t in (1, 3)]
-    from core.format import cvrfile
-
     files[1].stats["encode_seconds"] = files[0].stats["encode_seconds"]  # the one clock
     assert cvrfile.to_bytes(files[0]) == cvrfile.to_bytes(files[1])  # integer codes
     one, three = (codec.decode(files[0], threads=t) for t in (1, 3))

@@ -172,11 +172,20 @@ def assemble(
         view = out[: w[0], : w[1], : w[2]].reshape(whole[0], n, whole[1], n, whole[2], n)
         bi = b[inner]
         view[bi[:, 0], :, bi[:, 1], :, bi[:, 2], :] = core[inner]
-    for k in np.flatnonzero(~inner):  # edge blocks, cropped to the volume (a surface's worth)
-        lo = b[k] * n
-        hi = np.minimum(lo + n, shape)
-        ext = hi - lo
-        out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = core[k, : ext[0], : ext[1], : ext[2]]
+    if not inner.all():
+        # Blocks cut by the far faces: their voxels inside the volume, scattered at once.
+        edge = ~inner
+        r = np.arange(n)
+        z, y, x = (b[edge, k, None] * n + r for k in range(3))  # (K, n) voxel coordinates
+        keep = (
+            (z < shape[0])[:, :, None, None]
+            & (y < shape[1])[:, None, :, None]
+            & (x < shape[2])[:, None, None, :]
+        )
+        zz, yy, xx = np.broadcast_arrays(
+            z[:, :, None, None], y[:, None, :, None], x[:, None, None, :]
+        )
+        out[zz[keep], yy[keep], xx[keep]] = core[edge][keep]
     return out
 
 

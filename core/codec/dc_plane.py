@@ -8,9 +8,8 @@ Neighbouring subcubes have similar means, so the DC values (one per subcube, the
 which the decoder inverts exactly with three cumulative sums.  The residuals are
 run-length + Huffman coded (:mod:`core.codec.entropy`) with their own table, one stream per
 grid row ``(i0, i1)`` of ``g2`` values: a flat region or the background costs a few bits per
-row.  Decoding the plane (all rows at once, in parallel lanes) takes a few milliseconds
-even for 10^5 subcubes, so the renderer decodes it once per volume and reads any subcube's
-DC from it.
+row.  The plane is decoded in one batched call (all rows at once, in parallel lanes),
+once per volume; a renderer then reads any subcube's DC from it.
 """
 
 from __future__ import annotations

@@ -357,14 +357,19 @@ def _first_step(
     order = zigzag.coefficient_order(m, s.zigzag)
     target_mse = None
     if s.transform == "dct" and not scan.whole and scan.vrange > 0:
-        # A sample's error misjudges the volume's by a few hundredths of a dB either way:
-        # aim half the landing tolerance above the target, so that the first coding pass
-        # lands in [target, target + tolerance] and no second pass is needed.
+        # A sample's error misjudges the volume's a little, either way: aim half the
+        # landing tolerance above the target, so that the first coding pass usually lands
+        # in [target, target + tolerance] and no second pass is needed.
         target_mse = scan.vrange**2 / 10.0 ** ((s.psnr + 0.5 * DCT_TOLERANCE_DB) / 10.0)
     return rate_control.search_step(
         spec, s, table, order, scan.sample, scan.grid, scan.shape, scan.vrange, cancel,
         progress, nvox=scan.sample_voxels, target_mse=target_mse,
     )  # fmt: skip
+
+
+def _cat(parts: list) -> np.ndarray:
+    """The int64 concatenation of ``parts`` (empty when there are none)."""
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
 @dataclass
@@ -453,10 +458,7 @@ def _code_slab(
     err -= data[z0:z1]
     sq, mx = float(np.einsum("ijk,ijk->", err, err)), float(np.abs(err).max(initial=0.0))
 
-    def cat(parts: list) -> np.ndarray:
-        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-
-    return _SlabCode(parts, cat(stored), cat(dcs), cat(streams), sq, mx)
+    return _SlabCode(parts, _cat(stored), _cat(dcs), _cat(streams), sq, mx)
 
 
 def _rounding_negligible(vmin: float, vmax: float, s: EncodeSettings) -> bool:
@@ -527,10 +529,7 @@ def _code_slab_dct(
         tokens = tokenize_rows(rows_st)
         parts.append(tokens if huff is None else encode_token_parts([tokens], n**3 - 1, huff))
 
-    def cat(parts: list) -> np.ndarray:
-        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-
-    return _SlabCode(parts, cat(stored), cat(dcs), cat(streams), sq, mx)
+    return _SlabCode(parts, _cat(stored), _cat(dcs), _cat(streams), sq, mx)
 
 
 def _inside_mask(grid: tuple, n: int, ids: np.ndarray, shape: tuple) -> np.ndarray | None:

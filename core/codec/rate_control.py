@@ -169,8 +169,10 @@ def search_step(
     its summed squared coefficient error, so no inverse transform is needed.  Over the
     whole stored block this counts padding voxels past the volume edge and, with
     overlap, the neighbours' voxels too, so it over-estimates the error: the code found
-    is safe.  (2) A few exact evaluations (inverse DHT of the error, own voxels inside
-    the volume only) push the step up while the target still holds.  High-rate theory,
+    is safe.  (2) A few exact evaluations (the inverse transform of the error, own voxels
+    inside the volume only; for the DCT only the subcubes cut by the far faces need the
+    inverse, the others are exact by Parseval) push the step up while the target still
+    holds; the DCT's step is then refined between codes (:func:`_finest_step`).  High-rate theory,
     ``MSE ~ m^3 Q^2 / 12`` per voxel, gives the start.  Returns (step code, DC step).
     ``spec`` may be a sample of the non-empty subcubes (``ids`` naming them); ``nvox``
     is then the voxel count they stand for (default: the whole volume's), and
@@ -212,7 +214,9 @@ def search_step(
             top = min(top + 16, top_code + 1)
         code = _largest_passing(code + 1, top, mse_exact, target_mse)
     if tr.name == "dct" and code < top_code:
-        return code, _finest_step(spec, s, table, order, ids, grid, shape, nvox, target_mse, code)
+        return code, _finest_step(
+            spec, s, table, order, ids, grid, shape, nvox, target_mse, code, edge
+        )
     return code, float(quantize.step_from_code(code))
 
 
@@ -278,10 +282,11 @@ def _finest_step(
     nvox: float,
     target_mse: float,
     code: int,
+    edge: np.ndarray,
 ) -> float:
     """The largest step in ``[step(code), step(code + 1))`` meeting ``target_mse`` (less the
-    margin), by bisection in the logarithm of the step to :data:`STEP_RESOLUTION` octave."""
-    edge = _edge_blocks(ids, s.block, grid, shape)
+    margin), by bisection in the logarithm of the step to :data:`STEP_RESOLUTION` octave
+    (``edge``: the subcubes cut by the far faces, :func:`_edge_blocks`)."""
     goal = target_mse * 10.0 ** (-TARGET_MARGIN_DB / 10.0)
     lo, hi = code / 16.0, (code + 1) / 16.0  # log2 of the step
 

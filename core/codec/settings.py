@@ -126,7 +126,7 @@ class EncodeSettings:
 
     def _default_deadzone(self, transform: str) -> float:
         """0 for ``bits`` (the paper's rounding); in PSNR mode 0.1 for the DHT and 0.15 for
-        the DCT (within 0.5 % of the smallest files at 40 and 50 dB among 0, 0.1, 0.15, 0.2
+        the DCT (within 0.6 % of the smallest files at 40 and 50 dB among 0, 0.1, 0.15, 0.2
         and 0.3: ``python -m benchmarks.bench_codec --part levers``)."""
         if self.bits is not None:
             return 0.0

@@ -70,7 +70,7 @@ def _separable(blocks: np.ndarray, mats: tuple[np.ndarray, ...]) -> np.ndarray:
     if m <= KRON_MAX and all(M.shape == (m, m) for M in mats):
         # Small subcubes: the last two axes at once through their Kronecker product (one
         # m^2 x m^2 product, no transpose), then the first axis as a batched product:
-        # about 1.6 times faster at m = 8 than three products with transposes between.
+        # two passes over the blocks instead of three products with copies between.
         y = blocks.reshape(B * m, m * m) @ np.kron(M1, M2).T
         return np.matmul(M0, y.reshape(B, m, m * m)).reshape(B, m, m, m)
     x = blocks.reshape(-1, m) @ M2.T  # (b, x, y, k)

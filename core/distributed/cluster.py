@@ -99,7 +99,8 @@ def worker_environ() -> Iterator[None]:
     """Worker processes started inside the block get Dask's usual environment (one BLAS and
     OpenMP thread each) without ``MALLOC_TRIM_THRESHOLD_``: glibc then stops moving its
     mmap threshold, every large temporary array is mapped and faulted in afresh, and the
-    slab tasks (many large NumPy temporaries) run several times slower (docs/scaling.md).
+    slab tasks (many large NumPy temporaries) pay page faults one process does not
+    (docs/scaling.md).
     A cluster started elsewhere should set ``distributed.nanny.pre-spawn-environ`` the
     same way."""
     import dask

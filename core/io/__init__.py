@@ -16,9 +16,10 @@ Map
 ``tiff``     TIFF single, OME and ImageJ files, and stacks of 2-D slices; loops and
              oversized strips refused
 ``vtk_legacy``  legacy ``.vtk`` STRUCTURED_POINTS (ASCII/BINARY), one scalar array;
-             the VTK geometry and text parsing the XML reader shares
+             the VTK geometry the XML reader shares
 ``vtk_xml``  ``.vti`` ImageData: expat fed in pieces, ascii/base64/appended data,
              zlib blocks inflated no further than declared
+``text``     numbers written as text (NRRD/VTK ascii data), parsed a piece at a time
 ``chunks``   Zarr/HDF5 chunk bounds: each chunk's decoded size checked before decoding
 ``zarr_store``  Zarr v2/v3 and OME-Zarr stores (optional ``zarr``), read a chunk row at
              a time

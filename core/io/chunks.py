@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from ..errors import CvrInputError
-from ..files.guards import BoundedReader, regular_input, shown
+from ..files.guards import BoundedReader, read_bounded
 
 CODECS = ("zlib", "gzip", "bz2", "lzma", "blosc", "lz4", "zstd")
 """Compressors whose chunks :func:`check_chunk` can bound (plus no compression)."""
@@ -138,13 +138,4 @@ def check_chunk(raw: bytes, codec: str | None, limit: int, what: str) -> None:
 def read_chunk_file(path: Path, decoded: int, what: str) -> bytes:
     """The bytes of one chunk file, which must be a regular file of at most
     :func:`max_stored` ``(decoded)`` bytes (a FIFO or device is refused, never read)."""
-    limit = max_stored(decoded)
-    regular_input(path, what, limit)
-    try:
-        with open(path, "rb") as fh:
-            raw = fh.read(limit + 1)
-    except OSError as exc:
-        raise CvrInputError(f"cannot read {what}: {exc.strerror}") from None
-    if len(raw) > limit:
-        raise CvrInputError(f"{what} {shown(path)} is larger than the {limit:,} bytes accepted")
-    return raw
+    return read_bounded(path, what, max_stored(decoded))

@@ -55,12 +55,12 @@ from .common import (
     _Parsed,
     _projected_origin,
 )
+from .text import AsciiSink
 
 _MAX_NRRD_HEADER_BYTES = 16 * 2**20  # a LIST of ~500k data file names still fits
 _MAX_NRRD_LINE_BYTES = 2**16
 _MAX_NRRD_DIM = 16  # the NRRD format's own limit (NRRD_DIM_MAX)
 _MAX_NRRD_FILES = 2**17  # data files one header may name (a volume of 131,072 slices)
-_MAX_ASCII_TOKEN = 4096  # longest number accepted in NRRD ascii data
 
 
 def _nrrd_header_lines(path: Path) -> tuple[list[str], list[str] | None, int]:
@@ -331,49 +331,14 @@ def _skip_lines(fh: Any, count: int, size: int, name: str) -> int:
     return fh.tell()
 
 
-def _ascii_values(tokens: list[bytes], dtype: np.dtype, name: str) -> np.ndarray:
-    try:
-        text = np.array(tokens)
-        if dtype.kind == "f":
-            return text.astype(np.float64).astype(dtype)
-        wide = text.astype(np.uint64 if dtype == np.uint64 else np.int64)
-    except (ValueError, OverflowError):
-        raise CvrInputError(
-            f"cannot read {name} as NRRD: the ascii data holds text that is not a "
-            f"{dtype.name} number"
-        ) from None
-    info = np.iinfo(dtype)
-    if wide.size and (wide.min() < info.min or wide.max() > info.max):
-        raise CvrInputError(
-            f"cannot read {name} as NRRD: the ascii data holds a value outside {dtype.name}"
-        )
-    return wide.astype(dtype)
-
-
 def _read_ascii(fh: Any, out: np.ndarray, name: str) -> None:
     """Parse whitespace-separated numbers into ``out`` (flat) a piece at a time, stopping
-    after the last value declared."""
-    n, got, carry = out.size, 0, b""
-    while got < n:
-        chunk = fh.read(1 << 20)
-        tokens = (carry + chunk).split()
-        carry = tokens.pop() if chunk and tokens and not chunk[-1:].isspace() else b""
-        if len(carry) > _MAX_ASCII_TOKEN:
-            raise CvrInputError(
-                f"cannot read {name} as NRRD: the ascii data holds a word longer than "
-                f"{_MAX_ASCII_TOKEN} characters"
-            )
-        take = tokens[: n - got]
-        if take:
-            out[got : got + len(take)] = _ascii_values(take, out.dtype, name)
-            got += len(take)
+    after the last value declared (:class:`core.io.text.AsciiSink`)."""
+    sink = AsciiSink(out, f"cannot read {name} as NRRD")
+    while not sink.feed(chunk := fh.read(1 << 20)):
         if not chunk:
-            break
-    if got < n:
-        raise CvrInputError(
-            f"cannot read {name} as NRRD: the ascii data holds only {got:,} of the {n:,} "
-            "values the header declares; the file is truncated or its header is corrupt"
-        )
+            sink.finish()
+            return
 
 
 def _nrrd_locate(path: Path, start: int, lay: _NrrdLayout, n: int, name: str) -> int:

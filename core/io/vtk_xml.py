@@ -41,7 +41,8 @@ from .. import volume as volume_mod
 from ..errors import CvrInputError
 from ..files.guards import BoundedReader, shown
 from .common import _check_memory, _check_voxels, _label, _Parsed
-from .vtk_legacy import AsciiSink, vtk_geometry
+from .text import AsciiSink
+from .vtk_legacy import vtk_geometry
 
 _PIECE = 1 << 20
 _MAX_ZLIB_RATIO = 1100  # deflate cannot inflate more than ~1032 bytes per compressed byte
