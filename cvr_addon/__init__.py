@@ -25,14 +25,26 @@ def numpy_problem(executable: str | None = None) -> str | None:
     message names the command that installs NumPy for it.
     """
     try:
-        if importlib.util.find_spec("numpy") is not None:
-            return None
+        spec = importlib.util.find_spec("numpy")
     except (ImportError, ValueError):
-        pass
+        spec = None
+    # A namespace package (a stray, empty "numpy" folder on the path) has no origin.
+    if spec is not None and spec.origin is not None:
+        return None
     python = executable or sys.executable or "python3"
+    if python.startswith(("/usr/bin/", "/bin/")):  # a distribution's Blender: its own Python
+        how = (
+            "install your distribution's package (Debian, Ubuntu: sudo apt install "
+            "python3-numpy; Fedora: sudo dnf install python3-numpy; Arch: sudo pacman -S "
+            "python-numpy)"
+        )
+    else:
+        how = (
+            f'install it with "{python}" -m pip install numpy (or your system\'s package, '
+            "e.g. python3-numpy)"
+        )
     return (
-        "CVR needs NumPy, which this Blender's Python does not have: install it with "
-        f'"{python}" -m pip install numpy (or your system\'s package, e.g. python3-numpy), '
+        f"CVR needs NumPy, which this Blender's Python does not have: {how}, "
         "then restart Blender and enable the extension again"
     )
 

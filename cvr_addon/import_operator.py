@@ -240,7 +240,7 @@ class CVR_OT_import_volume(bpy.types.Operator, ImportHelper):
             job.cancel()
             _show_status(context, status_line(job))
             return {"RUNNING_MODAL"}  # Esc is ours while the import runs
-        if event.type != "TIMER" or event.timer is not self._timer:
+        if event.type != "TIMER":  # any timer's event: Blender's Event does not say whose
             return {"PASS_THROUGH"}
         state = job.step()
         if state == RUNNING:
@@ -324,7 +324,7 @@ def add_volume_objects(
     except BaseException:
         _roll_back(created, written)
         raise
-    for obj in context.selected_objects:
+    for obj in context.view_layer.objects:  # a timer's context has no selected_objects
         obj.select_set(False)
     for obj, _mesh in created:
         obj.select_set(True)

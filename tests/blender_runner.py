@@ -970,8 +970,8 @@ def check_import_modal(s: Session) -> None:
         def report(self, kind: set, text: str) -> None:
             self.reports.append((set(kind), text))
 
-    def event(kind: str, value: str = "NOTHING", timer=None) -> SimpleNamespace:
-        return SimpleNamespace(type=kind, value=value, timer=timer)
+    def event(kind: str, value: str = "NOTHING") -> SimpleNamespace:
+        return SimpleNamespace(type=kind, value=value)  # what bpy.types.Event has (no .timer)
 
     def run(operator, esc_at: float | None = None) -> set[str]:
         deadline = time.monotonic() + 300
@@ -981,7 +981,7 @@ def check_import_modal(s: Session) -> None:
                 expect(got == {"RUNNING_MODAL"}, f"Esc returned {got}")
                 esc_at = None
             expect(operator.modal(b.context, event("MOUSEMOVE")) == {"PASS_THROUGH"}, "mouse")
-            got = operator.modal(b.context, event("TIMER", timer=operator._timer))
+            got = operator.modal(b.context, event("TIMER"))
             if got != {"PASS_THROUGH"}:
                 expect(operator._timer is None, "the job's timer was not removed")
                 return got

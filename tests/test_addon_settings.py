@@ -200,3 +200,20 @@ def test_missing_numpy_is_one_message_with_the_install_command(monkeypatch):
     assert "\n" not in msg
     with pytest.raises(cvr_addon.MissingDependency, match="pip install numpy"):
         cvr_addon.register()
+
+
+def test_an_empty_numpy_folder_is_no_numpy(monkeypatch, tmp_path):
+    """A folder named numpy without NumPy in it imports as a namespace package."""
+    import importlib.machinery
+    import importlib.util
+
+    import cvr_addon
+
+    real = importlib.util.find_spec
+    spec = importlib.machinery.ModuleSpec("numpy", None, is_package=True)
+    spec.submodule_search_locations = [str(tmp_path / "numpy")]
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: spec if name == "numpy" else real(name, *a)
+    )
+    msg = cvr_addon.numpy_problem("/usr/bin/python3.13")
+    assert "sudo apt install python3-numpy" in msg and "pip" not in msg  # PEP 668 Pythons
