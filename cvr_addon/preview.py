@@ -1,16 +1,17 @@
 """``bpy.ops.cvr.build_preview``: a low-resolution viewport preview without decoding.
 
-One value per subcube, its DC coefficient (the subcube mean,
-:func:`cvr_addon.preview_grid.dc_grid`, read from the entropy-coded streams without the
-inverse transform), goes through the object's transfer function and k
-(:func:`cvr_addon.preview_grid.proxy_grids`) and becomes
+Box means of the volume, ``cells^3`` per subcube (:func:`cvr_addon.preview_grid.mean_grid`:
+from the subcubes' coefficients by three small matrix products, without the inverse
+transform; one cell per subcube, its DC coefficient, for volumes too large for
+finer cells), go through the object's transfer function and k
+(:func:`cvr_addon.preview_grid.proxy_grids`) and become
 
 * a Blender Volume object through the OpenVDB bindings bundled with Blender (one voxel
-  per subcube, placed to fill the CVR box) with grids ``density`` (what Solid shading
+  per cell, placed to fill the CVR box) with grids ``density`` (what Solid shading
   draws: the extinction, or ``k D`` for X-ray), ``absorption`` and ``emission`` (RGB) and
   the material ``CVR Preview`` built from the last two (Material Preview and Rendered
   shading), or
-* where ``openvdb`` cannot be imported, a point cloud: a mesh of the subcube
+* where ``openvdb`` cannot be imported, a point cloud: a mesh of the cell
   centres with a ``density`` attribute (the transfer function's display value over its
   peak) and a Geometry Nodes modifier turning it into points whose radius follows it.
 
@@ -43,7 +44,8 @@ from . import storage
 from ._core import core_module
 from .preview_grid import (
     cell_centres_local,
-    dc_grid,
+    cell_voxels,
+    mean_grid,
     preview_transform,
     proxy_grids,
     vdb_array,
@@ -114,12 +116,12 @@ MATERIAL_NAME = "CVR Preview"
 
 
 def coarse_density(obj: bpy.types.Object, cv=None) -> np.ndarray:
-    """The normalised subcube-mean grid of ``obj`` (:func:`~.preview_grid.dc_grid`), cached
+    """The normalised box-mean grid of ``obj`` (:func:`~.preview_grid.mean_grid`), cached
     by the stored bytes' key, so changing the transfer function decodes nothing."""
     key = storage.payload_key(obj)
     grid = _grid_cache.get(key)
     if grid is None:
-        grid = dc_grid(cv if cv is not None else storage.load_compressed_cached(obj))
+        grid = mean_grid(cv if cv is not None else storage.load_compressed_cached(obj))
         _grid_cache[key] = grid
         while len(_grid_cache) > GRID_CACHE_SIZE:
             _grid_cache.popitem(last=False)
@@ -144,7 +146,9 @@ def _proxy(obj: bpy.types.Object, grid: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _write_vdb(vdb, obj, grids: dict[str, np.ndarray], generation: int) -> tuple[Path, str]:
-    m = preview_transform(obj.cvr.shape, obj.cvr.spacing, obj.cvr.block)
+    shape = tuple(int(v) for v in obj.cvr.shape)
+    cell = cell_voxels(obj.cvr.block, grids["absorption"].shape, shape)
+    m = preview_transform(shape, obj.cvr.spacing, cell)
     out = []
     for name in ("density", "absorption", "emission"):
         g = vdb.Vec3SGrid() if grids[name].ndim == 4 else vdb.FloatGrid()
@@ -263,7 +267,8 @@ def _points_group() -> bpy.types.NodeTree:
 
 
 def _points_data(obj, cv, grid: np.ndarray) -> tuple[bpy.types.Mesh, float]:
-    centres = cell_centres_local(grid.shape, cv.shape, cv.spacing, cv.settings.block)
+    cell = cell_voxels(cv.settings.block, grid.shape, cv.shape)
+    centres = cell_centres_local(grid.shape, cv.shape, cv.spacing, cell)
     shown = _proxy(obj, grid)["density"]
     peak = float(shown.max())
     grid = shown / peak if peak > 0 else shown  # the transfer function's display, in [0, 1]
@@ -275,8 +280,8 @@ def _points_data(obj, cv, grid: np.ndarray) -> tuple[bpy.types.Mesh, float]:
     attr = mesh.attributes.new("density", "FLOAT", "POINT")
     attr.data.foreach_set("value", grid[keep].astype(np.float32))
     mesh.update()
-    cell = float(cv.settings.block * min(cv.spacing)) / 2.0
-    return mesh, cell
+    # half the widest cell side: on anisotropic voxels the points touch along every axis
+    return mesh, float(cell * max(cv.spacing)) / 2.0
 
 
 def build_preview(obj: bpy.types.Object, use_openvdb: bool = True) -> bpy.types.Object:

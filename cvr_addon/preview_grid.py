@@ -4,10 +4,13 @@ The DHT of the codec is normalised so that coefficient ``(0, 0, 0)`` of a stored
 subcube is the mean of its ``m^3`` (stored) voxels above the volume minimum
 (:mod:`core.codec.hartley`, Eq. 12 with ``S = 1/N^3``).  One value per subcube is a
 ``g0 x g1 x g2`` picture of the volume at ``1/n`` of its resolution, obtained
-without the inverse transform: only the entropy-coded streams are read.
+without the inverse transform: only the entropy-coded streams are read
+(:func:`dc_grid`).  A finer proxy, ``cells^3`` box means per subcube, comes from the
+same spectra through three small matrix products per batch (:func:`mean_grid`), as
+fine as :data:`PROXY_CELLS` allows (:func:`cells_per_block`).
 
 :func:`preview_transform` places cell ``(a, b, c)`` of the grid (OpenVDB index
-``(x, y, z)`` after :func:`vdb_array`) at the centre of its subcube in the CVR
+``(x, y, z)`` after :func:`vdb_array`) at the centre of its voxels in the CVR
 object's local space (see :mod:`cvr_addon.geometry`).
 """
 
@@ -22,7 +25,11 @@ from ._core import core_module
 __all__ = [
     "BATCH",
     "SIGMA_MAX",
+    "PROXY_CELLS",
     "dc_grid",
+    "cells_per_block",
+    "mean_grid",
+    "cell_voxels",
     "proxy_grids",
     "vdb_array",
     "preview_transform",
@@ -34,6 +41,9 @@ SIGMA_MAX = 50.0
 
 #: Subcubes whose spectra are decoded at a time (bounds the memory of render_spectra).
 BATCH = 4096
+#: Most cells in a proxy grid (:func:`cells_per_block`): 64^3, a 1 MiB float32 grid, and
+#: a point-cloud preview a software-drawn viewport still turns smoothly.
+PROXY_CELLS = 1 << 18
 
 
 def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
@@ -52,6 +62,54 @@ def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
         # the DHT's H(0) is the subcube's mean; cropped to the volume as the renderer sees it
         means[b] = codec.render_spectra(cv, b)[:, 0, 0, 0]
     return np.clip(means, 0.0, 1.0).astype(np.float32).reshape(tuple(cv.grid))
+
+
+def cells_per_block(grid, block: int, limit: int | None = None) -> int:
+    """Proxy cells along each side of a subcube: the largest power of two dividing
+    ``block`` for which the whole proxy (``grid`` subcubes) has at most ``limit`` cells
+    (default :data:`PROXY_CELLS`); 1 is one cell per subcube, as :func:`dc_grid`."""
+    limit = PROXY_CELLS if limit is None else int(limit)
+    subcubes, c = int(np.prod([int(g) for g in grid])), 1
+    while block % (2 * c) == 0 and subcubes * (2 * c) ** 3 <= limit:
+        c *= 2
+    return c
+
+
+def cell_voxels(block: int, proxy_shape, volume_shape) -> int:
+    """Voxels along a side of one cell of a proxy grid of ``proxy_shape`` (from
+    :func:`mean_grid`) of a volume of ``volume_shape`` in subcubes of side ``block``."""
+    subcubes = -(-int(volume_shape[0]) // int(block))
+    return int(block) // max(int(proxy_shape[0]) // subcubes, 1)
+
+
+def mean_grid(cv, cells: int | None = None, cancel: Callable[[], bool] | None = None) -> np.ndarray:
+    """Box means of ``(n / cells)^3`` voxels as a normalised density grid, float32 of shape
+    ``cv.grid * cells`` (default ``cells``: :func:`cells_per_block`).
+
+    Each subcube's own voxels are averaged in cubes of side ``n / cells`` straight from its
+    DHT coefficients (:func:`core.render.lod.box_filter`, three small matrix products; no
+    inverse transform of the volume); ``cells = 1`` is :func:`dc_grid`.  ``0`` is the volume
+    minimum and ``1`` its maximum; empty subcubes are 0.
+    """
+    n = int(cv.settings.block)
+    c = cells_per_block(cv.grid, n) if cells is None else int(cells)
+    if c == 1:
+        return dc_grid(cv, cancel)
+    if c < 1 or n % c:
+        raise core_module("errors").CvrSettingsError(f"{c} cells do not divide block {n}")
+    codec, lod = core_module("codec"), core_module("render.lod")
+    errors = core_module("errors")
+    g0, g1, g2 = (int(g) for g in cv.grid)
+    cells_of = np.zeros((g0 * g1 * g2, c, c, c), np.float32)
+    ids = cv.block_ids
+    for i in range(0, len(ids), BATCH):
+        if cancel is not None and cancel():
+            raise errors.CvrCancelled("preview cancelled")
+        b = ids[i : i + BATCH]
+        spectra = codec.render_spectra(cv, b)  # DHT spectra, cropped to the volume
+        cells_of[b] = lod.box_filter(spectra, int(cv.settings.overlap), n, n // c)
+    grid = cells_of.reshape(g0, g1, g2, c, c, c).transpose(0, 3, 1, 4, 2, 5)
+    return np.clip(grid.reshape(g0 * c, g1 * c, g2 * c), 0.0, 1.0)
 
 
 def proxy_grids(density: np.ndarray, tf, voxel_length: float) -> dict[str, np.ndarray]:
@@ -92,7 +150,8 @@ def vdb_array(grid: np.ndarray) -> np.ndarray:
 
 
 def preview_transform(shape, spacing, block: int) -> np.ndarray:
-    """4x4 (column-vector convention) from OpenVDB index ``(x, y, z)`` to object-local space.
+    """4x4 (column-vector convention) from OpenVDB index ``(x, y, z)`` to object-local space,
+    for cells of ``block`` voxels a side (a subcube, or ``n / cells`` of :func:`mean_grid`).
 
     Cell ``x`` covers voxels ``x n .. x n + n - 1`` along array axis 2 (local x), so
     its centre is at local ``(x n + (n - 1) / 2 + 1/2) s2 - n2 s2 / 2``; likewise y

@@ -1033,7 +1033,7 @@ def check_preview_follows_transfer(s: Session) -> None:
     expect(b.ops.cvr.build_preview() == {"FINISHED"}, "build_preview failed")
     s.data["preview_256_build_seconds"] = time.perf_counter() - t0
     vol = preview.previews_of(obj)[0].data
-    dc, voxel = pg.dc_grid(cv), float(np.mean(cv.spacing))
+    dc, voxel = pg.mean_grid(cv), float(np.mean(cv.spacing))
     tfs = addon("cvr_addon.transfer_ramp")
     seconds = []
     for kind, k in (("EXPONENTIAL", 0.5), ("EXPONENTIAL", 4.0), ("LINEAR", 2.0), ("XRAY", 3.0)):
@@ -1042,7 +1042,7 @@ def check_preview_follows_transfer(s: Session) -> None:
         seconds.append(time.perf_counter() - t0)
         want = pg.proxy_grids(dc, tfs.transfer_function(obj), voxel)
         for name in ("density", "emission"):
-            got = vdb_grid(vdb, vol, name, cv.grid)
+            got = vdb_grid(vdb, vol, name, dc.shape)
             axes = (2, 1, 0, 3) if name == "emission" else (2, 1, 0)
             expect(np.allclose(got, want[name].transpose(axes)), f"{kind} k={k}: {name} grid")
     expect(vol.grids[vol.grids.active_index].name == "density", "active grid after updates")
@@ -1847,20 +1847,22 @@ def check_preview(s: Session) -> None:
     active = vol.grids[vol.grids.active_index]
     expect(active.name == "density", "Solid shading would not draw the density")
     expect(vol.materials[0].name == preview.MATERIAL_NAME, "the preview has no material")
-    # Blender places the grid with preview_transform: one cell per subcube, filling the box.
+    # Blender places the grid with preview_transform: cells of box means, filling the box.
     pg = addon("cvr_addon.preview_grid")
     m = np.array(active.matrix_object)
-    expect(np.allclose(m, pg.preview_transform(cv.shape, cv.spacing, cv.settings.block)), f"{m}")
+    dc = pg.mean_grid(cv)
+    cell = pg.cell_voxels(cv.settings.block, dc.shape, cv.shape)
+    expect(cell < cv.settings.block, f"{cell}-voxel cells: no finer than one per subcube")
+    expect(np.allclose(m, pg.preview_transform(cv.shape, cv.spacing, cell)), f"{m}")
     vdb = preview.openvdb_module()
-    dc = pg.dc_grid(cv)
     tf = addon("cvr_addon.transfer_ramp").transfer_function(obj)
     want = pg.proxy_grids(dc, tf, float(np.mean(cv.spacing)))["density"]
-    arr = vdb_grid(vdb, vol, "density", cv.grid)
+    arr = vdb_grid(vdb, vol, "density", dc.shape)
     expect(np.allclose(arr, want.transpose(2, 1, 0)), "the VDB grid is not the proxy density")
     # cell corners (-0.5 .. g - 0.5) map onto the box corners (g n >= shape: within a block)
     box = np.array([list(v) for v in obj.bound_box])
     lo = m @ [-0.5, -0.5, -0.5, 1.0]
-    hi = m @ [*(np.array(cv.grid)[::-1] - 0.5), 1.0]
+    hi = m @ [*(np.array(dc.shape)[::-1] - 0.5), 1.0]
     block = cv.settings.block * np.array(cv.spacing)[::-1]
     expect(np.allclose(lo[:3], box.min(0), atol=1e-4), f"grid starts at {lo[:3]}, box {box.min(0)}")
     expect(np.all((hi[:3] >= box.max(0) - 1e-4) & (hi[:3] < box.max(0) + block)), f"{hi[:3]}")
@@ -1896,7 +1898,7 @@ def check_preview_points(s: Session) -> None:
     preview, pg = addon("cvr_addon.preview"), addon("cvr_addon.preview_grid")
     tfs = addon("cvr_addon.transfer_ramp")
     cv = addon("cvr_addon.storage").load_compressed(obj)
-    dc, voxel = pg.dc_grid(cv), float(np.mean(cv.spacing))
+    dc, voxel = pg.mean_grid(cv), float(np.mean(cv.spacing))
     expect(b.ops.cvr.build_preview(use_openvdb=False) == {"FINISHED"}, "point preview failed")
     for kind, k in (("XRAY", 1.0), ("LINEAR", 40.0), ("EXPONENTIAL", 0.2)):
         obj.cvr.transfer_function, obj.cvr.k = kind, k

@@ -494,6 +494,53 @@ def test_dc_grid_is_the_mean_of_each_decoded_subcube():
     assert np.all(grid[0] == 0)
 
 
+@pytest.mark.parametrize("overlap", [0, 1])
+@pytest.mark.parametrize("cells", [2, 4])
+def test_mean_grid_is_the_box_mean_of_the_decoded_volume(cells, overlap):
+    """Finer proxies: box means of (n / cells)^3 decoded voxels, from the coefficients."""
+    from core import codec, volume
+    from cvr_addon import preview_grid
+
+    rng = np.random.default_rng(4)
+    data = rng.uniform(0, 100, size=(13, 10, 18)).astype(np.float32)
+    data[:4] = 0
+    settings = codec.EncodeSettings(
+        block=4, psnr=40, overlap=overlap, transform="dht" if overlap else None
+    )
+    cv = codec.encode(volume.as_volume(data), settings)
+    grid = preview_grid.mean_grid(cv, cells)
+    assert grid.shape == tuple(cells * g for g in cv.grid) and grid.dtype == np.float32
+    side = 4 // cells
+    assert preview_grid.cell_voxels(4, grid.shape, cv.shape) == side
+    dec = codec.decode(cv) - cv.value_min
+    pad = np.zeros(tuple(4 * g for g in cv.grid), np.float32)
+    pad[: dec.shape[0], : dec.shape[1], : dec.shape[2]] = dec
+    G = grid.shape
+    ref = pad.reshape(G[0], side, G[1], side, G[2], side).mean(axis=(1, 3, 5))
+    ref = np.clip(ref / cv.value_range, 0, 1)
+    assert np.abs(grid - ref).max() < 1e-4
+    empty = cv.empty.reshape(tuple(cv.grid))
+    for axis in range(3):
+        empty = np.repeat(empty, cells, axis=axis)
+    assert (empty.any() or overlap) and np.all(grid[empty] == 0)  # empty ones stay empty
+    np.testing.assert_allclose(
+        preview_grid.mean_grid(cv, 1), preview_grid.dc_grid(cv), atol=0, rtol=0
+    )
+
+
+def test_cells_per_block_stays_within_the_cell_budget():
+    from cvr_addon import preview_grid
+
+    assert preview_grid.cells_per_block((32, 32, 32), 8) == 2  # 256^3: 64^3 cells
+    assert preview_grid.cells_per_block((12, 8, 8), 8) == 4  # the CT head quarter
+    assert preview_grid.cells_per_block((64, 64, 64), 8) == 1  # 512^3: one per subcube
+    assert preview_grid.cells_per_block((2, 2, 2), 4) == 4  # never finer than a voxel
+    assert preview_grid.cells_per_block((3, 3, 3), 6, limit=10**6) == 2  # powers of two
+    for grid, n in [((32, 32, 32), 8), ((12, 8, 8), 8), ((5, 7, 9), 16)]:
+        c = preview_grid.cells_per_block(grid, n)
+        assert np.prod(grid) * c**3 <= preview_grid.PROXY_CELLS and n % c == 0
+
+
 def test_preview_transform_centres_cells_on_their_subcubes():
     from cvr_addon import preview_grid
 
