@@ -1,4 +1,4 @@
-"""``python -m benchmarks [codec|render|scaling|entropy|blender|all] [--quick] [more args]``.
+"""``python -m benchmarks [codec|render|accuracy|scaling|entropy|blender|all] [ARGS]``.
 
 Runs one benchmark suite (or all) and writes its report under results/.  ``--quick``
 is a small configuration that finishes in minutes; without it the full figures are
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-SUITES = ("codec", "render", "scaling", "entropy", "blender")
+SUITES = ("codec", "render", "accuracy", "scaling", "entropy", "blender")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,7 +31,7 @@ from core.render import (  # noqa: E402
 from core.render.perspective import framing_camera, look_at  # noqa: E402
 from core.volume import as_volume  # noqa: E402
 
-VERSION = 1
+VERSION = 2
 FOLDER = Path(__file__).parent / "fixtures" / "renders" / f"v{VERSION}"
 SHAPE = (24, 20, 28)
 TFS = {"xray": TransferFunction("xray", 1.0), "exponential": TransferFunction("exponential", 2.0)}

@@ -134,6 +134,20 @@ def test_bench_render_quick(tmp_path):
                 assert r["mse_vs_raycast"] < 30.0, r
 
 
+def test_bench_accuracy_quick(tmp_path, shared_data_dir):
+    """The accuracy benchmark covers every volume, transfer function and renderer."""
+    from benchmarks import bench_accuracy
+
+    assert bench_accuracy.main(["--quick", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "accuracy_quick.json").read_text())["rows"]
+    assert {r["volume"] for r in rows} == set(bench_accuracy.VOLUMES)
+    assert {r["tf"] for r in rows} == set(bench_accuracy.TFS)
+    assert {r["renderer"] for r in rows} == set(bench_accuracy.RENDERERS)
+    assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in rows)
+    report = (tmp_path / "accuracy_quick.md").read_text()
+    assert report.count("Worst default case") == len(bench_accuracy.VOLUMES)
+
+
 @pytest.mark.blender
 def test_blender_benchmark_quick_run():
     """Both cameras' Blender sessions run and report; CVR's layer is close to its ray casting."""

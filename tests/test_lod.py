@@ -248,14 +248,30 @@ def test_coarse_xray_keeps_the_mass_and_the_antialiased_image(view_dir):
         assert max(err.values()) < 1.5 * err[1] + 0.05, (ps, err)
 
 
-def test_render_uses_coarse_levels_for_xray_and_fast_only():
+def test_render_uses_coarse_levels_for_fast_only():
     a = phantom((48, 48, 48), edge=0.7)
     cv = _encode(a)
     view = _zoomed_out(a, 4.0)
-    assert render.render(cv, view, XRAY).stats.level >= 2
-    assert render.render(cv, view, EXP, quality="fast").stats.level == 2
-    bal = render.render(cv, view, EXP).stats
-    assert bal.level == 1 and bal.spacing == pytest.approx(1.0)
+    for tf in (XRAY, EXP):
+        assert render.render(cv, view, tf, quality="fast").stats.level == 2
+        bal = render.render(cv, view, tf).stats
+        assert bal.level == 1 and bal.spacing == pytest.approx(1.0)
+
+
+def test_xray_zoomed_out_on_a_voxel_plane_is_the_box_filtered_projection():
+    """X-ray sums are linear, yet a base plane at the pixels (and a coarse level) samples
+    the projection at the pixel centres; the default keeps the plane at the voxels and the
+    warp box-filters it, as the supersampled ray casting does (measured on the CT head at
+    4 voxels per pixel: MSE 4.0 -> 0.11, docs/rendering.md)."""
+    a = phantom((48, 48, 48), edge=0.7)
+    cv = _encode(a)
+    view = _zoomed_out(a, 4.0)
+    ref = raycast.supersampled(density(cv), view, XRAY)[..., 0]
+    err = {}
+    for q in ("fast", "balanced"):
+        img = render.render(cv, view, XRAY, quality=q).rgba[..., 0]
+        err[q] = float(np.mean(((img - ref) * 255.0 / ref.max()) ** 2))
+    assert err["balanced"] < 0.5 * err["fast"] and err["balanced"] < 0.5, err
 
 
 def test_opacity_on_a_voxel_plane_averaged_down_beats_a_pixel_spaced_plane():

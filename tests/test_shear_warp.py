@@ -77,10 +77,10 @@ def test_min_spacing_floors_the_base_plane_at_the_voxels_not_coarser():
 
 
 def test_layer_slabs_per_quality_and_subcube_size():
-    """balanced: at least three slabs, none thicker than 2 voxels."""
+    """balanced: at least three slabs, none thicker than 1 voxel."""
     presets = render.QUALITY_PRESETS
     assert [presets["balanced"].slabs_for(n) for n in (2, 4, 8, 16, 32, 64)] == [
-        3, 3, 4, 8, 16, 32,
+        3, 4, 8, 16, 32, 64,
     ]  # fmt: skip
     assert [presets["fast"].slabs_for(n) for n in (4, 16)] == [1, 1]
     assert [presets["high"].slabs_for(n) for n in (4, 16)] == [4, 16]
@@ -122,7 +122,7 @@ def test_render_passes_the_balanced_slabs_on(monkeypatch):
     cv = codec.encode(as_volume(a), codec.EncodeSettings(block=16))
     view = orthographic_view(a.shape, (0.3, 0.5, 0.8))
     render.render(cv, view, TransferFunction("exponential", 1.0))
-    assert seen == [8]
+    assert seen == [16]
 
 
 @pytest.mark.parametrize("view_dir", [(0.3, 0.5, 0.8), (0.05, -0.1, 1.0)])

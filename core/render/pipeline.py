@@ -205,8 +205,12 @@ class QualityPreset:
         else:
             kernel, margin = self.pinhole_window(xray, split=path == "split")
         min_spacing, max_spacing = self.min_spacing, self.max_spacing
-        if xray:  # sums are linear: averaging them is exact, and a floor buys no accuracy
-            min_spacing, max_spacing = 0.0, np.inf
+        if xray:
+            # Sums are linear, so no floor is needed to keep macro-voxels thin; the cap
+            # stays: a base plane coarser than the voxels point-samples the projection,
+            # while the warp's mean of a plane at the voxels is the pixel's box filter
+            # (docs/rendering.md, "X-ray zoomed out").
+            min_spacing = 0.0
         return LayerSettings(
             margin=margin, slabs=self.slabs_for(n), spacing_factor=self.spacing_factor,
             min_spacing=min_spacing, max_spacing=max_spacing, oversample=self.oversample,
@@ -245,11 +249,11 @@ QUALITY_PRESETS: dict[str, QualityPreset] = {
         ),
         QualityPreset(
             "balanced",
-            "Layers of subcubes, at least three macro-voxels each and none over 2 voxels "
-            "deep; base plane at the voxels, bilinear slices",
+            "Layers of subcubes, one macro-voxel per voxel layer; base plane at the voxels, "
+            "bilinear slices at twice the pixel band",
             scheme="exact", subcube_margin=3, subcube_slabs=2, subcube_kernel="auto",
-            layer_margin=3, layer_slabs=3, slab_voxels=2.0, spacing_factor=1.0,
-            min_spacing=1.0, max_spacing=1.0, lod_ratio=2.0, oversample=1, kernel="bilinear",
+            layer_margin=3, layer_slabs=3, slab_voxels=1.0, spacing_factor=1.0,
+            min_spacing=1.0, max_spacing=1.0, lod_ratio=2.0, oversample=2, kernel="bilinear",
         ),
         QualityPreset(
             "high",

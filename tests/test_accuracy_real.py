@@ -1,0 +1,136 @@
+"""End-to-end accuracy of the default quality on the shared real volumes, at every framing.
+
+Each case compresses a real volume (``psnr=45``, ``n=8``), renders it with the default
+quality and compares with a 4x4-supersampled ray casting at step 0.25 of the *original*
+volume (compression error included, as a user sees it): MSE on the 0..255 scale of the
+premultiplied colour (X-ray: of the image over the reference's peak).  The volumes are
+block means of the shared ones, at most :data:`SIDE` voxels a side, so that a case takes a
+fraction of a second; block means keep the volume's own borders (air around a head), and
+each of their voxels carries more structure than one of the full volume, so these errors
+are above the full volumes' (``python -m benchmarks render --part accuracy``).  The bounds
+are a little above what the renderer reaches: they hold it there, they are not its goal.
+
+    python tests/test_accuracy_real.py      # prints every case's MSE and its bound
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core import codec  # noqa: E402
+from core.render import pipeline as render  # noqa: E402
+from core.render import raycast  # noqa: E402
+from core.render.camera import orthographic_view  # noqa: E402
+from core.render.perspective import framing_camera  # noqa: E402
+from core.render.transfer import TransferFunction  # noqa: E402
+from core.volume import as_volume  # noqa: E402
+
+SIDE = 48
+OBLIQUE, NEAR_AXIS = (0.3, 0.5, 0.81), (0.05, 0.08, 1.0)
+_X = np.linspace(0.0, 1.0, 64)
+TFS = {
+    "xray": TransferFunction("xray", 1.0),
+    "exponential": TransferFunction("exponential", 1.0),
+    "linear": TransferFunction("linear", 1.0),
+    "table": TransferFunction(
+        "table",
+        1.0,
+        opacity_table=np.clip((_X - 0.15) / 0.6, 0.0, 1.0),
+        color_table=np.stack([_X, 0.3 + 0.7 * _X**2, 1.0 - 0.6 * _X], axis=-1),
+    ),
+}
+#: (view, voxels per pixel or "pinhole", transfer function) -> MSE bound, per volume.
+BOUNDS = {
+    "bonsai": {
+        ("oblique", 1.0, "xray"): 0.6, ("oblique", 4.0, "xray"): 1.0,
+        ("oblique", 0.5, "exponential"): 8.5, ("oblique", 1.0, "exponential"): 8.5,
+        ("oblique", 4.0, "exponential"): 4.0, ("oblique", 1.0, "linear"): 13.0,
+        ("oblique", 1.0, "table"): 30.0, ("near-axis", 1.0, "exponential"): 15.0,
+        ("oblique", "pinhole", "exponential"): 8.5,
+    },
+    "mni152_t1": {
+        ("oblique", 1.0, "xray"): 0.3, ("oblique", 4.0, "xray"): 1.0,
+        ("oblique", 0.5, "exponential"): 15.0, ("oblique", 1.0, "exponential"): 15.0,
+        ("oblique", 4.0, "exponential"): 9.0, ("oblique", 1.0, "linear"): 21.0,
+        ("oblique", 1.0, "table"): 36.0, ("near-axis", 1.0, "exponential"): 26.0,
+        ("oblique", "pinhole", "exponential"): 15.0,
+    },
+    "headsq_ct": {
+        ("oblique", 1.0, "xray"): 0.6, ("oblique", 4.0, "xray"): 1.0,
+        ("oblique", 0.5, "exponential"): 4.0, ("oblique", 1.0, "exponential"): 4.0,
+        ("oblique", 4.0, "exponential"): 2.0, ("oblique", 1.0, "linear"): 6.0,
+        ("oblique", 1.0, "table"): 13.0, ("near-axis", 1.0, "exponential"): 7.0,
+        ("oblique", "pinhole", "exponential"): 4.0,
+    },
+}  # fmt: skip
+CASES = [(vol, *case) for vol, cases in BOUNDS.items() for case in cases]
+
+
+def block_means(a: np.ndarray, side: int = SIDE) -> np.ndarray:
+    """Means of ``f^3`` blocks, ``f`` the smallest factor bringing every side to ``side``."""
+    f = max(1, -(-max(a.shape) // side))
+    n = [s // f for s in a.shape]
+    a = np.asarray(a, np.float32)[: n[0] * f, : n[1] * f, : n[2] * f]
+    return a.reshape(n[0], f, n[1], f, n[2], f).mean(axis=(1, 3, 5), dtype=np.float64)
+
+
+_VOLUMES: dict[str, tuple] = {}
+
+
+def volume(name: str, path: Path) -> tuple:
+    """(original density in [0, 1], compressed volume) of a shared volume, cached."""
+    if name not in _VOLUMES:
+        a = block_means(np.load(path)).astype(np.float32)
+        cv = codec.encode(as_volume(a), codec.EncodeSettings(block=8, psnr=45.0))
+        dens = ((a - cv.value_min) / cv.value_range).astype(np.float32)
+        _VOLUMES[name] = (dens, cv)
+    return _VOLUMES[name]
+
+
+def case_mse(dens: np.ndarray, cv, view_name: str, framing, tf_name: str) -> float:
+    """MSE (0..255) of the default render of ``cv`` against the supersampled reference."""
+    d = OBLIQUE if view_name == "oblique" else NEAR_AXIS
+    if framing == "pinhole":
+        view = framing_camera(dens.shape, d, diagonals=2.0, size=64)
+    else:
+        view = orthographic_view(dens.shape, d, pixel_size=float(framing))
+    tf = TFS[tf_name]
+    ref = raycast.supersampled(dens, view, tf, 4, step=0.25)
+    img = render.render(cv, view, tf).rgba
+    if tf_name == "xray":
+        return float(np.mean(((img[..., 0] - ref[..., 0]) * 255.0 / ref[..., 0].max()) ** 2))
+    return float(np.mean((255.0 * (img[..., :3] - ref[..., :3])) ** 2))
+
+
+@pytest.mark.parametrize("name,view_name,framing,tf_name", CASES)
+def test_default_quality_stays_within_its_error_on_real_volumes(
+    shared_data_dir, name, view_name, framing, tf_name
+):
+    path = shared_data_dir / name / f"{name}.npy"
+    if not path.is_file():
+        pytest.skip(f"sample volume not found: {path}")
+    dens, cv = volume(name, path)
+    mse = case_mse(dens, cv, view_name, framing, tf_name)
+    bound = BOUNDS[name][(view_name, framing, tf_name)]
+    assert mse <= bound, f"{name} {view_name} {framing} {tf_name}: MSE {mse:.2f} > {bound}"
+
+
+def main() -> None:
+    from conftest import shared_data_root
+
+    for name, view_name, framing, tf_name in CASES:
+        dens, cv = volume(name, shared_data_root() / name / f"{name}.npy")
+        mse = case_mse(dens, cv, view_name, framing, tf_name)
+        bound = BOUNDS[name][(view_name, framing, tf_name)]
+        print(f"{name:10s} {view_name:9s} {framing!s:8s} {tf_name:12s} {mse:7.3f} <= {bound}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    main()
