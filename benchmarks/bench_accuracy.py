@@ -4,15 +4,18 @@ Run from the repository root::
 
     .venv/bin/python -m benchmarks accuracy [--quick] [--out results/render]
 
-For each shared volume (``headsq_ct``, ``mni152_t1``, ``bonsai``), compressed with
+For each shared volume (``headsq_ct``, ``mni152_t1``, ``bonsai``, and ``ironprot``,
+``neghip``, ``nucleon``, which no setting was tuned on), compressed with
 ``EncodeSettings(block=8, psnr=45)``, and each case (an oblique view at 0.5, 1, 2 and 4
 voxels per pixel with the X-ray, exponential, linear and colour-table transfer functions,
 k = 1; a near-axis view at one voxel per pixel; the pinhole camera of the peers part at
 512^2), the MSE on the 0..255 scale of the premultiplied colour (X-ray: of the image over
 the reference's peak) against 4x4 rays per pixel at step 0.25 voxel through the
 *original* volume, so compression error is included, as a user sees it.  Renderers: CVR's
-default (``balanced``), ``fast``, and decode + ray casting (``render_raycast``, one ray per
-pixel at step 1: the compression and sampling floor).  Times are single runs (the peers
+default (``balanced``), ``fast``, decode + ray casting (``render_raycast``, one ray per
+pixel at step 1: the compression and sampling floor), and the default with one of its
+levers set back (:data:`LEVERS`: slabs of 2 voxels, slices at the pixel band, and for
+X-ray a base plane at the pixels when zoomed out).  Times are single runs (the peers
 part of the render benchmark times CVR against VTK).  The references are cached under
 ``results/tmp`` with the peers part's (they take minutes on the 256^3 volume).
 
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +51,7 @@ from .bench_render import (
 from .common import git_state, machine_info, md_table, results_dir, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-VOLUMES = ("headsq_ct", "mni152_t1", "bonsai")
+VOLUMES = ("headsq_ct", "mni152_t1", "bonsai", "ironprot", "neghip", "nucleon")
 FRAMINGS = (0.5, 1.0, 2.0, 4.0)
 NEAR_AXIS = (0.05, 0.08, 1.0)
 GOALS = {"xray": 1.0, "exponential": 7.07, "linear": 9.13, "table": 9.13}
@@ -63,11 +67,31 @@ TFS = {
         color_table=np.stack([_X, 0.3 + 0.7 * _X**2, 1.0 - 0.6 * _X], axis=-1),
     ),
 }
+_BALANCED = render_mod.QUALITY_PRESETS["balanced"]
+#: The default's levers, one field at a time: what each one buys is the MSE it adds back.
+LEVERS = {
+    "slabs of 2 voxels": replace(_BALANCED, slab_voxels=2.0),
+    "slices at the pixel band": replace(_BALANCED, oversample=1),
+    "X-ray plane at the pixels": replace(_BALANCED, max_spacing=np.inf),
+}
 RENDERERS = {
     "CVR balanced (default)": lambda cv, view, tf: render_mod.render(cv, view, tf),
     "CVR fast": lambda cv, view, tf: render_mod.render(cv, view, tf, quality="fast"),
     "decode + ray cast": lambda cv, view, tf: render_mod.render_raycast(cv, view, tf),
+    **{
+        f"default, {name}": lambda cv, view, tf, q=q: render_mod.render(cv, view, tf, quality=q)
+        for name, q in LEVERS.items()
+    },
 }
+
+
+def applies(label: str, tf_name: str) -> bool:
+    """Whether renderer ``label`` runs for ``tf_name`` (a lever of X-ray's or of opacity's)."""
+    if label.startswith("default, X-ray"):
+        return tf_name == "xray"
+    if label.startswith(("default, slabs", "default, slices")):
+        return tf_name != "xray"  # X-ray composites no slabs and slices at the pixel band
+    return True
 
 
 def cases(shape, quick: bool) -> list[tuple[str, str, object, str]]:
@@ -102,6 +126,8 @@ def measure(quick: bool) -> list[dict]:
             key = case.replace("near-axis ", "near_axis_") + ("_quick" if quick else "")
             ref = _peer_reference(name, key, tfk + ("_quick" if quick else ""), dens, view, tf)
             for label, fn in RENDERERS.items():
+                if not applies(label, tfk):
+                    continue
                 t0 = time.perf_counter()
                 out = fn(cv, view, tf)
                 t = time.perf_counter() - t0
@@ -151,7 +177,7 @@ def report(res: dict) -> str:
             first = next(iter(by.values()))
             table.append(
                 [*key, "x".join(map(str, first["image"]))]
-                + [f"{by[k]['mse']:.2f} ({by[k]['t']:.2f} s)" for k in RENDERERS]
+                + [f"{by[k]['mse']:.2f} ({by[k]['t']:.2f} s)" if k in by else "" for k in RENDERERS]
                 + [GOALS[key[2]]]
             )
         lines += [md_table(head, table), ""]

@@ -829,14 +829,17 @@ def _speed_levers(quick: bool, tf: TransferFunction) -> list:
     kernel, margin = bal.ortho_window(False)
     x_kernel, x_margin = bal.ortho_window(True)
     default = LayerSettings(
-        margin=margin, slabs=slabs, spacing_factor=factor, min_spacing=min_sp, kernel=kernel
-    )
+        margin=margin, slabs=slabs, spacing_factor=factor, min_spacing=min_sp, kernel=kernel,
+        oversample=bal.oversample,
+    )  # fmt: skip
     cases = {"default": {}, "pixel spacing": {"min_spacing": 0.0}}
     # the tent kernel (the one X-ray and `high` use) with the quality's own margin
     cases["tent kernel"] = {
         "kernel": "tent",
         "margin": bal.layer_margin,
     }
+    if bal.oversample > 1:  # the slices at the pixel band instead
+        cases["pixel band"] = {"oversample": 1}
     for sl in sorted({1, 3, 4, 8} - {slabs}):
         cases[f"slabs={sl}"] = {"slabs": sl}
     for mg in sorted({3, 6} - {margin}):  # below 2 the reach floor (1 voxel + 1 px) acts
@@ -1790,8 +1793,8 @@ def _md_levers(lv: list, res: dict) -> list[str]:
         f"{levers_window(res)}, "
         f"{levers_slabs(res)} slabs, base spacing "
         f"{PRESETS['balanced'].spacing_factor} x the pixel and at least "
-        f"{PRESETS['balanced'].min_spacing} voxel (`pixel spacing`: no floor); "
-        "one warm-up, then "
+        f"{PRESETS['balanced'].min_spacing} voxel (`pixel spacing`: no floor), slices at "
+        f"{PRESETS['balanced'].oversample} x the pixel band; one warm-up, then "
         "interleaved runs, median; stage times from one more run; X-ray MSE by the "
         "reference maximum at the default).",
         "",

@@ -283,17 +283,23 @@ def render_result(path: Path):
     return runner.exr_rgba(runner.exr_channels(path)[0])
 
 
-@step
-def step_f12(s: runner.Session) -> Iterator[float]:
-    """F12 with Setup Compositing: the volume over the scene; hidden: the scene alone."""
+def composited_scene(s: runner.Session, mode: str, plain_name: str):
+    """The runner's Cycles scene with the ball volume, its plain frame, then Setup
+    Compositing in ``mode``: (volume object, plain RGBA)."""
     b = bpy()
     with ui():
         obj = runner.cycles_scene(s)
-    scene = b.context.scene
-    scene.render.image_settings.exr_codec = "ZIP"
-    plain = runner.plain_frame(s.scratch / "ui_plain.exr")
+    b.context.scene.render.image_settings.exr_codec = "ZIP"  # what exr_channels reads
+    plain = runner.plain_frame(s.scratch / plain_name)
     with ui():
-        runner.expect(b.ops.cvr.setup_compositing(mode="ALPHA_OVER") == {"FINISHED"}, "setup")
+        runner.expect(b.ops.cvr.setup_compositing(mode=mode) == {"FINISHED"}, "setup")
+    return obj, plain
+
+
+@step
+def step_f12(s: runner.Session) -> Iterator[float]:
+    """F12 with Setup Compositing: the volume over the scene; hidden: the scene alone."""
+    obj, plain = composited_scene(s, "ALPHA_OVER", "ui_plain.exr")
     want = runner.frame(s.scratch / "ui_exec.exr")
     runner.expect_volume_shown(want, plain, "render.render from a script")
     yield from render_job()
@@ -321,13 +327,8 @@ def step_render_button(s: runner.Session) -> Iterator[float]:
 @step
 def step_animation(s: runner.Session) -> Iterator[float]:
     """Ctrl F12 over frames 1-3 with the volume hidden on frame 2 only."""
-    b = bpy()
-    with ui():
-        obj = runner.cycles_scene(s)
-    scene = b.context.scene
-    plain = runner.plain_frame(s.scratch / "ui_anim_plain.exr")
-    with ui():
-        runner.expect(b.ops.cvr.setup_compositing(mode="Z_COMBINE") == {"FINISHED"}, "setup")
+    obj, plain = composited_scene(s, "Z_COMBINE", "ui_anim_plain.exr")
+    scene = bpy().context.scene
     for f, hidden in ((1, False), (2, True), (3, False)):
         obj.hide_render = hidden
         obj.keyframe_insert("hide_render", frame=f)

@@ -23,28 +23,17 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.bench_accuracy import NEAR_AXIS as BENCH_NEAR_AXIS  # noqa: E402
+from benchmarks.bench_accuracy import PEER_DIR, TFS, _peer_quick_volume  # noqa: E402
 from core import codec  # noqa: E402
 from core.render import pipeline as render  # noqa: E402
 from core.render import raycast  # noqa: E402
 from core.render.camera import orthographic_view  # noqa: E402
 from core.render.perspective import framing_camera  # noqa: E402
-from core.render.transfer import TransferFunction  # noqa: E402
 from core.volume import as_volume  # noqa: E402
 
 SIDE = 48
-OBLIQUE, NEAR_AXIS = (0.3, 0.5, 0.81), (0.05, 0.08, 1.0)
-_X = np.linspace(0.0, 1.0, 64)
-TFS = {
-    "xray": TransferFunction("xray", 1.0),
-    "exponential": TransferFunction("exponential", 1.0),
-    "linear": TransferFunction("linear", 1.0),
-    "table": TransferFunction(
-        "table",
-        1.0,
-        opacity_table=np.clip((_X - 0.15) / 0.6, 0.0, 1.0),
-        color_table=np.stack([_X, 0.3 + 0.7 * _X**2, 1.0 - 0.6 * _X], axis=-1),
-    ),
-}
+OBLIQUE, NEAR_AXIS = PEER_DIR, BENCH_NEAR_AXIS
 #: (view, voxels per pixel or "pinhole", transfer function) -> MSE bound, per volume.
 BOUNDS = {
     "bonsai": {
@@ -72,21 +61,13 @@ BOUNDS = {
 CASES = [(vol, *case) for vol, cases in BOUNDS.items() for case in cases]
 
 
-def block_means(a: np.ndarray, side: int = SIDE) -> np.ndarray:
-    """Means of ``f^3`` blocks, ``f`` the smallest factor bringing every side to ``side``."""
-    f = max(1, -(-max(a.shape) // side))
-    n = [s // f for s in a.shape]
-    a = np.asarray(a, np.float32)[: n[0] * f, : n[1] * f, : n[2] * f]
-    return a.reshape(n[0], f, n[1], f, n[2], f).mean(axis=(1, 3, 5), dtype=np.float64)
-
-
 _VOLUMES: dict[str, tuple] = {}
 
 
 def volume(name: str, path: Path) -> tuple:
     """(original density in [0, 1], compressed volume) of a shared volume, cached."""
     if name not in _VOLUMES:
-        a = block_means(np.load(path)).astype(np.float32)
+        a = _peer_quick_volume(np.load(path), SIDE)
         cv = codec.encode(as_volume(a), codec.EncodeSettings(block=8, psnr=45.0))
         dens = ((a - cv.value_min) / cv.value_range).astype(np.float32)
         _VOLUMES[name] = (dens, cv)

@@ -142,7 +142,7 @@ def test_bench_accuracy_quick(tmp_path, shared_data_dir):
     rows = json.loads((tmp_path / "accuracy_quick.json").read_text())["rows"]
     assert {r["volume"] for r in rows} == set(bench_accuracy.VOLUMES)
     assert {r["tf"] for r in rows} == set(bench_accuracy.TFS)
-    assert {r["renderer"] for r in rows} == set(bench_accuracy.RENDERERS)
+    assert {r["renderer"] for r in rows} == set(bench_accuracy.RENDERERS)  # levers included
     assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in rows)
     report = (tmp_path / "accuracy_quick.md").read_text()
     assert report.count("Worst default case") == len(bench_accuracy.VOLUMES)

@@ -261,8 +261,9 @@ def test_render_uses_coarse_levels_for_fast_only():
 def test_xray_zoomed_out_on_a_voxel_plane_is_the_box_filtered_projection():
     """X-ray sums are linear, yet a base plane at the pixels (and a coarse level) samples
     the projection at the pixel centres; the default keeps the plane at the voxels and the
-    warp box-filters it, as the supersampled ray casting does (measured on the CT head at
-    4 voxels per pixel: MSE 4.0 -> 0.11, docs/rendering.md)."""
+    warp box-filters it, as the supersampled ray casting does (the CT head at 4 voxels per
+    pixel: MSE 3.95 with the plane at the pixels, 0.11 by default; ``python -m benchmarks
+    accuracy``)."""
     a = phantom((48, 48, 48), edge=0.7)
     cv = _encode(a)
     view = _zoomed_out(a, 4.0)

@@ -126,8 +126,8 @@ class QualityPreset:
         Orthographic layer renders project super-blocks of level ``s`` once the base
         spacing is at least ``s * lod_ratio`` voxels (:mod:`core.render.lod`); 0: never.
     oversample : int
-        Slice band of the layer paths in multiples of the pixel grid's band (the image
-        is decimated by as much).
+        Slice band of the layer paths' opacity renders in multiples of the pixel grid's
+        band (the image is decimated by as much); X-ray takes the pixel band.
     kernel : {"bilinear", "tent"}
         Slice kernel of layer renders on oblique views (axis-aligned views take the
         voxel band); X-ray and the zones of a split view take ``tent``.
@@ -205,15 +205,17 @@ class QualityPreset:
         else:
             kernel, margin = self.pinhole_window(xray, split=path == "split")
         min_spacing, max_spacing = self.min_spacing, self.max_spacing
+        oversample = self.oversample
         if xray:
             # Sums are linear, so no floor is needed to keep macro-voxels thin; the cap
             # stays: a base plane coarser than the voxels point-samples the projection,
-            # while the warp's mean of a plane at the voxels is the pixel's box filter
-            # (docs/rendering.md, "X-ray zoomed out").
-            min_spacing = 0.0
+            # while the warp's mean of a plane at the voxels is the pixel's box filter.
+            # Slices at twice the band buy X-ray nothing but time (docs/rendering.md,
+            # "X-ray zoomed out").
+            min_spacing, oversample = 0.0, 1
         return LayerSettings(
             margin=margin, slabs=self.slabs_for(n), spacing_factor=self.spacing_factor,
-            min_spacing=min_spacing, max_spacing=max_spacing, oversample=self.oversample,
+            min_spacing=min_spacing, max_spacing=max_spacing, oversample=oversample,
             kernel=kernel, lod_ratio=self.lod_ratio, skip_empty=opts.skip_empty,
             skip_offscreen=opts.skip_offscreen, early_termination=opts.early_termination,
             eps=opts.eps, batch_pixels=opts.batch_pixels, threads=resolve_threads(opts.threads),
