@@ -127,7 +127,8 @@ class QualityPreset:
         spacing is at least ``s * lod_ratio`` voxels (:mod:`core.render.lod`); 0: never.
     oversample : int
         Slice band of the layer paths' opacity renders in multiples of the pixel grid's
-        band (the image is decimated by as much); X-ray takes the pixel band.
+        band (the image is decimated by as much); X-ray takes the pixel band, except on
+        the pinhole base plane.
     kernel : {"bilinear", "tent"}
         Slice kernel of layer renders on oblique views (axis-aligned views take the
         voxel band); X-ray and the zones of a split view take ``tent``.
@@ -210,9 +211,12 @@ class QualityPreset:
             # Sums are linear, so no floor is needed to keep macro-voxels thin; the cap
             # stays: a base plane coarser than the voxels point-samples the projection,
             # while the warp's mean of a plane at the voxels is the pixel's box filter.
-            # Slices at twice the band buy X-ray nothing but time (docs/rendering.md,
+            # Parallel slices at twice the band buy X-ray nothing but time; the pinhole
+            # base plane's scaled slices keep the preset's band (docs/rendering.md,
             # "X-ray zoomed out").
-            min_spacing, oversample = 0.0, 1
+            min_spacing = 0.0
+            if path != "pinhole-layers":
+                oversample = 1
         return LayerSettings(
             margin=margin, slabs=self.slabs_for(n), spacing_factor=self.spacing_factor,
             min_spacing=min_spacing, max_spacing=max_spacing, oversample=oversample,
