@@ -498,9 +498,10 @@ def test_batch_size_does_not_change_the_image(tf):
         np.testing.assert_allclose(got.rgba, ref.rgba, rtol=1e-5, atol=1e-6)
         fin = np.isfinite(ref.depth)
         np.testing.assert_array_equal(np.isfinite(got.depth), fin)
-        # depth is an opacity-weighted mean of float32 segment depths: summation order (a
-        # hundredth of a voxel where a pixel's weights nearly cancel)
-        np.testing.assert_allclose(got.depth[fin], ref.depth[fin], rtol=1e-3, atol=1e-2)
+        # depth is an opacity-weighted mean of float32 segment depths: summation order.  A
+        # pixel whose weights nearly cancel (noise: signed densities) has no stable mean.
+        held = fin & (np.abs(ref.rgba[..., 3]) > 1e-3)
+        np.testing.assert_allclose(got.depth[held], ref.depth[held], rtol=1e-3, atol=1e-3)
     # with early termination the skipped subcubes are hidden beyond 1 - eps
     eps = 1e-3
     for bp in (1, 97):
