@@ -46,21 +46,26 @@ BATCH = 4096
 PROXY_CELLS = 1 << 18
 
 
-def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
-    """Subcube means as a normalised density grid, float32 of shape ``cv.grid``.
-
-    ``0`` is the volume minimum and ``1`` its maximum; empty subcubes are 0.
-    """
-    codec = core_module("codec")
-    errors = core_module("errors")
-    means = np.zeros(int(np.prod(cv.grid)), np.float64)
+def _per_subcube(cv, out: np.ndarray, reduce: Callable, cancel) -> None:
+    """``out[ids] = reduce(spectra)`` over the stored subcubes, :data:`BATCH` at a time:
+    their DHT spectra (:func:`core.codec.render_spectra`, cropped to the volume as the
+    renderer sees it), with ``cancel`` polled between batches."""
+    codec, errors = core_module("codec"), core_module("errors")
     ids = cv.block_ids
     for i in range(0, len(ids), BATCH):
         if cancel is not None and cancel():
             raise errors.CvrCancelled("preview cancelled")
         b = ids[i : i + BATCH]
-        # the DHT's H(0) is the subcube's mean; cropped to the volume as the renderer sees it
-        means[b] = codec.render_spectra(cv, b)[:, 0, 0, 0]
+        out[b] = reduce(codec.render_spectra(cv, b))
+
+
+def dc_grid(cv, cancel: Callable[[], bool] | None = None) -> np.ndarray:
+    """Subcube means as a normalised density grid, float32 of shape ``cv.grid``.
+
+    ``0`` is the volume minimum and ``1`` its maximum; empty subcubes are 0.
+    """
+    means = np.zeros(int(np.prod(cv.grid)), np.float64)
+    _per_subcube(cv, means, lambda spectra: spectra[:, 0, 0, 0], cancel)  # H(0): the mean
     return np.clip(means, 0.0, 1.0).astype(np.float32).reshape(tuple(cv.grid))
 
 
@@ -97,17 +102,11 @@ def mean_grid(cv, cells: int | None = None, cancel: Callable[[], bool] | None = 
         return dc_grid(cv, cancel)
     if c < 1 or n % c:
         raise core_module("errors").CvrSettingsError(f"{c} cells do not divide block {n}")
-    codec, lod = core_module("codec"), core_module("render.lod")
-    errors = core_module("errors")
+    lod = core_module("render.lod")
     g0, g1, g2 = (int(g) for g in cv.grid)
     cells_of = np.zeros((g0 * g1 * g2, c, c, c), np.float32)
-    ids = cv.block_ids
-    for i in range(0, len(ids), BATCH):
-        if cancel is not None and cancel():
-            raise errors.CvrCancelled("preview cancelled")
-        b = ids[i : i + BATCH]
-        spectra = codec.render_spectra(cv, b)  # DHT spectra, cropped to the volume
-        cells_of[b] = lod.box_filter(spectra, int(cv.settings.overlap), n, n // c)
+    overlap = int(cv.settings.overlap)
+    _per_subcube(cv, cells_of, lambda spectra: lod.box_filter(spectra, overlap, n, n // c), cancel)
     grid = cells_of.reshape(g0, g1, g2, c, c, c).transpose(0, 3, 1, 4, 2, 5)
     return np.clip(grid.reshape(g0 * c, g1 * c, g2 * c), 0.0, 1.0)
 

@@ -24,7 +24,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.bench_accuracy import NEAR_AXIS as BENCH_NEAR_AXIS  # noqa: E402
-from benchmarks.bench_accuracy import PEER_DIR, TFS, _peer_quick_volume  # noqa: E402
+from benchmarks.bench_accuracy import PEER_DIR, TFS, _peer_quick_volume, mse  # noqa: E402
 from core import codec  # noqa: E402
 from core.render import pipeline as render  # noqa: E402
 from core.render import raycast  # noqa: E402
@@ -34,31 +34,23 @@ from core.volume import as_volume  # noqa: E402
 
 SIDE = 48
 OBLIQUE, NEAR_AXIS = PEER_DIR, BENCH_NEAR_AXIS
-#: (view, voxels per pixel or "pinhole", transfer function) -> MSE bound, per volume.
+VOLUMES = ("bonsai", "mni152_t1", "headsq_ct")
+#: (view, voxels per pixel or "pinhole", transfer function): MSE bound per volume of
+#: :data:`VOLUMES`, in that order.
 BOUNDS = {
-    "bonsai": {
-        ("oblique", 1.0, "xray"): 0.6, ("oblique", 4.0, "xray"): 1.0,
-        ("oblique", 0.5, "exponential"): 8.5, ("oblique", 1.0, "exponential"): 8.5,
-        ("oblique", 4.0, "exponential"): 4.0, ("oblique", 1.0, "linear"): 13.0,
-        ("oblique", 1.0, "table"): 30.0, ("near-axis", 1.0, "exponential"): 15.0,
-        ("oblique", "pinhole", "exponential"): 8.5,
-    },
-    "mni152_t1": {
-        ("oblique", 1.0, "xray"): 0.3, ("oblique", 4.0, "xray"): 1.0,
-        ("oblique", 0.5, "exponential"): 15.0, ("oblique", 1.0, "exponential"): 15.0,
-        ("oblique", 4.0, "exponential"): 9.0, ("oblique", 1.0, "linear"): 21.0,
-        ("oblique", 1.0, "table"): 36.0, ("near-axis", 1.0, "exponential"): 26.0,
-        ("oblique", "pinhole", "exponential"): 15.0,
-    },
-    "headsq_ct": {
-        ("oblique", 1.0, "xray"): 0.6, ("oblique", 4.0, "xray"): 1.0,
-        ("oblique", 0.5, "exponential"): 4.0, ("oblique", 1.0, "exponential"): 4.0,
-        ("oblique", 4.0, "exponential"): 2.0, ("oblique", 1.0, "linear"): 6.0,
-        ("oblique", 1.0, "table"): 13.0, ("near-axis", 1.0, "exponential"): 7.0,
-        ("oblique", "pinhole", "exponential"): 4.0,
-    },
-}  # fmt: skip
-CASES = [(vol, *case) for vol, cases in BOUNDS.items() for case in cases]
+    ("oblique", 1.0, "xray"): (0.6, 0.3, 0.6),
+    ("oblique", 4.0, "xray"): (1.0, 1.0, 1.0),
+    ("oblique", 0.5, "exponential"): (8.5, 15.0, 4.0),
+    ("oblique", 1.0, "exponential"): (8.5, 15.0, 4.0),
+    ("oblique", 4.0, "exponential"): (4.0, 9.0, 2.0),
+    ("oblique", 1.0, "linear"): (13.0, 21.0, 6.0),
+    ("oblique", 1.0, "table"): (30.0, 36.0, 13.0),
+    ("near-axis", 1.0, "exponential"): (15.0, 26.0, 7.0),
+    ("oblique", "pinhole", "exponential"): (8.5, 15.0, 4.0),
+}
+CASES = [
+    (vol, *case, bounds[v]) for case, bounds in BOUNDS.items() for v, vol in enumerate(VOLUMES)
+]
 
 
 _VOLUMES: dict[str, tuple] = {}
@@ -83,33 +75,28 @@ def case_mse(dens: np.ndarray, cv, view_name: str, framing, tf_name: str) -> flo
         view = orthographic_view(dens.shape, d, pixel_size=float(framing))
     tf = TFS[tf_name]
     ref = raycast.supersampled(dens, view, tf, 4, step=0.25)
-    img = render.render(cv, view, tf).rgba
-    if tf_name == "xray":
-        return float(np.mean(((img[..., 0] - ref[..., 0]) * 255.0 / ref[..., 0].max()) ** 2))
-    return float(np.mean((255.0 * (img[..., :3] - ref[..., :3])) ** 2))
+    return mse(render.render(cv, view, tf).rgba, ref, tf_name)
 
 
-@pytest.mark.parametrize("name,view_name,framing,tf_name", CASES)
+@pytest.mark.parametrize("name,view_name,framing,tf_name,bound", CASES)
 def test_default_quality_stays_within_its_error_on_real_volumes(
-    shared_data_dir, name, view_name, framing, tf_name
+    shared_data_dir, name, view_name, framing, tf_name, bound
 ):
     path = shared_data_dir / name / f"{name}.npy"
     if not path.is_file():
         pytest.skip(f"sample volume not found: {path}")
     dens, cv = volume(name, path)
-    mse = case_mse(dens, cv, view_name, framing, tf_name)
-    bound = BOUNDS[name][(view_name, framing, tf_name)]
-    assert mse <= bound, f"{name} {view_name} {framing} {tf_name}: MSE {mse:.2f} > {bound}"
+    err = case_mse(dens, cv, view_name, framing, tf_name)
+    assert err <= bound, f"{name} {view_name} {framing} {tf_name}: MSE {err:.2f} > {bound}"
 
 
 def main() -> None:
     from conftest import shared_data_root
 
-    for name, view_name, framing, tf_name in CASES:
+    for name, view_name, framing, tf_name, bound in CASES:
         dens, cv = volume(name, shared_data_root() / name / f"{name}.npy")
-        mse = case_mse(dens, cv, view_name, framing, tf_name)
-        bound = BOUNDS[name][(view_name, framing, tf_name)]
-        print(f"{name:10s} {view_name:9s} {framing!s:8s} {tf_name:12s} {mse:7.3f} <= {bound}")
+        err = case_mse(dens, cv, view_name, framing, tf_name)
+        print(f"{name:10s} {view_name:9s} {framing!s:8s} {tf_name:12s} {err:7.3f} <= {bound}")
 
 
 if __name__ == "__main__":
