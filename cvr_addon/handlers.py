@@ -1,4 +1,6 @@
-"""Render handlers: render the CVR layer before every scene render (F12, animations).
+"""Render handlers: render the CVR layer before every scene render (F12, animations);
+and one viewport handler, after each depsgraph update, that keeps the viewport previews in
+step with edits inside their colour ramps (:func:`cvr_addon.preview.follow_ramps`).
 
 Registered with the add-on (and removed with it), all persistent across file
 loads.  They do nothing unless the scene keeps a volume layer (:func:`engaged`:
@@ -175,8 +177,18 @@ def cvr_render_end(scene: bpy.types.Scene, *_args) -> None:
     _state.update(job=False, key=None)
 
 
+@persistent
+def cvr_depsgraph_post(scene: bpy.types.Scene, *_args) -> None:
+    """Outside render jobs: refresh the previews whose colour ramp was edited."""
+    if not _state["job"]:
+        from .preview import follow_ramps
+
+        follow_ramps()
+
+
 #: (handler list name in bpy.app.handlers, function)
 HANDLERS = (
+    ("depsgraph_update_post", cvr_depsgraph_post),
     ("render_init", cvr_render_init),
     ("render_pre", cvr_render_pre),
     ("frame_change_post", cvr_frame_change_post),

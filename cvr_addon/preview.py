@@ -13,11 +13,17 @@ finer cells), go through the object's transfer function and k
   shading), or
 * where ``openvdb`` cannot be imported, a point cloud: a mesh of the cell
   centres with a ``density`` attribute (the transfer function's display value over its
-  peak) and a Geometry Nodes modifier turning it into points whose radius follows it.
+  peak) and a ``cvr_color`` attribute (:func:`~.preview_grid.point_colours`), and a
+  Geometry Nodes modifier turning it into points whose radius follows the density, with
+  the material ``CVR Preview Points`` showing the colour (Material Preview and Rendered
+  shading).
 
 Changing the transfer function or k of the CVR object updates its preview
 (:func:`refresh_previews`, called from those properties' update): the coarse density is
 cached, so only the transfer function is evaluated again and a new small ``.vdb`` written.
+Edits inside a colour ramp (its stops, colours, interpolation) fire no property update
+of the object: :func:`follow_ramps`, run after each depsgraph update, compares each
+preview's recorded :func:`ramp_fingerprint` with its ramp's and refreshes those that differ.
 
 The preview is a child of the CVR object (it follows its transform), is not
 rendered by the scene (``hide_render``), is flagged ``cvr.is_preview`` and is
@@ -46,6 +52,7 @@ from .preview_grid import (
     cell_centres_local,
     cell_voxels,
     mean_grid,
+    point_colours,
     preview_transform,
     proxy_grids,
     vdb_array,
@@ -60,10 +67,19 @@ __all__ = [
     "build_preview",
     "refresh_previews",
     "coarse_density",
+    "ramp_fingerprint",
+    "follow_ramps",
     "POINTS_GROUP",
+    "POINTS_MATERIAL",
 ]
 
 POINTS_GROUP = "CVR Preview Points"
+#: Material of a point-cloud preview (the ``cvr_color`` point attribute).
+POINTS_MATERIAL = "CVR Preview Points"
+#: Point attribute holding the transfer function's colour of each cell.
+COLOR_ATTRIBUTE = "cvr_color"
+#: ID property of a preview object: the :func:`ramp_fingerprint` it was built with.
+RAMP_KEY = "cvr_ramp"
 #: Subcubes below this normalised mean are left out of the point-cloud fallback.
 POINT_THRESHOLD = 0.02
 
@@ -225,6 +241,7 @@ def refresh_previews(obj: bpy.types.Object) -> int:
         if child.type != "VOLUME":
             build_preview(obj, use_openvdb=False)
             continue
+        child[RAMP_KEY] = ramp_fingerprint(obj)
         vdb = openvdb_module()
         if vdb is None:
             raise core_module("errors").CvrInputError("Blender's openvdb module is missing")
@@ -240,10 +257,77 @@ def refresh_previews(obj: bpy.types.Object) -> int:
     return len(kids)
 
 
+def ramp_fingerprint(obj: bpy.types.Object) -> str:
+    """What of ``obj``'s colour ramp the preview depends on, as a string ("" unless the
+    transfer function is the Colour Ramp): its texture, modes and every stop."""
+    s = obj.cvr
+    tex = s.ramp
+    if s.transfer_function != "TABLE" or tex is None or tex.color_ramp is None:
+        return ""
+    ramp = tex.color_ramp
+    stops = [(round(e.position, 6), tuple(round(c, 6) for c in e.color)) for e in ramp.elements]
+    modes = (ramp.interpolation, ramp.color_mode, ramp.hue_interpolation)
+    return repr((tex.name, tex.use_color_ramp, modes, stops))
+
+
+_following = {"busy": False}
+
+
+def follow_ramps(*_args) -> int:
+    """Refresh the previews whose colour ramp changed since they were made; returns how
+    many CVR objects were refreshed (a ``depsgraph_update_post`` handler: a colour ramp's
+    stops are edited without any update of the object's properties)."""
+    if _following["busy"]:
+        return 0  # the refresh's own depsgraph updates
+    errors = core_module("errors")
+    done = 0
+    _following["busy"] = True
+    try:
+        for obj in [o for o in bpy.data.objects if o.cvr.is_cvr]:
+            kids = previews_of(obj)
+            now = ramp_fingerprint(obj) if kids else ""
+            if not kids or all(k.get(RAMP_KEY, "") == now for k in kids):
+                continue
+            try:
+                refresh_previews(obj)
+            except (errors.CvrError, OSError, RuntimeError) as e:
+                for k in previews_of(obj):
+                    k[RAMP_KEY] = now  # one line per change, not one per update
+                print(f"CVR: cannot update the preview of '{obj.name}': {e}", file=sys.stderr)
+            done += 1
+    finally:
+        _following["busy"] = False
+    return done
+
+
+def _points_material() -> bpy.types.Material:
+    """Base colour and emission from the ``cvr_color`` point attribute."""
+    mat = bpy.data.materials.get(POINTS_MATERIAL)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(POINTS_MATERIAL)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    for n in list(nodes):
+        nodes.remove(n)
+    out = nodes.new("ShaderNodeOutputMaterial")
+    attr = nodes.new("ShaderNodeAttribute")
+    attr.attribute_type, attr.attribute_name = "GEOMETRY", COLOR_ATTRIBUTE
+    emit = nodes.new("ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 1.0
+    links.new(attr.outputs["Color"], emit.inputs["Color"])
+    links.new(emit.outputs[0], out.inputs["Surface"])
+    mat.diffuse_color = (0.8, 0.8, 0.8, 1.0)
+    return mat
+
+
 def _points_group() -> bpy.types.NodeTree:
     group = bpy.data.node_groups.get(POINTS_GROUP)
     if group is not None and group.bl_idname == "GeometryNodeTree":
-        return group
+        if any(n.bl_idname == "GeometryNodeSetMaterial" for n in group.nodes):
+            return group
+        bpy.data.node_groups.remove(group)  # a group without the material: make it again
     group = bpy.data.node_groups.new(POINTS_GROUP, "GeometryNodeTree")
     iface = group.interface
     iface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
@@ -258,11 +342,14 @@ def _points_group() -> bpy.types.NodeTree:
     mul = nodes.new("ShaderNodeMath")
     mul.operation = "MULTIPLY"
     to_points = nodes.new("GeometryNodeMeshToPoints")
+    material = nodes.new("GeometryNodeSetMaterial")
+    material.inputs["Material"].default_value = _points_material()
     links.new(attr.outputs["Attribute"], mul.inputs[0])
     links.new(gin.outputs["Cell Size"], mul.inputs[1])
     links.new(gin.outputs["Geometry"], to_points.inputs["Mesh"])
     links.new(mul.outputs[0], to_points.inputs["Radius"])
-    links.new(to_points.outputs["Points"], gout.inputs["Geometry"])
+    links.new(to_points.outputs["Points"], material.inputs["Geometry"])
+    links.new(material.outputs["Geometry"], gout.inputs["Geometry"])
     return group
 
 
@@ -271,14 +358,18 @@ def _points_data(obj, cv, grid: np.ndarray) -> tuple[bpy.types.Mesh, float]:
     centres = cell_centres_local(grid.shape, cv.shape, cv.spacing, cell)
     shown = _proxy(obj, grid)["density"]
     peak = float(shown.max())
-    grid = shown / peak if peak > 0 else shown  # the transfer function's display, in [0, 1]
-    keep = grid > POINT_THRESHOLD
+    shown = shown / peak if peak > 0 else shown  # the transfer function's display, in [0, 1]
+    keep = shown > POINT_THRESHOLD
     pts = centres[keep]
     mesh = bpy.data.meshes.new(f"{obj.name} Preview")
     mesh.vertices.add(len(pts))
     mesh.vertices.foreach_set("co", pts.astype(np.float32).ravel())
     attr = mesh.attributes.new("density", "FLOAT", "POINT")
-    attr.data.foreach_set("value", grid[keep].astype(np.float32))
+    attr.data.foreach_set("value", shown[keep].astype(np.float32))
+    rgb = point_colours(grid, transfer_function(obj))[keep]
+    rgba = np.concatenate([rgb, np.ones((len(rgb), 1), np.float32)], axis=1)
+    colour = mesh.attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+    colour.data.foreach_set("color", rgba.ravel())
     mesh.update()
     # half the widest cell side: on anisotropic voxels the points touch along every axis
     return mesh, float(cell * max(cv.spacing)) / 2.0
@@ -299,6 +390,7 @@ def build_preview(obj: bpy.types.Object, use_openvdb: bool = True) -> bpy.types.
     child = bpy.data.objects.new(f"{obj.name} Preview", data)
     try:
         child.cvr.is_preview = True
+        child[RAMP_KEY] = ramp_fingerprint(obj)
         child.parent = obj
         child.hide_render = True
         child.hide_select = True

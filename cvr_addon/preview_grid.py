@@ -31,6 +31,7 @@ __all__ = [
     "mean_grid",
     "cell_voxels",
     "proxy_grids",
+    "point_colours",
     "vdb_array",
     "preview_transform",
     "cell_centres_local",
@@ -139,6 +140,21 @@ def proxy_grids(density: np.ndarray, tf, voxel_length: float) -> dict[str, np.nd
         "absorption": (sigma * scale).astype(np.float32),
         "emission": (emission * scale).astype(np.float32),
     }
+
+
+def point_colours(density: np.ndarray, tf) -> np.ndarray:
+    """Colour of each cell of the point-cloud proxy, float32 ``density.shape + (3,)`` in [0, 1].
+
+    The transfer function's colour ``C(D)`` of the cell's normalised density (a colour
+    table's RGB; ``D`` itself for the grey kinds), or for X-ray, which has no colour, the
+    grey ``k D`` over its largest value in the grid: what the cell adds to the image.
+    """
+    d = np.clip(np.asarray(density, np.float32), 0.0, 1.0)
+    if tf.kind == "xray":
+        peak = float(d.max()) if d.size else 0.0
+        grey = d / np.float32(peak) if peak > 0 else d
+        return np.repeat(grey[..., None], 3, axis=-1).astype(np.float32)
+    return np.clip(tf.color(d), 0.0, 1.0).astype(np.float32)
 
 
 def vdb_array(grid: np.ndarray) -> np.ndarray:

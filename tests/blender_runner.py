@@ -71,6 +71,7 @@ HANDLER_LISTS = (
     "frame_change_post",
     "render_complete",
     "render_cancel",
+    "depsgraph_update_post",
 )
 SETTINGS_FIELDS = {
     "is_cvr": "BOOLEAN",
@@ -1045,6 +1046,18 @@ def check_preview_follows_transfer(s: Session) -> None:
             got = vdb_grid(vdb, vol, name, dc.shape)
             axes = (2, 1, 0, 3) if name == "emission" else (2, 1, 0)
             expect(np.allclose(got, want[name].transpose(axes)), f"{kind} k={k}: {name} grid")
+    obj.cvr.transfer_function, obj.cvr.k = "TABLE", 1.0
+    for stop in (1, 2):  # a stop's colour edited in the ramp: no property update fires
+        t0 = time.perf_counter()
+        obj.cvr.ramp.color_ramp.elements[stop].color = (0.1, 0.9, 0.2, 0.5)
+        b.context.view_layer.update()  # the depsgraph update the viewport would make
+        seconds.append(time.perf_counter() - t0)
+        want = pg.proxy_grids(dc, tfs.transfer_function(obj), voxel)["emission"]
+        got = vdb_grid(vdb, vol, "emission", dc.shape)
+        expect(np.allclose(got, want.transpose(2, 1, 0, 3)), f"ramp stop {stop}: emission grid")
+    generation = vol["cvr_generation"]
+    b.context.view_layer.update()
+    expect(vol["cvr_generation"] == generation, "an update without a ramp edit rebuilt the proxy")
     expect(vol.grids[vol.grids.active_index].name == "density", "active grid after updates")
     files = sorted(p.name for p in folder.glob("*.vdb"))
     expect(files == [Path(vol.filepath).name], f"preview files left: {files}")
@@ -1911,6 +1924,23 @@ def check_preview_points(s: Session) -> None:
         kids[0].data.attributes["density"].data.foreach_get("value", values)
         expect(len(values) == int(keep.sum()), f"{kind} k={k}: {len(values)} points")
         expect(np.allclose(np.sort(values), np.sort(shown[keep])), f"{kind} k={k}: densities")
+    obj.cvr.transfer_function, obj.cvr.k = "TABLE", 1.0
+    for stop, rgb in ((None, None), (2, (0.0, 1.0, 0.0)), (3, (0.0, 0.0, 1.0))):
+        if stop is not None:  # edited inside the ramp, followed on the next depsgraph update
+            obj.cvr.ramp.color_ramp.elements[stop].color = rgb + (0.4,)
+            b.context.view_layer.update()
+        child = preview.previews_of(obj)[0]
+        shown = pg.proxy_grids(dc, tfs.transfer_function(obj), voxel)["density"]
+        keep = shown / shown.max() > preview.POINT_THRESHOLD
+        want = pg.point_colours(dc, tfs.transfer_function(obj))[keep]
+        got = np.zeros((len(child.data.vertices), 4), np.float32)
+        child.data.attributes[preview.COLOR_ATTRIBUTE].data.foreach_get("color", got.ravel())
+        order = lambda c: np.lexsort(c[:, :3].T)  # noqa: E731
+        expect(np.allclose(got[order(got), :3], want[order(want)], atol=1e-5), f"stop {stop}")
+        dg = b.context.evaluated_depsgraph_get()
+        clouds = [g.object for g in dg.object_instances if g.object.original == child]
+        mats = [m.name for o in clouds if o.data for m in getattr(o.data, "materials", []) if m]
+        expect(preview.POINTS_MATERIAL in mats, f"the points' material: {mats}")
 
 
 # ------------------------------------------------- the layer follows the scene (group "render")

@@ -267,6 +267,59 @@ def step_viewport_proxy(s: runner.Session) -> Iterator[float]:
     kids[0].hide_viewport = False
 
 
+def proxy_colour(s: runner.Session, name: str, rgb: tuple) -> Iterator[float]:
+    """Every stop of the Colour Ramp set to ``rgb`` (its opacity kept), left to the event
+    loop's depsgraph update; returns the mean colour of the proxy's pixels in Material
+    Preview (those that change when it is hidden), 0..255."""
+    import numpy as np
+
+    obj = headsq_object(s)
+    for e in obj.cvr.ramp.color_ramp.elements:
+        e.color = (*rgb, e.color[3])  # an edit inside the ramp: no property update fires
+    yield 0.5
+    preview = runner.addon("cvr_addon.preview")
+    yield from wait_until(
+        lambda: all(
+            k.get(preview.RAMP_KEY) == preview.ramp_fingerprint(obj)
+            for k in preview.previews_of(obj)
+        ),
+        "the proxy to follow the ramp",
+        limit=30.0,
+    )
+    kids = preview.previews_of(obj)
+    shot = s.data["out"] / f"viewport_ramp_{name}"
+    shown = yield from settled_screenshot(area_of("VIEW_3D"), shot.with_suffix(".png"))
+    kids[0].hide_viewport = True
+    hidden = yield from settled_screenshot(area_of("VIEW_3D"), Path(f"{shot}_off.png"))
+    kids[0].hide_viewport = False
+    mask = np.abs(shown - hidden).max(axis=-1) > 12
+    runner.expect(mask.mean() > 0.01, f"{name} ramp: the proxy covers {mask.mean():.2%}")
+    return shown[mask].mean(axis=0)
+
+
+@step
+def step_proxy_follows_ramp(s: runner.Session) -> Iterator[float]:
+    """Material Preview shows the proxy in the Colour Ramp's colours and follows edits of
+    the ramp's stops made while the event loop turns."""
+    obj = headsq_object(s)
+    b = bpy()
+    preview = runner.addon("cvr_addon.preview")
+    obj.cvr.transfer_function = "TABLE"  # makes the ramp; its update refreshes the proxy
+    if not preview.previews_of(obj):
+        b.context.view_layer.objects.active = obj
+        with ui("VIEW_3D"):
+            runner.expect(b.ops.cvr.build_preview() == {"FINISHED"}, "Build Preview failed")
+    area_of("VIEW_3D").spaces.active.shading.type = "MATERIAL"
+    for name, rgb, channel in (("red", (1.0, 0.05, 0.05), 0), ("green", (0.05, 1.0, 0.05), 1)):
+        mean = yield from proxy_colour(s, name, rgb)
+        s.data[f"proxy_{name}_rgb"] = [round(float(v), 1) for v in mean]
+        others = [float(mean[c]) for c in range(3) if c != channel]
+        runner.expect(
+            float(mean[channel]) > 1.5 * max(others) + 10,
+            f"{name} ramp: the proxy's pixels average {mean.round(1).tolist()}",
+        )
+
+
 def render_job(**kw) -> Iterator[float]:
     """F12 (or Ctrl F12): ``render.render`` invoked from the window, followed to its end."""
     b = bpy()
@@ -366,7 +419,7 @@ def run_steps(s: runner.Session, names: list[str]) -> Iterator[float]:
         failed |= result.status == "fail"
         print("\n" + encode_result(result), flush=True)
     for key, value in s.data.items():
-        if key.startswith("proxy_pixels") or key == "preview_type":
+        if key.startswith("proxy_") or key == "preview_type":
             print(f"measure {key} = {value}", flush=True)
     s.data["failed"] = failed
 

@@ -39,6 +39,22 @@ def test_opaque_cells_are_capped_and_a_colour_table_colours_the_emission():
     assert not g["emission"][..., 1:].any() and (g["emission"][..., 0] > 0).all()
 
 
+def test_point_colours_follow_the_table_and_grey_kinds_and_xray_is_normalised():
+    ramp = np.stack([np.linspace(0, 1, 5), np.zeros(5), np.linspace(1, 0, 5)], -1)
+    tf = TransferFunction("table", 1.0, opacity_table=np.full(5, 0.5, "f4"), color_table=ramp)
+    c = preview_grid.point_colours(D, tf)
+    assert c.shape == D.shape + (3,) and c.dtype == np.float32
+    np.testing.assert_allclose(c[..., 0], D, atol=1e-6)  # red rises with D, blue falls
+    np.testing.assert_allclose(c[..., 2], 1.0 - D, atol=1e-6)
+    assert not c[..., 1].any()
+    grey = preview_grid.point_colours(D, TransferFunction("exponential", 4.0))
+    np.testing.assert_allclose(grey, np.repeat(D[..., None], 3, -1), atol=1e-6)
+    xray = preview_grid.point_colours(0.5 * D, TransferFunction("xray", 3.0))
+    np.testing.assert_allclose(xray, np.repeat(D[..., None], 3, -1), atol=1e-6)
+    empty = preview_grid.point_colours(np.zeros((2, 2, 2), "f4"), TransferFunction("xray", 1.0))
+    assert not empty.any()
+
+
 def test_vdb_order_keeps_the_channel_axis_last():
     rgb = np.arange(2 * 3 * 4 * 3).reshape(2, 3, 4, 3)
     assert preview_grid.vdb_array(rgb).shape == (4, 3, 2, 3)
