@@ -1,6 +1,7 @@
 """Scaling out on Dask: one single-threaded process against two local worker processes.
 
-    python -m benchmarks scaling --part dask [--side 512] [--with-1024] [--out results/scaling]
+    python -m benchmarks scaling --part dask [--side 512] [--with-1024] [--reps 3]
+        [--out results/scaling]
 
 The volume is the bonsai (shared data, 256^3 uint8) resampled to ``side^3`` with
 ``scipy.ndimage.zoom(order=1)`` and stored as a Zarr store in ``results/tmp/`` (chunks of
@@ -18,9 +19,10 @@ The volume is the bonsai (shared data, 256^3 uint8) resampled to ``side^3`` with
 * ``plain command``: ``python -m core encode|render`` with every core (threads = CPU count;
   the encode reads the store into memory first; the render terminates rays early).
 
-The view: orthographic, direction (0.3, 0.5, 0.81), 512x512, exponential k = 1, quality
-``balanced``.  Settings: the default (8^3 DCT, 45 dB).  The load average of the machine is
-recorded before and after: these figures come from a shared 2-core machine.
+Each time is the median of ``--reps`` rounds (default 3), the three ways interleaved in
+each round.  The view: orthographic, direction (0.3, 0.5, 0.81), 512x512, exponential k =
+1, quality ``balanced``.  Settings: the default (8^3 DCT, 45 dB).  The load average of the
+machine is recorded before and after: these figures come from a shared 2-core machine.
 """
 
 from __future__ import annotations
@@ -175,18 +177,33 @@ def _plain(store: Path, cvr: Path) -> dict:
     return times
 
 
-def run_side(side: int) -> dict:
-    """Every way for one volume side."""
+def _median_into(last: dict, rounds: list[dict], keys: tuple[str, ...]) -> dict:
+    """``last`` with each of ``keys`` replaced by its median over ``rounds`` (the list of
+    every round's value kept beside it as ``KEY_all``)."""
+    out = dict(last)
+    for k in keys:
+        values = [r[k] for r in rounds]
+        out[k], out[f"{k}_all"] = float(np.median(values)), values
+    return out
+
+
+def run_side(side: int, reps: int) -> dict:
+    """Every way for one volume side, ``reps`` interleaved rounds (medians reported)."""
     store = make_store(side)
     tmp = ROOT / "results" / "tmp"
     cvr1, cvr2, cvr3 = (tmp / f"dask{side}-{k}.cvr" for k in ("single", "cluster", "plain"))
     load = [os.getloadavg()]
-    one = {"encode": _run_child("encode", store, cvr1), "render": _run_child("render", store, cvr1)}
-    os.replace(str(cvr1) + ".single.npy", str(cvr2) + ".single.npy")
-    two = _cluster(store, cvr2)
-    plain = _plain(store, cvr3)
+    rounds = []
+    for _ in range(reps):
+        one = {m: _run_child(m, store, cvr1) for m in ("encode", "render")}
+        os.replace(str(cvr1) + ".single.npy", str(cvr2) + ".single.npy")
+        rounds.append((one, _cluster(store, cvr2), _plain(store, cvr3)))
     load.append(os.getloadavg())
-    return {"side": side, "one": one, "two": two, "plain": plain, "load": load,
+    one = {m: _median_into(rounds[-1][0][m], [r[0][m] for r in rounds], ("wall_s",))
+           for m in ("encode", "render")}  # fmt: skip
+    two = _median_into(rounds[-1][1], [r[1] for r in rounds], ("encode_s", "render_s"))
+    plain = _median_into(rounds[-1][2], [r[2] for r in rounds], ("encode", "render"))
+    return {"side": side, "one": one, "two": two, "plain": plain, "load": load, "reps": reps,
             "same_file": _same_file(cvr1, cvr2), "cpus": os.cpu_count()}  # fmt: skip
 
 
@@ -247,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", type=int, default=512)
     ap.add_argument("--with-1024", action="store_true", help="also 1024^3 (long)")
+    ap.add_argument("--reps", type=int, default=3, help="interleaved rounds (medians)")
     ap.add_argument("--out", default=str(ROOT / "results" / "scaling"))
     ap.add_argument("--child", nargs=3, metavar=("MODE", "STORE", "CVR"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -255,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = [run_side(s) for s in ([a.side, 1024] if a.with_1024 else [a.side])]
+    rows = [run_side(s, max(1, a.reps)) for s in ([a.side, 1024] if a.with_1024 else [a.side])]
     report(rows, out)
     return 0
 

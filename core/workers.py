@@ -4,13 +4,19 @@ The thread count comes from the caller (``threads=``, ``--threads``), else from 
 ``CVR_THREADS`` environment variable, else from ``os.cpu_count()``; :func:`check_threads`
 is the one check of a value, :func:`resolve_threads` applies that order.
 
-:class:`Workers` maps a function over pieces whose results do not depend on each other
-and returns the results in the pieces' order, so a caller that combines them in that order
-gets the same image for any thread count.  NumPy releases the GIL inside its large array
-operations (matrix products, elementwise loops), which is what the threads run in
-parallel; Python-level loops (the entropy decoder) do not gain and are not handed to it.
-One pool per thread count is kept for the life of the process and shared by every render
-(a worker never waits on another piece, so concurrent renders cannot deadlock).
+:class:`Workers` maps a function over pieces whose results do not depend on each other and
+returns the results in the pieces' order, so a caller that combines them in that order
+gets the same image for any thread count: all at once (:meth:`Workers.map`), or as a
+stream (:meth:`Workers.imap`: a bounded window of pieces in flight, the next started as
+soon as the oldest result is taken, so no thread waits for a whole group to finish);
+:meth:`Workers.imap_held` and :meth:`Workers.imap_handles` leave part of each result
+where it was made (in a Dask worker's memory, :class:`core.distributed.cluster.ClusterWorkers`)
+for a later pass over it.
+NumPy releases the GIL inside its large array operations (matrix products, elementwise
+loops), which is what the threads run in parallel; Python-level loops (the entropy
+decoder) do not gain and are not handed to it.  One pool per thread count is kept for the
+life of the process and shared by every render (a worker never waits on another piece, so
+concurrent renders cannot deadlock).
 
 While a render runs on several threads, :func:`single_threaded_blas` holds the BLAS
 library to one thread of its own (through ``threadpoolctl`` where it is installed; else
@@ -21,9 +27,11 @@ same cores on the many small matrix products of a projection.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
@@ -120,6 +128,40 @@ class Workers:
             if e is not None:
                 raise e
         return [first, *(f.result() for f in futures)]
+
+    def imap(self, fn: Callable[[T], R], pieces: Iterable[T]) -> Iterator[R]:
+        """``fn(p)`` of each piece, yielded in the order of ``pieces``, with up to ``threads``
+        calls running at once.  ``pieces`` is read lazily: the next piece is taken (and
+        started) only once the caller has taken the oldest result, so a piece may depend on
+        what the caller did with the results before the window's.  Closing the iterator
+        (an exception in the caller) cancels the calls not yet started."""
+        it = iter(pieces)
+        if self.threads == 1:
+            for p in it:
+                yield fn(p)
+            return
+        pool = _pool(self.threads)
+        window = deque(pool.submit(fn, p) for p in itertools.islice(it, self.threads))
+        try:
+            while window:
+                result = window[0].result()
+                window.popleft()
+                yield result
+                for p in itertools.islice(it, 1):
+                    window.append(pool.submit(fn, p))
+        finally:
+            for f in window:
+                f.cancel()
+
+    def imap_held(self, fn: Callable[[T], tuple], pieces: Iterable[T]) -> Iterator[tuple]:
+        """:meth:`imap` of an ``fn`` returning ``(summary, held)``: yields ``(summary,
+        handle)``, the handle naming ``held`` where it was made (here: ``held`` itself; on a
+        cluster it stays on the worker) for :meth:`imap_handles`."""
+        yield from self.imap(fn, pieces)
+
+    def imap_handles(self, fn: Callable[[object], R], handles: Sequence[object]) -> Iterator[R]:
+        """``fn(held)`` of each handle of :meth:`imap_held`, in order (:meth:`imap`)."""
+        yield from self.imap(fn, handles)
 
     def bands(self, length: int, min_band: int) -> list[tuple[int, int]]:
         """``[start, stop)`` ranges cutting ``0..length`` into at most ``threads`` bands of

@@ -111,6 +111,39 @@ def test_sampled_encode_is_byte_identical(client, volume_file, monkeypatch):
     _assert_same_file(cvrfile.to_bytes(cv), _one_process(volume_file, s))
 
 
+def test_switch_to_the_samples_table_is_byte_identical(client, volume_file, monkeypatch):
+    """Past ``TOKEN_BYTES`` of held tokens, the held slabs are packed with the sample's table
+    where they are held and the later slab tasks pack their own: still the one-process file."""
+    monkeypatch.setattr(encoder, "DCT_SEARCH_COEFFICIENTS", 1 << 12)
+    s = codec.EncodeSettings(block=4, psnr=42)
+    whole = _one_process(volume_file, s)
+    monkeypatch.setattr(encoder, "TOKEN_BYTES", 4000)  # a few slabs in
+    one = _one_process(volume_file, s)
+    assert _sections(one)[1] != _sections(whole)[1]  # the switch happened
+    _assert_same_file(cvrfile.to_bytes(encode(str(volume_file), s, client=client)), one)
+
+
+def test_held_results_stay_on_the_workers(client):
+    """``imap_held`` gathers the summaries only; the held parts are used where they are."""
+    from core.distributed.cluster import ClusterWorkers
+
+    w = ClusterWorkers(client)
+    got = list(w.imap_held(_summary_and_block, range(5)))
+    assert [g[0] for g in got] == [0, 1, 2, 3, 4]
+    handles = [g[1] for g in got]
+    assert all(isinstance(h, distributed.Future) for h in handles)
+    assert all(client.who_has(handles).values())  # each one in a worker's memory
+    assert list(w.imap_handles(_block_sum, handles)) == [float(i * 250_000) for i in range(5)]
+
+
+def _summary_and_block(i: int) -> tuple:
+    return i, np.full(250_000, float(i))
+
+
+def _block_sum(block: np.ndarray) -> float:
+    return float(block.sum())
+
+
 def test_zarr_hdf5_and_dask_array_sources(client, volume_file, tmp_path):
     zarr = pytest.importorskip("zarr", reason="zarr is not installed")
     h5py = pytest.importorskip("h5py", reason="h5py is not installed")

@@ -132,6 +132,62 @@ def test_workers_keep_the_order_and_raise_the_first_error():
     assert workers.Workers(1).bands(10, 1) == [(0, 10)]
 
 
+@pytest.mark.parametrize("threads", [1, 3])
+def test_imap_streams_in_order_with_a_bounded_window_read_lazily(threads):
+    import threading
+    import time
+
+    w = workers.Workers(threads)
+    pulled, running, peak = [], [0], [0]
+    lock = threading.Lock()
+
+    def pieces():
+        for i in range(12):
+            pulled.append(i)
+            yield i
+
+    def slow(x):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.01 * ((x * 7) % 3))  # finishing out of order
+        with lock:
+            running[0] -= 1
+        return x * x
+
+    got = []
+    for r in w.imap(slow, pieces()):
+        # never more than the window ahead of what the caller has taken
+        assert len(pulled) <= len(got) + threads
+        got.append(r)
+    assert got == [x * x for x in range(12)]
+    assert peak[0] <= threads
+
+
+def test_imap_raises_in_order_and_closing_it_cancels_the_rest():
+    import time
+
+    w = workers.Workers(2)
+    started = []
+
+    def fail(x):
+        started.append(x)
+        time.sleep(0.005)
+        if x == 2:
+            raise ValueError(f"piece {x}")
+        return x
+
+    it = w.imap(fail, range(50))
+    assert [next(it), next(it)] == [0, 1]
+    with pytest.raises(ValueError, match="piece 2"):
+        next(it)
+    it = w.imap(fail, range(50))
+    next(it)
+    it.close()
+    time.sleep(0.05)
+    assert len(started) < 12  # the pieces not yet started were not run
+
+
 def test_thread_count_sources_and_checks(cv, monkeypatch):
     view = orthographic_view(cv.shape, (0.3, 0.5, 0.81))
     tf = TFS["exponential"]()

@@ -20,13 +20,17 @@ above it a fixed random sample (searched once more against the measured error wh
 first coding pass misses), and every slab is then transformed, coded and checked on its
 own.  The PSNR reached is always measured exactly, on what :func:`core.codec.decode`
 returns.  The Huffman table is the optimal one for all tokens while they fit
-``TOKEN_BYTES``, else the sample's.
+``TOKEN_BYTES``, else the sample's.  A slab task codes its slab to run-length tokens and
+hands back only their symbol counts (and its subcube ids, DC values and errors): the
+tokens stay where they were made (a Dask worker's memory, :mod:`core.distributed`) until
+the table is known, and each slab is then packed there, so only the packed bits travel.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -35,7 +39,13 @@ from ..errors import CvrSettingsError
 from ..volume import Volume
 from ..workers import Workers, resolve_threads
 from . import blocks, dc_plane, quantize, rate_control, transforms, zigzag
-from .entropy import encode_token_parts, join_encoded
+from .entropy import (
+    EncodedRows,
+    encode_token_parts,
+    join_encoded,
+    table_of_frequencies,
+    token_frequencies,
+)
 from .huffman import HuffmanTable
 from .model import CompressedVolume, add_offset, wide_range
 from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
@@ -102,11 +112,10 @@ def _value_range(
     per = max(1, SLAB_VOXELS // max(1, int(data.shape[1]) * int(data.shape[2])))
     spans = [(i, min(i + per, int(data.shape[0]))) for i in range(0, data.shape[0], per)]
     lo, hi = np.inf, -np.inf
-    k = max(1, workers.threads)
-    for g in range(0, len(spans), k):
+    check_cancel(cancel)
+    for a, b in workers.imap(partial(_slab_range, data), spans):
         check_cancel(cancel)
-        for a, b in workers.map(partial(_slab_range, data), spans[g : g + k]):
-            lo, hi = min(lo, a), max(hi, b)
+        lo, hi = min(lo, a), max(hi, b)
     return lo, hi
 
 
@@ -146,9 +155,10 @@ def _nonzero_blocks(
     workers = workers or Workers(1)
     live = partial(_live_ids, data, vmin, n, overlap, dtype)
     out = []
-    for g in range(0, len(slabs), workers.threads):
+    check_cancel(cancel)
+    for ids in workers.imap(live, slabs):
         check_cancel(cancel)
-        out += workers.map(live, slabs[g : g + workers.threads])
+        out.append(ids)
     return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
 
@@ -277,15 +287,13 @@ def _spectra(
     runs = [(rows, _in_slab(ids, rows, scan.grid)) for rows in scan.slabs]
     runs = [(rows, sl) for rows, sl in runs if sl.stop > sl.start]
     task = partial(_piece_spectra, data, scan.vmin, s)
-    k = workers.threads
-    for g in range(0, len(runs), k):
+    check_cancel(cancel)
+    specs = workers.imap(task, [(r, ids[sl]) for r, sl in runs])
+    for (_, sl), spec in zip(runs, specs, strict=True):
         check_cancel(cancel)
-        group = runs[g : g + k]
-        specs = workers.map(task, [(r, ids[sl]) for r, sl in group])
-        for (_, sl), spec in zip(group, specs, strict=True):
-            out[sl] = spec
+        out[sl] = spec
         if progress is not None:
-            frac_done = frac[0] + (frac[1] - frac[0]) * group[-1][1].stop / max(1, len(ids))
+            frac_done = frac[0] + (frac[1] - frac[0]) * sl.stop / max(1, len(ids))
             progress(frac_done, "transforming subcubes")
     return out
 
@@ -385,6 +393,18 @@ class _SlabCode:
     stream_ids: np.ndarray
     sq_err: float
     max_err: float
+    #: in a slab task's summary (:func:`_code_piece`): the token symbol frequencies and
+    #: bytes of the parts it holds back, or the parts packed with the table it was given
+    freqs: np.ndarray | None = None
+    token_bytes: int = 0
+    packed: EncodedRows | None = None
+
+
+def _pack_tokens(table: HuffmanTable, row_length: int, parts: list) -> EncodedRows:
+    """One slab's run-length tokens ``parts`` packed with ``table`` (a slab task where they
+    are held): :func:`join_encoded` of every slab's gives the payload that
+    :func:`encode_token_parts` of all the slabs' tokens does, byte for byte."""
+    return encode_token_parts(parts, row_length, table)
 
 
 def _stream_rows(q_rows: np.ndarray, ids: np.ndarray, s: EncodeSettings):
@@ -548,18 +568,31 @@ def _inside_mask(grid: tuple, n: int, ids: np.ndarray, shape: tuple) -> np.ndarr
 
 @dataclass
 class _Pass:
-    """One coding pass over every slab: the coded parts (run-length tokens, or rows packed
-    with ``huff`` when a sampled volume had too many tokens to keep), per slab the ids of
-    the non-empty subcubes, their DC values and the ids of the subcubes with a stream, and
-    the summed squared and the largest voxel error."""
+    """One coding pass over every slab: per slab its rows packed (``encoded``; None while
+    its run-length tokens are held where they were coded, ``held``: slab number to handle,
+    their symbol frequencies summed in ``freqs``), the table they are packed with once a
+    sampled volume had too many tokens to hold (``huff``), the ids of the non-empty
+    subcubes, their DC values and the ids of the subcubes with a stream, and the summed
+    squared and the largest voxel error."""
 
-    parts: list
+    encoded: list
+    held: dict
+    freqs: np.ndarray
     huff: HuffmanTable | None
     stored_ids: list[np.ndarray]
     dc: list[np.ndarray]
     stream_ids: list[np.ndarray]
     sq_err: float
     max_err: float
+
+    def pack_held(self, workers: Workers, table: HuffmanTable, row_length: int) -> None:
+        """Pack the held slabs' tokens with ``table``, each where it is held."""
+        order = sorted(self.held)
+        pack = partial(_pack_tokens, table, row_length)
+        packed = workers.imap_handles(pack, [self.held[i] for i in order])
+        for i, enc in zip(order, packed, strict=True):
+            self.encoded[i] = enc
+        self.held.clear()
 
 
 def _row_length(s: EncodeSettings) -> int:
@@ -582,43 +615,43 @@ def _coding_pass(
     """Quantize and code every slab with step code ``base`` and DC step ``dc_step``, as
     many slabs at once as ``workers`` has threads; results are taken in slab order, so the
     file does not depend on the thread count."""
-    ps = _Pass([], None, [], [], [], 0.0, 0.0)
+    ps = _Pass([], {}, np.zeros(NUM_SYMBOLS, np.int64), None, [], [], [], 0.0, 0.0)
     exact = s.transform == "dht" or scan.wide or not _rounding_negligible(scan.vmin, scan.vmax, s)
-    token_bytes = 0  # run-length tokens are kept while they fit
+    token_bytes = 0  # run-length tokens are held while they fit
     rl = _row_length(s)
 
-    def piece(rows: tuple[int, int]) -> tuple:
-        sl = _in_slab(scan.ids, rows, scan.grid)
-        return rows, scan.ids[sl], spec[sl] if scan.whole else None
+    def pieces() -> Iterator[tuple]:
+        # read as the slabs are started: a slab started after the switch to the sample's
+        # table (below) is packed with it by its task
+        for rows in scan.slabs:
+            sl = _in_slab(scan.ids, rows, scan.grid)
+            yield rows, scan.ids[sl], spec[sl] if scan.whole else None, ps.huff
 
-    k = workers.threads
-    for g in range(0, len(scan.slabs), k):
+    # one slab task per piece: it reads only its slab of ``data``
+    code = partial(_code_piece, data, scan.vmin, base, dc_step, s, scan.wide, exact)
+    check_cancel(cancel)
+    for i, (rows, (coded, handle)) in enumerate(
+        zip(scan.slabs, workers.imap_held(code, pieces()), strict=True)
+    ):
         check_cancel(cancel)
-        group = scan.slabs[g : g + k]
-        huff = ps.huff
-        code = partial(
-            _code_piece, data, scan.vmin, base, dc_step, s, huff, scan.wide, exact
-        )  # one slab task per piece: it reads only its slab of ``data``
-        coded_group = workers.map(code, [piece(r) for r in group])
-        for rows, coded in zip(group, coded_group, strict=True):
-            parts = coded.parts
-            if ps.huff is not None and huff is None:  # the table came in this group
-                parts = [encode_token_parts([t], rl, ps.huff) for t in parts]
-            ps.parts += parts
-            if ps.huff is None:
-                token_bytes += sum(t.symbols.nbytes + t.extra.nbytes for t in parts)
-                if not scan.whole and token_bytes > TOKEN_BYTES:
-                    # too many to keep: these and the rest are coded with the sample's table
-                    ps.huff = _sample_table(spec, base, dc_step, s)
-                    ps.parts = [encode_token_parts([t], rl, ps.huff) for t in ps.parts]
-            ps.stored_ids.append(coded.ids)
-            ps.dc.append(coded.dc)
-            ps.stream_ids.append(coded.stream_ids)
-            ps.sq_err += coded.sq_err
-            ps.max_err = max(ps.max_err, coded.max_err)
-            if progress is not None and not scan.whole:
-                done = _in_slab(scan.ids, rows, scan.grid).stop
-                progress(0.8 + 0.18 * done / max(1, len(scan.ids)), "quantizing and coding")
+        ps.encoded.append(coded.packed)
+        if coded.packed is None:  # its tokens are held
+            ps.held[i] = handle
+            ps.freqs += coded.freqs
+            token_bytes += coded.token_bytes
+            if ps.huff is None and not scan.whole and token_bytes > TOKEN_BYTES:
+                # too many to hold: these and the rest are packed with the sample's table
+                ps.huff = _sample_table(spec, base, dc_step, s)
+            if ps.huff is not None:  # (a slab started before the switch, too)
+                ps.pack_held(workers, ps.huff, rl)
+        ps.stored_ids.append(coded.ids)
+        ps.dc.append(coded.dc)
+        ps.stream_ids.append(coded.stream_ids)
+        ps.sq_err += coded.sq_err
+        ps.max_err = max(ps.max_err, coded.max_err)
+        if progress is not None and not scan.whole:
+            done = _in_slab(scan.ids, rows, scan.grid).stop
+            progress(0.8 + 0.18 * done / max(1, len(scan.ids)), "quantizing and coding")
     return ps
 
 
@@ -628,14 +661,22 @@ def _code_piece(
     base: int,
     dc_step: float,
     s: EncodeSettings,
-    huff: HuffmanTable | None,
     wide: bool,
     exact: bool,
-    piece: tuple[tuple[int, int], np.ndarray, np.ndarray | None],
-) -> _SlabCode:
-    """:func:`_code_slab` of one ``(rows, ids, spectra or None)`` piece (a slab task)."""
-    rows, ids, spec = piece
-    return _code_slab(data, vmin, rows, ids, spec, base, dc_step, s, huff, wide, exact)
+    piece: tuple[tuple[int, int], np.ndarray, np.ndarray | None, HuffmanTable | None],
+) -> tuple[_SlabCode, list | None]:
+    """:func:`_code_slab` of one ``(rows, ids, spectra or None, table or None)`` piece (a
+    slab task): ``(summary, tokens)``.  Given a table, the summary holds the slab's rows
+    packed with it (``packed``) and there are no tokens; else the tokens are held back
+    (:meth:`core.workers.Workers.imap_held`) and the summary counts their symbols."""
+    rows, ids, spec, huff = piece
+    coded = _code_slab(data, vmin, rows, ids, spec, base, dc_step, s, huff, wide, exact)
+    parts = coded.parts
+    if huff is not None:
+        packed = join_encoded(parts) if parts else encode_token_parts([], _row_length(s), huff)
+        return replace(coded, parts=[], packed=packed), None
+    nbytes = sum(t.symbols.nbytes + t.extra.nbytes for t in parts)
+    return replace(coded, parts=[], freqs=token_frequencies(parts), token_bytes=nbytes), parts
 
 
 def _psnr_db(mse: float, vrange: float) -> float:
@@ -822,6 +863,8 @@ def encode_slabs(
         data, spec, s, scan, base, dc_step, cancel, progress, workers
     )
     del spec
+    if ps.held:  # the optimal table of every slab's tokens, each slab packed where it is held
+        ps.pack_held(workers, table_of_frequencies(ps.freqs), _row_length(s))
     cv = _assemble(geometry, s, scan, ps, base, dc_step, mse, p, t0)
     if progress:
         progress(1.0, "done")
@@ -845,9 +888,8 @@ def _assemble(
     empty = np.ones(nblocks, dtype=bool)
     stored = np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)
     empty[stored] = False
-    # the optimal table of all the tokens, unless a sampled volume had too many to keep
-    rl = _row_length(s)
-    enc = join_encoded(ps.parts) if ps.huff is not None else encode_token_parts(ps.parts, rl)
+    # every slab packed with one table (encode_slabs)
+    enc = join_encoded(ps.encoded) if ps.encoded else encode_token_parts([], _row_length(s))
     dc_enc, ac_stored = None, None
     if s.transform == "dct":
         dc = np.zeros(nblocks, np.int64)

@@ -61,6 +61,8 @@ __all__ = [
     "encode_rows",
     "encode_token_parts",
     "join_encoded",
+    "token_frequencies",
+    "table_of_frequencies",
     "decode_rows",
     "bit_offsets_from_lengths",
 ]
@@ -144,12 +146,7 @@ def encode_token_parts(
     frequencies (unless ``table`` is given), every row's stream addressable alone.
     """
     if table is None:
-        freqs = np.zeros(NUM_SYMBOLS, dtype=np.int64)
-        for t in parts:
-            freqs += np.bincount(t.symbols, minlength=NUM_SYMBOLS)
-        if not freqs.any():
-            freqs[EOB] = 1  # no rows: keep the table valid and serializable
-        table = HuffmanTable.from_frequencies(freqs)
+        table = table_of_frequencies(token_frequencies(parts))
     elif table.n_symbols != NUM_SYMBOLS:
         raise CvrInputError(f"table has {table.n_symbols} symbols, expected {NUM_SYMBOLS}")
     packed, row_bits = [], []
@@ -175,6 +172,25 @@ def encode_token_parts(
     payload = packed[0][0] if len(packed) == 1 else concat_bits(packed)[0]
     lengths = np.concatenate(row_bits) if row_bits else np.zeros(0, dtype=_U64)
     return EncodedRows(payload=payload, bit_lengths=lengths, table=table, row_length=row_length)
+
+
+def token_frequencies(parts: list[Tokens]) -> np.ndarray:
+    """How often each of the ``NUM_SYMBOLS`` token symbols occurs in ``parts``: int64.  Sums
+    of these over batches coded apart give the table :func:`encode_token_parts` builds
+    for all of them together (:func:`table_of_frequencies`)."""
+    freqs = np.zeros(NUM_SYMBOLS, dtype=np.int64)
+    for t in parts:
+        freqs += np.bincount(t.symbols, minlength=NUM_SYMBOLS)
+    return freqs
+
+
+def table_of_frequencies(freqs: np.ndarray) -> HuffmanTable:
+    """The optimal length-limited table of symbol frequencies ``freqs`` (a valid table,
+    coding the end of block, when there are none)."""
+    freqs = np.array(freqs, dtype=np.int64)
+    if not freqs.any():
+        freqs[EOB] = 1  # no rows: keep the table valid and serializable
+    return HuffmanTable.from_frequencies(freqs)
 
 
 def join_encoded(parts: list[EncodedRows]) -> EncodedRows:

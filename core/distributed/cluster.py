@@ -5,16 +5,20 @@
 ``LocalCluster`` of N worker processes of one thread each on 127.0.0.1, closed again when
 the block ends).  :class:`ClusterWorkers` has the :class:`core.workers.Workers` interface:
 ``map(fn, pieces)`` runs one task per piece on the cluster and returns the results in the
-pieces' order.  A task's own :class:`~core.errors.CvrError` comes back as it is; a worker
-that died (Dask retries a task whose worker dies, up to its ``allowed-failures``) or any
-other failure of a task becomes one ``CvrError`` line.
+pieces' order; ``imap(fn, pieces)`` streams them, a window of tasks in flight.  A task's
+own :class:`~core.errors.CvrError` comes back as it is; a worker that died (Dask retries a
+task whose worker dies, up to its ``allowed-failures``) or any other failure of a task
+becomes one ``CvrError`` line.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import re
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from functools import partial
 from typing import Any, TypeVar
 
 from ..errors import CvrError, CvrSettingsError
@@ -27,8 +31,8 @@ __all__ = [
     "worker_environ",
 ]
 
-#: Tasks kept in flight per worker thread (the encoder hands the mapper ``threads`` pieces
-#: at a time; more than one per thread keeps a worker busy while the client gathers).
+#: Tasks kept in flight per worker thread (``imap``'s window is ``threads`` tasks; more
+#: than one per worker thread keeps a worker busy while the client takes a result).
 IN_FLIGHT = 4
 #: Seconds to wait for a scheduler named by address.
 CONNECT_TIMEOUT = 20
@@ -156,6 +160,60 @@ class ClusterWorkers:
         futures = self.client.map(fn, list(pieces), pure=False)
         return gather(self.client, futures)
 
+    def imap(self, fn: Callable[[T], R], pieces: Iterable[T]) -> Iterator[R]:
+        """``fn(p)`` of each piece as tasks, yielded in order, ``threads`` in flight, the next
+        piece submitted once the oldest result is taken (:meth:`core.workers.Workers.imap`);
+        closing the iterator cancels the tasks in flight."""
+        it = iter(pieces)
+        submit = partial(self.client.submit, fn, pure=False)
+        window = deque(submit(p) for p in itertools.islice(it, self.threads))
+        try:
+            while window:
+                (result,) = gather(self.client, [window[0]])
+                window.popleft()
+                yield result
+                for p in itertools.islice(it, 1):
+                    window.append(submit(p))
+        finally:
+            if window:
+                self.client.cancel(list(window))
+
+    def imap_held(self, fn: Callable[[T], tuple], pieces: Iterable[T]) -> Iterator[tuple]:
+        """Tasks of an ``fn`` returning ``(summary, held)``: yields ``(summary, future)``, in
+        order, only the summary gathered; ``held`` stays in the worker's memory while the
+        caller keeps the future (a worker lost meanwhile: Dask computes it again)."""
+        it = iter(pieces)
+
+        def submit(p: T) -> tuple:
+            f = self.client.submit(fn, p, pure=False)
+            return f, self.client.submit(_summary, f, pure=False)
+
+        window = deque(submit(p) for p in itertools.islice(it, self.threads))
+        try:
+            while window:
+                (summary,) = gather(self.client, [window[0][1]])
+                held, _ = window.popleft()
+                yield summary, held
+                for p in itertools.islice(it, 1):
+                    window.append(submit(p))
+        finally:
+            if window:
+                self.client.cancel([f for pair in window for f in pair])
+
+    def imap_handles(self, fn: Callable[[object], R], handles: Sequence[Any]) -> Iterator[R]:
+        """``fn(held)`` of each future of :meth:`imap_held`, as a task where it is held."""
+        yield from self.imap(partial(_on_held, fn), handles)
+
     def bands(self, length: int, min_band: int) -> list[tuple[int, int]]:
         """One band: a task composites its rows itself (the interface of ``Workers``)."""
         return [(0, length)] if length > 0 else []
+
+
+def _summary(result: tuple) -> Any:
+    """The summary of an ``(summary, held)`` result (a task beside the one that made it)."""
+    return result[0]
+
+
+def _on_held(fn: Callable[[Any], R], result: tuple) -> R:
+    """``fn`` of the held part of an ``(summary, held)`` result (a task)."""
+    return fn(result[1])
