@@ -145,11 +145,11 @@ def _cluster(store: Path, cvr: Path) -> dict:
         startup = time.perf_counter() - t0
         lo0 = _loopback_bytes()
         t0 = time.perf_counter()
-        cv = encode_file(str(store), cvr, client=c)
+        header = encode_file(str(store), cvr, client=c)
         enc = time.perf_counter() - t0
         lo1 = _loopback_bytes()
         t0 = time.perf_counter()
-        out = render(cvr, _view(cv.shape), _tf(), RenderOptions(), client=c, parts=2)
+        out = render(cvr, _view(tuple(header["shape"])), _tf(), RenderOptions(), client=c, parts=2)
         ren = time.perf_counter() - t0
         lo2 = _loopback_bytes()
         workers = list(c.run(_worker_counters).values())

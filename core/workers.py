@@ -159,8 +159,12 @@ class Workers:
         cluster it stays on the worker) for :meth:`imap_handles`."""
         yield from self.imap(fn, pieces)
 
-    def imap_handles(self, fn: Callable[[object], R], handles: Sequence[object]) -> Iterator[R]:
-        """``fn(held)`` of each handle of :meth:`imap_held`, in order (:meth:`imap`)."""
+    def imap_handles(
+        self, fn: Callable[[object], R], handles: Sequence[object], hold: bool = False
+    ) -> Iterator[R]:
+        """``fn(held)`` of each handle of :meth:`imap_held`, in order (:meth:`imap`); with
+        ``hold``, ``fn`` returns ``(summary, held)`` again and ``(summary, handle)`` pairs
+        are yielded, as :meth:`imap_held` does."""
         yield from self.imap(fn, handles)
 
     def bands(self, length: int, min_band: int) -> list[tuple[int, int]]:

@@ -289,3 +289,41 @@ def test_cli_size_alone_frames_the_whole_volume(tmp_path):
         m = np.asarray(attrs["cvr.pixel_to_index"], dtype=np.float64).reshape(4, 4)
         assert np.linalg.norm(m[:3, 0]) == pytest.approx(ps, rel=1e-9), name
     assert cases["fit"][1] > 0.1  # the 16x12x20 volume is fitted, not shown at 1 voxel/pixel
+
+
+def _runs(cv, cuts):
+    """The rows of ``cv`` packed again in runs ``[cuts[i], cuts[i + 1])`` with its table."""
+    from core.codec.entropy import decode_rows, encode_rows
+
+    enc = cv.encoded
+    rows = decode_rows(enc.payload, enc.bit_offsets, enc.table, enc.row_length)
+    return [encode_rows(rows[a:b], enc.table) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+
+@pytest.mark.parametrize("transform", ["dct", "dht"])
+def test_write_parts_is_write_for_any_cut_of_the_rows(tmp_path, transform):
+    """Runs packed apart, joined at bit boundaries as they are written, give write()'s file."""
+    cv = codec.encode(as_volume(sample((20, 18, 17), seed=3)), codec.EncodeSettings(
+        block=4, psnr=38, transform=transform))  # fmt: skip
+    n = cv.encoded.n_rows
+    assert n > 10 and cv.encoded.bit_lengths[0] % 8  # the joins fall inside bytes
+    want = cvrfile.to_bytes(cv)
+    for cuts in ([0, n], [0, 1, n], [0, 3, 3, 7, n - 1, n], list(range(n + 1))):
+        out = tmp_path / f"parts{len(cuts)}.cvr"
+        size = cvrfile.write_parts(out, cv, iter(_runs(cv, cuts)))
+        assert out.read_bytes() == want and size == len(want)
+    assert cvrfile.read(out).encoded.n_rows == n
+
+
+def test_write_parts_refuses_rows_that_are_not_the_index_and_keeps_the_old_file(tmp_path):
+    cv = codec.encode(as_volume(sample((16, 16, 16), seed=5)), codec.EncodeSettings(block=4))
+    n = cv.encoded.n_rows
+    out = tmp_path / "kept.cvr"
+    out.write_bytes(b"an older file")
+    runs = _runs(cv, [0, 2, n])
+    with pytest.raises(CvrInputError, match="are not the index's rows"):
+        cvrfile.write_parts(out, cv, [runs[1], runs[0]])
+    with pytest.raises(CvrInputError, match=f"end at row 2 of {n}"):
+        cvrfile.write_parts(out, cv, runs[:1])
+    assert out.read_bytes() == b"an older file"
+    assert [p.name for p in tmp_path.iterdir()] == ["kept.cvr"]  # no temporary left

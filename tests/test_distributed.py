@@ -111,6 +111,37 @@ def test_sampled_encode_is_byte_identical(client, volume_file, monkeypatch):
     _assert_same_file(cvrfile.to_bytes(cv), _one_process(volume_file, s))
 
 
+def test_encode_file_streams_the_payload_slab_by_slab(client, volume_file, tmp_path, monkeypatch):
+    """The client's volume has no payload: the file's streams arrive one slab's run at a
+    time from the workers holding them."""
+    from core.distributed import encoding
+
+    seen = {}
+    write_parts = cvrfile.write_parts
+
+    def spy(path, cv, rows):
+        seen["client_payload"] = cv.encoded.payload.size
+        runs = []
+
+        def each():
+            for r in rows:
+                runs.append(r.payload.size)
+                yield r
+
+        size = write_parts(path, cv, each())
+        seen["runs"] = runs
+        return size
+
+    monkeypatch.setattr(encoding.cvrfile, "write_parts", spy)
+    s = codec.EncodeSettings(block=4, psnr=40)
+    out = tmp_path / "streamed.cvr"
+    header = encode_file(str(volume_file), out, s, client=client)
+    assert header["file_bytes"] == out.stat().st_size and header["shape"] == list(SHAPE)
+    assert seen["client_payload"] == 0
+    assert len(seen["runs"]) > 4 and max(seen["runs"]) < sum(seen["runs"]) / 2
+    _assert_same_file(out.read_bytes(), _one_process(volume_file, s))
+
+
 def test_switch_to_the_samples_table_is_byte_identical(client, volume_file, monkeypatch):
     """Past ``TOKEN_BYTES`` of held tokens, the held slabs are packed with the sample's table
     where they are held and the later slab tasks pack their own: still the one-process file."""

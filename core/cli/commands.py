@@ -228,18 +228,18 @@ def _encode_on_cluster(a) -> int:
         )
     s = _encode_settings(a)  # settings checked before the cluster starts
     s.resolved()
-    cv = encode_file(a.input, a.output, s, client=a.dask)
-    _report_encode(a.output, cv, os.path.getsize(a.output))
+    h = encode_file(a.input, a.output, s, client=a.dask)
+    _report_encode(a.output, h["shape"], h["source_dtype"], h["stats"], h["file_bytes"])
     return 0
 
 
-def _report_encode(output: str, cv, nbytes: int) -> None:
-    ps = cv.stats.get("psnr_db")
+def _report_encode(output: str, shape, dtype: str, stats: dict, nbytes: int) -> None:
+    ps = stats.get("psnr_db")
     print(
-        f"{shown(output)}: {cv.shape[0]}x{cv.shape[1]}x{cv.shape[2]} {cv.source_dtype}, "
-        f"{cv.stats['raw_bytes']} -> {nbytes} bytes ({cv.stats['raw_bytes'] / nbytes:.1f}:1), "
+        f"{shown(output)}: {shape[0]}x{shape[1]}x{shape[2]} {dtype}, "
+        f"{stats['raw_bytes']} -> {nbytes} bytes ({stats['raw_bytes'] / nbytes:.1f}:1), "
         f"PSNR {'inf' if ps is None else f'{ps:.2f}'} dB, "
-        f"{cv.stats['n_empty']}/{cv.stats['n_subcubes']} subcubes empty"
+        f"{stats['n_empty']}/{stats['n_subcubes']} subcubes empty"
     )
 
 
@@ -262,7 +262,7 @@ def _encode(a) -> int:
     )
     cv = codec.encode(vol, _encode_settings(a))
     nbytes = cvrfile.write(a.output, cv)
-    _report_encode(a.output, cv, nbytes)
+    _report_encode(a.output, cv.shape, cv.source_dtype, cv.stats, nbytes)
     return 0
 
 

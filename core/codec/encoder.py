@@ -52,7 +52,7 @@ from .rle import NUM_SYMBOLS, tokenize_rows, valid_symbol_mask
 from .settings import Cancel, EncodeSettings, Progress, check_cancel
 from .spectra import rows_to_coefficients
 
-__all__ = ["Geometry", "encode", "encode_slabs"]
+__all__ = ["Geometry", "encode", "encode_slabs", "encode_slabs_streamed"]
 
 DC_BITS_REFERENCE = 16  # DC precision in reference (bits) mode: value range / 2^16
 # The encoder reads the volume in slabs of whole block rows along axis 0 of about this many
@@ -394,17 +394,34 @@ class _SlabCode:
     sq_err: float
     max_err: float
     #: in a slab task's summary (:func:`_code_piece`): the token symbol frequencies and
-    #: bytes of the parts it holds back, or the parts packed with the table it was given
+    #: bytes of the tokens it holds back, or the bit lengths of the rows it packed with the
+    #: table it was given (the packed rows held back)
     freqs: np.ndarray | None = None
     token_bytes: int = 0
-    packed: EncodedRows | None = None
+    packed_bits: np.ndarray | None = None
 
 
-def _pack_tokens(table: HuffmanTable, row_length: int, parts: list) -> EncodedRows:
+@dataclass(frozen=True)
+class _Packed:
+    """A slab's rows packed where its task ran: their bit lengths, and the handle of the
+    :class:`EncodedRows` (:meth:`core.workers.Workers.imap_held`)."""
+
+    bit_lengths: np.ndarray
+    handle: object
+
+
+def _pack_tokens(table: HuffmanTable, row_length: int, parts: list) -> tuple:
     """One slab's run-length tokens ``parts`` packed with ``table`` (a slab task where they
-    are held): :func:`join_encoded` of every slab's gives the payload that
-    :func:`encode_token_parts` of all the slabs' tokens does, byte for byte."""
-    return encode_token_parts(parts, row_length, table)
+    are held): ``(bit lengths, EncodedRows)``, the rows held back.  :func:`join_encoded`
+    of every slab's gives the payload :func:`encode_token_parts` of all the slabs' tokens
+    does, byte for byte."""
+    enc = encode_token_parts(parts, row_length, table)
+    return enc.bit_lengths, enc
+
+
+def _packed_rows(enc: EncodedRows) -> EncodedRows:
+    """The held rows themselves (a task fetching them)."""
+    return enc
 
 
 def _stream_rows(q_rows: np.ndarray, ids: np.ndarray, s: EncodeSettings):
@@ -568,12 +585,12 @@ def _inside_mask(grid: tuple, n: int, ids: np.ndarray, shape: tuple) -> np.ndarr
 
 @dataclass
 class _Pass:
-    """One coding pass over every slab: per slab its rows packed (``encoded``; None while
-    its run-length tokens are held where they were coded, ``held``: slab number to handle,
-    their symbol frequencies summed in ``freqs``), the table they are packed with once a
-    sampled volume had too many tokens to hold (``huff``), the ids of the non-empty
-    subcubes, their DC values and the ids of the subcubes with a stream, and the summed
-    squared and the largest voxel error."""
+    """One coding pass over every slab: per slab its rows packed where its task ran
+    (``encoded``: :class:`_Packed`, with ``table``; None while its run-length tokens are
+    held there, ``held``: slab number to handle, their symbol frequencies summed in
+    ``freqs``), the sample's table once a sampled volume had too many tokens to hold
+    (``huff``), the ids of the non-empty subcubes, their DC values and the ids of the
+    subcubes with a stream, and the summed squared and the largest voxel error."""
 
     encoded: list
     held: dict
@@ -584,15 +601,27 @@ class _Pass:
     stream_ids: list[np.ndarray]
     sq_err: float
     max_err: float
+    table: HuffmanTable | None = None
 
     def pack_held(self, workers: Workers, table: HuffmanTable, row_length: int) -> None:
         """Pack the held slabs' tokens with ``table``, each where it is held."""
         order = sorted(self.held)
         pack = partial(_pack_tokens, table, row_length)
-        packed = workers.imap_handles(pack, [self.held[i] for i in order])
-        for i, enc in zip(order, packed, strict=True):
-            self.encoded[i] = enc
+        packed = workers.imap_handles(pack, [self.held[i] for i in order], hold=True)
+        for i, (bits, handle) in zip(order, packed, strict=True):
+            self.encoded[i] = _Packed(bits, handle)
         self.held.clear()
+        self.table = table
+
+    def bit_lengths(self) -> np.ndarray:
+        """Every stored row's stream length, in slab order (all slabs packed)."""
+        parts = [e.bit_lengths for e in self.encoded]
+        return np.concatenate(parts).astype(np.uint64) if parts else np.zeros(0, np.uint64)
+
+    def rows(self, workers: Workers) -> Iterator[EncodedRows]:
+        """Each slab's packed rows, in order, fetched from where they are held (a window
+        of them at a time)."""
+        return workers.imap_handles(_packed_rows, [e.handle for e in self.encoded])
 
 
 def _row_length(s: EncodeSettings) -> int:
@@ -634,8 +663,11 @@ def _coding_pass(
         zip(scan.slabs, workers.imap_held(code, pieces()), strict=True)
     ):
         check_cancel(cancel)
-        ps.encoded.append(coded.packed)
-        if coded.packed is None:  # its tokens are held
+        if coded.packed_bits is not None:  # packed by its task with the sample's table
+            ps.encoded.append(_Packed(coded.packed_bits, handle))
+            ps.table = ps.huff
+        else:  # its tokens are held
+            ps.encoded.append(None)
             ps.held[i] = handle
             ps.freqs += coded.freqs
             token_bytes += coded.token_bytes
@@ -666,15 +698,16 @@ def _code_piece(
     piece: tuple[tuple[int, int], np.ndarray, np.ndarray | None, HuffmanTable | None],
 ) -> tuple[_SlabCode, list | None]:
     """:func:`_code_slab` of one ``(rows, ids, spectra or None, table or None)`` piece (a
-    slab task): ``(summary, tokens)``.  Given a table, the summary holds the slab's rows
-    packed with it (``packed``) and there are no tokens; else the tokens are held back
-    (:meth:`core.workers.Workers.imap_held`) and the summary counts their symbols."""
+    slab task): ``(summary, held)``, ``held`` kept back where the task ran
+    (:meth:`core.workers.Workers.imap_held`).  Given a table, ``held`` is the slab's rows
+    packed with it and the summary has their bit lengths; else ``held`` is the run-length
+    tokens and the summary counts their symbols."""
     rows, ids, spec, huff = piece
     coded = _code_slab(data, vmin, rows, ids, spec, base, dc_step, s, huff, wide, exact)
     parts = coded.parts
     if huff is not None:
         packed = join_encoded(parts) if parts else encode_token_parts([], _row_length(s), huff)
-        return replace(coded, parts=[], packed=packed), None
+        return replace(coded, parts=[], packed_bits=packed.bit_lengths), packed
     nbytes = sum(t.symbols.nbytes + t.extra.nbytes for t in parts)
     return replace(coded, parts=[], freqs=token_frequencies(parts), token_bytes=nbytes), parts
 
@@ -847,8 +880,27 @@ def encode_slabs(
 ) -> CompressedVolume:
     """:func:`encode` of ``data`` (anything with ``.shape`` whose ``data[a:b]`` is the float
     voxel rows ``a <= i0 < b``), its slab tasks run by ``workers`` (any object with the
-    :class:`~core.workers.Workers` interface: ``threads`` and an ordered ``map``); the file
-    does not depend on the mapper."""
+    :class:`~core.workers.Workers` interface: ``threads``, ordered ``imap``, ``imap_held``
+    and ``imap_handles``); the file does not depend on the mapper."""
+    cv, rows = encode_slabs_streamed(data, geometry, settings, progress, cancel, workers)
+    parts = list(rows)
+    enc = join_encoded(parts) if parts else encode_token_parts([], cv.encoded.row_length)
+    return replace(cv, encoded=enc)
+
+
+def encode_slabs_streamed(
+    data: np.ndarray,
+    geometry: Geometry,
+    settings: EncodeSettings | None,
+    progress: Progress | None,
+    cancel: Cancel | None,
+    workers: Workers,
+) -> tuple[CompressedVolume, Iterator[EncodedRows]]:
+    """:func:`encode_slabs` with the payload left where it was packed: the CompressedVolume
+    (its ``encoded`` with every row's bit length and the table, but an empty payload) and
+    an iterator over each slab's packed rows in order, fetched a window at a time from
+    where they are held (consume it while ``workers`` runs: :func:`core.format.cvrfile.
+    write_parts` writes the file from it)."""
     t0 = time.perf_counter()
     s = (settings or EncodeSettings()).resolved()
     if progress is not None:
@@ -863,12 +915,14 @@ def encode_slabs(
         data, spec, s, scan, base, dc_step, cancel, progress, workers
     )
     del spec
-    if ps.held:  # the optimal table of every slab's tokens, each slab packed where it is held
-        ps.pack_held(workers, table_of_frequencies(ps.freqs), _row_length(s))
-    cv = _assemble(geometry, s, scan, ps, base, dc_step, mse, p, t0)
+    rl = _row_length(s)
+    if ps.held or ps.table is None:  # the optimal table of every slab's tokens
+        ps.pack_held(workers, table_of_frequencies(ps.freqs), rl)
+    enc = EncodedRows(np.zeros(0, np.uint8), ps.bit_lengths(), ps.table, rl)
+    cv = _assemble(geometry, s, scan, ps, enc, base, dc_step, mse, p, t0)
     if progress:
         progress(1.0, "done")
-    return cv
+    return cv, ps.rows(workers)
 
 
 def _assemble(
@@ -876,20 +930,19 @@ def _assemble(
     s: EncodeSettings,
     scan: _Scan,
     ps: _Pass,
+    enc: EncodedRows,
     base: int,
     dc_step: float,
     mse: float,
     p: float,
     t0: float,
 ) -> CompressedVolume:
-    """The CompressedVolume of a finished coding pass (``t0``: the encode's start, for the
-    ``encode_seconds`` stat)."""
+    """The CompressedVolume of a finished coding pass whose rows are ``enc`` (``t0``: the
+    encode's start, for the ``encode_seconds`` stat)."""
     nblocks = int(np.prod(scan.grid))
     empty = np.ones(nblocks, dtype=bool)
     stored = np.concatenate(ps.stored_ids) if ps.stored_ids else np.zeros(0, np.int64)
     empty[stored] = False
-    # every slab packed with one table (encode_slabs)
-    enc = join_encoded(ps.encoded) if ps.encoded else encode_token_parts([], _row_length(s))
     dc_enc, ac_stored = None, None
     if s.transform == "dct":
         dc = np.zeros(nblocks, np.int64)
@@ -902,7 +955,7 @@ def _assemble(
         "max_abs_error": ps.max_err,
         "rmse": float(np.sqrt(mse)),
         "raw_bytes": int(g.raw_bytes),
-        "payload_bytes": int(enc.payload.nbytes)
+        "payload_bytes": (int(enc.bit_lengths.sum()) + 7) // 8
         + (int(dc_enc.payload.nbytes) if dc_enc is not None else 0),
         "n_subcubes": nblocks,
         "n_empty": int(np.count_nonzero(empty)),

@@ -200,9 +200,13 @@ class ClusterWorkers:
             if window:
                 self.client.cancel([f for pair in window for f in pair])
 
-    def imap_handles(self, fn: Callable[[object], R], handles: Sequence[Any]) -> Iterator[R]:
-        """``fn(held)`` of each future of :meth:`imap_held`, as a task where it is held."""
-        yield from self.imap(partial(_on_held, fn), handles)
+    def imap_handles(
+        self, fn: Callable[[object], R], handles: Sequence[Any], hold: bool = False
+    ) -> Iterator[R]:
+        """``fn(held)`` of each future of :meth:`imap_held`, as a task where it is held (with
+        ``hold``: ``(summary, future)`` pairs, as :meth:`imap_held` yields)."""
+        on_held = partial(_on_held, fn)
+        yield from self.imap_held(on_held, handles) if hold else self.imap(on_held, handles)
 
     def bands(self, length: int, min_band: int) -> list[tuple[int, int]]:
         """One band: a task composites its rows itself (the interface of ``Workers``)."""

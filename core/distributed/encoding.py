@@ -3,16 +3,21 @@
 :func:`encode` hands :func:`core.codec.encoder.encode_slabs` a
 :class:`~core.distributed.source.SlabSource` (each worker opens the data itself) and a
 :class:`~core.distributed.cluster.ClusterWorkers` mapper.  Every pass the encoder makes
-over slabs of subcube rows runs as one task per slab: the value-range scan (each task's
-min and max, combined on the client: exact in any order), the empty-subcube scan, the
-spectra of the step search's sample, and the coding passes (quantize, run-length code and
-measure the error of one slab).  The client keeps what the one-process encoder keeps --
-the sample's spectra for the step search and each slab's run-length tokens -- and builds
-the Huffman table and the payload from them in slab order, so the file is byte for byte
-the one-process file; only the ``encode_seconds`` stat (the run's wall time) differs.
+over slabs of subcube rows runs as one task per slab, a window of them in flight: the
+value-range scan (each task's min and max, combined on the client: exact in any order),
+the empty-subcube scan, the spectra of the step search's sample, and the coding passes
+(quantize, run-length code and measure the error of one slab).  The step search runs on
+the client, on the sample's spectra.  A coding task keeps its slab's run-length tokens in
+its worker's memory and sends the client their symbol counts, subcube ids, DC values and
+errors; the client sums the counts into the one Huffman table and each slab is packed
+with it where its tokens are (past ``TOKEN_BYTES`` of tokens, with the sample's table,
+the later slabs by their own tasks).  The file is byte for byte the one-process file;
+only the ``encode_seconds`` stat (the run's wall time) differs.
 
-The payload is assembled on the client: its memory holds every slab's tokens (or, past
-``TOKEN_BYTES``, their packed bits) until the file is written, as in one process.
+:func:`encode` gathers the packed slabs into one CompressedVolume on the client.
+:func:`encode_file` streams them into the file instead, a window of slabs at a time
+(:func:`core.format.cvrfile.write_parts`): the client holds the index (every stream's
+bit length) and the DC plane, never the whole payload.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import os
 from typing import Any
 
 from ..codec import CompressedVolume, EncodeSettings
-from ..codec.encoder import encode_slabs
+from ..codec.encoder import encode_slabs, encode_slabs_streamed
 from ..codec.settings import Cancel, Progress
 from ..format import cvrfile
 from .cluster import ClusterWorkers, connect
@@ -59,9 +64,17 @@ def encode_file(
     client: Any,
     progress: Progress | None = None,
     cancel: Cancel | None = None,
-) -> CompressedVolume:
-    """:func:`encode`, then the ``.cvr`` written atomically to ``output`` (nothing is
-    written when a task fails: the file appears complete or not at all)."""
-    cv = encode(data, settings, client=client, progress=progress, cancel=cancel)
-    cvrfile.write(output, cv)
-    return cv
+) -> dict:
+    """:func:`encode` to the ``.cvr`` file ``output``, written atomically (nothing is written
+    when a task fails: the file appears complete or not at all) with the payload streamed:
+    each slab's packed rows are fetched from the worker holding them and written in order
+    (:func:`core.format.cvrfile.write_parts`), so the client holds a window of slabs' rows,
+    never the whole payload.  Returns the file's header (:func:`core.format.cvrfile.
+    read_header`: shape, source dtype, stats, file size)."""
+    source, geometry = open_source(data)
+    with connect(client) as c:
+        cv, rows = encode_slabs_streamed(
+            source, geometry, settings, progress, cancel, ClusterWorkers(c)
+        )
+        cvrfile.write_parts(output, cv, rows)
+    return cvrfile.read_header(output)

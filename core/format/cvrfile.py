@@ -72,12 +72,14 @@ import math
 import os
 import struct
 import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..codec import CompressedVolume, EncodeSettings, quantize, rows_to_spectra
+from ..codec.bitstream import concat_bits
 from ..codec.dc_plane import decode_plane
 from ..codec.entropy import EncodedRows, decode_rows
 from ..codec.huffman import HuffmanTable
@@ -92,6 +94,7 @@ __all__ = [
     "to_bytes",
     "from_bytes",
     "write",
+    "write_parts",
     "read",
     "read_header",
     "read_subcube_spectrum",
@@ -184,30 +187,73 @@ def _unpack_index(
 
 
 def _sections(cv: CompressedVolume) -> tuple[int, bytes, bytes, bytes]:
-    """Format major, table, index and payload sections of ``cv`` (format 1 for the DHT
-    codec, format 2 for the DCT codec)."""
+    """Format major, table and index sections of ``cv`` (format 1 for the DHT codec, format
+    2 for the DCT codec), and the bytes that follow its AC streams in the payload (format
+    2: the DC plane's streams)."""
     table = cv.encoded.table.to_bytes()
-    payload = np.ascontiguousarray(cv.encoded.payload, dtype=np.uint8).tobytes()
     if cv.dc_encoded is None:
-        return 1, table, _pack_index(cv.empty, cv.encoded.bit_lengths), payload
+        return 1, table, _pack_index(cv.empty, cv.encoded.bit_lengths), b""
     dc = cv.dc_encoded
     table = struct.pack("<H", len(table)) + table + dc.table.to_bytes()
     index = _pack_index(~cv.ac_stored, cv.encoded.bit_lengths) + _pack_lengths(dc.bit_lengths)
-    payload += np.ascontiguousarray(dc.payload, dtype=np.uint8).tobytes()
-    return 2, table, zlib.compress(index, 9), payload
+    tail = np.ascontiguousarray(dc.payload, dtype=np.uint8).tobytes()
+    return 2, table, zlib.compress(index, 9), tail
+
+
+def _joined(parts: Iterable[tuple[np.ndarray, int]]) -> Iterator[bytes]:
+    """Packed streams ``(bytes, bit count)`` joined back to back without byte alignment
+    (what :func:`core.codec.bitstream.concat_bits` gives for all of them), as the bytes
+    become whole: one part in memory at a time; the last byte zero-padded."""
+    carry, carry_bits = np.zeros(0, np.uint8), 0
+    for payload, bits in parts:
+        if carry_bits:  # only the carry's own bits: the next part's are ORed after them
+            carry[0] &= np.uint8((0xFF << (8 - carry_bits)) & 0xFF)
+        joined, total = concat_bits([(carry, carry_bits), (payload, int(bits))])
+        whole = total // 8
+        if whole:
+            yield joined[:whole].tobytes()
+        carry, carry_bits = joined[whole : whole + (total % 8 > 0)].copy(), total % 8
+    if carry_bits:
+        yield carry.tobytes()
+
+
+def _write_cvr(f, cv: CompressedVolume, ac_parts: Iterable[tuple[np.ndarray, int]]) -> int:
+    """The ``.cvr`` bytes of ``cv`` written to ``f``, its AC (format 1: every) stream's bits
+    taken from ``ac_parts`` in order; returns the bytes written."""
+    header = json.dumps(cv.header(), allow_nan=False, separators=(",", ":")).encode("utf-8")
+    major, table, index, tail = _sections(cv)
+    ac_bytes = (int(np.asarray(cv.encoded.bit_lengths, np.uint64).sum()) + 7) // 8
+    pre = _PRE.pack(MAGIC, major, 0, len(header), len(table), len(index), ac_bytes + len(tail))
+    f.write(pre)
+    f.write(struct.pack("<I", _crc(pre)))
+    for sec in (header, table, index):
+        f.write(sec)
+        f.write(struct.pack("<I", _crc(sec)))
+    crc, written = 0, 0
+    for chunk in _chunks(ac_parts, tail):
+        f.write(chunk)
+        crc, written = binascii.crc32(chunk, crc), written + len(chunk)
+    if written != ac_bytes + len(tail):
+        raise CvrInputError(
+            f"the payload parts hold {written - len(tail)} bytes of streams, the index "
+            f"describes {ac_bytes}"
+        )
+    f.write(struct.pack("<I", crc & 0xFFFFFFFF))
+    return PREAMBLE + len(header) + len(table) + len(index) + written + 16
+
+
+def _chunks(ac_parts: Iterable[tuple[np.ndarray, int]], tail: bytes) -> Iterator[bytes]:
+    """The payload section's bytes: the AC streams joined, then ``tail``."""
+    yield from _joined(ac_parts)
+    if tail:
+        yield tail
 
 
 def to_bytes(cv: CompressedVolume) -> bytes:
     """Serialise a CompressedVolume to the bytes of a ``.cvr`` file."""
-    header = json.dumps(cv.header(), allow_nan=False, separators=(",", ":")).encode("utf-8")
-    major, table, index, payload = _sections(cv)
-    pre = _PRE.pack(MAGIC, major, 0, len(header), len(table), len(index), len(payload))
     out = io.BytesIO()
-    out.write(pre)
-    out.write(struct.pack("<I", _crc(pre)))
-    for sec in (header, table, index, payload):
-        out.write(sec)
-        out.write(struct.pack("<I", _crc(sec)))
+    bits = int(np.asarray(cv.encoded.bit_lengths, np.uint64).sum())
+    _write_cvr(out, cv, [(np.asarray(cv.encoded.payload, np.uint8), bits)])
     return out.getvalue()
 
 
@@ -542,6 +588,37 @@ def write(path: str | os.PathLike, cv: CompressedVolume) -> int:
     blob = to_bytes(cv)
     atomic_write(path, lambda f: f.write(blob))
     return len(blob)
+
+
+def write_parts(
+    path: str | os.PathLike, cv: CompressedVolume, rows: Iterable[EncodedRows]
+) -> int:
+    """Write ``cv`` to ``path`` atomically with its AC streams (format 1: every stream)
+    taken from ``rows``, consecutive runs of its rows packed apart (a slab's each, as
+    :func:`core.codec.encoder.encode_slabs_streamed` yields them), instead of from
+    ``cv.encoded.payload``: the file is :func:`write`'s for the rows joined, written as
+    they come, one run in memory at a time.  Their bit lengths must be ``cv``'s, in order
+    (checked as they come).  Returns the bytes written."""
+    want = np.asarray(cv.encoded.bit_lengths, np.uint64)
+
+    def parts() -> Iterator[tuple[np.ndarray, int]]:
+        at = 0
+        for r in rows:
+            got = np.asarray(r.bit_lengths, np.uint64)
+            if not np.array_equal(got, want[at : at + got.size]):
+                raise CvrInputError(f"packed rows from row {at} on are not the index's rows")
+            at += got.size
+            yield np.asarray(r.payload, np.uint8), int(got.sum())
+        if at != want.size:
+            raise CvrInputError(f"the packed rows end at row {at} of {want.size}")
+
+    size = [0]
+
+    def write_to(f) -> None:
+        size[0] = _write_cvr(f, cv, parts())
+
+    atomic_write(path, write_to)
+    return size[0]
 
 
 def _open(path: str | os.PathLike):
