@@ -44,7 +44,15 @@ SIZE = 512
 
 
 def _rss_mib() -> float:
-    """Peak resident memory of this process, MiB (``ru_maxrss``: KiB on Linux)."""
+    """Peak resident memory of this process, MiB: ``VmHWM`` of ``/proc/self/status`` (its
+    own memory since it started; ``ru_maxrss`` keeps the peak of the process it was forked
+    from, which made the store), else ``ru_maxrss`` (KiB on Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

@@ -602,14 +602,17 @@ class _Pass:
     sq_err: float
     max_err: float
     table: HuffmanTable | None = None
+    #: whether packed rows stay where they were packed (a streamed write) or are fetched
+    keep: bool = False
 
     def pack_held(self, workers: Workers, table: HuffmanTable, row_length: int) -> None:
-        """Pack the held slabs' tokens with ``table``, each where it is held."""
+        """Pack the held slabs' tokens with ``table``, each where it is held (the packed
+        rows kept there with ``keep``, else fetched)."""
         order = sorted(self.held)
         pack = partial(_pack_tokens, table, row_length)
-        packed = workers.imap_handles(pack, [self.held[i] for i in order], hold=True)
-        for i, (bits, handle) in zip(order, packed, strict=True):
-            self.encoded[i] = _Packed(bits, handle)
+        packed = workers.imap_handles(pack, [self.held[i] for i in order], hold=self.keep)
+        for i, (bits, rows) in zip(order, packed, strict=True):
+            self.encoded[i] = _Packed(bits, rows) if self.keep else rows
         self.held.clear()
         self.table = table
 
@@ -619,9 +622,12 @@ class _Pass:
         return np.concatenate(parts).astype(np.uint64) if parts else np.zeros(0, np.uint64)
 
     def rows(self, workers: Workers) -> Iterator[EncodedRows]:
-        """Each slab's packed rows, in order, fetched from where they are held (a window
-        of them at a time)."""
-        return workers.imap_handles(_packed_rows, [e.handle for e in self.encoded])
+        """Each slab's packed rows, in order, those still held fetched from where they are
+        (a window of them at a time)."""
+        kept = [e.handle for e in self.encoded if isinstance(e, _Packed)]
+        fetched = workers.imap_handles(_packed_rows, kept)
+        for e in self.encoded:
+            yield next(fetched) if isinstance(e, _Packed) else e
 
 
 def _row_length(s: EncodeSettings) -> int:
@@ -640,11 +646,12 @@ def _coding_pass(
     cancel: Cancel | None,
     progress: Progress | None,
     workers: Workers,
+    keep: bool = False,
 ) -> _Pass:
     """Quantize and code every slab with step code ``base`` and DC step ``dc_step``, as
     many slabs at once as ``workers`` has threads; results are taken in slab order, so the
     file does not depend on the thread count."""
-    ps = _Pass([], {}, np.zeros(NUM_SYMBOLS, np.int64), None, [], [], [], 0.0, 0.0)
+    ps = _Pass([], {}, np.zeros(NUM_SYMBOLS, np.int64), None, [], [], [], 0.0, 0.0, keep=keep)
     exact = s.transform == "dht" or scan.wide or not _rounding_negligible(scan.vmin, scan.vmax, s)
     token_bytes = 0  # run-length tokens are held while they fit
     rl = _row_length(s)
@@ -664,7 +671,7 @@ def _coding_pass(
     ):
         check_cancel(cancel)
         if coded.packed_bits is not None:  # packed by its task with the sample's table
-            ps.encoded.append(_Packed(coded.packed_bits, handle))
+            ps.encoded.append(_Packed(coded.packed_bits, handle))  # (fetched by ps.rows)
             ps.table = ps.huff
         else:  # its tokens are held
             ps.encoded.append(None)
@@ -755,6 +762,7 @@ def _code_to_target(
     cancel: Cancel | None,
     progress: Progress | None,
     workers: Workers,
+    keep: bool = False,
 ) -> tuple[_Pass, int, float, float, float]:
     """Coding passes until the measured PSNR meets the target (one pass in bits mode, or
     when the spectra are whole; a sampled volume is searched again once, then each miss
@@ -765,7 +773,7 @@ def _code_to_target(
     nvox = float(np.prod(data.shape))
     calibrated = scan.whole
     for attempt in range(49):
-        ps = _coding_pass(data, spec, s, scan, base, dc_step, cancel, progress, workers)
+        ps = _coding_pass(data, spec, s, scan, base, dc_step, cancel, progress, workers, keep)
         mse = ps.sq_err / nvox
         p = _psnr_db(mse, vrange)
         if target is not None and s.transform == "dct":
@@ -882,7 +890,7 @@ def encode_slabs(
     voxel rows ``a <= i0 < b``), its slab tasks run by ``workers`` (any object with the
     :class:`~core.workers.Workers` interface: ``threads``, ordered ``imap``, ``imap_held``
     and ``imap_handles``); the file does not depend on the mapper."""
-    cv, rows = encode_slabs_streamed(data, geometry, settings, progress, cancel, workers)
+    cv, rows = _encode_slabs(data, geometry, settings, progress, cancel, workers, False)
     parts = list(rows)
     enc = join_encoded(parts) if parts else encode_token_parts([], cv.encoded.row_length)
     return replace(cv, encoded=enc)
@@ -899,8 +907,21 @@ def encode_slabs_streamed(
     """:func:`encode_slabs` with the payload left where it was packed: the CompressedVolume
     (its ``encoded`` with every row's bit length and the table, but an empty payload) and
     an iterator over each slab's packed rows in order, fetched a window at a time from
-    where they are held (consume it while ``workers`` runs: :func:`core.format.cvrfile.
-    write_parts` writes the file from it)."""
+    where they are held (consume it while ``workers`` runs:
+    :func:`core.format.cvrfile.write_parts` writes the file from it)."""
+    return _encode_slabs(data, geometry, settings, progress, cancel, workers, True)
+
+
+def _encode_slabs(
+    data: np.ndarray,
+    geometry: Geometry,
+    settings: EncodeSettings | None,
+    progress: Progress | None,
+    cancel: Cancel | None,
+    workers: Workers,
+    keep: bool,
+) -> tuple[CompressedVolume, Iterator[EncodedRows]]:
+    """The passes of :func:`encode_slabs` (``keep``: packed rows left where they are)."""
     t0 = time.perf_counter()
     s = (settings or EncodeSettings()).resolved()
     if progress is not None:
@@ -912,7 +933,7 @@ def encode_slabs_streamed(
     if progress:
         progress(0.8, "entropy coding")
     ps, base, dc_step, mse, p = _code_to_target(
-        data, spec, s, scan, base, dc_step, cancel, progress, workers
+        data, spec, s, scan, base, dc_step, cancel, progress, workers, keep
     )
     del spec
     rl = _row_length(s)

@@ -29,6 +29,7 @@ __all__ = [
     "edge_subcubes",
     "crop_to_volume",
     "render_spectra",
+    "stream_bytes",
 ]
 
 
@@ -62,10 +63,40 @@ def entropy_rows(
     return _stream_rows(cv, rows_idx, stop)
 
 
+def stream_bytes(offsets: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where streams at bit ``offsets`` of ``lengths`` bits lie in the payload: the indices
+    of the bytes they cover (the union of their byte ranges, ascending, each byte once)
+    and each stream's bit offset in those bytes gathered in that order (uint64)."""
+    offsets = np.asarray(offsets, dtype=np.uint64)
+    first = (offsets >> np.uint64(3)).astype(np.int64)
+    end = ((offsets + np.asarray(lengths, dtype=np.uint64) + np.uint64(7)) >> np.uint64(3))
+    end = np.maximum(end.astype(np.int64), first + 1)  # an empty stream still peeks a byte
+    if not offsets.size:
+        return np.zeros(0, np.int64), np.zeros(0, np.uint64)
+    order = np.argsort(first, kind="stable")
+    a, b = first[order], end[order]
+    reach = np.maximum.accumulate(b)
+    starts = np.flatnonzero(np.r_[True, a[1:] > reach[:-1]])  # a gap begins a new run
+    run_lo, run_hi = a[starts], np.maximum.reduceat(b, starts)
+    size = run_hi - run_lo
+    base = np.r_[0, np.cumsum(size)[:-1]]  # where each run starts among the gathered bytes
+    index = np.repeat(run_lo - base, size) + np.arange(int(size.sum()))
+    run_of = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(order)]))
+    new = np.empty(len(order), np.uint64)
+    new[order] = ((base[run_of] + a - run_lo[run_of]) * 8).astype(np.uint64)
+    return index, new + (offsets & np.uint64(7))
+
+
 def _stream_rows(cv: CompressedVolume, rows_idx: np.ndarray, stop: int | None) -> np.ndarray:
-    """Entropy-decoded rows ``rows_idx`` of ``cv.encoded`` (int32)."""
+    """Entropy-decoded rows ``rows_idx`` of ``cv.encoded`` (int32).  A payload mapped from
+    its file (``np.memmap``: :func:`core.format.cvrfile.read` with ``map_payload``) is read
+    by range: only the bytes of these rows' streams are gathered and decoded."""
     offs = cv.bit_offsets[rows_idx]
     lens = np.asarray(cv.encoded.bit_lengths, dtype=np.uint64)[rows_idx]
+    if isinstance(cv.encoded.payload, np.memmap):
+        index, at = stream_bytes(offs, lens)
+        gathered = np.asarray(cv.encoded.payload[index], dtype=np.uint8)
+        return decode_rows(gathered, at, cv.encoded.table, cv.encoded.row_length, lens, stop=stop)
     return decode_rows(
         cv.encoded.payload,
         offs,

@@ -169,14 +169,25 @@ class ClusterWorkers:
         window = deque(submit(p) for p in itertools.islice(it, self.threads))
         try:
             while window:
-                (result,) = gather(self.client, [window[0]])
-                window.popleft()
-                yield result
-                for p in itertools.islice(it, 1):
-                    window.append(submit(p))
+                for result in self._take_ready(window, window):
+                    yield result
+                    for p in itertools.islice(it, 1):
+                        window.append(submit(p))
         finally:
             if window:
                 self.client.cancel(list(window))
+
+    def _take_ready(self, window: deque, results: deque) -> list:
+        """Results of the oldest future of ``results`` and of those after it that are
+        already done, gathered in one call (one round trip for a run of finished tasks);
+        their entries are taken off ``window`` (which ``results`` mirrors)."""
+        n = 1
+        while n < len(results) and results[n].done():
+            n += 1
+        got = gather(self.client, [results[i] for i in range(n)])
+        for _ in range(n):
+            window.popleft()
+        return got
 
     def imap_held(self, fn: Callable[[T], tuple], pieces: Iterable[T]) -> Iterator[tuple]:
         """Tasks of an ``fn`` returning ``(summary, held)``: yields ``(summary, future)``, in
@@ -191,11 +202,12 @@ class ClusterWorkers:
         window = deque(submit(p) for p in itertools.islice(it, self.threads))
         try:
             while window:
-                (summary,) = gather(self.client, [window[0][1]])
-                held, _ = window.popleft()
-                yield summary, held
-                for p in itertools.islice(it, 1):
-                    window.append(submit(p))
+                held = [f for f, _ in itertools.islice(window, None)]
+                summaries = self._take_ready(window, deque(s for _, s in window))
+                for summary, f in zip(summaries, held, strict=False):
+                    yield summary, f
+                    for p in itertools.islice(it, 1):
+                        window.append(submit(p))
         finally:
             if window:
                 self.client.cancel([f for pair in window for f in pair])

@@ -3,8 +3,10 @@
 The layer paths (:data:`core.render.pipeline.PART_PATHS`: orthographic views, and pinhole
 views whose eye is outside the volume) composite the subcubes layer by layer, front to
 back, on a base plane.  :func:`render` cuts those layers into K runs
-(:func:`core.render.layers.layer_part`); task k reads the ``.cvr`` itself (once per worker
-process) and composites run k from empty accumulators into a base-plane partial:
+(:func:`core.render.layers.layer_part`); task k opens the ``.cvr`` itself (once per
+worker process; its header, index and DC plane read, its streams mapped and read by range
+as they are decoded: :func:`core.format.cvrfile.read` with ``map_payload``) and
+composites run k from empty accumulators into a base-plane partial:
 premultiplied colour, opacity (one minus the transmittance) and the light-weighted depth
 numerator and weight (:func:`core.render.pipeline.render_part`).  The partials are joined
 by a binary tree of :func:`core.render.layers.over` tasks, each joining two neighbours in
@@ -52,11 +54,12 @@ def _stamp(path: str) -> tuple:
 
 
 def _load(stamp: tuple) -> Any:
-    """The CompressedVolume of the ``.cvr`` ``stamp`` names, read once per process."""
+    """The CompressedVolume of the ``.cvr`` ``stamp`` names, opened once per process with
+    its streams mapped (read by range: a part reads the streams it decodes)."""
     cv = _FILES.get(stamp)
     if cv is None:
-        _FILES.clear()  # one file at a time: a worker's memory holds one volume
-        cv = _FILES[stamp] = cvrfile.read(stamp[0])
+        _FILES.clear()  # one file at a time
+        cv = _FILES[stamp] = cvrfile.read(stamp[0], map_payload=True)
     return cv
 
 

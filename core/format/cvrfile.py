@@ -545,14 +545,15 @@ def _read_meta(buf: bytes, file_size: int) -> _Meta:
     return _Meta(h, major, table, flags, lengths, dc_table, dc_lengths, pos, P)
 
 
-def _build(meta: _Meta, payload: np.ndarray) -> CompressedVolume:
+def _build(meta: _Meta, ac: np.ndarray, tail: np.ndarray) -> CompressedVolume:
+    """The CompressedVolume of a file's sections: ``ac`` the payload's AC (format 1: all)
+    streams, ``tail`` the rest of it (format 2: the DC plane's streams)."""
     h = meta.h
     dc_enc, ac_stored = None, None
-    cut = meta.ac_bytes
     empty = meta.flags
     if meta.major == 2:
         dc_enc = EncodedRows(
-            payload=payload[cut:], bit_lengths=meta.dc_lengths, table=meta.dc_table,
+            payload=tail, bit_lengths=meta.dc_lengths, table=meta.dc_table,
             row_length=h["grid"][2],
         )  # fmt: skip
         ac_stored = ~meta.flags
@@ -567,7 +568,7 @@ def _build(meta: _Meta, payload: np.ndarray) -> CompressedVolume:
         value_min=h["value_min"], value_max=h["value_max"], settings=h["settings"],
         grid=h["grid"], empty=empty, step_base=h["step_base"], dc_step=h["dc_step"],
         encoded=EncodedRows(
-            payload=payload[:cut], bit_lengths=meta.lengths, table=meta.table,
+            payload=ac, bit_lengths=meta.lengths, table=meta.table,
             row_length=h["row_length"],
         ),
         stats=dict(h.get("stats") or {}), dc_encoded=dc_enc, ac_stored=ac_stored,
@@ -580,7 +581,8 @@ def from_bytes(data: bytes | bytearray | memoryview) -> CompressedVolume:
     buf = bytes(data)
     meta = _read_meta(buf, len(buf))
     raw_p, _ = _section(buf, meta.pos, meta.P, "payload")
-    return _build(meta, np.frombuffer(raw_p, dtype=np.uint8))
+    payload = np.frombuffer(raw_p, dtype=np.uint8)
+    return _build(meta, payload[: meta.ac_bytes], payload[meta.ac_bytes :])
 
 
 def write(path: str | os.PathLike, cv: CompressedVolume) -> int:
@@ -633,17 +635,50 @@ def _reader(p: Path):
         raise CvrInputError(f"cannot read .cvr file {shown(p)}: {exc.strerror}") from None
 
 
-def read(path: str | os.PathLike) -> CompressedVolume:
-    """Read and validate a ``.cvr`` file."""
+def read(path: str | os.PathLike, map_payload: bool = False) -> CompressedVolume:
+    """Read and validate a ``.cvr`` file.
+
+    With ``map_payload`` the AC streams (format 1: every stream) are not read: the payload
+    is a read-only ``np.memmap`` of the file, and decoding reads the bytes of the streams
+    it decodes only (:func:`core.codec.spectra.stream_bytes`; a render task that composites
+    part of the volume reads its part).  The payload's checksum is then not checked
+    (:func:`verify` checks it; a damaged stream still fails to decode, naming it)."""
     p, size = _open(path)
     if size < PREAMBLE + 16:
         raise CvrFormatError(f"{shown(p.name)}: not a .cvr file ({size} bytes is too short)")
+    if map_payload:
+        return _read_mapped(p, size)
     with _reader(p) as f:
         pre = f.read(PREAMBLE)
         _parse_preamble(pre, size)  # validates lengths before reading the rest
         rest = f.read(size - PREAMBLE + 1)  # one byte more shows a file that grew
     try:
         cv = from_bytes(pre + rest)
+    except CvrFormatError as e:
+        raise CvrFormatError(f"{shown(p.name)}: {e}") from None
+    return replace(cv, stats={**cv.stats, "file_bytes": size})
+
+
+def _read_mapped(p: Path, size: int) -> CompressedVolume:
+    """:func:`read` with ``map_payload``: all but the AC streams read and checked, those
+    mapped."""
+    with _reader(p) as f:
+        pre = f.read(PREAMBLE)
+        H, T, I, P, _ = _parse_preamble(pre, size)
+        meta_bytes = PREAMBLE + H + T + I + 12
+        rest = f.read(meta_bytes - PREAMBLE)
+        try:
+            meta = _read_meta(pre + rest, size)
+        except CvrFormatError as e:
+            raise CvrFormatError(f"{shown(p.name)}: {e}") from None
+        f.seek(meta.pos + meta.ac_bytes)
+        tail = np.frombuffer(f.read(P - meta.ac_bytes), dtype=np.uint8)
+    if meta.ac_bytes:
+        ac = np.memmap(p, dtype=np.uint8, mode="r", offset=meta.pos, shape=(meta.ac_bytes,))
+    else:  # (a zero-length map is refused): nothing to read
+        ac = np.zeros(0, np.uint8)
+    try:
+        cv = _build(meta, ac, tail)
     except CvrFormatError as e:
         raise CvrFormatError(f"{shown(p.name)}: {e}") from None
     return replace(cv, stats={**cv.stats, "file_bytes": size})
