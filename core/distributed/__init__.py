@@ -6,7 +6,8 @@ Modules:
 * :mod:`~core.distributed.cluster` -- :func:`connect` (a ``Client``, ``"tcp://HOST:PORT"``
   of a running scheduler, or ``"local:N"``: a ``LocalCluster`` of N single-threaded worker
   processes on 127.0.0.1) and :class:`ClusterWorkers`, the cluster as a mapper with the
-  :class:`core.workers.Workers` interface (``threads`` and an ordered ``map``).
+  :class:`core.workers.Workers` interface (``threads``, an ordered ``map`` and ``imap``,
+  and ``imap_held`` / ``imap_handles``: results left in the workers' memory).
 * :mod:`~core.distributed.source` -- volumes that every worker opens itself (a ``.npy``
   file or memory map, a Zarr / OME-Zarr store, an HDF5 dataset, a ``dask.array``), read
   in slabs of voxel rows along axis 0: a task ships a path and a row range, never voxels.
@@ -15,8 +16,11 @@ Modules:
   step search's spectra, the coding passes) with each slab a task on the cluster; the
   client combines the per-slab results in slab order, so the ``.cvr`` is byte for byte the
   one-process file (the ``encode_seconds`` stat aside: it is the wall time of the run).
+  The run-length tokens and the packed slabs stay on the workers; :func:`encode_file`
+  streams the packed slabs into the file, so no node holds the whole payload.
 * :mod:`~core.distributed.rendering` -- :func:`render`: each task renders one depth-ordered
-  part of the layers from the ``.cvr`` (read by the worker) into base-plane partials
+  part of the layers from the ``.cvr`` (opened by the worker, its streams read by range)
+  into base-plane partials
   (premultiplied colour, opacity, light-weighted depth), composited by a tree of "over"
   tasks in view order, then warped once (:mod:`core.render.layers`).
 
