@@ -56,7 +56,10 @@ The header is parsed with bounded nesting and integer length
 (a forged header with valid checksums gets no further).  :func:`verify` checks
 every checksum, reading the file in chunks, without decoding anything.
 One subcube can be read without reading the others: :func:`read_subcube_spectrum`
-reads the header, table and index, then seeks to that subcube's bytes.
+reads the header, table and index, then seeks to that subcube's bytes; ``read(path,
+map_payload=True)`` reads all but the streams, maps those, and decoding then reads the
+bytes of the streams it decodes only.  :func:`write_parts` writes the streams from runs
+packed apart (a cluster's slabs), joined at bit boundaries as they come.
 
 Writes are atomic (temporary file in the same folder, fsync, rename): a crash
 never leaves a half-written file under the final name, and an existing file is
