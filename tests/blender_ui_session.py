@@ -44,9 +44,19 @@ STEPS: dict[str, Step] = {}
 WAIT_LIMIT = 300.0
 
 
+#: Steps run only when named: each ends the session itself.
+FINAL_STEPS: dict[str, Step] = {}
+
+
 def step(func: Step) -> Step:
     """Register a step (a generator that yields the seconds to wait before it goes on)."""
     STEPS[func.__name__.removeprefix("step_")] = func
+    return func
+
+
+def final_step(func: Step) -> Step:
+    """Register a step that ends the session (run only when named on the command line)."""
+    FINAL_STEPS[func.__name__.removeprefix("step_")] = func
     return func
 
 
@@ -400,6 +410,28 @@ def step_animation(s: runner.Session) -> Iterator[float]:
             runner.expect_volume_shown(got, plain, f"frame {f}")
 
 
+@final_step
+def step_quit_during_render(s: runner.Session) -> Iterator[float]:
+    """The Render Volume Layer button pressed, then Blender quit while its job runs: the job
+    must stop quietly (``tests/distro_blender.py`` reads the session's output for a
+    traceback and for the line printed here just before quitting)."""
+    b = bpy()
+    with ui():
+        runner.cycles_scene(s)
+    r = b.context.scene.render
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 2560, 1440, 100  # a long job
+    out = s.scratch / "quit_layer.exr"
+    with ui("VIEW_3D"):
+        got = b.ops.cvr.render("INVOKE_DEFAULT", filepath=str(out))
+    runner.expect(got == {"RUNNING_MODAL"}, f"cvr.render returned {got}")
+    yield 0.3
+    runner.expect(not out.exists(), "the job ended before Blender was quit: make it longer")
+    print("CVR-QUITTING with the Render Volume Layer job running", flush=True)
+    with ui():
+        b.ops.wm.quit_blender()
+    yield 30.0  # Blender exits before this
+
+
 # ----------------------------------------------------------------------------------- driver
 
 
@@ -409,7 +441,7 @@ def run_steps(s: runner.Session, names: list[str]) -> Iterator[float]:
     for name in names:
         t0 = time.perf_counter()
         try:
-            yield from STEPS[name](s)
+            yield from {**STEPS, **FINAL_STEPS}[name](s)
             result = CheckResult(name, "pass", "", time.perf_counter() - t0)
         except runner.Skip as e:
             result = CheckResult(name, "skip", str(e), time.perf_counter() - t0)
@@ -427,7 +459,10 @@ def run_steps(s: runner.Session, names: list[str]) -> Iterator[float]:
 def main() -> None:
     argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else []
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("steps", nargs="*", help=f"default: all ({', '.join(STEPS)})")
+    parser.add_argument(
+        "steps", nargs="*",
+        help=f"default: all ({', '.join(STEPS)}); also {', '.join(FINAL_STEPS)} (ends it)",
+    )  # fmt: skip
     parser.add_argument("--zip", type=Path, required=True, help="the extension package")
     parser.add_argument("--out", type=Path, required=True, help="folder for the screenshots")
     parser.add_argument("--scratch", type=Path, help="folder for files the steps write")

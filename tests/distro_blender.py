@@ -14,7 +14,8 @@ private mount namespace (``unshare -m``), so nothing is left mounted when it end
 2. the interface steps of ``tests/blender_ui_session.py`` in Blender's window on Xvfb:
    the import job with a real Esc key, F12, the Render button, an animation, and
    screenshots of the panel and the viewport proxy (saved in ``--out``);
-3. enabling the extension in that Blender with NumPy hidden: it must say how to
+3. a second window session quit while the Render button's job runs: no traceback;
+4. enabling the extension in that Blender with NumPy hidden: it must say how to
    install NumPy and register nothing.
 
 Each check prints one ``CVR-CHECK`` line; the exit status is 1 when any failed, 2 when
@@ -197,8 +198,33 @@ def run_all(root: Path, out: Path, zip_path: Path) -> bool:
     print("\n".join(line for line in text.splitlines() if line.startswith("measure ")))
     if rc != 0 or not results:
         print(text[-4000:])
+    ok &= quit_during_render(root, binds, package, blender)
     ok &= numpy_missing(root, binds, package)
     return ok
+
+
+def quit_during_render(root: Path, binds: list, package: str, blender: list) -> bool:
+    """Blender quit from its window while the Render Volume Layer job runs: no traceback."""
+    rc, text = in_root(
+        root,
+        binds,
+        [
+            "xvfb-run", "-a", "-s", SCREEN, *blender, "--python", "tests/blender_ui_session.py",
+            "--", "--zip", package, "--out", f"{INSIDE_OUT}/screenshots", "quit_during_render",
+        ],
+        timeout=600,
+    )  # fmt: skip
+    problems = []
+    if "CVR-QUITTING" not in text:
+        problems.append("the session did not reach the quit with the job running")
+    if "Traceback" in text:
+        problems.append("a traceback was printed")
+    if rc != 0:
+        problems.append(f"Blender exited with status {rc}")
+    detail = "; ".join(problems) + (f":\n{text[-3000:]}" if problems else "")
+    result = CheckResult("window:quit_during_render", "fail" if problems else "pass", detail, 0.0)
+    print(encode_result(result))
+    return not problems
 
 
 def numpy_missing(root: Path, binds: list, package: str) -> bool:
