@@ -40,6 +40,7 @@ import importlib
 import os
 import sys
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
 
 import bpy
@@ -184,32 +185,42 @@ def _write_vdb(vdb, obj, grids: dict[str, np.ndarray], generation: int) -> tuple
     return path, rel
 
 
-def _proxy_material() -> bpy.types.Material:
-    """Absorption from grid ``absorption`` plus emission from grid ``emission`` (EEVEE and
-    Cycles read them in material preview and rendered shading)."""
-    mat = bpy.data.materials.get(MATERIAL_NAME)
+def _node_material(name: str, build: Callable) -> bpy.types.Material:
+    """The material ``name``; made when missing, its node tree emptied but for a Material
+    Output and handed to ``build(nodes, links, output)``."""
+    mat = bpy.data.materials.get(name)
     if mat is not None:
         return mat
-    mat = bpy.data.materials.new(MATERIAL_NAME)
+    mat = bpy.data.materials.new(name)
     if mat.node_tree is None:
         mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     for n in list(nodes):
         nodes.remove(n)
-    out = nodes.new("ShaderNodeOutputMaterial")
-    absorb_attr, emit_attr = nodes.new("ShaderNodeAttribute"), nodes.new("ShaderNodeAttribute")
-    absorb_attr.attribute_name, emit_attr.attribute_name = "absorption", "emission"
-    absorb = nodes.new("ShaderNodeVolumeAbsorption")
-    absorb.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    links.new(absorb_attr.outputs["Fac"], absorb.inputs["Density"])
-    emit = nodes.new("ShaderNodeEmission")
-    emit.inputs["Strength"].default_value = 1.0
-    links.new(emit_attr.outputs["Vector"], emit.inputs["Color"])
-    add = nodes.new("ShaderNodeAddShader")
-    links.new(absorb.outputs[0], add.inputs[0])
-    links.new(emit.outputs[0], add.inputs[1])
-    links.new(add.outputs[0], out.inputs["Volume"])
+    build(nodes, links, nodes.new("ShaderNodeOutputMaterial"))
     return mat
+
+
+def _proxy_material() -> bpy.types.Material:
+    """Absorption from grid ``absorption`` plus emission from grid ``emission`` (EEVEE and
+    Cycles read them in material preview and rendered shading)."""
+
+    def build(nodes, links, out) -> None:
+        absorb_attr = nodes.new("ShaderNodeAttribute")
+        emit_attr = nodes.new("ShaderNodeAttribute")
+        absorb_attr.attribute_name, emit_attr.attribute_name = "absorption", "emission"
+        absorb = nodes.new("ShaderNodeVolumeAbsorption")
+        absorb.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+        links.new(absorb_attr.outputs["Fac"], absorb.inputs["Density"])
+        emit = nodes.new("ShaderNodeEmission")
+        emit.inputs["Strength"].default_value = 1.0
+        links.new(emit_attr.outputs["Vector"], emit.inputs["Color"])
+        add = nodes.new("ShaderNodeAddShader")
+        links.new(absorb.outputs[0], add.inputs[0])
+        links.new(emit.outputs[0], add.inputs[1])
+        links.new(add.outputs[0], out.inputs["Volume"])
+
+    return _node_material(MATERIAL_NAME, build)
 
 
 def _load_grids(vol: bpy.types.Volume) -> None:
@@ -301,25 +312,17 @@ def follow_ramps(*_args) -> int:
 
 
 def _points_material() -> bpy.types.Material:
-    """Base colour and emission from the ``cvr_color`` point attribute."""
-    mat = bpy.data.materials.get(POINTS_MATERIAL)
-    if mat is not None:
-        return mat
-    mat = bpy.data.materials.new(POINTS_MATERIAL)
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    for n in list(nodes):
-        nodes.remove(n)
-    out = nodes.new("ShaderNodeOutputMaterial")
-    attr = nodes.new("ShaderNodeAttribute")
-    attr.attribute_type, attr.attribute_name = "GEOMETRY", COLOR_ATTRIBUTE
-    emit = nodes.new("ShaderNodeEmission")
-    emit.inputs["Strength"].default_value = 1.0
-    links.new(attr.outputs["Color"], emit.inputs["Color"])
-    links.new(emit.outputs[0], out.inputs["Surface"])
-    mat.diffuse_color = (0.8, 0.8, 0.8, 1.0)
-    return mat
+    """Emission coloured by the ``cvr_color`` point attribute."""
+
+    def build(nodes, links, out) -> None:
+        attr = nodes.new("ShaderNodeAttribute")
+        attr.attribute_type, attr.attribute_name = "GEOMETRY", COLOR_ATTRIBUTE
+        emit = nodes.new("ShaderNodeEmission")
+        emit.inputs["Strength"].default_value = 1.0
+        links.new(attr.outputs["Color"], emit.inputs["Color"])
+        links.new(emit.outputs[0], out.inputs["Surface"])
+
+    return _node_material(POINTS_MATERIAL, build)
 
 
 def _points_group() -> bpy.types.NodeTree:
