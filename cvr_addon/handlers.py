@@ -178,12 +178,16 @@ def cvr_render_end(scene: bpy.types.Scene, *_args) -> None:
 
 
 @persistent
-def cvr_depsgraph_post(scene: bpy.types.Scene, *_args) -> None:
-    """Outside render jobs: refresh the previews whose colour ramp was edited."""
-    if not _state["job"]:
+def cvr_depsgraph_post(scene: bpy.types.Scene, depsgraph=None, *_args) -> None:
+    """Outside render jobs: refresh the previews whose colour ramp (a texture this update
+    changed) was edited."""
+    if _state["job"] or depsgraph is None:
+        return
+    textures = {u.id.name for u in depsgraph.updates if isinstance(u.id, bpy.types.Texture)}
+    if textures:
         from .preview import follow_ramps
 
-        follow_ramps()
+        follow_ramps(textures)
 
 
 #: (handler list name in bpy.app.handlers, function)

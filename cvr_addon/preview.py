@@ -22,8 +22,9 @@ Changing the transfer function or k of the CVR object updates its preview
 (:func:`refresh_previews`, called from those properties' update): the coarse density is
 cached, so only the transfer function is evaluated again and a new small ``.vdb`` written.
 Edits inside a colour ramp (its stops, colours, interpolation) fire no property update
-of the object: :func:`follow_ramps`, run after each depsgraph update, compares each
-preview's recorded :func:`ramp_fingerprint` with its ramp's and refreshes those that differ.
+of the object: :func:`follow_ramps`, run after each depsgraph update that changed a
+texture, compares the recorded :func:`ramp_fingerprint` of the previews whose ramp it is
+with the ramp's and refreshes those that differ.
 
 The preview is a child of the CVR object (it follows its transform), is not
 rendered by the scene (``hide_render``), is flagged ``cvr.is_preview`` and is
@@ -284,17 +285,19 @@ def ramp_fingerprint(obj: bpy.types.Object) -> str:
 _following = {"busy": False}
 
 
-def follow_ramps(*_args) -> int:
-    """Refresh the previews whose colour ramp changed since they were made; returns how
-    many CVR objects were refreshed (a ``depsgraph_update_post`` handler: a colour ramp's
-    stops are edited without any update of the object's properties)."""
-    if _following["busy"]:
-        return 0  # the refresh's own depsgraph updates
+def follow_ramps(textures: set[str]) -> int:
+    """Refresh the previews whose colour ramp, one of the textures named ``textures`` (those
+    a depsgraph update changed: a ramp's stops are edited without any update of the
+    object's properties), differs from the one they were made with; returns how many CVR
+    objects were refreshed."""
+    if _following["busy"] or not textures:
+        return 0  # (the refresh's own depsgraph updates)
     errors = core_module("errors")
     done = 0
     _following["busy"] = True
     try:
-        for obj in [o for o in bpy.data.objects if o.cvr.is_cvr]:
+        users = [o for o in bpy.data.objects if o.cvr.is_cvr and o.cvr.ramp is not None]
+        for obj in [o for o in users if o.cvr.ramp.name in textures]:
             kids = previews_of(obj)
             now = ramp_fingerprint(obj) if kids else ""
             if not kids or all(k.get(RAMP_KEY, "") == now for k in kids):

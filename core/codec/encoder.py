@@ -419,6 +419,11 @@ def _pack_tokens(table: HuffmanTable, row_length: int, parts: list) -> tuple:
     return enc.bit_lengths, enc
 
 
+def _joined(parts: list[EncodedRows], table: HuffmanTable, row_length: int) -> EncodedRows:
+    """Rows packed apart with ``table``, as one set (none: an empty set)."""
+    return join_encoded(parts) if parts else encode_token_parts([], row_length, table)
+
+
 def _packed_rows(enc: EncodedRows) -> EncodedRows:
     """The held rows themselves (a task fetching them)."""
     return enc
@@ -585,17 +590,17 @@ def _inside_mask(grid: tuple, n: int, ids: np.ndarray, shape: tuple) -> np.ndarr
 
 @dataclass
 class _Pass:
-    """One coding pass over every slab: per slab its rows packed where its task ran
-    (``encoded``: :class:`_Packed`, with ``table``; None while its run-length tokens are
-    held there, ``held``: slab number to handle, their symbol frequencies summed in
-    ``freqs``), the sample's table once a sampled volume had too many tokens to hold
-    (``huff``), the ids of the non-empty subcubes, their DC values and the ids of the
-    subcubes with a stream, and the summed squared and the largest voxel error."""
+    """One coding pass over every slab: per slab its rows packed with ``table``
+    (``encoded``: :class:`_Packed` where its task ran, or the rows fetched; None while its
+    run-length tokens are held there, ``held``: slab number to handle, their symbol
+    frequencies summed in ``freqs``), ``table`` None until it is known (the sample's once a
+    sampled volume had too many tokens to hold, else the optimal one at the end), the ids
+    of the non-empty subcubes, their DC values and the ids of the subcubes with a stream,
+    and the summed squared and the largest voxel error."""
 
     encoded: list
     held: dict
     freqs: np.ndarray
-    huff: HuffmanTable | None
     stored_ids: list[np.ndarray]
     dc: list[np.ndarray]
     stream_ids: list[np.ndarray]
@@ -651,7 +656,7 @@ def _coding_pass(
     """Quantize and code every slab with step code ``base`` and DC step ``dc_step``, as
     many slabs at once as ``workers`` has threads; results are taken in slab order, so the
     file does not depend on the thread count."""
-    ps = _Pass([], {}, np.zeros(NUM_SYMBOLS, np.int64), None, [], [], [], 0.0, 0.0, keep=keep)
+    ps = _Pass([], {}, np.zeros(NUM_SYMBOLS, np.int64), [], [], [], 0.0, 0.0, keep=keep)
     exact = s.transform == "dht" or scan.wide or not _rounding_negligible(scan.vmin, scan.vmax, s)
     token_bytes = 0  # run-length tokens are held while they fit
     rl = _row_length(s)
@@ -661,7 +666,7 @@ def _coding_pass(
         # table (below) is packed with it by its task
         for rows in scan.slabs:
             sl = _in_slab(scan.ids, rows, scan.grid)
-            yield rows, scan.ids[sl], spec[sl] if scan.whole else None, ps.huff
+            yield rows, scan.ids[sl], spec[sl] if scan.whole else None, ps.table
 
     # one slab task per piece: it reads only its slab of ``data``
     code = partial(_code_piece, data, scan.vmin, base, dc_step, s, scan.wide, exact)
@@ -672,17 +677,16 @@ def _coding_pass(
         check_cancel(cancel)
         if coded.packed_bits is not None:  # packed by its task with the sample's table
             ps.encoded.append(_Packed(coded.packed_bits, handle))  # (fetched by ps.rows)
-            ps.table = ps.huff
         else:  # its tokens are held
             ps.encoded.append(None)
             ps.held[i] = handle
             ps.freqs += coded.freqs
             token_bytes += coded.token_bytes
-            if ps.huff is None and not scan.whole and token_bytes > TOKEN_BYTES:
+            if ps.table is None and not scan.whole and token_bytes > TOKEN_BYTES:
                 # too many to hold: these and the rest are packed with the sample's table
-                ps.huff = _sample_table(spec, base, dc_step, s)
-            if ps.huff is not None:  # (a slab started before the switch, too)
-                ps.pack_held(workers, ps.huff, rl)
+                ps.table = _sample_table(spec, base, dc_step, s)
+            if ps.table is not None:  # (a slab started before the switch, too)
+                ps.pack_held(workers, ps.table, rl)
         ps.stored_ids.append(coded.ids)
         ps.dc.append(coded.dc)
         ps.stream_ids.append(coded.stream_ids)
@@ -713,7 +717,7 @@ def _code_piece(
     coded = _code_slab(data, vmin, rows, ids, spec, base, dc_step, s, huff, wide, exact)
     parts = coded.parts
     if huff is not None:
-        packed = join_encoded(parts) if parts else encode_token_parts([], _row_length(s), huff)
+        packed = _joined(parts, huff, _row_length(s))
         return replace(coded, parts=[], packed_bits=packed.bit_lengths), packed
     nbytes = sum(t.symbols.nbytes + t.extra.nbytes for t in parts)
     return replace(coded, parts=[], freqs=token_frequencies(parts), token_bytes=nbytes), parts
@@ -890,10 +894,8 @@ def encode_slabs(
     voxel rows ``a <= i0 < b``), its slab tasks run by ``workers`` (any object with the
     :class:`~core.workers.Workers` interface: ``threads``, ordered ``imap``, ``imap_held``
     and ``imap_handles``); the file does not depend on the mapper."""
-    cv, rows = _encode_slabs(data, geometry, settings, progress, cancel, workers, False)
-    parts = list(rows)
-    enc = join_encoded(parts) if parts else encode_token_parts([], cv.encoded.row_length)
-    return replace(cv, encoded=enc)
+    cv, rows = encode_slabs_streamed(data, geometry, settings, progress, cancel, workers, False)
+    return replace(cv, encoded=_joined(list(rows), cv.encoded.table, cv.encoded.row_length))
 
 
 def encode_slabs_streamed(
@@ -903,25 +905,14 @@ def encode_slabs_streamed(
     progress: Progress | None,
     cancel: Cancel | None,
     workers: Workers,
+    keep: bool = True,
 ) -> tuple[CompressedVolume, Iterator[EncodedRows]]:
     """:func:`encode_slabs` with the payload left where it was packed: the CompressedVolume
     (its ``encoded`` with every row's bit length and the table, but an empty payload) and
     an iterator over each slab's packed rows in order, fetched a window at a time from
     where they are held (consume it while ``workers`` runs:
-    :func:`core.format.cvrfile.write_parts` writes the file from it)."""
-    return _encode_slabs(data, geometry, settings, progress, cancel, workers, True)
-
-
-def _encode_slabs(
-    data: np.ndarray,
-    geometry: Geometry,
-    settings: EncodeSettings | None,
-    progress: Progress | None,
-    cancel: Cancel | None,
-    workers: Workers,
-    keep: bool,
-) -> tuple[CompressedVolume, Iterator[EncodedRows]]:
-    """The passes of :func:`encode_slabs` (``keep``: packed rows left where they are)."""
+    :func:`core.format.cvrfile.write_parts` writes the file from it).  ``keep`` False
+    fetches each slab's rows as soon as they are packed instead (:func:`encode_slabs`)."""
     t0 = time.perf_counter()
     s = (settings or EncodeSettings()).resolved()
     if progress is not None:

@@ -164,53 +164,46 @@ class ClusterWorkers:
         """``fn(p)`` of each piece as tasks, yielded in order, ``threads`` in flight, the next
         piece submitted once the oldest result is taken (:meth:`core.workers.Workers.imap`);
         closing the iterator cancels the tasks in flight."""
-        it = iter(pieces)
-        submit = partial(self.client.submit, fn, pure=False)
-        window = deque(submit(p) for p in itertools.islice(it, self.threads))
-        try:
-            while window:
-                for result in self._take_ready(window, window):
-                    yield result
-                    for p in itertools.islice(it, 1):
-                        window.append(submit(p))
-        finally:
-            if window:
-                self.client.cancel(list(window))
 
-    def _take_ready(self, window: deque, results: deque) -> list:
-        """Results of the oldest future of ``results`` and of those after it that are
-        already done, gathered in one call (one round trip for a run of finished tasks);
-        their entries are taken off ``window`` (which ``results`` mirrors)."""
-        n = 1
-        while n < len(results) and results[n].done():
-            n += 1
-        got = gather(self.client, [results[i] for i in range(n)])
-        for _ in range(n):
-            window.popleft()
-        return got
+        def submit(p: T) -> tuple:
+            f = self.client.submit(fn, p, pure=False)
+            return f, f
+
+        for result, _ in self._stream(submit, pieces):
+            yield result
 
     def imap_held(self, fn: Callable[[T], tuple], pieces: Iterable[T]) -> Iterator[tuple]:
         """Tasks of an ``fn`` returning ``(summary, held)``: yields ``(summary, future)``, in
         order, only the summary gathered; ``held`` stays in the worker's memory while the
         caller keeps the future (a worker lost meanwhile: Dask computes it again)."""
-        it = iter(pieces)
 
         def submit(p: T) -> tuple:
             f = self.client.submit(fn, p, pure=False)
-            return f, self.client.submit(_summary, f, pure=False)
+            return self.client.submit(_summary, f, pure=False), f
 
+        yield from self._stream(submit, pieces)
+
+    def _stream(self, submit: Callable[[T], tuple], pieces: Iterable[T]) -> Iterator[tuple]:
+        """``(result, kept)`` per piece, in order: ``submit(piece)`` gives the future to
+        gather and the future to hand back; ``threads`` pieces in flight, the oldest and
+        those after it that are already done gathered in one call (one round trip for a
+        run of finished tasks).  Closing the iterator cancels the tasks in flight."""
+        it = iter(pieces)
         window = deque(submit(p) for p in itertools.islice(it, self.threads))
         try:
             while window:
-                held = [f for f, _ in itertools.islice(window, None)]
-                summaries = self._take_ready(window, deque(s for _, s in window))
-                for summary, f in zip(summaries, held, strict=False):
-                    yield summary, f
+                n = 1
+                while n < len(window) and window[n][0].done():
+                    n += 1
+                ready = [window.popleft() for _ in range(n)]
+                got = gather(self.client, [f for f, _ in ready])
+                for result, (_, kept) in zip(got, ready, strict=True):
+                    yield result, kept
                     for p in itertools.islice(it, 1):
                         window.append(submit(p))
         finally:
             if window:
-                self.client.cancel([f for pair in window for f in pair])
+                self.client.cancel(list(dict.fromkeys(f for pair in window for f in pair)))
 
     def imap_handles(
         self, fn: Callable[[object], R], handles: Sequence[Any], hold: bool = False

@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import binascii
 import io
+import itertools
 import json
 import math
 import os
@@ -225,7 +226,7 @@ def _write_cvr(f, cv: CompressedVolume, ac_parts: Iterable[tuple[np.ndarray, int
     taken from ``ac_parts`` in order; returns the bytes written."""
     header = json.dumps(cv.header(), allow_nan=False, separators=(",", ":")).encode("utf-8")
     major, table, index, tail = _sections(cv)
-    ac_bytes = (int(np.asarray(cv.encoded.bit_lengths, np.uint64).sum()) + 7) // 8
+    ac_bytes = _bytes_of(cv.encoded.bit_lengths)
     pre = _PRE.pack(MAGIC, major, 0, len(header), len(table), len(index), ac_bytes + len(tail))
     f.write(pre)
     f.write(struct.pack("<I", _crc(pre)))
@@ -233,7 +234,7 @@ def _write_cvr(f, cv: CompressedVolume, ac_parts: Iterable[tuple[np.ndarray, int
         f.write(sec)
         f.write(struct.pack("<I", _crc(sec)))
     crc, written = 0, 0
-    for chunk in _chunks(ac_parts, tail):
+    for chunk in itertools.chain(_joined(ac_parts), [tail] if tail else []):
         f.write(chunk)
         crc, written = binascii.crc32(chunk, crc), written + len(chunk)
     if written != ac_bytes + len(tail):
@@ -243,13 +244,6 @@ def _write_cvr(f, cv: CompressedVolume, ac_parts: Iterable[tuple[np.ndarray, int
         )
     f.write(struct.pack("<I", crc & 0xFFFFFFFF))
     return PREAMBLE + len(header) + len(table) + len(index) + written + 16
-
-
-def _chunks(ac_parts: Iterable[tuple[np.ndarray, int]], tail: bytes) -> Iterator[bytes]:
-    """The payload section's bytes: the AC streams joined, then ``tail``."""
-    yield from _joined(ac_parts)
-    if tail:
-        yield tail
 
 
 def to_bytes(cv: CompressedVolume) -> bytes:
